@@ -1,0 +1,359 @@
+//! The measured pBRDF as a BSDF: eval (Mueller matrix on Mitsuba's Stokes
+//! bases, times cosθo), pdf and sample of the proxy (SPEC §3).
+
+use crate::mueller::{rotate_basis, stokes_basis, Rotator};
+use crate::rusinkiewicz;
+use crate::sampling::Proxy;
+use crate::spectral::{band_luminance_weights, band_srgb_weights};
+use crate::table::{validate, Table};
+use glam::DVec3;
+use std::sync::Arc;
+
+/// What a render's colour channels are.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Color {
+    /// Four wavelengths per query (Mitsuba's spectral variants).
+    Spectral,
+    /// Linear sRGB reflectance, integrated over the bands.
+    Rgb,
+    /// Luminance Y, integrated over the bands.
+    Mono,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Mode {
+    Radiance,
+    Importance,
+}
+
+#[derive(Debug, Clone, Copy)]
+pub struct Options {
+    pub alpha_sample: f32,
+    /// Render this one wavelength (nm) in every channel.
+    pub wavelength: Option<f32>,
+    pub polarized: bool,
+    pub color: Color,
+}
+
+pub struct Pbrdf {
+    table: Arc<Table>,
+    options: Options,
+    proxy: Proxy,
+    /// Per band, the weights of each colour channel (Rgb/Mono).
+    band_weights: Vec<[f64; 3]>,
+}
+
+/// A direction as given by the caller, made unit length; `None` for
+/// NaN/Inf/zero input.
+#[inline]
+fn unit(v: [f32; 3]) -> Option<DVec3> {
+    let v = DVec3::new(v[0] as f64, v[1] as f64, v[2] as f64);
+    let l2 = v.length_squared();
+    if l2.is_finite() && l2 > 0.0 {
+        Some(v / l2.sqrt())
+    } else if v.is_finite() && v != DVec3::ZERO {
+        // Components so large that the squared length overflows.
+        let s = v.abs().max_element();
+        Some((v / s).normalize())
+    } else {
+        None
+    }
+}
+
+impl Pbrdf {
+    pub fn new(table: Arc<Table>, options: Options) -> crate::error::Result<Pbrdf> {
+        if !(options.alpha_sample.is_finite() && options.alpha_sample > 0.0) {
+            return Err(crate::error::Error::argument(format!(
+                "alpha_sample must be a positive number, got {}",
+                options.alpha_sample
+            )));
+        }
+        if let Some(w) = options.wavelength {
+            if !(w.is_finite() && w > 0.0) {
+                return Err(crate::error::Error::argument(format!("wavelength must be a positive number of nm, got {w}")));
+            }
+        }
+        let band_weights = match options.color {
+            Color::Spectral => vec![],
+            Color::Rgb => band_srgb_weights(&table.bands),
+            Color::Mono => band_luminance_weights(&table.bands).into_iter().map(|y| [y; 3]).collect(),
+        };
+        Ok(Pbrdf { proxy: Proxy::new(options.alpha_sample as f64), table, options, band_weights })
+    }
+
+    pub fn table(&self) -> &Table {
+        &self.table
+    }
+    pub fn options(&self) -> &Options {
+        &self.options
+    }
+
+    /// Colour channels per matrix entry.
+    pub fn channels(&self) -> usize {
+        match self.options.color {
+            Color::Spectral => 4,
+            Color::Rgb => 3,
+            Color::Mono => 1,
+        }
+    }
+
+    /// Matrix entries per channel: 16 polarized, 1 (intensity) otherwise.
+    pub fn entries(&self) -> usize {
+        if self.options.polarized {
+            16
+        } else {
+            1
+        }
+    }
+
+    /// Output values per query, laid out as `out[entry * channels + channel]`.
+    pub fn values_per_query(&self) -> usize {
+        self.channels() * self.entries()
+    }
+
+    /// BSDF value times cosθo. `wavelengths` (nm) is read for spectral
+    /// channels; `out` has `values_per_query()` elements and is fully written.
+    pub fn eval(&self, wi: [f32; 3], wo: [f32; 3], wavelengths: &[f32; 4], mode: Mode, out: &mut [f32]) {
+        out.fill(0.0);
+        let (Some(wi), Some(wo)) = (unit(wi), unit(wo)) else { return };
+        if wi.z <= 0.0 || wo.z <= 0.0 {
+            return;
+        }
+        self.eval_unit(wi, wo, wavelengths, mode, out);
+    }
+
+    fn eval_unit(&self, wi: DVec3, wo: DVec3, wavelengths: &[f32; 4], mode: Mode, out: &mut [f32]) {
+        // Light arrives along −a and leaves along b (SPEC §3 step 1).
+        let (a, b) = match mode {
+            Mode::Radiance => (wo, wi),
+            Mode::Importance => (wi, wo),
+        };
+        let nch = self.channels();
+        let frame = rusinkiewicz::frame(a, b, 0.0);
+        let mut mats = [[0f32; 16]; 4];
+        if frame.degenerate {
+            // At h = n or a = b the neighbourhood's limit depends on the
+            // approach direction wherever the table is not exactly isotropic
+            // (measured data at θd = 0 varies with φd): take the mean over
+            // approach directions.
+            let k = (2 * self.table.phi_d.len()).clamp(16, 64);
+            let mut acc = [[0f64; 16]; 4];
+            for j in 0..k {
+                let psi = 2.0 * std::f64::consts::PI * j as f64 / k as f64;
+                let f = rusinkiewicz::frame(a, b, psi);
+                self.matrices(a, b, &f, wavelengths, &mut mats);
+                for c in 0..nch {
+                    for e in 0..16 {
+                        acc[c][e] += mats[c][e] as f64 / k as f64;
+                    }
+                }
+            }
+            for c in 0..nch {
+                mats[c] = std::array::from_fn(|e| acc[c][e] as f32);
+            }
+        } else {
+            self.matrices(a, b, &frame, wavelengths, &mut mats);
+        }
+        let cos_o = wo.z as f32;
+        for (c, m) in mats[..nch].iter().enumerate() {
+            for e in 0..self.entries() {
+                out[e * nch + c] = m[e] * cos_o;
+            }
+        }
+    }
+
+    /// Per channel, the interpolated matrix, on Mitsuba's Stokes bases when
+    /// polarized.
+    fn matrices(&self, a: DVec3, b: DVec3, frame: &rusinkiewicz::Frame, wavelengths: &[f32; 4], mats: &mut [[f32; 16]; 4]) {
+        let nch = self.channels();
+        let corners = self.table.corners(&rusinkiewicz::angles(a, b, frame));
+        match (self.options.wavelength, self.options.color) {
+            (Some(l), _) => {
+                let m = self.table.lookup(&corners, l as f64);
+                mats[..nch].fill(m);
+            }
+            (None, Color::Spectral) => {
+                for (m, &l) in mats.iter_mut().zip(wavelengths) {
+                    *m = self.table.lookup(&corners, l as f64);
+                }
+            }
+            (None, Color::Rgb | Color::Mono) => {
+                let mut acc = [[0f64; 16]; 3];
+                for (band, w) in self.band_weights.iter().enumerate() {
+                    let m = validate(self.table.band_raw(&corners, band));
+                    for c in 0..nch {
+                        for e in 0..16 {
+                            acc[c][e] += w[c] * m[e] as f64;
+                        }
+                    }
+                }
+                for c in 0..nch {
+                    mats[c] = std::array::from_fn(|e| acc[c][e] as f32);
+                }
+            }
+        }
+        if self.options.polarized {
+            // Table frames have their vertical axis in the plane of a and b
+            // (paper §4, SPEC §3 step 6), which works out to
+            // x = normalize(d × propagation direction) with d ∝ a − b.
+            let x_in = frame.d.cross(a).normalize();
+            let x_out = frame.d.cross(b).normalize();
+            let r_in = Rotator::between(-a, x_in, stokes_basis(-a));
+            let r_out = Rotator::between(b, x_out, stokes_basis(b));
+            for m in mats[..nch].iter_mut() {
+                rotate_basis(m, r_in, r_out);
+            }
+        }
+    }
+
+    pub fn pdf(&self, wi: [f32; 3], wo: [f32; 3]) -> f32 {
+        match (unit(wi), unit(wo)) {
+            (Some(wi), Some(wo)) => self.proxy.pdf(wi, wo) as f32,
+            _ => 0.0,
+        }
+    }
+
+    /// Samples a direction; writes the weight (value / pdf) to `out` and
+    /// returns `(wo, pdf)`. A failed sample has pdf 0 and weight 0.
+    pub fn sample(&self, wi: [f32; 3], s1: f32, s2: [f32; 2], wavelengths: &[f32; 4], mode: Mode, out: &mut [f32]) -> ([f32; 3], f32) {
+        out.fill(0.0);
+        let Some(wi) = unit(wi) else { return ([0.0; 3], 0.0) };
+        if wi.z <= 0.0 || !(s1.is_finite() && s2[0].is_finite() && s2[1].is_finite()) {
+            return ([0.0; 3], 0.0);
+        }
+        let wo = self.proxy.sample(wi, s1, s2);
+        let pdf = self.proxy.pdf(wi, wo);
+        let wo32 = [wo.x as f32, wo.y as f32, wo.z as f32];
+        if !(pdf > 0.0) || !wo.is_finite() {
+            return (wo32, 0.0);
+        }
+        self.eval_unit(wi, wo, wavelengths, mode, out);
+        let inv = (1.0 / pdf) as f32;
+        out.iter_mut().for_each(|v| *v *= inv);
+        (wo32, pdf as f32)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rusinkiewicz::{to_directions, HalfDiff};
+    use proptest::prelude::*;
+
+    fn spectralon(polarized: bool, color: Color) -> Pbrdf {
+        let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/data/spectralon_lowres.pbsdf");
+        Pbrdf::new(Arc::new(Table::open(&p).unwrap()), Options { alpha_sample: 0.1, wavelength: None, polarized, color }).unwrap()
+    }
+
+    const WL: [f32; 4] = [450.0, 520.0, 580.0, 640.0];
+
+    fn eval(b: &Pbrdf, wi: DVec3, wo: DVec3, mode: Mode) -> Vec<f32> {
+        let mut out = vec![0.0; b.values_per_query()];
+        let f = |v: DVec3| [v.x as f32, v.y as f32, v.z as f32];
+        b.eval(f(wi), f(wo), &WL, mode, &mut out);
+        out
+    }
+
+    fn sph(theta: f64, phi: f64) -> DVec3 {
+        DVec3::new(theta.sin() * phi.cos(), theta.sin() * phi.sin(), theta.cos())
+    }
+
+    proptest! {
+        /// Finite over the whole sphere of directions, zero below the horizon.
+        #[test]
+        fn finite_everywhere(t1 in 0.0f64..3.1416, p1 in -3.2f64..3.2, t2 in 0.0f64..3.1416, p2 in -3.2f64..3.2, imp in any::<bool>()) {
+            let b = spectralon(true, Color::Spectral);
+            let (wi, wo) = (sph(t1, p1), sph(t2, p2));
+            let out = eval(&b, wi, wo, if imp { Mode::Importance } else { Mode::Radiance });
+            prop_assert!(out.iter().all(|v| v.is_finite()));
+            if wi.z <= 0.0 || wo.z <= 0.0 { prop_assert!(out.iter().all(|&v| v == 0.0)); }
+        }
+
+        /// Rotating the whole configuration about the normal changes nothing:
+        /// the Stokes bases rotate along (they are defined by the directions).
+        #[test]
+        fn m00_isotropic(th in 0.05f64..1.0, td in 0.05f64..1.0, pd in -3.0f64..3.0, ph in -3.0f64..3.0) {
+            let b = spectralon(true, Color::Spectral);
+            let (i0, o0) = to_directions(HalfDiff { theta_h: th, theta_d: td, phi_d: pd }, 0.0);
+            let (i1, o1) = to_directions(HalfDiff { theta_h: th, theta_d: td, phi_d: pd }, ph);
+            prop_assume!(i0.z > 0.01 && o0.z > 0.01);
+            let (x, y) = (eval(&b, o0, i0, Mode::Radiance), eval(&b, o1, i1, Mode::Radiance));
+            for c in 0..4 { prop_assert!((x[c] - y[c]).abs() < 1e-5); }
+        }
+    }
+
+    #[test]
+    fn unpolarized_is_m00_and_rgb_is_weighted_bands() {
+        let pol = spectralon(true, Color::Spectral);
+        let unp = spectralon(false, Color::Spectral);
+        let (wi, wo) = (sph(0.5, 0.3), sph(0.7, 2.5));
+        let a = eval(&pol, wi, wo, Mode::Radiance);
+        let b = eval(&unp, wi, wo, Mode::Radiance);
+        assert_eq!(&a[..4], &b[..]);
+        let rgb = eval(&spectralon(false, Color::Rgb), wi, wo, Mode::Radiance);
+        // Spectralon is nearly white: the three channels are close to each other.
+        assert!(rgb.iter().all(|&v| v > 0.0) && (rgb[0] - rgb[2]).abs() < 0.1 * rgb[1], "{rgb:?}");
+    }
+
+    #[test]
+    fn degenerate_directions_are_continuous() {
+        let b = spectralon(true, Color::Spectral);
+        let n = DVec3::Z;
+        // (wi, wo, the approach direction that the degenerate choice takes).
+        let w = sph(0.6, 1.0);
+        let t_w = DVec3::Z.cross(w).normalize().cross(w);
+        let mirror = (sph(0.5, 0.0), sph(0.5, std::f64::consts::PI));
+        for (wi, wo, along) in [(n, n, DVec3::X), (w, w, t_w), (mirror.0, mirror.1, DVec3::X)] {
+            let at = eval(&b, wi, wo, Mode::Radiance);
+            assert!(at.iter().all(|v| v.is_finite()) && at[0] > 0.0);
+            // The limits from different approach directions (both directions
+            // perturbed) differ by the table's own inconsistency at the
+            // degenerate node; the value lies among them, near their mean.
+            let perturb = |w: DVec3, p: f64, eps: f64| {
+                let (u, v) = (along, w.cross(along).normalize());
+                (w + (u * p.cos() + v * p.sin()) * eps).normalize()
+            };
+            let mut around = Vec::new();
+            for k in 0..8 {
+                for l in 0..8 {
+                    let (p, q) = (k as f64 * std::f64::consts::FRAC_PI_4, l as f64 * std::f64::consts::FRAC_PI_4 + 0.1);
+                    for eps in [0.3e-6, 3e-6] {
+                        around.push(eval(&b, perturb(wi, p, 1e-6), perturb(wo, q, eps), Mode::Radiance));
+                    }
+                }
+            }
+            for e in 0..64 {
+                let lo = around.iter().map(|x| x[e]).fold(f32::MAX, f32::min);
+                let hi = around.iter().map(|x| x[e]).fold(f32::MIN, f32::max);
+                let mean = around.iter().map(|x| x[e]).sum::<f32>() / around.len() as f32;
+                assert!(at[e] >= lo - 1e-4 && at[e] <= hi + 1e-4, "{wi} {wo} entry {e}: {} not in [{lo}, {hi}]", at[e]);
+                assert!((at[e] - mean).abs() <= 1e-4 + 0.5 * (hi - lo), "{wi} {wo} entry {e}: {} vs mean {mean}", at[e]);
+            }
+        }
+        // Non-normalized input evaluates like the normalized direction.
+        let (wi, wo) = (sph(0.4, 0.2), sph(0.9, -1.0));
+        let (x, y) = (eval(&b, wi * 3.0, wo * 0.01, Mode::Radiance), eval(&b, wi, wo, Mode::Radiance));
+        assert!(x.iter().zip(&y).all(|(p, q)| (p - q).abs() <= 1e-6 * q.abs().max(1e-3)));
+        // NaN and Inf inputs give zeros.
+        let mut out = vec![1.0; 64];
+        b.eval([f32::NAN, 0.0, 1.0], [0.0, 0.0, 1.0], &WL, Mode::Radiance, &mut out);
+        assert!(out.iter().all(|&v| v == 0.0));
+        b.eval([f32::INFINITY, 0.0, 1.0], [0.0, 0.0, 1.0], &WL, Mode::Radiance, &mut out);
+        assert!(out.iter().all(|&v| v == 0.0));
+    }
+
+    #[test]
+    fn sample_weight_is_value_over_pdf() {
+        let b = spectralon(true, Color::Spectral);
+        let wi = [0.3f32, 0.1, 0.9];
+        let mut w = vec![0.0; 64];
+        let (wo, pdf) = b.sample(wi, 0.5, [0.3, 0.7], &WL, Mode::Radiance, &mut w);
+        assert!(pdf > 0.0);
+        let mut v = vec![0.0; 64];
+        b.eval(wi, wo, &WL, Mode::Radiance, &mut v);
+        assert!((b.pdf(wi, wo) - pdf).abs() < 1e-6 * pdf);
+        for e in 0..64 {
+            assert!((w[e] * pdf - v[e]).abs() < 1e-5, "{e}");
+        }
+    }
+}

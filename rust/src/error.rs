@@ -1,0 +1,53 @@
+//! The crate's single error type. Every message names the file it concerns,
+//! so that what reaches the user (through the C ABI or Mitsuba's log) is
+//! actionable on its own.
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ErrorKind {
+    /// The file could not be opened or mapped.
+    Io,
+    /// The file is not a well-formed TensorFile.
+    Format,
+    /// The file is a TensorFile but not a valid pBRDF table.
+    Table,
+    /// A caller passed an invalid argument.
+    Argument,
+}
+
+#[derive(Debug, Clone)]
+pub struct Error {
+    pub kind: ErrorKind,
+    pub path: Option<PathBuf>,
+    pub message: String,
+}
+
+impl Error {
+    pub fn new(kind: ErrorKind, path: Option<&Path>, message: impl Into<String>) -> Self {
+        Error { kind, path: path.map(Path::to_path_buf), message: message.into() }
+    }
+    pub fn format(path: &Path, message: impl Into<String>) -> Self {
+        Self::new(ErrorKind::Format, Some(path), message)
+    }
+    pub fn table(path: &Path, message: impl Into<String>) -> Self {
+        Self::new(ErrorKind::Table, Some(path), message)
+    }
+    pub fn argument(message: impl Into<String>) -> Self {
+        Self::new(ErrorKind::Argument, None, message)
+    }
+}
+
+impl fmt::Display for Error {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match &self.path {
+            Some(p) => write!(f, "{}: {}", p.display(), self.message),
+            None => f.write_str(&self.message),
+        }
+    }
+}
+
+impl std::error::Error for Error {}
+
+pub type Result<T> = std::result::Result<T, Error>;

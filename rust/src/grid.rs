@@ -1,0 +1,199 @@
+//! Sorted 1-D grids with O(1) cell lookup where the spacing allows it.
+//!
+//! `locate` reproduces the reference's cell choice exactly: the cell index is
+//! the largest `i` in `[0, n-2]` with `x_i < x`, and the weight of the upper
+//! node is clamped to `[0, 1]` (constant extrapolation outside the grid).
+
+use std::f64::consts::{FRAC_PI_2, PI};
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Spacing {
+    /// `x_i = x_0 + i·dx`.
+    Uniform,
+    /// Matusik's θh mapping, `x_i = (i/(n-1))²·x_{n-1}`.
+    Square,
+    /// Anything else: binary search.
+    Irregular,
+}
+
+#[derive(Debug, Clone)]
+pub struct Axis {
+    values: Vec<f64>,
+    spacing: Spacing,
+    /// Scale that maps `x` (or √x for `Square`) to a fractional index.
+    inv_step: f64,
+}
+
+/// A cell of an axis: lower node index and the weight of the upper node.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Cell {
+    pub index: usize,
+    pub t: f64,
+}
+
+impl Axis {
+    /// Builds an axis from its node values; the spacing is detected from them.
+    pub fn new(values: Vec<f64>) -> Result<Axis, String> {
+        if values.is_empty() {
+            return Err("grid has no points".into());
+        }
+        if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+            return Err(format!("grid value {i} is not finite ({})", values[i]));
+        }
+        if let Some(i) = values.windows(2).position(|w| !(w[1] > w[0])) {
+            return Err(format!(
+                "grid is not strictly increasing (value {} = {} is followed by {})",
+                i,
+                values[i],
+                values[i + 1]
+            ));
+        }
+        let n = values.len();
+        let (first, last) = (values[0], values[n - 1]);
+        let span = last - first;
+        let tol = 1e-5 * span.abs().max(1e-30);
+        let mut spacing = Spacing::Irregular;
+        let mut inv_step = 0.0;
+        if n >= 2 {
+            let step = span / (n - 1) as f64;
+            if values.iter().enumerate().all(|(i, &v)| (v - (first + i as f64 * step)).abs() <= tol) {
+                spacing = Spacing::Uniform;
+                inv_step = 1.0 / step;
+            } else if first == 0.0
+                && values.iter().enumerate().all(|(i, &v)| {
+                    let u = i as f64 / (n - 1) as f64;
+                    (v - u * u * last).abs() <= tol
+                })
+            {
+                spacing = Spacing::Square;
+                inv_step = (n - 1) as f64 / last.sqrt();
+            }
+        }
+        Ok(Axis { values, spacing, inv_step })
+    }
+
+    /// The implicit KAIST grids (SPEC §2).
+    pub fn kaist_phi_d(n: usize) -> Axis {
+        Self::implicit(n, |u| -PI + 2.0 * PI * u)
+    }
+    pub fn kaist_theta_d(n: usize) -> Axis {
+        Self::implicit(n, |u| FRAC_PI_2 * u)
+    }
+    pub fn kaist_theta_h(n: usize) -> Axis {
+        Self::implicit(n, |u| FRAC_PI_2 * u * u)
+    }
+    fn implicit(n: usize, f: impl Fn(f64) -> f64) -> Axis {
+        let denom = (n.max(2) - 1) as f64;
+        // Values are rounded to f32 as if they had been stored in the file.
+        Axis::new((0..n).map(|i| f(i as f64 / denom) as f32 as f64).collect()).expect("implicit grid is valid")
+    }
+
+    pub fn len(&self) -> usize {
+        self.values.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.values.is_empty()
+    }
+    pub fn values(&self) -> &[f64] {
+        &self.values
+    }
+    pub fn spacing(&self) -> Spacing {
+        self.spacing
+    }
+
+    #[inline]
+    pub fn locate(&self, x: f64) -> Cell {
+        let v = &self.values;
+        let n = v.len();
+        if n == 1 {
+            return Cell { index: 0, t: 0.0 };
+        }
+        let last = n - 2;
+        // NaN lands on the first node; callers reject NaN queries earlier.
+        let x = if x.is_nan() { v[0] } else { x };
+        let mut i = match self.spacing {
+            Spacing::Uniform => ((x - v[0]) * self.inv_step).floor(),
+            Spacing::Square => (x.max(0.0).sqrt() * self.inv_step).floor(),
+            Spacing::Irregular => v.partition_point(|&g| g < x) as f64 - 1.0,
+        }
+        .clamp(0.0, last as f64) as usize;
+        // The O(1) guess can be one off near nodes: settle on the exact rule.
+        while i > 0 && !(v[i] < x) {
+            i -= 1;
+        }
+        while i < last && v[i + 1] < x {
+            i += 1;
+        }
+        let t = ((x - v[i]) / (v[i + 1] - v[i])).clamp(0.0, 1.0);
+        Cell { index: i, t }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    /// The reference rule, by linear scan.
+    fn reference(v: &[f64], x: f64) -> Cell {
+        let mut i = 0;
+        for k in 0..v.len() - 1 {
+            if v[k] < x {
+                i = k;
+            }
+        }
+        Cell { index: i, t: ((x - v[i]) / (v[i + 1] - v[i])).clamp(0.0, 1.0) }
+    }
+
+    #[test]
+    fn detects_spacing() {
+        assert_eq!(Axis::kaist_phi_d(361).spacing(), Spacing::Uniform);
+        assert_eq!(Axis::kaist_theta_d(91).spacing(), Spacing::Uniform);
+        assert_eq!(Axis::kaist_theta_h(91).spacing(), Spacing::Square);
+        assert_eq!(Axis::new(vec![0.0, 1.0, 5.0]).unwrap().spacing(), Spacing::Irregular);
+    }
+
+    #[test]
+    fn rejects_bad_grids() {
+        assert!(Axis::new(vec![0.0, 2.0, 1.0]).unwrap_err().contains("not strictly increasing"));
+        assert!(Axis::new(vec![0.0, 1.0, 1.0]).is_err());
+        assert!(Axis::new(vec![0.0, f64::NAN]).unwrap_err().contains("not finite"));
+        assert!(Axis::new(vec![]).is_err());
+    }
+
+    #[test]
+    fn at_nodes_and_between() {
+        let a = Axis::kaist_theta_h(9);
+        for (k, &x) in a.values().iter().enumerate() {
+            let c = a.locate(x);
+            // A node is reached from the cell below it, with weight 1.
+            if k == 0 {
+                assert_eq!(c, Cell { index: 0, t: 0.0 });
+            } else {
+                assert_eq!(c.index, k - 1);
+                assert_eq!(c.t, 1.0);
+            }
+        }
+        let c = a.locate(0.5 * (a.values()[3] + a.values()[4]));
+        assert_eq!(c.index, 3);
+        assert!((c.t - 0.5).abs() < 1e-12);
+        assert_eq!(a.locate(-1.0), Cell { index: 0, t: 0.0 });
+        assert_eq!(a.locate(10.0), Cell { index: 7, t: 1.0 });
+    }
+
+    proptest! {
+        #[test]
+        fn matches_linear_scan(x in -4.0f64..4.0, which in 0usize..4) {
+            let a = match which {
+                0 => Axis::kaist_phi_d(22),
+                1 => Axis::kaist_theta_d(9),
+                2 => Axis::kaist_theta_h(91),
+                _ => Axis::new(vec![-1.0, -0.5, 0.1, 0.2, 3.0]).unwrap(),
+            };
+            let c = a.locate(x);
+            let r = reference(a.values(), x);
+            prop_assert_eq!(c.index, r.index);
+            prop_assert!((c.t - r.t).abs() < 1e-12);
+        }
+    }
+}

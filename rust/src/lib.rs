@@ -1,0 +1,17 @@
+//! Measured polarimetric BRDFs (Baek et al. 2020, "Image-Based Acquisition
+//! and Modeling of Polarimetric Reflectance"): loading KAIST pBRDF tables,
+//! Rusinkiewicz lookup with Stokes frame rotations onto Mitsuba 3's bases,
+//! and the Lambert+GGX importance-sampling proxy, behind a C ABI.
+
+pub mod batch;
+pub mod bsdf;
+mod cie_tables;
+pub mod error;
+pub mod ffi;
+pub mod grid;
+pub mod mueller;
+pub mod rusinkiewicz;
+pub mod sampling;
+pub mod spectral;
+pub mod table;
+pub mod tensor_file;

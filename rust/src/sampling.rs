@@ -1,0 +1,175 @@
+//! The importance-sampling proxy of SPEC §3: with probability 0.1 a
+//! cosine-weighted direction, otherwise the mirror direction about a GGX
+//! visible normal (Heitz 2018, as Mitsuba's `MicrofacetDistribution`).
+//! The warps follow Mitsuba's so that the same random numbers give the same
+//! direction as the built-in `measured_polarized`.
+
+use glam::DVec3;
+use std::f64::consts::{FRAC_1_PI, PI};
+
+/// Probability of the cosine lobe (the reference's COSINE_HEMISPHERE_PDF_WEIGHT).
+pub(crate) const COSINE_WEIGHT: f32 = 0.1;
+
+/// Shirley–Chiu concentric square-to-disk map (Dave Cline's branch-free form).
+pub fn square_to_disk_concentric(u: [f64; 2]) -> (f64, f64) {
+    let x = 2.0 * u[0] - 1.0;
+    let y = 2.0 * u[1] - 1.0;
+    if x == 0.0 && y == 0.0 {
+        return (0.0, 0.0);
+    }
+    let (r, phi) = if x.abs() < y.abs() { (y, 0.5 * PI - 0.25 * PI * x / y) } else { (x, 0.25 * PI * y / x) };
+    let (s, c) = phi.sin_cos();
+    (r * c, r * s)
+}
+
+pub fn square_to_cosine_hemisphere(u: [f64; 2]) -> DVec3 {
+    let (x, y) = square_to_disk_concentric(u);
+    DVec3::new(x, y, (1.0 - x * x - y * y).max(0.0).sqrt())
+}
+
+/// Isotropic GGX with visible-normal sampling.
+#[derive(Debug, Clone, Copy)]
+pub struct Ggx {
+    pub alpha: f64,
+}
+
+impl Ggx {
+    /// Normal distribution D(m).
+    pub fn d(&self, m: DVec3) -> f64 {
+        let a2 = self.alpha * self.alpha;
+        let k = (m.x * m.x + m.y * m.y) / a2 + m.z * m.z;
+        let d = 1.0 / (PI * a2 * k * k);
+        if d * m.z > 1e-20 {
+            d
+        } else {
+            0.0
+        }
+    }
+
+    /// Smith's masking G1(v, m).
+    pub fn g1(&self, v: DVec3, m: DVec3) -> f64 {
+        if v.dot(m) * v.z <= 0.0 {
+            return 0.0;
+        }
+        let xy = self.alpha * self.alpha * (v.x * v.x + v.y * v.y);
+        if xy == 0.0 {
+            return 1.0;
+        }
+        2.0 / (1.0 + (1.0 + xy / (v.z * v.z)).sqrt())
+    }
+
+    /// Density of visible normals D_wi(m) = G1(wi, m)·|wi·m|·D(m)/cosθi.
+    pub fn pdf_visible(&self, wi: DVec3, m: DVec3) -> f64 {
+        self.d(m) * self.g1(wi, m) * wi.dot(m).abs() / wi.z
+    }
+
+    pub fn sample_visible(&self, wi: DVec3, u: [f64; 2]) -> DVec3 {
+        let a = self.alpha;
+        // Stretch, sample the unit-roughness slope, rotate back, unstretch.
+        let wp = DVec3::new(a * wi.x, a * wi.y, wi.z).normalize();
+        let sin2 = wp.x * wp.x + wp.y * wp.y;
+        let (sin_phi, cos_phi) = if sin2 <= 4.0 * f32::EPSILON as f64 / 2.0 {
+            (0.0, 1.0)
+        } else {
+            let inv = 1.0 / sin2.sqrt();
+            ((wp.y * inv).clamp(-1.0, 1.0), (wp.x * inv).clamp(-1.0, 1.0))
+        };
+        let cos_t = wp.z;
+        let (px, py) = square_to_disk_concentric(u);
+        let s = 0.5 * (1.0 + cos_t);
+        let py = (1.0 - s) * (1.0 - px * px).max(0.0).sqrt() + s * py;
+        let pz = (1.0 - px * px - py * py).max(0.0).sqrt();
+        let sin_t = (1.0 - cos_t * cos_t).max(0.0).sqrt();
+        let norm = 1.0 / (sin_t * py + cos_t * pz);
+        let (sx, sy) = ((cos_t * py - sin_t * pz) * norm, px * norm);
+        let (sx, sy) = ((cos_phi * sx - sin_phi * sy) * a, (sin_phi * sx + cos_phi * sy) * a);
+        DVec3::new(-sx, -sy, 1.0).normalize()
+    }
+}
+
+/// The mixture proxy. Directions are in the local frame (normal = +z).
+#[derive(Debug, Clone, Copy)]
+pub struct Proxy {
+    pub ggx: Ggx,
+}
+
+impl Proxy {
+    pub fn new(alpha: f64) -> Proxy {
+        Proxy { ggx: Ggx { alpha } }
+    }
+
+    /// A direction for `wi`; may lie below the horizon (then its pdf is 0).
+    pub fn sample(&self, wi: DVec3, s1: f32, s2: [f32; 2]) -> DVec3 {
+        let u = [s2[0] as f64, s2[1] as f64];
+        if s1 < COSINE_WEIGHT {
+            square_to_cosine_hemisphere(u)
+        } else {
+            let m = self.ggx.sample_visible(wi, u);
+            m * (2.0 * wi.dot(m)) - wi
+        }
+    }
+
+    pub fn pdf(&self, wi: DVec3, wo: DVec3) -> f64 {
+        if wi.z <= 0.0 || wo.z <= 0.0 {
+            return 0.0;
+        }
+        let h = (wi + wo).normalize();
+        let cosine = wo.z * FRAC_1_PI;
+        let ggx = self.ggx.pdf_visible(wi, h) / (4.0 * wo.dot(h));
+        COSINE_WEIGHT as f64 * cosine + (1.0 - COSINE_WEIGHT as f64) * ggx
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    /// Integrates a density over the hemisphere with a midpoint rule in
+    /// (cosθ, φ).
+    fn integrate(f: impl Fn(DVec3) -> f64) -> f64 {
+        let n = 600;
+        let mut s = 0.0;
+        for i in 0..n {
+            let z = (i as f64 + 0.5) / n as f64;
+            let r = (1.0 - z * z).sqrt();
+            for j in 0..n {
+                let p = 2.0 * PI * (j as f64 + 0.5) / n as f64;
+                s += f(DVec3::new(r * p.cos(), r * p.sin(), z));
+            }
+        }
+        s * 2.0 * PI / (n * n) as f64
+    }
+
+    #[test]
+    fn proxy_pdf_integrates_to_one() {
+        for alpha in [0.1, 0.5] {
+            for wi in [DVec3::Z, DVec3::new(0.6, 0.0, 0.8), DVec3::new(0.0, -0.8, 0.6)] {
+                let p = Proxy::new(alpha);
+                let total = integrate(|wo| p.pdf(wi, wo));
+                // Only the GGX part's reflections below the horizon are lost.
+                assert!(total <= 1.0 + 2e-3 && total > 0.75, "alpha {alpha} wi {wi}: {total}");
+            }
+        }
+    }
+
+    proptest! {
+        #[test]
+        fn samples_are_unit_and_match_their_pdf_support(s1 in 0.0f32..1.0, u in 0.0f32..1.0, v in 0.0f32..1.0, x in -0.9f64..0.9) {
+            let wi = DVec3::new(x, 0.2, 1.0).normalize();
+            let p = Proxy::new(0.3);
+            let wo = p.sample(wi, s1, [u, v]);
+            prop_assert!((wo.length() - 1.0).abs() < 1e-9);
+            if wo.z > 1e-6 { prop_assert!(p.pdf(wi, wo) > 0.0); }
+        }
+    }
+
+    #[test]
+    fn concentric_map_covers_the_disk() {
+        for (u, v) in [(0.0, 0.0), (1.0, 1.0), (0.5, 0.5), (0.9, 0.1)] {
+            let (x, y) = square_to_disk_concentric([u, v]);
+            assert!(x * x + y * y <= 1.0 + 1e-12);
+        }
+        assert_eq!(square_to_disk_concentric([0.5, 0.5]), (0.0, 0.0));
+    }
+}
