@@ -1,0 +1,64 @@
+# Builds the `pbrdf` Mitsuba plugin against the installed mitsuba/drjit wheels
+# (SPEC §5), with the Rust core linked in as a static library, plus the core
+# as a shared library for Python (ctypes).
+cmake_minimum_required(VERSION 3.18)
+project(pbrdf_mitsuba LANGUAGES CXX)
+
+if(NOT CMAKE_BUILD_TYPE)
+  set(CMAKE_BUILD_TYPE Release)
+endif()
+
+find_package(Python 3.8 COMPONENTS Interpreter REQUIRED)
+# The wheels' CMake package configs hold hard-coded build paths: ask Python.
+execute_process(
+  COMMAND "${Python_EXECUTABLE}" -c
+    "import os, mitsuba, drjit, nanobind; print(os.path.dirname(mitsuba.__file__)); print(os.path.dirname(drjit.__file__)); print(os.path.dirname(nanobind.__file__))"
+  OUTPUT_VARIABLE WHEEL_DIRS OUTPUT_STRIP_TRAILING_WHITESPACE RESULT_VARIABLE WHEEL_RC)
+if(NOT WHEEL_RC EQUAL 0)
+  message(FATAL_ERROR "pbrdf: mitsuba, drjit and nanobind must be importable by ${Python_EXECUTABLE}")
+endif()
+string(REPLACE "\n" ";" WHEEL_DIRS "${WHEEL_DIRS}")
+list(GET WHEEL_DIRS 0 MI_DIR)
+list(GET WHEEL_DIRS 1 DRJIT_DIR)
+list(GET WHEEL_DIRS 2 NB_DIR)
+
+# --- Rust core (cargo is incremental: it runs every build, rebuilds on change)
+find_program(CARGO cargo HINTS $ENV{HOME}/.cargo/bin REQUIRED)
+set(CARGO_TARGET_DIR "${CMAKE_BINARY_DIR}/cargo")
+set(PBRDF_STATIC "${CARGO_TARGET_DIR}/release/libpbrdf.a")
+set(PBRDF_SHARED "${CARGO_TARGET_DIR}/release/libpbrdf.so")
+add_custom_target(pbrdf_core ALL
+  COMMAND "${CARGO}" build --release --lib --manifest-path "${CMAKE_SOURCE_DIR}/Cargo.toml"
+          --target-dir "${CARGO_TARGET_DIR}"
+  BYPRODUCTS "${PBRDF_STATIC}" "${PBRDF_SHARED}"
+  WORKING_DIRECTORY "${CMAKE_SOURCE_DIR}"
+  COMMENT "cargo build (Rust core)")
+
+# --- Mitsuba plugin
+add_library(pbrdf MODULE cpp_plugin/pbrdf.cpp)
+add_dependencies(pbrdf pbrdf_core)
+set_target_properties(pbrdf PROPERTIES PREFIX "" CXX_STANDARD 17 CXX_STANDARD_REQUIRED ON
+  CXX_VISIBILITY_PRESET hidden
+  # Installed next to the wheels in site-packages: <pkg>/plugins/pbrdf.so
+  INSTALL_RPATH "$ORIGIN/../../mitsuba;$ORIGIN/../../drjit"
+  BUILD_RPATH "${MI_DIR};${DRJIT_DIR}")
+target_include_directories(pbrdf PRIVATE
+  "${CMAKE_SOURCE_DIR}/include"
+  "${MI_DIR}/include" "${DRJIT_DIR}/include"
+  "${NB_DIR}/include" "${NB_DIR}/ext/robin_map/include"
+  "${Python_INCLUDE_DIRS}")
+# The wheel is built for x86-64-v3; Dr.Jit's scalar array layouts depend on it.
+target_compile_options(pbrdf PRIVATE -march=x86-64-v3 -fno-math-errno -Wno-unused-parameter)
+target_compile_definitions(pbrdf PRIVATE NDEBUG)
+target_link_libraries(pbrdf PRIVATE
+  "${PBRDF_STATIC}"
+  "${MI_DIR}/libmitsuba.so" "${DRJIT_DIR}/libdrjit-core.so"
+  "${DRJIT_DIR}/libdrjit-extra.so" "${DRJIT_DIR}/libnanothread.so"
+  pthread dl m)
+target_link_options(pbrdf PRIVATE "-Wl,--exclude-libs,ALL")
+
+if(SKBUILD)
+  install(TARGETS pbrdf LIBRARY DESTINATION pbrdf_mitsuba/plugins)
+  install(FILES "${PBRDF_SHARED}" DESTINATION pbrdf_mitsuba/lib)
+  install(FILES "${CMAKE_SOURCE_DIR}/include/pbrdf.h" DESTINATION pbrdf_mitsuba/include)
+endif()

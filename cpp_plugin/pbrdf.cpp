@@ -1,0 +1,301 @@
+#include <mitsuba/core/fresolver.h>
+#include <mitsuba/core/properties.h>
+#include <mitsuba/render/bsdf.h>
+#include <drjit-core/jit.h>
+
+#include <pbrdf.h>
+
+#include <vector>
+
+NAMESPACE_BEGIN(mitsuba)
+
+/**!
+
+.. _bsdf-pbrdf:
+
+Measured polarimetric BRDF (:monosp:`pbrdf`)
+--------------------------------------------
+
+.. pluginparameters::
+
+ * - filename
+   - |string|
+   - A pBRDF table in the KAIST dataset's format (Mitsuba TensorFile ``.pbsdf``).
+ * - alpha_sample
+   - |float|
+   - GGX roughness of the importance-sampling proxy (Default: 0.1).
+ * - wavelength
+   - |float|
+   - Render only this wavelength in nm in every channel; -1 renders all
+     (Default: -1).
+
+Drop-in replacement for :ref:`measured_polarized <bsdf-measured_polarized>`
+(Baek et al. 2020, "Image-Based Acquisition and Modeling of Polarimetric
+Reflectance"), with the same conventions, implemented by a Rust core. This
+file only marshals data in and out of it.
+
+- Polarized variants return the 4x4 Mueller matrix on Mitsuba's Stokes bases;
+  unpolarized variants return its intensity M00.
+- Spectral variants interpolate the measured bands linearly in wavelength,
+  clamped outside their range. RGB variants integrate the interpolated band
+  spectrum against the CIE 1931 2-degree colour matching functions under D65
+  and convert XYZ to linear sRGB (a flat reflectance of 1 gives white);
+  monochrome variants use luminance Y. No fixed ``wavelength`` is needed.
+- Tables without grid fields use the implicit KAIST grid, with a warning.
+- Sampling: with probability 0.1 a cosine-weighted direction, otherwise a GGX
+  visible-normal reflection with roughness ``alpha_sample``.
+- JIT variants evaluate on the host, so they require evaluated loops and
+  calls: render with ``pbrdf_mitsuba.render()`` or switch off
+  ``dr.JitFlag.SymbolicLoops`` and ``dr.JitFlag.SymbolicCalls``.
+
+.. code-block:: xml
+
+    <bsdf type="pbrdf">
+        <string name="filename" value="gold.pbsdf"/>
+        <float name="alpha_sample" value="0.02"/>
+    </bsdf>
+*/
+template <typename Float, typename Spectrum>
+class Pbrdf final : public BSDF<Float, Spectrum> {
+public:
+    MI_IMPORT_BASE(BSDF, m_flags, m_components)
+    MI_IMPORT_TYPES()
+
+    Pbrdf(const Properties &props) : Base(props) {
+        m_flags = BSDFFlags::GlossyReflection | BSDFFlags::FrontSide;
+        m_components.push_back(m_flags);
+
+        m_filename = file_resolver()->resolve(props.get<std::string_view>("filename")).string();
+        PbrdfOptions opts = pbrdf_options_default();
+        opts.alpha_sample = props.get<ScalarFloat>("alpha_sample", 0.1f);
+        opts.wavelength = props.get<ScalarFloat>("wavelength", -1.f);
+        opts.polarized = is_polarized_v<Spectrum>;
+        opts.color = is_spectral_v<Spectrum> ? PBRDF_COLOR_SPECTRAL
+                     : is_rgb_v<Spectrum>    ? PBRDF_COLOR_RGB
+                                             : PBRDF_COLOR_MONO;
+        char msg[2048];
+        if (pbrdf_bsdf_new(m_filename.c_str(), &opts, &m_handle, msg, sizeof(msg)) != PBRDF_RESULT_OK)
+            Throw("%s", msg);
+        for (size_t i = 0; i < pbrdf_bsdf_warning_count(m_handle); ++i)
+            Log(Warn, "%s: %s", m_filename, pbrdf_bsdf_warning(m_handle, i));
+        check(pbrdf_bsdf_info(m_handle, &m_info), "info");
+        if (m_info.values_per_query != Channels * (is_polarized_v<Spectrum> ? 16 : 1))
+            Throw("pbrdf: the core returns %zu values per query for this variant",
+                  m_info.values_per_query);
+        m_alpha_sample = opts.alpha_sample;
+    }
+
+    ~Pbrdf() { pbrdf_bsdf_free(m_handle); }
+
+    std::pair<BSDFSample3f, Spectrum> sample(const BSDFContext &ctx, const SurfaceInteraction3f &si,
+                                             Float sample1, const Point2f &sample2,
+                                             Mask active) const override {
+        MI_MASKED_FUNCTION(ProfilerPhase::BSDFSample, active);
+        BSDFSample3f bs = dr::zeros<BSDFSample3f>();
+        if (!ctx.is_enabled(BSDFFlags::GlossyReflection))
+            return { bs, 0.f };
+        bs.sampled_component = 0;
+        bs.sampled_type = +BSDFFlags::GlossyReflection;
+        bs.eta = 1.f;
+        Spectrum weight(0.f);
+
+        if constexpr (!dr::is_jit_v<Float>) {
+            if (!active)
+                return { bs, 0.f };
+            float wi[3] = { si.wi.x(), si.wi.y(), si.wi.z() }, s2[2] = { sample2.x(), sample2.y() },
+                  wl[4], wo[3], out[64];
+            wavelengths(si, wl);
+            check(pbrdf_sample(m_handle, wi, sample1, s2, wl, mode(ctx), wo, &bs.pdf, out), "sample");
+            bs.wo = Vector3f(wo[0], wo[1], wo[2]);
+            weight = unpack([&](size_t k) { return out[k]; });
+        } else {
+            Batch b(si.wi, sample1, sample2, si, active);
+            PbrdfBatch q = b.query();
+            size_t n = b.n;
+            std::vector<float> wo(3 * n), pdf(n), out(m_info.values_per_query * n);
+            check(pbrdf_sample_batch(m_handle, &q, mode(ctx), wo.data(), pdf.data(), out.data()),
+                  "sample_batch");
+            bs.wo = Vector3f(load(wo, 0, n), load(wo, 1, n), load(wo, 2, n));
+            bs.pdf = load(pdf, 0, n);
+            weight = unpack([&](size_t k) { return load(out, k, n); });
+        }
+        return { bs, weight };
+    }
+
+    Spectrum eval(const BSDFContext &ctx, const SurfaceInteraction3f &si, const Vector3f &wo,
+                  Mask active) const override {
+        MI_MASKED_FUNCTION(ProfilerPhase::BSDFEvaluate, active);
+        if (!ctx.is_enabled(BSDFFlags::GlossyReflection))
+            return 0.f;
+        if constexpr (!dr::is_jit_v<Float>) {
+            if (!active)
+                return 0.f;
+            float wi_[3] = { si.wi.x(), si.wi.y(), si.wi.z() }, wo_[3] = { wo.x(), wo.y(), wo.z() },
+                  wl[4], out[64];
+            wavelengths(si, wl);
+            check(pbrdf_eval(m_handle, wi_, wo_, wl, mode(ctx), out), "eval");
+            return unpack([&](size_t k) { return out[k]; });
+        } else {
+            Batch b(si.wi, wo, si, active);
+            PbrdfBatch q = b.query();
+            std::vector<float> out(m_info.values_per_query * b.n);
+            check(pbrdf_eval_batch(m_handle, &q, mode(ctx), out.data()), "eval_batch");
+            return unpack([&](size_t k) { return load(out, k, b.n); });
+        }
+    }
+
+    Float pdf(const BSDFContext &ctx, const SurfaceInteraction3f &si, const Vector3f &wo,
+              Mask active) const override {
+        MI_MASKED_FUNCTION(ProfilerPhase::BSDFEvaluate, active);
+        if (!ctx.is_enabled(BSDFFlags::GlossyReflection))
+            return 0.f;
+        if constexpr (!dr::is_jit_v<Float>) {
+            if (!active)
+                return 0.f;
+            float wi_[3] = { si.wi.x(), si.wi.y(), si.wi.z() }, wo_[3] = { wo.x(), wo.y(), wo.z() }, p;
+            check(pbrdf_pdf(m_handle, wi_, wo_, &p), "pdf");
+            return p;
+        } else {
+            Batch b(si.wi, wo, si, active);
+            PbrdfBatch q = b.query();
+            std::vector<float> out(b.n);
+            check(pbrdf_pdf_batch(m_handle, &q, out.data()), "pdf_batch");
+            return load(out, 0, b.n);
+        }
+    }
+
+    std::string to_string() const override {
+        std::ostringstream oss;
+        oss << "Pbrdf[" << std::endl
+            << "  filename = \"" << m_filename << "\"," << std::endl
+            << "  shape = [" << m_info.shape[0] << ", " << m_info.shape[1] << ", " << m_info.shape[2]
+            << ", " << m_info.shape[3] << "]," << std::endl
+            << "  alpha_sample = " << m_alpha_sample << std::endl
+            << "]";
+        return oss.str();
+    }
+
+    MI_DECLARE_CLASS(Pbrdf)
+
+private:
+    static constexpr size_t Channels = dr::size_v<UnpolarizedSpectrum>;
+
+    static uint32_t mode(const BSDFContext &ctx) {
+        return ctx.mode == TransportMode::Radiance ? PBRDF_MODE_RADIANCE : PBRDF_MODE_IMPORTANCE;
+    }
+
+    void check(PbrdfResult r, const char *what) const {
+        if (r != PBRDF_RESULT_OK)
+            Throw("pbrdf: %s failed with code %d (%s)", what, (int) r, m_filename);
+    }
+
+    static void wavelengths(const SurfaceInteraction3f &si, float *wl) {
+        for (size_t k = 0; k < 4; ++k)
+            wl[k] = 0.f;
+        if constexpr (is_spectral_v<Spectrum>)
+            for (size_t k = 0; k < Channels; ++k)
+                wl[k] = si.wavelengths[k];
+    }
+
+    /// Assembles a Spectrum from the core's values, value k being
+    /// `entry * Channels + channel` (entry = row * 4 + column).
+    template <typename Get> static Spectrum unpack(Get get) {
+        Spectrum value(0.f);
+        if constexpr (is_polarized_v<Spectrum>) {
+            for (size_t i = 0; i < 4; ++i)
+                for (size_t j = 0; j < 4; ++j)
+                    for (size_t c = 0; c < Channels; ++c)
+                        value(i, j)[c] = get((i * 4 + j) * Channels + c);
+        } else {
+            for (size_t c = 0; c < Channels; ++c)
+                value[c] = get(c);
+        }
+        return value;
+    }
+
+    static Float load(const std::vector<float> &v, size_t k, size_t n) {
+        return dr::load<Float>(v.data() + k * n, n);
+    }
+
+    /// JIT arrays of one call, evaluated and copied to the host (SPEC §5: host
+    /// code can only see evaluated arrays, so symbolic recording is refused).
+    struct Batch {
+        using Bool = dr::mask_t<Float>;
+        size_t n = 1;
+        bool sampling = false;
+        std::vector<float> cols[10];
+        std::vector<uint8_t> mask;
+
+        Batch(const Vector3f &wi, const Vector3f &wo, const SurfaceInteraction3f &si, Mask active) {
+            init({ &wi.x(), &wi.y(), &wi.z(), &wo.x(), &wo.y(), &wo.z() }, si, active);
+        }
+        Batch(const Vector3f &wi, const Float &s1, const Point2f &s2, const SurfaceInteraction3f &si,
+              Mask active) {
+            sampling = true;
+            init({ &wi.x(), &wi.y(), &wi.z(), &s1, &s2.x(), &s2.y() }, si, active);
+        }
+
+        void init(std::initializer_list<const Float *> in, const SurfaceInteraction3f &si, Mask active) {
+            if (jit_flag(JitFlag::SymbolicScope))
+                Throw("pbrdf: the JIT variants evaluate the table on the host and cannot be "
+                      "recorded symbolically. Render with pbrdf_mitsuba.render(scene, ...), or "
+                      "set dr.set_flag(dr.JitFlag.SymbolicLoops, False) and "
+                      "dr.set_flag(dr.JitFlag.SymbolicCalls, False) before rendering.");
+            std::vector<Float> arrays(in.size());
+            size_t i = 0;
+            for (const Float *f : in)
+                arrays[i++] = *f;
+            if constexpr (is_spectral_v<Spectrum>)
+                for (size_t k = 0; k < Channels; ++k)
+                    arrays.push_back(si.wavelengths[k]);
+            for (const Float &a : arrays)
+                n = std::max(n, dr::width(a));
+            n = std::max(n, dr::width(active));
+            Bool act = active;
+            for (Float &a : arrays)
+                if (dr::width(a) != n)
+                    a = a + dr::zeros<Float>(n);
+            if (dr::width(act) != n)
+                act = act && dr::full<Bool>(true, n);
+            for (Float &a : arrays)
+                dr::schedule(a);
+            dr::schedule(act);
+            dr::eval();
+            for (size_t k = 0; k < arrays.size(); ++k) {
+                cols[k].resize(n);
+                jit_memcpy(dr::backend_v<Float>, cols[k].data(), arrays[k].data(), n * sizeof(float));
+            }
+            mask.resize(n);
+            jit_memcpy(dr::backend_v<Float>, mask.data(), act.data(), n);
+        }
+
+        PbrdfBatch query() const {
+            PbrdfBatch q{};
+            q.n = n;
+            // Columns: wi, then wo (eval, pdf) or sample1, sample2 (sample), then wavelengths.
+            for (size_t k = 0; k < 3; ++k) {
+                q.wi[k] = cols[k].data();
+                if (!sampling)
+                    q.wo[k] = cols[3 + k].data();
+            }
+            if (sampling) {
+                q.sample1 = cols[3].data();
+                q.sample2[0] = cols[4].data();
+                q.sample2[1] = cols[5].data();
+            }
+            if constexpr (is_spectral_v<Spectrum>)
+                for (size_t k = 0; k < Channels; ++k)
+                    q.wavelengths[k] = cols[6 + k].data();
+            q.active = mask.data();
+            return q;
+        }
+    };
+
+    std::string m_filename;
+    PbrdfBsdf *m_handle = nullptr;
+    PbrdfInfo m_info{};
+    ScalarFloat m_alpha_sample;
+};
+
+MI_EXPORT_PLUGIN(Pbrdf)
+NAMESPACE_END(mitsuba)

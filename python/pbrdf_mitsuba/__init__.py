@@ -1,0 +1,108 @@
+"""Measured polarimetric BRDFs (Baek et al. 2020) for Mitsuba 3.
+
+Importing this package makes the ``pbrdf`` BSDF plugin visible to Mitsuba::
+
+    import mitsuba as mi
+    mi.set_variant('scalar_spectral_polarized')
+    import pbrdf_mitsuba
+    bsdf = mi.load_dict({'type': 'pbrdf', 'filename': 'gold.pbsdf'})
+
+JIT variants evaluate the table on the host: render them with
+:func:`render`, which switches symbolic loops and calls off.
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+import shutil
+import tempfile
+
+__version__ = "0.1.0"
+
+_HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def _find_libllvm() -> str | None:
+    """libLLVM 19 from Debian's package (LLVM variants crash with LLVM 15, SPEC §5)."""
+    for pattern in ("/usr/lib/x86_64-linux-gnu/libLLVM-19.so", "/usr/lib/llvm-19/lib/libLLVM-19.so",
+                    "/usr/lib/*/libLLVM-19.so*", "/usr/lib/llvm-19/lib/libLLVM.so*"):
+        hits = sorted(glob.glob(pattern))
+        if hits:
+            return hits[0]
+    return None
+
+
+if "DRJIT_LIBLLVM_PATH" not in os.environ:
+    _llvm = _find_libllvm()
+    if _llvm:
+        os.environ["DRJIT_LIBLLVM_PATH"] = _llvm
+
+
+def plugin_dir() -> str:
+    """The folder holding ``plugins/pbrdf.so`` (for ``mitsuba -a``)."""
+    return _HERE
+
+
+def library_path() -> str:
+    """The Rust core as a shared library (for ctypes)."""
+    return os.path.join(_HERE, "lib", "libpbrdf.so")
+
+
+def _resolver_add(path: str, front: bool) -> None:
+    import mitsuba as mi
+
+    fr = mi.file_resolver()
+    if any(os.path.abspath(str(p)) == path for p in fr):
+        return
+    fr.prepend(path) if front else fr.append(path)
+
+
+def _builtin_loaded() -> bool:
+    """Whether Mitsuba's own measured_polarized plugin is mapped in this process."""
+    try:
+        with open("/proc/self/maps") as f:
+            return any(line.rstrip().endswith("/mitsuba/plugins/measured_polarized.so") for line in f)
+    except OSError:
+        return False
+
+
+_replace_dir: str | None = None
+
+
+def register(replace_builtin: bool = False) -> None:
+    """Makes ``pbrdf`` resolvable (done on import). With ``replace_builtin``,
+    the type name ``measured_polarized`` resolves to this plugin too, so that
+    scenes written for the built-in run unchanged; this only works before the
+    built-in was loaded in this process."""
+    global _replace_dir
+    _resolver_add(_HERE, front=False)
+    if not replace_builtin or _replace_dir:
+        return
+    if _builtin_loaded():
+        raise RuntimeError(
+            "pbrdf_mitsuba.register(replace_builtin=True): Mitsuba's built-in measured_polarized "
+            "plugin is already loaded in this process, so its name can no longer be redirected. "
+            "Call register() before loading any scene that uses measured_polarized.")
+    d = tempfile.mkdtemp(prefix="pbrdf_mitsuba_")
+    os.makedirs(os.path.join(d, "plugins"))
+    # A copy (not a link): the loader must see a distinct library for the new name.
+    shutil.copy2(os.path.join(_HERE, "plugins", "pbrdf.so"), os.path.join(d, "plugins", "measured_polarized.so"))
+    _resolver_add(d, front=True)
+    _replace_dir = d
+
+
+def render(scene, *args, **kwargs):
+    """``mitsuba.render`` that works for every variant: JIT variants run with
+    symbolic loops and calls switched off (the table lives on the host)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    if mi.variant().startswith(("llvm", "cuda")):
+        with dr.scoped_set_flag(dr.JitFlag.SymbolicLoops, False), \
+                dr.scoped_set_flag(dr.JitFlag.SymbolicCalls, False):
+            return mi.render(scene, *args, **kwargs)
+    return mi.render(scene, *args, **kwargs)
+
+
+register()
