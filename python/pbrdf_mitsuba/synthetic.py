@@ -1,0 +1,52 @@
+"""Synthetic pBRDF tables from analytic Mueller matrices, for tests and
+benchmarks: a microfacet specular lobe with the Fresnel Mueller matrix of a
+conductor (strong diattenuation and retardance, so linear light turns
+circular), plus a depolarizing diffuse term."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import tensor_file
+
+BANDS = np.array([450, 500, 550, 600, 650], dtype=np.uint16)
+# Complex index of refraction of gold at the five bands (n + i k).
+GOLD_IOR = np.array([1.50 + 1.88j, 0.97 + 1.87j, 0.43 + 2.45j, 0.25 + 2.97j, 0.17 + 3.50j])
+
+
+def fresnel_mueller(theta: np.ndarray, eta: complex) -> np.ndarray:
+    """Mueller matrix of Fresnel reflection at incidence angle ``theta`` in the
+    s/p basis of the plane of incidence: (..., 4, 4)."""
+    c = np.cos(theta).astype(complex)
+    s2 = 1 - c * c
+    ct = np.sqrt(1 - s2 / eta**2)
+    rs = (c - eta * ct) / (c + eta * ct)
+    rp = (eta * c - ct) / (eta * c + ct)
+    a, b = 0.5 * (abs(rs) ** 2 + abs(rp) ** 2), 0.5 * (abs(rs) ** 2 - abs(rp) ** 2)
+    x = rs * np.conj(rp)
+    m = np.zeros(theta.shape + (4, 4))
+    m[..., 0, 0] = m[..., 1, 1] = a
+    m[..., 0, 1] = m[..., 1, 0] = b
+    m[..., 2, 2] = m[..., 3, 3] = x.real
+    m[..., 2, 3] = x.imag
+    m[..., 3, 2] = -x.imag
+    return m
+
+
+def specular_table(path, alpha: float = 0.15, kd: float = 0.05, shape=(24, 16, 32), ior=GOLD_IOR) -> None:
+    """Writes a table on the KAIST grids (explicit grid fields): GGX lobe of
+    roughness ``alpha`` times the Fresnel matrix at θd, plus a diffuse term
+    ``kd/π`` (depolarizing), with a weak φd-dependent polarizance so that the
+    table is not bilaterally symmetric."""
+    phi_d, theta_d, theta_h = tensor_file.kaist_grids(*shape)
+    P, TD, TH = np.meshgrid(phi_d.astype(float), theta_d.astype(float), theta_h.astype(float), indexing="ij")
+    a2 = alpha * alpha
+    d = a2 / (np.pi * (np.cos(TH) ** 2 * (a2 - 1) + 1) ** 2)
+    spec = d / (4 * np.maximum(np.cos(TD), 0.05) ** 2)
+    m = np.zeros(shape + (len(ior), 4, 4))
+    for k, eta in enumerate(ior):
+        m[..., k, :, :] = spec[..., None, None] * fresnel_mueller(TD, eta)
+        m[..., k, 0, 0] += kd / np.pi
+        m[..., k, 0, 1] += 0.2 * kd / np.pi * np.sin(P)
+    tensor_file.write(path, {"phi_d": phi_d[None], "theta_d": theta_d[None], "theta_h": theta_h[None],
+                             "wvls": BANDS.copy(), "M": m.astype(np.float32)})

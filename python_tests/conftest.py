@@ -1,0 +1,72 @@
+"""Shared fixtures: real and synthetic tables, variant helpers, vectorised queries."""
+
+from __future__ import annotations
+
+import os
+import pathlib
+
+import numpy as np
+import pytest
+
+import mitsuba as mi
+import pbrdf_mitsuba  # noqa: F401  (registers the plugin, points Dr.Jit at libLLVM 19)
+from pbrdf_mitsuba import synthetic, tensor_file
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+SPECTRALON = ROOT / "scenes" / "data" / "spectralon_lowres.pbsdf"
+
+
+def has_llvm() -> bool:
+    return "llvm_ad_rgb" in mi.variants() and bool(os.environ.get("DRJIT_LIBLLVM_PATH"))
+
+
+def require_variant(variant: str) -> None:
+    if variant.startswith("llvm") and not has_llvm():
+        pytest.skip("LLVM variants need libLLVM 19 (apt-get install libllvm19); DRJIT_LIBLLVM_PATH is unset")
+    if variant.startswith("cuda"):
+        pytest.skip("CUDA variants need a GPU")
+    mi.set_variant(variant)
+
+
+@pytest.fixture(scope="session")
+def tables(tmp_path_factory) -> dict[str, pathlib.Path]:
+    """'spectralon': the real table with its implicit grids written in
+    (readable by the built-in); 'specular': a synthetic gold-like table with
+    strong diattenuation and retardance; 'spectralon_gridless': the shipped file."""
+    d = tmp_path_factory.mktemp("tables")
+    tensor_file.with_explicit_grids(SPECTRALON, d / "spectralon.pbsdf")
+    synthetic.specular_table(d / "specular.pbsdf")
+    return {"spectralon": d / "spectralon.pbsdf", "specular": d / "specular.pbsdf",
+            "spectralon_gridless": SPECTRALON}
+
+
+def random_queries(n: int, seed: int):
+    """Random direction pairs over the upper hemisphere (a fifth of them near
+    the mirror direction, where specular tables peak) and random wavelengths
+    covering the bands and beyond (clamping)."""
+    rng = np.random.default_rng(seed)
+
+    def hemi(k):
+        v = rng.normal(size=(3, k))
+        v[2] = np.abs(v[2]) + 1e-3
+        return v / np.linalg.norm(v, axis=0)
+
+    wi, wo = hemi(n), hemi(n)
+    k = n // 5
+    mirror = np.stack([-wi[0, :k], -wi[1, :k], wi[2, :k]]) + 0.05 * rng.normal(size=(3, k))
+    mirror[2] = np.abs(mirror[2]) + 1e-3
+    wo[:, :k] = mirror / np.linalg.norm(mirror, axis=0)
+    wl = rng.uniform(400, 700, size=(4, n))
+    return wi, wo, wl, rng.uniform(size=n), rng.uniform(size=(2, n))
+
+
+def jit_interaction(wi, wl):
+    """A SurfaceInteraction3f of the current JIT variant with the given wi and wavelengths."""
+    import drjit as dr
+
+    n = wi.shape[1]
+    si = dr.zeros(mi.SurfaceInteraction3f, n)
+    si.wi = mi.Vector3f(wi)
+    if mi.is_spectral:
+        si.wavelengths = mi.UnpolarizedSpectrum(*[mi.Float(w) for w in wl])
+    return si
