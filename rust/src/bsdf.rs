@@ -222,9 +222,12 @@ impl Pbrdf {
             return ([0.0; 3], 0.0);
         }
         let wo = self.proxy.sample(wi, s1, s2);
+        if !wo.is_finite() {
+            return ([0.0; 3], 0.0);
+        }
         let pdf = self.proxy.pdf(wi, wo);
         let wo32 = [wo.x as f32, wo.y as f32, wo.z as f32];
-        if !(pdf > 0.0) || !wo.is_finite() {
+        if !(pdf > 0.0) {
             return (wo32, 0.0);
         }
         self.eval_unit(wi, wo, wavelengths, mode, out);

@@ -80,7 +80,9 @@ impl Ggx {
         let py = (1.0 - s) * (1.0 - px * px).max(0.0).sqrt() + s * py;
         let pz = (1.0 - px * px - py * py).max(0.0).sqrt();
         let sin_t = (1.0 - cos_t * cos_t).max(0.0).sqrt();
-        let norm = 1.0 / (sin_t * py + cos_t * pz);
+        // On the disk's rim at normal incidence the slope is infinite: keep it
+        // finite (a horizontal normal, whose reflection then has pdf 0).
+        let norm = 1.0 / (sin_t * py + cos_t * pz).max(1e-30);
         let (sx, sy) = ((cos_t * py - sin_t * pz) * norm, px * norm);
         let (sx, sy) = ((cos_phi * sx - sin_phi * sy) * a, (sin_phi * sx + cos_phi * sy) * a);
         DVec3::new(-sx, -sy, 1.0).normalize()
@@ -162,6 +164,13 @@ mod tests {
             prop_assert!((wo.length() - 1.0).abs() < 1e-9);
             if wo.z > 1e-6 { prop_assert!(p.pdf(wi, wo) > 0.0); }
         }
+    }
+
+    #[test]
+    fn rim_samples_at_normal_incidence_stay_finite() {
+        let p = Proxy::new(0.02);
+        let wo = p.sample(DVec3::Z, 0.5, [0.97549653, 0.0]);
+        assert!(wo.is_finite() && (wo.length() - 1.0).abs() < 1e-9, "{wo}");
     }
 
     #[test]

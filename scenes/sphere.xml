@@ -1,0 +1,60 @@
+<!-- A measured pBRDF sphere on a diffuse ground plane, lit by a point light
+     and a uniform environment; the stokes integrator writes s0..s3.
+     Parameters: bsdf (pbrdf or measured_polarized), table, alpha, spp, res. -->
+<scene version="3.0.0">
+    <default name="bsdf" value="pbrdf"/>
+    <default name="table" value="data/spectralon_lowres.pbsdf"/>
+    <default name="alpha" value="0.1"/>
+    <default name="spp" value="64"/>
+    <default name="res" value="64"/>
+    <default name="max_depth" value="4"/>
+
+    <integrator type="stokes">
+        <integrator type="path">
+            <integer name="max_depth" value="$max_depth"/>
+        </integrator>
+    </integrator>
+
+    <sensor type="perspective">
+        <float name="fov" value="30"/>
+        <transform name="to_world">
+            <lookat origin="0, 1.2, 4.5" target="0, 0.1, 0" up="0, 1, 0"/>
+        </transform>
+        <sampler type="independent">
+            <integer name="sample_count" value="$spp"/>
+        </sampler>
+        <film type="hdrfilm">
+            <integer name="width" value="$res"/>
+            <integer name="height" value="$res"/>
+            <rfilter type="box"/>
+        </film>
+    </sensor>
+
+    <shape type="sphere">
+        <point name="center" x="0" y="0.5" z="0"/>
+        <float name="radius" value="0.5"/>
+        <bsdf type="$bsdf">
+            <string name="filename" value="$table"/>
+            <float name="alpha_sample" value="$alpha"/>
+        </bsdf>
+    </shape>
+
+    <shape type="rectangle">
+        <transform name="to_world">
+            <rotate x="1" angle="-90"/>
+            <scale value="3"/>
+        </transform>
+        <bsdf type="diffuse">
+            <rgb name="reflectance" value="0.4"/>
+        </bsdf>
+    </shape>
+
+    <emitter type="point">
+        <point name="position" x="2" y="3" z="2.5"/>
+        <rgb name="intensity" value="12"/>
+    </emitter>
+
+    <emitter type="constant">
+        <rgb name="radiance" value="0.3"/>
+    </emitter>
+</scene>
