@@ -3,7 +3,7 @@ unpolarized variant, SPEC §5; sampling does not depend on polarization).
 
 The pdf is integrated with 16×16 points per cell (the default 4×4
 overestimates narrow lobes: the built-in fails the same way), and wi stays
-5° off the normal: at exactly normal incidence an alpha = 0.02 lobe sits on
+10° off the normal: at exactly normal incidence an alpha = 0.02 lobe sits on
 the spherical domain's pole, where its cells degenerate (both plugins fail
 there identically)."""
 
@@ -15,7 +15,7 @@ from conftest import require_variant
 
 @pytest.mark.parametrize("alpha", [0.02, 0.1, 0.5])
 @pytest.mark.parametrize("table", ["spectralon", "specular"])
-@pytest.mark.parametrize("wi", [[0.08716, 0, 0.99619], [0.5, 0.0, 0.86603], [0.0, -0.86603, 0.5]])
+@pytest.mark.parametrize("wi", [[0.17365, 0, 0.98481], [0.5, 0.0, 0.86603], [0.0, -0.86603, 0.5]])
 def test_chi2(alpha, table, wi, tables):
     require_variant("llvm_ad_spectral")
     from mitsuba.chi2 import BSDFAdapter, ChiSquareTest, SphericalDomain

@@ -4,7 +4,7 @@
 <scene version="3.0.0">
     <default name="bsdf" value="pbrdf"/>
     <default name="table" value="data/spectralon_lowres.pbsdf"/>
-    <default name="alpha" value="0.1"/>
+    <default name="alpha" value="0.6"/>
     <default name="spp" value="64"/>
     <default name="res" value="64"/>
     <default name="max_depth" value="4"/>

@@ -44,14 +44,13 @@ def _render_passes(scene_file, variant: str, passes: int, spp: int, res: int, se
     mi.set_variant(variant)
     scene_file = os.fspath(scene_file)
     mi.file_resolver().append(os.path.dirname(os.path.abspath(scene_file)))
-    scene = mi.load_file(scene_file, spp=spp, res=res, **params)
-    integrator = None
-    if not mi.is_polarized:
-        depth = scene.integrator().to_string()
-        integrator = mi.load_dict({"type": "path", "max_depth": int(params.get("max_depth", _max_depth(depth)))})
+    if mi.is_polarized:
+        scene = mi.load_file(scene_file, spp=spp, res=res, **params)
+    else:
+        scene = mi.load_string(_without_stokes(scene_file), spp=spp, res=res, **params)
     out = []
     for k in range(passes):
-        img = np.array(pbrdf_mitsuba.render(scene, seed=seed + k, integrator=integrator))
+        img = np.array(pbrdf_mitsuba.render(scene, seed=seed + k))
         if mi.is_polarized:
             out.append(img[..., 3:15])
         else:
@@ -61,11 +60,19 @@ def _render_passes(scene_file, variant: str, passes: int, spp: int, res: int, se
     return np.stack(out)
 
 
-def _max_depth(desc: str) -> int:
-    import re
+def _without_stokes(scene_file) -> str:
+    """The scene's XML with a top-level ``stokes`` integrator replaced by the
+    integrator it wraps (``stokes`` refuses to load in unpolarized variants)."""
+    import xml.etree.ElementTree as ET
 
-    m = re.search(r"max_depth\s*=\s*(-?\d+)", desc)
-    return int(m.group(1)) if m else -1
+    root = ET.parse(scene_file).getroot()
+    for i, el in enumerate(list(root)):
+        if el.tag == "integrator" and el.get("type") == "stokes":
+            inner = el.find("integrator")
+            root.remove(el)
+            if inner is not None:
+                root.insert(i, inner)
+    return ET.tostring(root, encoding="unicode")
 
 
 @dataclasses.dataclass

@@ -1,0 +1,122 @@
+"""The plugin as users meet it: XML scenes, the mitsuba command line,
+replacing the built-in by name, parameters, and clear errors for bad files."""
+
+import ctypes
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import mitsuba as mi
+import pbrdf_mitsuba
+from conftest import ROOT, SPECTRALON, require_variant
+from pbrdf_mitsuba import tensor_file
+
+
+def run_python(code: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+
+
+def test_xml_and_dict_forms_agree():
+    require_variant("scalar_spectral_polarized")
+    xml = f"""<bsdf version="3.0.0" type="pbrdf">
+        <string name="filename" value="{SPECTRALON}"/>
+        <float name="alpha_sample" value="0.3"/>
+    </bsdf>"""
+    a = mi.load_string(xml)
+    b = mi.load_dict({"type": "pbrdf", "filename": str(SPECTRALON), "alpha_sample": 0.3})
+    si = mi.SurfaceInteraction3f()
+    si.wi = mi.Vector3f(0.3, 0.1, 0.9)
+    si.wavelengths = [450, 500, 550, 600]
+    wo = mi.Vector3f(-0.2, 0.4, 0.8)
+    np.testing.assert_array_equal(np.array(a.eval(mi.BSDFContext(), si, wo)), np.array(b.eval(mi.BSDFContext(), si, wo)))
+    assert "alpha_sample = 0.3" in str(a) and "spectralon_lowres.pbsdf" in str(a)
+
+
+def test_unknown_parameters_are_an_error():
+    require_variant("scalar_spectral_polarized")
+    with pytest.raises(RuntimeError, match=r"(?s)unreferenced property.*alpha_smaple"):
+        mi.load_dict({"type": "pbrdf", "filename": str(SPECTRALON), "alpha_smaple": 0.3})
+
+
+def test_mitsuba_command_line(tmp_path):
+    exe = os.path.join(os.path.dirname(sys.executable), "mitsuba")
+    out = tmp_path / "cli.exr"
+    r = subprocess.run([exe, "-m", "scalar_spectral_polarized", "-a", pbrdf_mitsuba.plugin_dir(),
+                        "-D", "res=8", "-D", "spp=4", "-o", str(out), str(ROOT / "scenes" / "sphere.xml")],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert out.exists()
+
+
+def test_replace_builtin_makes_existing_scenes_use_pbrdf():
+    r = run_python(f"""
+import mitsuba as mi
+mi.set_variant('scalar_spectral_polarized')
+import pbrdf_mitsuba
+pbrdf_mitsuba.register(replace_builtin=True)
+b = mi.load_dict({{'type': 'measured_polarized', 'filename': {str(SPECTRALON)!r}}})
+print(str(b).splitlines()[0])
+""")
+    assert r.returncode == 0 and r.stdout.strip().endswith("Pbrdf["), r.stdout + r.stderr
+
+
+def test_replace_builtin_after_the_builtin_loaded_is_a_clear_error():
+    r = run_python(f"""
+import mitsuba as mi
+mi.set_variant('scalar_spectral_polarized')
+import pbrdf_mitsuba
+mi.load_dict({{'type': 'measured_polarized', 'filename': {str(SPECTRALON)!r}}})
+pbrdf_mitsuba.register(replace_builtin=True)
+""")
+    assert r.returncode != 0 and "already loaded" in r.stderr, r.stderr
+
+
+def test_core_library_loads_with_ctypes():
+    lib = ctypes.CDLL(pbrdf_mitsuba.library_path())
+    lib.pbrdf_version.restype = ctypes.c_char_p
+    assert lib.pbrdf_version().decode() == pbrdf_mitsuba.__version__
+    assert lib.pbrdf_abi_version() == 1
+
+
+def _bad_tables(d):
+    f = tensor_file.read(SPECTRALON)
+    m = f["M"].copy()
+    phi, td, th = tensor_file.kaist_grids(*m.shape[:3])
+    good = {"phi_d": phi[None], "theta_d": td[None], "theta_h": th[None], "wvls": f["wvls"], "M": m}
+    out = {}
+    tensor_file.write(d / "decreasing.pbsdf", {**good, "theta_h": th[::-1][None].copy()})
+    out["decreasing"] = "not strictly increasing"
+    inf = m.copy()
+    inf[3, 2, 1, 0, 0, 0] = np.inf
+    tensor_file.write(d / "inf.pbsdf", {**good, "M": inf})
+    out["inf"] = "infinite value at index [3, 2, 1, 0, 0, 0]"
+    tensor_file.write(d / "full.pbsdf", good)
+    data = (d / "full.pbsdf").read_bytes()
+    (d / "truncated.pbsdf").write_bytes(data[: len(data) // 2])
+    out["truncated"] = "truncated or corrupt"
+    # An offset past the end of the file (the built-in crashes with SIGSEGV).
+    bad = bytearray(data)
+    pos = data.index(b"M\x06\x00") + 4
+    bad[pos:pos + 8] = (10**9).to_bytes(8, "little")
+    (d / "offset.pbsdf").write_bytes(bytes(bad))
+    out["offset"] = "truncated or corrupt"
+    (d / "text.pbsdf").write_text("not a table")
+    out["text"] = "not a TensorFile"
+    tensor_file.write(d / "nomatrix.pbsdf", {"wvls": f["wvls"]})
+    out["nomatrix"] = "no field 'M'"
+    return out
+
+
+@pytest.mark.parametrize("variant", ["scalar_spectral_polarized", "llvm_ad_rgb"])
+def test_bad_files_give_clear_errors(variant, tmp_path):
+    require_variant(variant)
+    for name, message in _bad_tables(tmp_path).items():
+        path = tmp_path / f"{name}.pbsdf"
+        with pytest.raises(RuntimeError) as e:
+            mi.load_dict({"type": "pbrdf", "filename": str(path)})
+        assert str(path) in str(e.value) and message in str(e.value), (name, str(e.value))
+    with pytest.raises(RuntimeError, match="alpha_sample must be a positive number"):
+        mi.load_dict({"type": "pbrdf", "filename": str(SPECTRALON), "alpha_sample": 0.0})
