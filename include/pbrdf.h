@@ -76,6 +76,12 @@ typedef enum {
 typedef struct PbrdfBsdf PbrdfBsdf;
 
 /**
+ * A least-squares Mueller reconstruction for one set of retarder settings
+ * of the dual-rotating-retarder rig (paper Eq. 4).
+ */
+typedef struct PbrdfDesign PbrdfDesign;
+
+/**
  * Options of `pbrdf_bsdf_new`; start from `pbrdf_options_default()`.
  */
 typedef struct {
@@ -151,6 +157,26 @@ typedef struct {
    */
   const uint8_t *active;
 } PbrdfBatch;
+
+/**
+ * Facts about a design.
+ */
+typedef struct {
+  /**
+   * Number of retarder settings K.
+   */
+  size_t settings;
+  /**
+   * Rank of the K × 16 design matrix; below 16 the reconstruction is the
+   * minimum-norm solution and some entries are not determined.
+   */
+  size_t rank;
+  /**
+   * σ_max / σ_min of the design matrix (infinite when rank-deficient).
+   */
+  double condition;
+  double singular_values[16];
+} PbrdfDesignInfo;
 
 #ifdef __cplusplus
 extern "C" {
@@ -290,6 +316,64 @@ PbrdfResult pbrdf_sample_batch(const PbrdfBsdf *bsdf,
                                float *wo_out,
                                float *pdf_out,
                                float *weight_out);
+
+/**
+ * Builds the least-squares solver for K light-side retarder angles
+ * `thetas` (radians), camera-side angles `ratio * theta`, and the two
+ * retardances (π/2 for ideal quarter-wave plates). Singular directions with
+ * σ < `rcond`·σ_max are dropped (truncated SVD); `rcond` ≤ 1e-6 keeps every
+ * direction that is not numerically zero (plain least squares).
+ *
+ * # Safety
+ * `thetas` must hold `k` doubles; `out` must be valid.
+ */
+PbrdfResult pbrdf_design_new(const double *thetas,
+                             size_t k,
+                             double ratio,
+                             double delta_light,
+                             double delta_camera,
+                             double rcond,
+                             PbrdfDesign **out);
+
+/**
+ * # Safety
+ * `design` must come from `pbrdf_design_new` and not be used afterwards.
+ */
+void pbrdf_design_free(PbrdfDesign *design);
+
+/**
+ * # Safety
+ * Pointers must be valid.
+ */
+PbrdfResult pbrdf_design_info(const PbrdfDesign *design, PbrdfDesignInfo *info);
+
+/**
+ * Reconstructs M (16 floats per pixel, row-major) from `f` (K intensities
+ * per pixel, pixel-major), in parallel over pixels.
+ *
+ * # Safety
+ * `f` must hold `pixels * K` floats and `out` `pixels * 16`.
+ */
+PbrdfResult pbrdf_design_solve(const PbrdfDesign *design,
+                               size_t pixels,
+                               const float *f,
+                               float *out);
+
+/**
+ * Azzam's Fourier reconstruction (12 harmonics, angles taken as uniformly
+ * spaced on [0, π)), for comparison with least squares (paper Fig. 14).
+ *
+ * # Safety
+ * `thetas` must hold `k` doubles, `f` `pixels * k` floats, `out` `pixels * 16`.
+ */
+PbrdfResult pbrdf_azzam_solve(const double *thetas,
+                              size_t k,
+                              double ratio,
+                              double delta_light,
+                              double delta_camera,
+                              size_t pixels,
+                              const float *f,
+                              float *out);
 
 #ifdef __cplusplus
 }  // extern "C"

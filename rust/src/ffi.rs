@@ -11,6 +11,7 @@
 use crate::batch::{self, Inputs};
 use crate::bsdf::{Color, Mode, Options, Pbrdf};
 use crate::error::ErrorKind;
+use crate::polarimetry::{Azzam, Design, Setting};
 use crate::table::Table;
 use std::ffi::{c_char, CStr, CString};
 use std::panic::{catch_unwind, AssertUnwindSafe};
@@ -448,6 +449,148 @@ pub unsafe extern "C" fn pbrdf_sample_batch(
             std::slice::from_raw_parts_mut(pdf_out, n),
             std::slice::from_raw_parts_mut(weight_out, b.bsdf.values_per_query() * n),
         );
+        PbrdfResult::Ok
+    })
+}
+
+/// A least-squares Mueller reconstruction for one set of retarder settings
+/// of the dual-rotating-retarder rig (paper Eq. 4).
+pub struct PbrdfDesign {
+    design: Design,
+}
+
+/// Facts about a design.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct PbrdfDesignInfo {
+    /// Number of retarder settings K.
+    pub settings: usize,
+    /// Rank of the K × 16 design matrix; below 16 the reconstruction is the
+    /// minimum-norm solution and some entries are not determined.
+    pub rank: usize,
+    /// σ_max / σ_min of the design matrix (infinite when rank-deficient).
+    pub condition: f64,
+    pub singular_values: [f64; 16],
+}
+
+unsafe fn settings_from(thetas: *const f64, k: usize, ratio: f64, delta_light: f64, delta_camera: f64) -> Option<Vec<Setting>> {
+    if thetas.is_null() || k == 0 {
+        return None;
+    }
+    let t = std::slice::from_raw_parts(thetas, k);
+    if !t.iter().chain([&ratio, &delta_light, &delta_camera]).all(|x| x.is_finite()) {
+        return None;
+    }
+    Some(t.iter().map(|&x| Setting::dual_rotating(x, ratio, delta_light, delta_camera)).collect())
+}
+
+/// Builds the least-squares solver for K light-side retarder angles
+/// `thetas` (radians), camera-side angles `ratio * theta`, and the two
+/// retardances (π/2 for ideal quarter-wave plates). Singular directions with
+/// σ < `rcond`·σ_max are dropped (truncated SVD); `rcond` ≤ 1e-6 keeps every
+/// direction that is not numerically zero (plain least squares).
+///
+/// # Safety
+/// `thetas` must hold `k` doubles; `out` must be valid.
+#[no_mangle]
+pub unsafe extern "C" fn pbrdf_design_new(
+    thetas: *const f64,
+    k: usize,
+    ratio: f64,
+    delta_light: f64,
+    delta_camera: f64,
+    rcond: f64,
+    out: *mut *mut PbrdfDesign,
+) -> PbrdfResult {
+    guard(|| {
+        if out.is_null() {
+            return PbrdfResult::NullArgument;
+        }
+        *out = std::ptr::null_mut();
+        let Some(s) = settings_from(thetas, k, ratio, delta_light, delta_camera) else {
+            return PbrdfResult::InvalidArgument;
+        };
+        if !(rcond.is_finite() && (0.0..1.0).contains(&rcond)) {
+            return PbrdfResult::InvalidArgument;
+        }
+        *out = Box::into_raw(Box::new(PbrdfDesign { design: Design::from_rows(s.iter().map(Setting::row).collect(), rcond) }));
+        PbrdfResult::Ok
+    })
+}
+
+/// # Safety
+/// `design` must come from `pbrdf_design_new` and not be used afterwards.
+#[no_mangle]
+pub unsafe extern "C" fn pbrdf_design_free(design: *mut PbrdfDesign) {
+    if !design.is_null() {
+        let _ = catch_unwind(AssertUnwindSafe(|| drop(Box::from_raw(design))));
+    }
+}
+
+/// # Safety
+/// Pointers must be valid.
+#[no_mangle]
+pub unsafe extern "C" fn pbrdf_design_info(design: *const PbrdfDesign, info: *mut PbrdfDesignInfo) -> PbrdfResult {
+    guard(|| {
+        let (Some(d), Some(info)) = (design.as_ref(), info.as_mut()) else { return PbrdfResult::NullArgument };
+        let d = &d.design;
+        *info = PbrdfDesignInfo { settings: d.settings(), rank: d.rank, condition: d.condition(), singular_values: d.singular_values };
+        PbrdfResult::Ok
+    })
+}
+
+/// Reconstructs M (16 floats per pixel, row-major) from `f` (K intensities
+/// per pixel, pixel-major), in parallel over pixels.
+///
+/// # Safety
+/// `f` must hold `pixels * K` floats and `out` `pixels * 16`.
+#[no_mangle]
+pub unsafe extern "C" fn pbrdf_design_solve(design: *const PbrdfDesign, pixels: usize, f: *const f32, out: *mut f32) -> PbrdfResult {
+    guard(|| {
+        let Some(d) = design.as_ref() else { return PbrdfResult::NullArgument };
+        if f.is_null() || out.is_null() {
+            return PbrdfResult::NullArgument;
+        }
+        let k = d.design.settings();
+        d.design.solve_many(std::slice::from_raw_parts(f, pixels * k), std::slice::from_raw_parts_mut(out, pixels * 16));
+        PbrdfResult::Ok
+    })
+}
+
+/// Azzam's Fourier reconstruction (12 harmonics, angles taken as uniformly
+/// spaced on [0, π)), for comparison with least squares (paper Fig. 14).
+///
+/// # Safety
+/// `thetas` must hold `k` doubles, `f` `pixels * k` floats, `out` `pixels * 16`.
+#[no_mangle]
+pub unsafe extern "C" fn pbrdf_azzam_solve(
+    thetas: *const f64,
+    k: usize,
+    ratio: f64,
+    delta_light: f64,
+    delta_camera: f64,
+    pixels: usize,
+    f: *const f32,
+    out: *mut f32,
+) -> PbrdfResult {
+    guard(|| {
+        if settings_from(thetas, k, ratio, delta_light, delta_camera).is_none() {
+            return PbrdfResult::InvalidArgument;
+        }
+        if f.is_null() || out.is_null() {
+            return PbrdfResult::NullArgument;
+        }
+        let t = std::slice::from_raw_parts(thetas, k);
+        let az = Azzam::new(ratio, delta_light, delta_camera);
+        let f = std::slice::from_raw_parts(f, pixels * k);
+        let out = std::slice::from_raw_parts_mut(out, pixels * 16);
+        use rayon::prelude::*;
+        out.par_chunks_mut(16).zip(f.par_chunks(k)).for_each(|(o, fi)| {
+            let m = az.solve(t, fi);
+            for e in 0..16 {
+                o[e] = m[e] as f32;
+            }
+        });
         PbrdfResult::Ok
     })
 }

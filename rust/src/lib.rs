@@ -10,6 +10,7 @@ pub mod error;
 pub mod ffi;
 pub mod grid;
 pub mod mueller;
+pub mod polarimetry;
 pub mod rusinkiewicz;
 pub mod sampling;
 pub mod spectral;

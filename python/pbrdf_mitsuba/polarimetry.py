@@ -1,0 +1,127 @@
+"""Mueller polarimetry of the dual-rotating-retarder rig (paper §3, Eq. 2–4)
+through the Rust core (ctypes): least-squares reconstruction with a
+precomputed pseudo-inverse, and Azzam's Fourier method for comparison."""
+
+from __future__ import annotations
+
+import ctypes
+import warnings
+
+import numpy as np
+
+from . import library_path
+
+_lib = None
+
+
+class _DesignInfo(ctypes.Structure):
+    _fields_ = [("settings", ctypes.c_size_t), ("rank", ctypes.c_size_t), ("condition", ctypes.c_double),
+                ("singular_values", ctypes.c_double * 16)]
+
+
+def _core():
+    global _lib
+    if _lib is None:
+        lib = ctypes.CDLL(library_path())
+        P, D, F = ctypes.c_void_p, ctypes.c_double, ctypes.POINTER(ctypes.c_float)
+        lib.pbrdf_design_new.argtypes = [ctypes.POINTER(D), ctypes.c_size_t, D, D, D, D, ctypes.POINTER(P)]
+        lib.pbrdf_design_info.argtypes = [P, ctypes.POINTER(_DesignInfo)]
+        lib.pbrdf_design_solve.argtypes = [P, ctypes.c_size_t, F, F]
+        lib.pbrdf_design_free.argtypes = [P]
+        lib.pbrdf_azzam_solve.argtypes = [ctypes.POINTER(D), ctypes.c_size_t, D, D, D, ctypes.c_size_t, F, F]
+        _lib = lib
+    return _lib
+
+
+def _check(code: int, what: str) -> None:
+    if code != 0:
+        raise ValueError(f"pbrdf core: {what} failed with code {code}")
+
+
+def retarder_angles(k: int, jitter_deg: float = 0.0, seed: int = 0) -> np.ndarray:
+    """K light-side retarder angles uniformly on [0, π) (SPEC §6: the paper's
+    [0, π/2] is ill-conditioned), optionally jittered by N(0, jitter_deg)."""
+    t = np.pi * np.arange(k) / k
+    if jitter_deg:
+        t = t + np.radians(jitter_deg) * np.random.default_rng(seed).normal(size=k)
+    return t
+
+
+class Design:
+    """Least-squares reconstruction for fixed retarder settings: light QWP at
+    θ_k, camera QWP at ``ratio``·θ_k, retardances in radians. ``rcond``
+    drops singular directions with σ < rcond·σ_max (truncated SVD): the
+    default keeps all that are not numerically zero; about 1e-2 keeps a
+    nearly rank-deficient design (e.g. barely jittered angles) from
+    amplifying noise a hundredfold."""
+
+    def __init__(self, thetas, ratio: float = 5.0, delta_light: float = np.pi / 2,
+                 delta_camera: float = np.pi / 2, warn: bool = True, rcond: float = 1e-6):
+        self.thetas = np.ascontiguousarray(thetas, dtype=np.float64)
+        self.ratio, self.delta_light, self.delta_camera = ratio, delta_light, delta_camera
+        lib = _core()
+        self._h = ctypes.c_void_p()
+        _check(lib.pbrdf_design_new(self.thetas.ctypes.data_as(ctypes.POINTER(ctypes.c_double)), len(self.thetas),
+                                    ratio, delta_light, delta_camera, rcond, ctypes.byref(self._h)), "design_new")
+        info = _DesignInfo()
+        _check(lib.pbrdf_design_info(self._h, ctypes.byref(info)), "design_info")
+        self.rank, self.condition = int(info.rank), float(info.condition)
+        self.singular_values = np.array(info.singular_values[:])
+        if warn and self.rank < 16:
+            warnings.warn(f"retarder design with K = {len(self.thetas)} settings is rank-deficient (rank {self.rank} "
+                          f"of 16): some Mueller entries are not determined. Jitter the angles "
+                          f"(retarder_angles(k, jitter_deg=1)) or change K.", stacklevel=2)
+        elif warn and self.condition > 100:
+            warnings.warn(f"retarder design with K = {len(self.thetas)} settings is ill-conditioned (condition "
+                          f"{self.condition:.0f}): noise is amplified accordingly; consider rcond=1e-2.", stacklevel=2)
+
+    def __del__(self):
+        if getattr(self, "_h", None):
+            _core().pbrdf_design_free(self._h)
+
+    def solve(self, f) -> np.ndarray:
+        """M (..., 4, 4) from intensities f (..., K)."""
+        f = np.ascontiguousarray(f, dtype=np.float32)
+        if f.shape[-1] != len(self.thetas):
+            raise ValueError(f"expected {len(self.thetas)} intensities per pixel, got {f.shape[-1]}")
+        n = f.size // len(self.thetas)
+        out = np.empty(f.shape[:-1] + (4, 4), np.float32)
+        fp = ctypes.POINTER(ctypes.c_float)
+        _check(_core().pbrdf_design_solve(self._h, n, f.ctypes.data_as(fp), out.ctypes.data_as(fp)), "design_solve")
+        return out
+
+
+def azzam(thetas, f, ratio: float = 5.0, delta_light: float = np.pi / 2, delta_camera: float = np.pi / 2):
+    """Azzam's Fourier reconstruction, M (..., 4, 4) from f (..., K)."""
+    thetas = np.ascontiguousarray(thetas, dtype=np.float64)
+    f = np.ascontiguousarray(f, dtype=np.float32)
+    out = np.empty(f.shape[:-1] + (4, 4), np.float32)
+    fp = ctypes.POINTER(ctypes.c_float)
+    _check(_core().pbrdf_azzam_solve(thetas.ctypes.data_as(ctypes.POINTER(ctypes.c_double)), len(thetas), ratio,
+                                     delta_light, delta_camera, f.size // len(thetas), f.ctypes.data_as(fp),
+                                     out.ctypes.data_as(fp)), "azzam_solve")
+    return out
+
+
+# Mueller matrices of the optics (paper Eq. 2), in numpy, for recordings.
+def linear_polarizer(angle):
+    c, s = np.cos(2 * angle), np.sin(2 * angle)
+    return 0.5 * np.array([[1, c, s, 0], [c, c * c, c * s, 0], [s, c * s, s * s, 0], [0, 0, 0, 0]])
+
+
+def retarder(angle, delta=np.pi / 2):
+    c, s = np.cos(2 * angle), np.sin(2 * angle)
+    cd, sd = np.cos(delta), np.sin(delta)
+    return np.array([[1, 0, 0, 0], [0, c * c + s * s * cd, c * s * (1 - cd), -s * sd],
+                     [0, c * s * (1 - cd), s * s + c * c * cd, c * sd], [0, s * sd, -c * sd, cd]])
+
+
+def settings(thetas, ratio=5.0, delta_light=np.pi / 2, delta_camera=np.pi / 2):
+    """Per setting, (p, a): light Stokes vector after polarizer and QWP, and
+    the first row of the camera optics; f = a·M·p."""
+    out = []
+    for t in thetas:
+        p = (retarder(t, delta_light) @ linear_polarizer(0.0))[:, 0]
+        a = (linear_polarizer(0.0) @ retarder(ratio * t, delta_camera))[0]
+        out.append((p, a))
+    return out
