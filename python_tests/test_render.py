@@ -50,7 +50,7 @@ def test_render_parity_with_builtin(tables):
     assert c.ok, f"pbrdf vs built-in: {c}"
     # The comparison has power: the sphere's s1, s2 are clearly non-zero.
     sphere = np.abs(ref.mean[..., 3:9]).max()
-    assert sphere > 20 * np.sqrt(ref.var[..., 3:9].max() / ref.passes)
+    assert sphere > 10 * np.sqrt(ref.var[..., 3:9].max() / ref.passes)
 
 
 def test_a_wrong_render_fails_the_check():

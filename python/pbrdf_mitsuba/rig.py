@@ -1,0 +1,279 @@
+"""A digital replica of the acquisition rig (paper §5, §7, Fig. 6; SPEC §6).
+
+A sphere with a measured pBRDF, a static camera, a point light on an arm at
+longitude α in the camera's horizontal plane (0° = camera direction), light
+optics (linear polarizer, then a quarter-wave plate) as Mitsuba sheets facing
+the light, camera optics (QWP at θ' = 5θ, then a polarizer at 0°) facing the
+sphere. Next-event estimation reaches the light through the optics with the
+``volpath`` integrator (null transmission on shadow rays).
+
+Conventions: a Stokes frame is (x, y, z) with z the propagation direction,
+y the rig's up (+y) and x = y × z, horizontal. Optics angles are measured in
+that frame as in paper Eq. 2. On a sheet facing the light, Mitsuba's
+``polarizer`` measures its angle the same way and its ``retarder`` with the
+opposite sign (both found by rendering, locked by tests); ``scene`` converts.
+
+The "recording" is what the camera would see if the table were the truth,
+computed per pixel from the geometry with the core's C ABI and Mueller
+calculus, without Mitsuba's light transport.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from . import polarimetry as pm
+from .core import Bsdf
+
+UP = np.array([0.0, 1.0, 0.0])
+# The paper's 147 arm positions.
+PAPER_ANGLES = np.linspace(9.0, 173.0, 147)
+
+
+def _normalize(v):
+    return v / np.linalg.norm(v, axis=0)
+
+
+def _frame_x(d):
+    """x axis of the rig's Stokes frame for propagation directions d (3, n)."""
+    return _normalize(np.cross(UP[:, None], d, axis=0))
+
+
+def _rotator(fwd, cur, tgt):
+    """Mueller rotations (n, 4, 4) taking Stokes basis `cur` to `tgt` about `fwd`."""
+    theta = np.arctan2(np.einsum("in,in->n", fwd, np.cross(cur, tgt, axis=0)), np.einsum("in,in->n", cur, tgt))
+    c, s = np.cos(2 * theta), np.sin(2 * theta)
+    r = np.zeros(theta.shape + (4, 4))
+    r[:, 0, 0] = r[:, 3, 3] = 1
+    r[:, 1, 1] = r[:, 2, 2] = c
+    r[:, 1, 2], r[:, 2, 1] = s, -s
+    return r
+
+
+def _stokes_basis(w):
+    """Mitsuba's implicit Stokes basis of direction(s) w (3, n)."""
+    sign = np.where(w[2] >= 0, 1.0, -1.0)
+    a = -1.0 / (sign + w[2])
+    b = w[0] * w[1] * a
+    return np.stack([1 + sign * w[0] ** 2 * a, sign * b, -sign * w[0]])
+
+
+@dataclasses.dataclass
+class Rig:
+    material: str
+    plugin: str = "pbrdf"
+    radius: float = 25.4  # mm, the paper's largest sample
+    camera_distance: float = 1000.0
+    light_distance: float = 1000.0  # the calibrated virtual distance
+    light_intensity: float = 1.0e6  # so that radiance ≈ BSDF·cos at 1 m
+    res: int = 48
+    band: float = 550.0
+    retardance_light: float = 90.0  # degrees, per band for achromatic QWPs
+    retardance_camera: float = 90.0
+
+    @property
+    def fov(self) -> float:
+        return float(np.degrees(2 * np.arctan(1.08 * self.radius / self.camera_distance)))
+
+    def light_position(self, alpha_deg: float) -> np.ndarray:
+        a = np.radians(alpha_deg)
+        return self.light_distance * np.array([np.sin(a), 0.0, np.cos(a)])
+
+    # ---------------------------------------------------------------- scenes
+    def _sheet(self, center, normal, bsdf, size):
+        import mitsuba as mi
+
+        d = -normal  # propagation direction through a sheet facing the light
+        x = _frame_x(d[:, None])[:, 0]
+        y = np.cross(normal, x)
+        m = np.eye(4)
+        m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = x * size, y * size, normal, center
+        return {"type": "rectangle", "to_world": mi.ScalarTransform4f(m.tolist()), "bsdf": bsdf}
+
+    @staticmethod
+    def _optic(kind, angle_deg, retardance=90.0):
+        sign = -1.0 if kind == "retarder" else 1.0
+        b = {"type": kind, "theta": {"type": "uniform", "value": sign * float(angle_deg)}}
+        if kind == "retarder":
+            b["delta"] = {"type": "uniform", "value": float(retardance)}
+        return b
+
+    def scene(self, alpha_deg: float, light_optics=(), camera_optics=(), spp: int = 64, stokes: bool = True):
+        """The rig as a Mitsuba scene. ``light_optics``/``camera_optics``:
+        sequences of (kind, angle in degrees) in the order light meets them."""
+        import mitsuba as mi
+
+        L = self.light_position(alpha_deg)
+        a = L / np.linalg.norm(L)
+        integ = {"type": "volpath", "max_depth": 2 + len(light_optics) + len(camera_optics)}
+        d = {"type": "scene",
+             "integrator": {"type": "stokes", "integrator": integ} if stokes else integ,
+             "sensor": {"type": "perspective", "fov": self.fov,
+                        "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0, self.camera_distance],
+                                                                    target=[0, 0, 0], up=UP.tolist()),
+                        "film": {"type": "hdrfilm", "width": self.res, "height": self.res,
+                                 "rfilter": {"type": "box"}},
+                        "sampler": {"type": "independent", "sample_count": spp}},
+             "light": {"type": "point", "position": L.tolist(),
+                       "intensity": {"type": "uniform", "value": self.light_intensity}},
+             "sample": {"type": "sphere", "radius": self.radius,
+                        "bsdf": {"type": self.plugin, "filename": str(self.material), "wavelength": self.band}}}
+        # Light optics halfway along the arm, camera optics just before the lens.
+        n_l = len(light_optics)
+        for i, (kind, ang) in enumerate(light_optics):
+            c = L * (0.5 + 0.01 * (n_l - i))
+            d[f"light_optic{i}"] = self._sheet(c, a, self._optic(kind, ang, self.retardance_light), 2 * self.radius)
+        zc = np.array([0.0, 0.0, 1.0])
+        for i, (kind, ang) in enumerate(camera_optics):
+            c = zc * self.camera_distance * (0.9 + 0.01 * i)
+            d[f"camera_optic{i}"] = self._sheet(c, -zc, self._optic(kind, ang, self.retardance_camera),
+                                                0.2 * self.camera_distance * np.tan(np.radians(self.fov)))
+        return mi.load_dict(d)
+
+    # ------------------------------------------------------------- geometry
+    def pixel_geometry(self, alpha_deg: float, supersample: int = 4):
+        """Per pixel and sub-pixel sample: hit mask, position, normal, and the
+        directions to the camera and the light. Rays come from Mitsuba's own
+        camera model (sensor.sample_ray); the rest is computed here."""
+        import mitsuba as mi
+
+        sensor = mi.load_dict({"type": "perspective", "fov": self.fov,
+                               "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0, self.camera_distance],
+                                                                           target=[0, 0, 0], up=UP.tolist()),
+                               "film": {"type": "hdrfilm", "width": self.res, "height": self.res}})
+        s = supersample
+        offs = (np.arange(s) + 0.5) / s
+        j, i, v, u = np.meshgrid(np.arange(self.res), np.arange(self.res), offs, offs, indexing="ij")
+        pos = np.stack([((i + u) / self.res).ravel(), ((j + v) / self.res).ravel()])
+        if mi.variant().startswith(("llvm", "cuda")):
+            ray, _ = sensor.sample_ray(0, 0.5, mi.Point2f(pos), mi.Point2f(0.5, 0.5))
+            d = np.array(ray.d)
+        else:
+            d = np.stack([np.array(sensor.sample_ray(0, 0.5, p, [0.5, 0.5])[0].d) for p in pos.T], axis=1)
+        o = np.array([0.0, 0.0, self.camera_distance])[:, None]
+        b = np.einsum("in,in->n", o.repeat(d.shape[1], 1), d)
+        disc = b * b - (o[:, 0] @ o[:, 0] - self.radius ** 2)
+        hit = disc > 0
+        t = -b - np.sqrt(np.maximum(disc, 0))
+        x = o + t * d
+        n = x / self.radius
+        L = self.light_position(alpha_deg)[:, None]
+        to_light = L - x
+        dist2 = np.einsum("in,in->n", to_light, to_light)
+        wi = to_light / np.sqrt(dist2)
+        wo = -d
+        lit = hit & (np.einsum("in,in->n", n, wi) > 0) & (np.einsum("in,in->n", n, wo) > 0)
+        return dict(shape=(self.res, self.res, s, s), hit=hit, lit=lit, x=x, n=n, to_camera=wo, to_light=wi,
+                    dist2=dist2)
+
+    def camera_mueller(self, geom, bsdf: Bsdf):
+        """Per sample, the Mueller matrix (n, 4, 4) from the light's Stokes
+        frame to the camera's, including cosθ and the inverse-square falloff."""
+        n, wo_w, wi_w = geom["n"], geom["to_camera"], geom["to_light"]
+        # Any tangent frame: the result is expressed on world bases below.
+        helper = np.where(np.abs(n[0:1]) < 0.9, np.array([[1.0], [0], [0]]), np.array([[0.0], [1], [0]]))
+        s = _normalize(np.cross(helper, n, axis=0))
+        t = np.cross(n, s, axis=0)
+        to_local = lambda v: np.stack([np.einsum("in,in->n", s, v), np.einsum("in,in->n", t, v),
+                                       np.einsum("in,in->n", n, v)])
+        to_world = lambda v: s * v[0] + t * v[1] + n * v[2]
+        wi_l, wo_l = to_local(wo_w), to_local(wi_w)  # Mitsuba: si.wi toward the camera
+        m = bsdf.eval(wi_l, wo_l)[..., 0].astype(np.float64)  # radiance mode
+        m = np.nan_to_num(m)
+        d_in, d_out = -wi_w, wo_w
+        b_in, b_out = to_world(_stokes_basis(-wo_l)), to_world(_stokes_basis(wi_l))
+        r_in = _rotator(d_in, _frame_x(d_in), b_in)  # light frame → BSDF input basis
+        r_out = _rotator(d_out, b_out, _frame_x(d_out))  # BSDF output basis → camera frame
+        m = r_out @ m @ r_in
+        falloff = self.light_intensity / geom["dist2"]
+        return m * (falloff * geom["lit"])[:, None, None]
+
+    def table_frames(self, geom):
+        """Eq. 6: rotations C_in (light frame → the table's incident frame)
+        and C_out (table's outgoing frame → camera frame), per sample."""
+        a, b = geom["to_light"], geom["to_camera"]
+        diff = _normalize(a - b)
+        x1 = _normalize(np.cross(diff, a, axis=0))
+        x2 = _normalize(np.cross(diff, b, axis=0))
+        d_in, d_out = -a, b
+        return _rotator(d_in, _frame_x(d_in), x1), _rotator(d_out, x2, _frame_x(d_out))
+
+    # ------------------------------------------------------------ recordings
+    @staticmethod
+    def light_states(thetas_deg, polarizer_deg=0.0, retardance=90.0):
+        """Stokes vectors (K, 4) after the light's polarizer and QWP (unit
+        unpolarized input), in the light's frame."""
+        return np.array([(pm.retarder(np.radians(t), np.radians(retardance))
+                          @ pm.linear_polarizer(np.radians(polarizer_deg)))[:, 0] for t in thetas_deg])
+
+
+def average_pixels(values, shape):
+    """Average sub-pixel samples (n, ...) into pixels (res, res, ...)."""
+    res, _, s, _ = shape
+    return values.reshape((res, res, s * s) + values.shape[1:]).mean(axis=2)
+
+
+def interior(geom):
+    """Pixels whose every sub-pixel sample is lit (away from silhouette and terminator)."""
+    res, _, s, _ = geom["shape"]
+    return geom["lit"].reshape(res, res, s * s).all(axis=2)
+
+
+# Illumination states of the direct mode: (polarizer, QWP) angles giving
+# horizontal, vertical, +45° and circular light.
+DIRECT_STATES = ((0.0, 0.0), (90.0, 90.0), (45.0, 45.0), (0.0, 45.0))
+
+
+def render_stokes(scene, seed: int = 0) -> np.ndarray:
+    """(res, res, 4) camera Stokes image of a rig scene (stokes integrator)."""
+    import mitsuba as mi
+
+    from . import render
+
+    img = np.array(render(scene, seed=seed))
+    first = 1 if mi.is_monochromatic else 3
+    return img[..., first:first + 12].reshape(img.shape[:2] + (4, 3)).mean(-1)
+
+
+def acquire_direct(rig: Rig, alpha_deg: float, spp: int = 256, seed: int = 0):
+    """Direct mode: four renders with linearly independent light states and
+    the stokes integrator; M (res, res, 4, 4) from the light's frame to the
+    camera's solves S_out = M·S_in exactly per pixel."""
+    s_in = np.array([(pm.retarder(np.radians(q)) @ pm.linear_polarizer(np.radians(p)))[:, 0]
+                     for p, q in DIRECT_STATES]).T
+    outs = np.stack([render_stokes(rig.scene(alpha_deg, [("polarizer", p), ("retarder", q)], spp=spp), seed + k)
+                     for k, (p, q) in enumerate(DIRECT_STATES)], axis=-1)
+    return outs @ np.linalg.inv(s_in), outs
+
+
+def physical_settings(thetas_deg, rig: Rig):
+    """(light optics, camera optics) of each retarder setting θ: polarizer 0°
+    → QWP θ, and QWP 5θ → polarizer 0°."""
+    return [([("polarizer", 0.0), ("retarder", t)], [("retarder", 5 * t), ("polarizer", 0.0)]) for t in thetas_deg]
+
+
+def acquire_physical(rig: Rig, alpha_deg: float, thetas_deg, spp: int = 256, seed: int = 0, rcond: float = 1e-6):
+    """Physical mode: one render through both optics arms per retarder
+    setting, then the per-pixel least-squares reconstruction (paper Eq. 4)."""
+    f = np.stack([render_stokes(rig.scene(alpha_deg, lo, co, spp=spp), seed + k)[..., 0]
+                  for k, (lo, co) in enumerate(physical_settings(thetas_deg, rig))], axis=-1)
+    design = pm.Design(np.radians(thetas_deg), 5.0, np.radians(rig.retardance_light),
+                       np.radians(rig.retardance_camera), rcond=rcond)
+    return design.solve(f), f, design
+
+
+def record(rig: Rig, alpha_deg: float, thetas_deg=None, supersample: int = 3):
+    """The "recording": per pixel, the camera-frame Mueller matrix (res, res,
+    4, 4) that the table predicts, and, for retarder settings, the
+    intensities (res, res, K) the camera records; plus the geometry."""
+    geom = rig.pixel_geometry(alpha_deg, supersample)
+    m = rig.camera_mueller(geom, Bsdf(rig.material, wavelength=rig.band))
+    out = {"geometry": geom, "mueller": average_pixels(m, geom["shape"]), "interior": interior(geom)}
+    if thetas_deg is not None:
+        rows = [np.outer(a, p) for p, a in pm.settings(np.radians(thetas_deg), 5.0, np.radians(rig.retardance_light),
+                                                        np.radians(rig.retardance_camera))]
+        out["intensities"] = np.stack([np.einsum("ij,pij->p", r, out["mueller"].reshape(-1, 4, 4))
+                                       .reshape(rig.res, rig.res) for r in rows], axis=-1)
+    return out
