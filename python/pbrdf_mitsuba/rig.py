@@ -64,10 +64,15 @@ def _stokes_basis(w):
 class Rig:
     material: str
     plugin: str = "pbrdf"
-    radius: float = 25.4  # mm, the paper's largest sample
-    camera_distance: float = 1000.0
-    light_distance: float = 1000.0  # the calibrated virtual distance
-    light_intensity: float = 1.0e6  # so that radiance ≈ BSDF·cos at 1 m
+    # Scene units: only ratios matter. Mitsuba's retarder refers its fast axis
+    # to the sheet's x axis without projecting it onto the plane normal to the
+    # ray, an error of about the angle of incidence (found with this rig):
+    # distances of 400 radii keep every ray within 0.15° of the sheets'
+    # normals, so that error stays below the renders' noise.
+    radius: float = 0.5
+    camera_distance: float = 200.0
+    light_distance: float = 200.0  # the calibrated virtual distance
+    light_intensity: float = 40000.0  # radiance ≈ BSDF·cos
     res: int = 48
     band: float = 550.0
     retardance_light: float = 90.0  # degrees, per band for achromatic QWPs
@@ -82,14 +87,14 @@ class Rig:
         return self.light_distance * np.array([np.sin(a), 0.0, np.cos(a)])
 
     # ---------------------------------------------------------------- scenes
-    def _sheet(self, center, normal, bsdf, size):
+    def _sheet(self, center, normal, bsdf):
         import mitsuba as mi
 
         d = -normal  # propagation direction through a sheet facing the light
         x = _frame_x(d[:, None])[:, 0]
         y = np.cross(normal, x)
         m = np.eye(4)
-        m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = x * size, y * size, normal, center
+        m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = x, y, normal, center
         return {"type": "rectangle", "to_world": mi.ScalarTransform4f(m.tolist()), "bsdf": bsdf}
 
     @staticmethod
@@ -120,16 +125,17 @@ class Rig:
                        "intensity": {"type": "uniform", "value": self.light_intensity}},
              "sample": {"type": "sphere", "radius": self.radius,
                         "bsdf": {"type": self.plugin, "filename": str(self.material), "wavelength": self.band}}}
-        # Light optics halfway along the arm, camera optics just before the lens.
+        # Optics 10 % of the way from the light and from the camera: there the
+        # beams are narrower than the unit sheets, which stay out of each
+        # other's way for arm angles ≥ 9°.
         n_l = len(light_optics)
         for i, (kind, ang) in enumerate(light_optics):
-            c = L * (0.5 + 0.01 * (n_l - i))
-            d[f"light_optic{i}"] = self._sheet(c, a, self._optic(kind, ang, self.retardance_light), 2 * self.radius)
+            c = L * (0.9 - 0.002 * i)
+            d[f"light_optic{i}"] = self._sheet(c, a, self._optic(kind, ang, self.retardance_light))
         zc = np.array([0.0, 0.0, 1.0])
         for i, (kind, ang) in enumerate(camera_optics):
-            c = zc * self.camera_distance * (0.9 + 0.01 * i)
-            d[f"camera_optic{i}"] = self._sheet(c, -zc, self._optic(kind, ang, self.retardance_camera),
-                                                0.2 * self.camera_distance * np.tan(np.radians(self.fov)))
+            c = zc * self.camera_distance * (0.9 + 0.002 * i)
+            d[f"camera_optic{i}"] = self._sheet(c, -zc, self._optic(kind, ang, self.retardance_camera))
         return mi.load_dict(d)
 
     # ------------------------------------------------------------- geometry
