@@ -159,12 +159,14 @@ class Rig:
         else:
             d = np.stack([np.array(sensor.sample_ray(0, 0.5, p, [0.5, 0.5])[0].d) for p in pos.T], axis=1)
         o = np.array([0.0, 0.0, self.camera_distance])[:, None]
-        b = np.einsum("in,in->n", o.repeat(d.shape[1], 1), d)
-        disc = b * b - (o[:, 0] @ o[:, 0] - self.radius ** 2)
-        hit = disc > 0
-        t = -b - np.sqrt(np.maximum(disc, 0))
-        x = o + t * d
-        n = x / self.radius
+        # Closest approach first: |o| ≫ r makes the textbook quadratic cancel.
+        d = _normalize(d.astype(np.float64))
+        t_c = -(o * d).sum(0)
+        p = o + t_c * d
+        h2 = self.radius ** 2 - (p * p).sum(0)
+        hit = h2 > 0
+        x = o + (t_c - np.sqrt(np.maximum(h2, 0))) * d
+        n = _normalize(x)
         L = self.light_position(alpha_deg)[:, None]
         to_light = L - x
         dist2 = np.einsum("in,in->n", to_light, to_light)

@@ -1,0 +1,122 @@
+"""The capture rig re-rendered (issue 3): renders through the rig's optics
+against the "recording" (the table's prediction computed from the geometry
+with the core's C ABI, without Mitsuba's light transport), both acquisition
+modes, and the frame conversion of paper Eq. 6 against the raw table.
+
+Tolerances come from Monte Carlo noise measured in the same test (two
+independent renders) plus a floor of 0.5 % of the mean intensity for what
+Mitsuba's optics model approximates (its retarder axis at 0.15° incidence)."""
+
+import numpy as np
+import pytest
+
+import mitsuba as mi
+from conftest import require_variant
+from pbrdf_mitsuba import polarimetry as pm
+from pbrdf_mitsuba import rig as R
+from reference import Table as Reference
+
+ALPHA = 60.0
+RES, SPP = 24, 128
+
+
+def rms(x):
+    return float(np.sqrt(np.mean(np.square(x))))
+
+
+@pytest.fixture(scope="module")
+def setup(tables):
+    require_variant("llvm_ad_mono_polarized")
+    rigs = {k: R.Rig(str(tables[k]), res=RES) for k in ("specular", "spectralon")}
+    recs = {k: R.record(r, ALPHA, np.degrees(pm.retarder_angles(36)), supersample=6) for k, r in rigs.items()}
+    return rigs, recs
+
+
+def close(a, b, noise, scale, what):
+    err = rms(a - b)
+    assert err <= 1.5 * noise + 0.005 * scale, f"{what}: rms {err:.4g} > 1.5 × noise {noise:.4g} + {0.005 * scale:.3g}"
+    return err
+
+
+@pytest.mark.parametrize("table", ["specular", "spectralon"])
+def test_direct_mode_renders_match_the_recording(setup, table):
+    require_variant("llvm_ad_mono_polarized")
+    rigs, recs = setup
+    rig, rec = rigs[table], recs[table]
+    inner = rec["interior"]
+    assert inner.sum() > 150
+    m1, out1 = R.acquire_direct(rig, ALPHA, SPP, seed=0)
+    m2, out2 = R.acquire_direct(rig, ALPHA, SPP, seed=100)
+    scale = float(np.abs(rec["mueller"][inner][:, 0, 0]).mean())
+    s_in = np.array([(pm.retarder(np.radians(q)) @ pm.linear_polarizer(np.radians(p)))[:, 0] for p, q in R.DIRECT_STATES]).T
+    predicted = rec["mueller"] @ s_in
+    for k in range(4):
+        for c in range(4):
+            noise = rms((out1 - out2)[inner][:, c, k]) / np.sqrt(2)
+            close(out1[inner][:, c, k], predicted[inner][:, c, k], noise, scale, f"state {k} s{c}")
+    noise = rms((m1 - m2)[inner]) / np.sqrt(2)
+    close(m1[inner], rec["mueller"][inner], noise, scale, "direct-mode Mueller image")
+
+
+def test_physical_mode_matches_the_recording_and_the_direct_mode(setup):
+    require_variant("llvm_ad_mono_polarized")
+    rigs, recs = setup
+    rig, rec = rigs["specular"], recs["specular"]
+    inner = rec["interior"]
+    thetas = np.degrees(pm.retarder_angles(36))
+    mp1, f1, design = R.acquire_physical(rig, ALPHA, thetas, SPP, seed=0)
+    mp2, f2, _ = R.acquire_physical(rig, ALPHA, thetas, SPP, seed=1000)
+    assert design.rank == 16 and design.condition < 13.1
+    scale = float(np.abs(rec["mueller"][inner][:, 0, 0]).mean())
+    noise = rms((f1 - f2)[inner]) / np.sqrt(2)
+    close(f1[inner], rec["intensities"][inner], noise, scale / 4, "physical-mode intensities")
+    noise_p = rms((mp1 - mp2)[inner]) / np.sqrt(2)
+    close(mp1[inner], rec["mueller"][inner], noise_p, scale, "physical-mode Mueller image")
+    md, _ = R.acquire_direct(rig, ALPHA, SPP, seed=7)
+    md2, _ = R.acquire_direct(rig, ALPHA, SPP, seed=77)
+    noise_d = rms((md - md2)[inner]) / np.sqrt(2)
+    close(mp1[inner], md[inner], np.hypot(noise_p, noise_d), scale, "physical vs direct mode")
+
+
+@pytest.mark.parametrize("table", ["specular", "spectralon"])
+def test_recording_converts_to_the_raw_table(setup, tables, table):
+    """Eq. 6: C_outᵀ · M_camera · C_inᵀ is the table's matrix at each
+    sample's (θh, θd, φd), times cosθi and the light's falloff."""
+    rigs, _ = setup
+    rig = rigs[table]
+    g = rig.pixel_geometry(ALPHA, 1)
+    from pbrdf_mitsuba.core import Bsdf
+
+    m = rig.camera_mueller(g, Bsdf(rig.material, wavelength=rig.band))
+    c_in, c_out = rig.table_frames(g)
+    lit = g["lit"]
+    mt = (np.transpose(c_out, (0, 2, 1)) @ m @ np.transpose(c_in, (0, 2, 1)))[lit]
+    a, b, n = g["to_light"][:, lit], g["to_camera"][:, lit], g["n"][:, lit]
+    # Rusinkiewicz angles about the normal, from the spec's formulas.
+    h = R._normalize(a + b)
+    theta_h = np.arccos(np.clip((h * n).sum(0), -1, 1))
+    theta_d = np.arccos(np.clip((h * a).sum(0), -1, 1))
+    bb = R._normalize(np.cross(n, h, axis=0))
+    tt = R._normalize(np.cross(bb, h, axis=0))
+    ip = R._normalize(a - (a * h).sum(0) * h)
+    phi_d = np.arctan2((bb * ip).sum(0), (tt * ip).sum(0))
+    raw = Reference(tables[table]).interpolate([phi_d, theta_d, theta_h, np.full(phi_d.shape, rig.band)])
+    expect = raw * (rig.light_intensity / g["dist2"][lit] * (a * n).sum(0))[:, None, None]
+    scale = np.abs(expect[:, 0, 0]).max()
+    assert np.abs(mt - expect).max() < 1e-3 * scale
+
+
+def test_builtin_through_the_same_pipeline_agrees(setup, tables):
+    """Mitsuba's measured_polarized in the same rig (explicit-grid table)
+    gives the same direct-mode Mueller image as pbrdf, within noise."""
+    require_variant("llvm_ad_mono_polarized")
+    rigs, recs = setup
+    ours = rigs["spectralon"]
+    builtin = R.Rig(ours.material, plugin="measured_polarized", res=RES)
+    inner = recs["spectralon"]["interior"]
+    m1, _ = R.acquire_direct(ours, ALPHA, SPP, seed=0)
+    m2, _ = R.acquire_direct(ours, ALPHA, SPP, seed=100)
+    mb, _ = R.acquire_direct(builtin, ALPHA, SPP, seed=200)
+    scale = float(np.abs(recs["spectralon"]["mueller"][inner][:, 0, 0]).mean())
+    noise = rms((m1 - m2)[inner]) / np.sqrt(2)
+    close(mb[inner], m1[inner], np.sqrt(2) * noise, scale, "built-in vs pbrdf")
