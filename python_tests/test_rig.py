@@ -120,3 +120,15 @@ def test_builtin_through_the_same_pipeline_agrees(setup, tables):
     scale = float(np.abs(recs["spectralon"]["mueller"][inner][:, 0, 0]).mean())
     noise = rms((m1 - m2)[inner]) / np.sqrt(2)
     close(mb[inner], m1[inner], np.sqrt(2) * noise, scale, "built-in vs pbrdf")
+
+
+def test_command_writes_figures_and_report(tables, tmp_path):
+    """The reduced rig from the command line: two arm angles, one band."""
+    require_variant("llvm_ad_mono_polarized")
+    assert R.main(["--material", str(tables["specular"]), "--angles", "60,173", "--band", "550",
+                   "--mode", "direct", "--out", str(tmp_path), "--res", "16", "--spp", "32"]) == 0
+    d = tmp_path / "550nm"
+    for suffix in ("stack.exr", "mueller.png", "dop.png", "aolp.png", "cop.png", "top.png", "rendered_vs_recorded.png"):
+        assert (d / f"alpha060.0_550nm_{suffix}").stat().st_size > 0
+    report = (d / "report.md").read_text()
+    assert "| 60 |" in report and "%" in report and "| 173 |" in report

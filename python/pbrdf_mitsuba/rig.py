@@ -285,3 +285,116 @@ def record(rig: Rig, alpha_deg: float, thetas_deg=None, supersample: int = 3):
         out["intensities"] = np.stack([np.einsum("ij,pij->p", r, out["mueller"].reshape(-1, 4, 4))
                                        .reshape(rig.res, rig.res) for r in rows], axis=-1)
     return out
+
+
+def _write_png(path, img):
+    import mitsuba as mi
+
+    mi.Bitmap(np.ascontiguousarray(img)).write(str(path))
+
+
+def _write_exr(path, stack):
+    import mitsuba as mi
+
+    mi.Bitmap(np.ascontiguousarray(stack, dtype=np.float32)).write(str(path))
+
+
+def run(material, angles, band=550.0, mode="direct", out="out/rig", res=64, spp=256, k=36, plugin="pbrdf",
+        log=print):
+    """Acquires, reconstructs and writes the figures for each light angle;
+    returns the report rows."""
+    import os
+    import time
+
+    import mitsuba as mi
+
+    from . import visualize
+
+    if "llvm_ad_mono_polarized" not in mi.variants() or not os.environ.get("DRJIT_LIBLLVM_PATH"):
+        raise RuntimeError("the rig renders in llvm_ad_mono_polarized, which needs libLLVM 19 "
+                           "(apt-get install libllvm19)")
+    mi.set_variant("llvm_ad_mono_polarized")
+    os.makedirs(out, exist_ok=True)
+    rig = Rig(str(material), plugin=plugin, res=res, band=band)
+    thetas = np.degrees(pm.retarder_angles(k))
+    report = []
+    for n, alpha in enumerate(angles):
+        t0 = time.time()
+        rec = record(rig, alpha, thetas if mode == "physical" else None)
+        inner = rec["interior"]
+        if mode == "direct":
+            m, outs = acquire_direct(rig, alpha, spp)
+            stack = outs.reshape(res, res, 16)
+            s_in = np.array([(pm.retarder(np.radians(q)) @ pm.linear_polarizer(np.radians(p)))[:, 0]
+                             for p, q in DIRECT_STATES]).T
+            rendered = np.moveaxis(outs[..., 0, :], -1, 0)
+            recorded = np.moveaxis((rec["mueller"] @ s_in)[..., 0, :], -1, 0)
+        else:
+            m, f, design = acquire_physical(rig, alpha, thetas, spp)
+            stack = f
+            rendered, recorded = np.moveaxis(f, -1, 0)[:6], np.moveaxis(rec["intensities"], -1, 0)[:6]
+        tag = f"{out}/alpha{alpha:05.1f}_{band:.0f}nm"
+        _write_exr(tag + "_stack.exr", stack)
+        _write_png(tag + "_mueller.png", visualize.mueller_grid(m, inner))
+        for name, img in visualize.stokes_maps(m[..., :, 0], inner).items():
+            _write_png(f"{tag}_{name}.png", img)
+        _write_png(tag + "_rendered_vs_recorded.png", visualize.side_by_side(rendered, recorded))
+        row = {"alpha": alpha, "band": band, "mode": mode, "pixels": int(inner.sum()), "image_rel_rmse": np.nan,
+               "mueller_rmse_over_m00": np.nan, "worst_entry": None}
+        if inner.any():  # errors over pixels whose whole footprint is lit
+            scale = float(np.abs(rec["mueller"][inner][:, 0, 0]).mean())
+            row["image_rel_rmse"] = float(np.sqrt(np.mean((rendered - recorded)[:, inner] ** 2))
+                                          / np.abs(recorded[:, inner]).mean())
+            entry = np.sqrt(np.mean((m - rec["mueller"])[inner] ** 2, axis=0)) / scale
+            row["mueller_rmse_over_m00"] = float(entry.mean())
+            row["worst_entry"] = [int(v) for v in np.unravel_index(np.argmax(entry), (4, 4))]
+        row["seconds"] = time.time() - t0
+        report.append(row)
+        log(f"[{n + 1}/{len(angles)}] α = {alpha:g}°: {row['pixels']} fully lit pixels, images rel. RMSE "
+            f"{row['image_rel_rmse']:.3%}, Mueller RMSE/M00 {row['mueller_rmse_over_m00']:.4f} ({row['seconds']:.1f} s)",
+            flush=True)
+    with open(f"{out}/report.md", "w") as fh:
+        fh.write(f"# Rig re-render of {material}\n\nmode {mode}, band {band:g} nm, {res}² px, {spp} spp"
+                 + (f", K = {k}" if mode == "physical" else "") + "\n\n"
+                 "| α (°) | pixels | rendered vs recorded images, rel. RMSE | Mueller RMSE / mean M00 | worst entry |\n"
+                 "|---|---|---|---|---|\n")
+        for r in report:
+            if r["worst_entry"] is None:
+                fh.write(f"| {r['alpha']:g} | 0 | no fully lit pixel at this resolution | | |\n")
+            else:
+                fh.write(f"| {r['alpha']:g} | {r['pixels']} | {r['image_rel_rmse']:.3%} | "
+                         f"{r['mueller_rmse_over_m00']:.4f} | M{r['worst_entry'][0]}{r['worst_entry'][1]} |\n")
+    return report
+
+
+def main(argv=None):
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m pbrdf_mitsuba.rig", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--material", required=True, help="a .pbsdf table")
+    ap.add_argument("--angles", default=",".join(f"{a:g}" for a in PAPER_ANGLES),
+                    help="light arm longitudes in degrees (default: the paper's 147)")
+    ap.add_argument("--band", default="550", help="band centre(s) in nm, comma-separated")
+    ap.add_argument("--mode", choices=["direct", "physical"], default="direct")
+    ap.add_argument("--out", default="out/rig")
+    ap.add_argument("--res", type=int, default=64)
+    ap.add_argument("--spp", type=int, default=256)
+    ap.add_argument("--k", type=int, default=36, help="retarder settings (physical mode)")
+    ap.add_argument("--plugin", default="pbrdf", help="pbrdf or measured_polarized")
+    a = ap.parse_args(argv)
+    import os
+
+    if not os.path.exists(a.material):
+        ap.error(f"{a.material}: no such file")
+    from . import register  # noqa: F401  (plugin visible to Mitsuba)
+
+    angles = [float(x) for x in a.angles.split(",")]
+    for band in (float(b) for b in a.band.split(",")):
+        run(a.material, angles, band, a.mode, os.path.join(a.out, f"{band:.0f}nm"), a.res, a.spp, a.k, a.plugin)
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())
