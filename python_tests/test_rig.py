@@ -58,18 +58,20 @@ def test_direct_mode_renders_match_the_recording(setup, table):
     close(m1[inner], rec["mueller"][inner], noise, scale, "direct-mode Mueller image")
 
 
-def test_physical_mode_matches_the_recording_and_the_direct_mode(setup):
+@pytest.mark.parametrize("table", ["specular", "spectralon"])
+def test_physical_mode_matches_the_recording_and_the_direct_mode(setup, table):
     require_variant("llvm_ad_mono_polarized")
     rigs, recs = setup
-    rig, rec = rigs["specular"], recs["specular"]
+    rig, rec = rigs[table], recs[table]
     inner = rec["interior"]
     thetas = np.degrees(pm.retarder_angles(36))
     mp1, f1, design = R.acquire_physical(rig, ALPHA, thetas, SPP, seed=0)
     mp2, f2, _ = R.acquire_physical(rig, ALPHA, thetas, SPP, seed=1000)
     assert design.rank == 16 and design.condition < 13.1
     scale = float(np.abs(rec["mueller"][inner][:, 0, 0]).mean())
-    noise = rms((f1 - f2)[inner]) / np.sqrt(2)
-    close(f1[inner], rec["intensities"][inner], noise, scale / 4, "physical-mode intensities")
+    for k in range(len(thetas)):  # every retarder setting
+        noise = rms((f1 - f2)[inner][:, k]) / np.sqrt(2)
+        close(f1[inner][:, k], rec["intensities"][inner][:, k], noise, scale / 4, f"setting {k} intensities")
     noise_p = rms((mp1 - mp2)[inner]) / np.sqrt(2)
     close(mp1[inner], rec["mueller"][inner], noise_p, scale, "physical-mode Mueller image")
     md, _ = R.acquire_direct(rig, ALPHA, SPP, seed=7)

@@ -300,7 +300,7 @@ def _write_exr(path, stack):
 
 
 def run(material, angles, band=550.0, mode="direct", out="out/rig", res=64, spp=256, k=36, plugin="pbrdf",
-        log=print):
+        retardance=90.0, log=print):
     """Acquires, reconstructs and writes the figures for each light angle;
     returns the report rows."""
     import os
@@ -315,7 +315,8 @@ def run(material, angles, band=550.0, mode="direct", out="out/rig", res=64, spp=
                            "(apt-get install libllvm19)")
     mi.set_variant("llvm_ad_mono_polarized")
     os.makedirs(out, exist_ok=True)
-    rig = Rig(str(material), plugin=plugin, res=res, band=band)
+    rig = Rig(str(material), plugin=plugin, res=res, band=band, retardance_light=retardance,
+              retardance_camera=retardance)
     thetas = np.degrees(pm.retarder_angles(k))
     report = []
     for n, alpha in enumerate(angles):
@@ -381,6 +382,8 @@ def main(argv=None):
     ap.add_argument("--spp", type=int, default=256)
     ap.add_argument("--k", type=int, default=36, help="retarder settings (physical mode)")
     ap.add_argument("--plugin", default="pbrdf", help="pbrdf or measured_polarized")
+    ap.add_argument("--retardance", default="90",
+                    help="QWP retardance in degrees, one value or one per band (achromatic plates deviate)")
     a = ap.parse_args(argv)
     import os
 
@@ -389,8 +392,12 @@ def main(argv=None):
     from . import register  # noqa: F401  (plugin visible to Mitsuba)
 
     angles = [float(x) for x in a.angles.split(",")]
-    for band in (float(b) for b in a.band.split(",")):
-        run(a.material, angles, band, a.mode, os.path.join(a.out, f"{band:.0f}nm"), a.res, a.spp, a.k, a.plugin)
+    bands = [float(b) for b in a.band.split(",")]
+    ret = [float(r) for r in a.retardance.split(",")]
+    if len(ret) not in (1, len(bands)):
+        ap.error("--retardance needs one value or one per band")
+    for band, r in zip(bands, ret * len(bands) if len(ret) == 1 else ret):
+        run(a.material, angles, band, a.mode, os.path.join(a.out, f"{band:.0f}nm"), a.res, a.spp, a.k, a.plugin, r)
     return 0
 
 

@@ -34,8 +34,10 @@ def mueller_grid(m, mask=None, gamma=1 / 5, gap=2):
 
 
 def stokes_maps(s, mask):
-    """DoP (grey), AoLP (hue), CoP (yellow left / blue right, |s3|/s0) and
-    ToP (cyan linear ↔ yellow circular) of a Stokes image (H, W, 4)."""
+    """DoP (grey), AoLP (hue, brightness by DoP so that unpolarized regions
+    are dark rather than noise-coloured), CoP (yellow left / blue right,
+    |s3|/s0) and ToP (cyan linear ↔ yellow circular) of a Stokes image
+    (H, W, 4)."""
     s0 = np.maximum(s[..., 0], 1e-30)
     lin = np.hypot(s[..., 1], s[..., 2])
     pol = np.sqrt(lin ** 2 + s[..., 3] ** 2)
@@ -44,7 +46,8 @@ def stokes_maps(s, mask):
     chi = 0.5 * np.arcsin(np.clip(s[..., 3] / np.maximum(pol, 1e-30), -1, 1))
     m = mask[..., None].astype(float)
     maps = {"dop": np.repeat(dop[..., None], 3, -1)}
-    maps["aolp"] = np.stack(_hsv((aolp / np.pi) % 1.0, np.ones_like(dop), np.ones_like(dop)), -1)
+    bright = np.clip(dop / max(float(dop[mask].max()) if mask.any() else 1.0, 1e-6), 0, 1)
+    maps["aolp"] = np.stack(_hsv((aolp / np.pi) % 1.0, np.ones_like(dop), bright), -1)
     strength = np.clip(np.abs(s[..., 3]) / s0, 0, 1)[..., None]
     yellow, blue, cyan = np.array([1.0, 0.9, 0.0]), np.array([0.1, 0.3, 1.0]), np.array([0.0, 0.9, 1.0])
     maps["cop"] = strength * np.where((s[..., 3] < 0)[..., None], yellow, blue)
