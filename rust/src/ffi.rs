@@ -11,7 +11,7 @@
 use crate::batch::{self, Inputs};
 use crate::bsdf::{Color, Mode, Options, Pbrdf};
 use crate::error::ErrorKind;
-use crate::polarimetry::{Azzam, Design, Setting};
+use crate::polarimetry::{solve_pixels, Azzam, Design, Setting};
 use crate::table::Table;
 use std::ffi::{c_char, CStr, CString};
 use std::panic::{catch_unwind, AssertUnwindSafe};
@@ -213,8 +213,13 @@ pub unsafe extern "C" fn pbrdf_bsdf_new(
 /// `bsdf` must come from `pbrdf_bsdf_new` and not be used afterwards.
 #[no_mangle]
 pub unsafe extern "C" fn pbrdf_bsdf_free(bsdf: *mut PbrdfBsdf) {
-    if !bsdf.is_null() {
-        let _ = catch_unwind(AssertUnwindSafe(|| drop(Box::from_raw(bsdf))));
+    free_handle(bsdf)
+}
+
+/// Drops a handle made by `Box::into_raw` (null is ignored), never unwinding.
+unsafe fn free_handle<T>(handle: *mut T) {
+    if !handle.is_null() {
+        let _ = catch_unwind(AssertUnwindSafe(|| drop(Box::from_raw(handle))));
     }
 }
 
@@ -522,9 +527,7 @@ pub unsafe extern "C" fn pbrdf_design_new(
 /// `design` must come from `pbrdf_design_new` and not be used afterwards.
 #[no_mangle]
 pub unsafe extern "C" fn pbrdf_design_free(design: *mut PbrdfDesign) {
-    if !design.is_null() {
-        let _ = catch_unwind(AssertUnwindSafe(|| drop(Box::from_raw(design))));
-    }
+    free_handle(design)
 }
 
 /// # Safety
@@ -582,14 +585,8 @@ pub unsafe extern "C" fn pbrdf_azzam_solve(
         }
         let t = std::slice::from_raw_parts(thetas, k);
         let az = Azzam::new(ratio, delta_light, delta_camera);
-        let f = std::slice::from_raw_parts(f, pixels * k);
-        let out = std::slice::from_raw_parts_mut(out, pixels * 16);
-        use rayon::prelude::*;
-        out.par_chunks_mut(16).zip(f.par_chunks(k)).for_each(|(o, fi)| {
-            let m = az.solve(t, fi);
-            for e in 0..16 {
-                o[e] = m[e] as f32;
-            }
+        solve_pixels(k, std::slice::from_raw_parts(f, pixels * k), std::slice::from_raw_parts_mut(out, pixels * 16), |fi| {
+            az.solve(t, fi)
         });
         PbrdfResult::Ok
     })

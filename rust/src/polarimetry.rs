@@ -138,15 +138,19 @@ impl Design {
 
     /// Per pixel, M from `f` (pixels × K, pixel-major) into `out` (pixels × 16).
     pub fn solve_many(&self, f: &[f32], out: &mut [f32]) {
-        use rayon::prelude::*;
-        let k = self.rows.len();
-        out.par_chunks_mut(16).zip(f.par_chunks(k)).for_each(|(o, fi)| {
-            let m = self.solve(fi);
-            for e in 0..16 {
-                o[e] = m[e] as f32;
-            }
-        });
+        solve_pixels(self.rows.len(), f, out, |fi| self.solve(fi));
     }
+}
+
+/// Applies a per-pixel solver in parallel: `f` holds K values per pixel,
+/// `out` 16.
+pub fn solve_pixels(k: usize, f: &[f32], out: &mut [f32], solve: impl Fn(&[f32]) -> [f64; 16] + Sync) {
+    use rayon::prelude::*;
+    out.par_chunks_mut(16).zip(f.par_chunks(k)).for_each(|(o, fi)| {
+        for (o, m) in o.iter_mut().zip(solve(fi)) {
+            *o = m as f32;
+        }
+    });
 }
 
 /// Azzam's Fourier method for the dual-rotating-retarder polarimeter
