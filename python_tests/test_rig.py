@@ -48,8 +48,7 @@ def test_direct_mode_renders_match_the_recording(setup, table):
     m1, out1 = R.acquire_direct(rig, ALPHA, SPP, seed=0)
     m2, out2 = R.acquire_direct(rig, ALPHA, SPP, seed=100)
     scale = float(np.abs(rec["mueller"][inner][:, 0, 0]).mean())
-    s_in = np.array([(pm.retarder(np.radians(q)) @ pm.linear_polarizer(np.radians(p)))[:, 0] for p, q in R.DIRECT_STATES]).T
-    predicted = rec["mueller"] @ s_in
+    predicted = rec["mueller"] @ R.direct_light_states()
     for k in range(4):
         for c in range(4):
             noise = rms((out1 - out2)[inner][:, c, k]) / np.sqrt(2)

@@ -208,14 +208,6 @@ class Rig:
         d_in, d_out = -a, b
         return _rotator(d_in, _frame_x(d_in), x1), _rotator(d_out, x2, _frame_x(d_out))
 
-    # ------------------------------------------------------------ recordings
-    @staticmethod
-    def light_states(thetas_deg, polarizer_deg=0.0, retardance=90.0):
-        """Stokes vectors (K, 4) after the light's polarizer and QWP (unit
-        unpolarized input), in the light's frame."""
-        return np.array([(pm.retarder(np.radians(t), np.radians(retardance))
-                          @ pm.linear_polarizer(np.radians(polarizer_deg)))[:, 0] for t in thetas_deg])
-
 
 def average_pixels(values, shape):
     """Average sub-pixel samples (n, ...) into pixels (res, res, ...)."""
@@ -245,18 +237,24 @@ def render_stokes(scene, seed: int = 0) -> np.ndarray:
     return img[..., first:first + 12].reshape(img.shape[:2] + (4, 3)).mean(-1)
 
 
+def direct_light_states() -> np.ndarray:
+    """The direct mode's light Stokes vectors as columns (4 × 4), unit
+    unpolarized input, in the light's frame."""
+    return np.array([(pm.retarder(np.radians(q)) @ pm.linear_polarizer(np.radians(p)))[:, 0]
+                     for p, q in DIRECT_STATES]).T
+
+
 def acquire_direct(rig: Rig, alpha_deg: float, spp: int = 256, seed: int = 0):
     """Direct mode: four renders with linearly independent light states and
     the stokes integrator; M (res, res, 4, 4) from the light's frame to the
     camera's solves S_out = M·S_in exactly per pixel."""
-    s_in = np.array([(pm.retarder(np.radians(q)) @ pm.linear_polarizer(np.radians(p)))[:, 0]
-                     for p, q in DIRECT_STATES]).T
+    s_in = direct_light_states()
     outs = np.stack([render_stokes(rig.scene(alpha_deg, [("polarizer", p), ("retarder", q)], spp=spp), seed + k)
                      for k, (p, q) in enumerate(DIRECT_STATES)], axis=-1)
     return outs @ np.linalg.inv(s_in), outs
 
 
-def physical_settings(thetas_deg, rig: Rig):
+def physical_settings(thetas_deg):
     """(light optics, camera optics) of each retarder setting θ: polarizer 0°
     → QWP θ, and QWP 5θ → polarizer 0°."""
     return [([("polarizer", 0.0), ("retarder", t)], [("retarder", 5 * t), ("polarizer", 0.0)]) for t in thetas_deg]
@@ -266,7 +264,7 @@ def acquire_physical(rig: Rig, alpha_deg: float, thetas_deg, spp: int = 256, see
     """Physical mode: one render through both optics arms per retarder
     setting, then the per-pixel least-squares reconstruction (paper Eq. 4)."""
     f = np.stack([render_stokes(rig.scene(alpha_deg, lo, co, spp=spp), seed + k)[..., 0]
-                  for k, (lo, co) in enumerate(physical_settings(thetas_deg, rig))], axis=-1)
+                  for k, (lo, co) in enumerate(physical_settings(thetas_deg))], axis=-1)
     design = pm.Design(np.radians(thetas_deg), 5.0, np.radians(rig.retardance_light),
                        np.radians(rig.retardance_camera), rcond=rcond)
     return design.solve(f), f, design
@@ -326,10 +324,8 @@ def run(material, angles, band=550.0, mode="direct", out="out/rig", res=64, spp=
         if mode == "direct":
             m, outs = acquire_direct(rig, alpha, spp)
             stack = outs.reshape(res, res, 16)
-            s_in = np.array([(pm.retarder(np.radians(q)) @ pm.linear_polarizer(np.radians(p)))[:, 0]
-                             for p, q in DIRECT_STATES]).T
             rendered = np.moveaxis(outs[..., 0, :], -1, 0)
-            recorded = np.moveaxis((rec["mueller"] @ s_in)[..., 0, :], -1, 0)
+            recorded = np.moveaxis((rec["mueller"] @ direct_light_states())[..., 0, :], -1, 0)
         else:
             m, f, design = acquire_physical(rig, alpha, thetas, spp)
             stack = f
