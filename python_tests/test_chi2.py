@@ -9,7 +9,6 @@ there identically)."""
 
 import pytest
 
-import mitsuba as mi
 from conftest import require_variant
 
 

@@ -3,8 +3,6 @@ z-test against its stored reference, Šidák-corrected), render parity with
 the built-in, and unpolarized/RGB variants against s0 of the polarized
 reference."""
 
-import pathlib
-
 import numpy as np
 import pytest
 

@@ -10,7 +10,6 @@ Mitsuba's optics model approximates (its retarder axis at 0.15° incidence)."""
 import numpy as np
 import pytest
 
-import mitsuba as mi
 from conftest import require_variant
 from pbrdf_mitsuba import polarimetry as pm
 from pbrdf_mitsuba import rig as R
@@ -22,6 +21,11 @@ RES, SPP = 24, 128
 
 def rms(x):
     return float(np.sqrt(np.mean(np.square(x))))
+
+
+def noise(a, b):
+    """Per-render Monte Carlo noise from two independent renders."""
+    return rms(a - b) / np.sqrt(2)
 
 
 @pytest.fixture(scope="module")
@@ -51,10 +55,9 @@ def test_direct_mode_renders_match_the_recording(setup, table):
     predicted = rec["mueller"] @ R.direct_light_states()
     for k in range(4):
         for c in range(4):
-            noise = rms((out1 - out2)[inner][:, c, k]) / np.sqrt(2)
-            close(out1[inner][:, c, k], predicted[inner][:, c, k], noise, scale, f"state {k} s{c}")
-    noise = rms((m1 - m2)[inner]) / np.sqrt(2)
-    close(m1[inner], rec["mueller"][inner], noise, scale, "direct-mode Mueller image")
+            sigma = noise(out1[inner][:, c, k], out2[inner][:, c, k])
+            close(out1[inner][:, c, k], predicted[inner][:, c, k], sigma, scale, f"state {k} s{c}")
+    close(m1[inner], rec["mueller"][inner], noise(m1[inner], m2[inner]), scale, "direct-mode Mueller image")
 
 
 @pytest.mark.parametrize("table", ["specular", "spectralon"])
@@ -69,13 +72,13 @@ def test_physical_mode_matches_the_recording_and_the_direct_mode(setup, table):
     assert design.rank == 16 and design.condition < 13.1
     scale = float(np.abs(rec["mueller"][inner][:, 0, 0]).mean())
     for k in range(len(thetas)):  # every retarder setting
-        noise = rms((f1 - f2)[inner][:, k]) / np.sqrt(2)
-        close(f1[inner][:, k], rec["intensities"][inner][:, k], noise, scale / 4, f"setting {k} intensities")
-    noise_p = rms((mp1 - mp2)[inner]) / np.sqrt(2)
+        sigma = noise(f1[inner][:, k], f2[inner][:, k])
+        close(f1[inner][:, k], rec["intensities"][inner][:, k], sigma, scale / 4, f"setting {k} intensities")
+    noise_p = noise(mp1[inner], mp2[inner])
     close(mp1[inner], rec["mueller"][inner], noise_p, scale, "physical-mode Mueller image")
     md, _ = R.acquire_direct(rig, ALPHA, SPP, seed=7)
     md2, _ = R.acquire_direct(rig, ALPHA, SPP, seed=77)
-    noise_d = rms((md - md2)[inner]) / np.sqrt(2)
+    noise_d = noise(md[inner], md2[inner])
     close(mp1[inner], md[inner], np.hypot(noise_p, noise_d), scale, "physical vs direct mode")
 
 
@@ -119,8 +122,7 @@ def test_builtin_through_the_same_pipeline_agrees(setup, tables):
     m2, _ = R.acquire_direct(ours, ALPHA, SPP, seed=100)
     mb, _ = R.acquire_direct(builtin, ALPHA, SPP, seed=200)
     scale = float(np.abs(recs["spectralon"]["mueller"][inner][:, 0, 0]).mean())
-    noise = rms((m1 - m2)[inner]) / np.sqrt(2)
-    close(mb[inner], m1[inner], np.sqrt(2) * noise, scale, "built-in vs pbrdf")
+    close(mb[inner], m1[inner], np.sqrt(2) * noise(m1[inner], m2[inner]), scale, "built-in vs pbrdf")
 
 
 def test_command_writes_figures_and_report(tables, tmp_path):

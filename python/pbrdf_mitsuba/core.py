@@ -10,7 +10,6 @@ import numpy as np
 from . import library_path
 
 RADIANCE, IMPORTANCE = 0, 1
-SPECTRAL, RGB, MONO = 0, 1, 2
 
 
 class _Options(ctypes.Structure):

@@ -128,7 +128,6 @@ class Rig:
         # Optics 10 % of the way from the light and from the camera: there the
         # beams are narrower than the unit sheets, which stay out of each
         # other's way for arm angles ≥ 9°.
-        n_l = len(light_optics)
         for i, (kind, ang) in enumerate(light_optics):
             c = L * (0.9 - 0.002 * i)
             d[f"light_optic{i}"] = self._sheet(c, a, self._optic(kind, ang, self.retardance_light))
@@ -385,8 +384,6 @@ def main(argv=None):
 
     if not os.path.exists(a.material):
         ap.error(f"{a.material}: no such file")
-    from . import register  # noqa: F401  (plugin visible to Mitsuba)
-
     angles = [float(x) for x in a.angles.split(",")]
     bands = [float(b) for b in a.band.split(",")]
     ret = [float(r) for r in a.retardance.split(",")]
