@@ -22,12 +22,19 @@ Measured polarimetric BRDF (:monosp:`pbrdf`)
    - |string|
    - A pBRDF table in the KAIST dataset's format (Mitsuba TensorFile ``.pbsdf``).
  * - alpha_sample
-   - |float|
-   - GGX roughness of the importance-sampling proxy (Default: 0.1).
+   - |float| or |string|
+   - GGX roughness of the importance-sampling proxy, or ``"auto"`` to fit the
+     proxy's roughness and lobe weight to the table's intensity at load time
+     (logged) (Default: 0.1, the built-in's proxy).
  * - wavelength
    - |float|
    - Render only this wavelength in nm in every channel; -1 renders all
-     (Default: -1).
+     (Default: -1). Only the bands it lies between are kept in memory.
+ * - precision
+   - |string|
+   - ``"single"`` or ``"half"``: hold the table as 32- or 16-bit floats
+     (half: half the memory, relative error <= 2^-11 per entry) (Default:
+     ``"single"``).
 
 Drop-in replacement for :ref:`measured_polarized <bsdf-measured_polarized>`
 (Baek et al. 2020, "Image-Based Acquisition and Modeling of Polarimetric
@@ -42,6 +49,12 @@ file only marshals data in and out of it.
   and convert XYZ to linear sRGB (a flat reflectance of 1 gives white);
   monochrome variants use luminance Y. No fixed ``wavelength`` is needed.
 - Tables without grid fields use the implicit KAIST grid, with a warning.
+- Memory: a polarized single-precision table is read straight from the
+  memory-mapped file; only the pages that lookups reach are loaded, and each
+  part is checked for infinite entries on first use (an error naming the file
+  and the entry then ends the render). Unpolarized variants keep only M00
+  (16x less memory); conversions run once, in parallel, and are logged. BSDFs
+  sharing a file and a layout share one table.
 - Sampling: with probability 0.1 a cosine-weighted direction, otherwise a GGX
   visible-normal reflection with roughness ``alpha_sample``.
 - JIT variants evaluate on the host, so they require evaluated loops and
@@ -67,8 +80,21 @@ public:
 
         m_filename = file_resolver()->resolve(props.get<std::string_view>("filename")).string();
         PbrdfOptions opts = pbrdf_options_default();
-        opts.alpha_sample = props.get<ScalarFloat>("alpha_sample", 0.1f);
+        if (props.has_property("alpha_sample") &&
+            props.type("alpha_sample") == Properties::Type::String) {
+            if (props.get<std::string_view>("alpha_sample") != "auto")
+                Throw("pbrdf: alpha_sample must be a number or \"auto\"");
+            opts.alpha_sample = 0.f; // the core's "fit the proxy"
+        } else {
+            opts.alpha_sample = props.get<ScalarFloat>("alpha_sample", 0.1f);
+            if (!(opts.alpha_sample > 0.f))
+                Throw("pbrdf: alpha_sample must be positive or \"auto\", got %f", opts.alpha_sample);
+        }
         opts.wavelength = props.get<ScalarFloat>("wavelength", -1.f);
+        std::string_view precision = props.get<std::string_view>("precision", "single");
+        if (precision != "single" && precision != "half")
+            Throw("pbrdf: precision must be \"single\" or \"half\", got \"%s\"", precision);
+        opts.precision = precision == "half" ? PBRDF_PRECISION_HALF : PBRDF_PRECISION_SINGLE;
         opts.polarized = is_polarized_v<Spectrum>;
         opts.color = is_spectral_v<Spectrum> ? PBRDF_COLOR_SPECTRAL
                      : is_rgb_v<Spectrum>    ? PBRDF_COLOR_RGB
@@ -82,7 +108,14 @@ public:
         if (m_info.values_per_query != Channels * (is_polarized_v<Spectrum> ? 16 : 1))
             Throw("pbrdf: the core returns %zu values per query for this variant",
                   m_info.values_per_query);
-        m_alpha_sample = opts.alpha_sample;
+        if (m_info.convert_seconds >= 0.0)
+            Log(Info, "%s: held as %s%s, %zu of %zu bands: %.1f MiB (converted in %.2f s)",
+                m_filename, m_info.entries_held == 1 ? "M00 only, " : "",
+                m_info.precision == PBRDF_PRECISION_HALF ? "half" : "single", m_info.bands_held,
+                m_info.shape[3], m_info.table_bytes / 1048576.0, m_info.convert_seconds);
+        if (opts.alpha_sample == 0.f)
+            Log(Info, "%s: fitted sampling proxy: alpha_sample = %.4f, cosine lobe weight = %.3f",
+                m_filename, m_info.alpha_sample, m_info.cosine_weight);
     }
 
     ~Pbrdf() { pbrdf_bsdf_free(m_handle); }
@@ -170,7 +203,8 @@ public:
             << "  filename = \"" << m_filename << "\"," << std::endl
             << "  shape = [" << m_info.shape[0] << ", " << m_info.shape[1] << ", " << m_info.shape[2]
             << ", " << m_info.shape[3] << "]," << std::endl
-            << "  alpha_sample = " << m_alpha_sample << std::endl
+            << "  alpha_sample = " << m_info.alpha_sample << "," << std::endl
+            << "  cosine_weight = " << m_info.cosine_weight << std::endl
             << "]";
         return oss.str();
     }
@@ -185,6 +219,11 @@ private:
     }
 
     void check(PbrdfResult r, const char *what) const {
+        if (r == PBRDF_RESULT_INVALID_TABLE) {
+            char msg[2048];
+            pbrdf_bsdf_error(m_handle, msg, sizeof(msg));
+            Throw("pbrdf: %s", msg);
+        }
         if (r != PBRDF_RESULT_OK)
             Throw("pbrdf: %s failed with code %d (%s)", what, (int) r, m_filename);
     }
@@ -294,7 +333,6 @@ private:
     std::string m_filename;
     PbrdfBsdf *m_handle = nullptr;
     PbrdfInfo m_info{};
-    ScalarFloat m_alpha_sample;
 };
 
 MI_EXPORT_PLUGIN(Pbrdf)

@@ -6,7 +6,7 @@
  * pbrdf_bsdf_new is owned by the caller and freed once with pbrdf_bsdf_free;
  * queries on it are read-only and may run on many threads at once.
  * Directions are in the local shading frame (normal = +z), wavelengths in nm.
- * Enum-typed arguments (transport mode, colour) are passed as uint32_t. */
+ * Enum-typed arguments (transport mode, colour, precision) are passed as uint32_t. */
 
 #ifndef PBRDF_H
 #define PBRDF_H
@@ -20,7 +20,7 @@
 /**
  * Version of this C ABI; bumped on every incompatible change.
  */
-#define PBRDF_ABI_VERSION 1
+#define PBRDF_ABI_VERSION 2
 
 typedef enum {
   PBRDF_RESULT_OK = 0,
@@ -70,6 +70,17 @@ typedef enum {
   PBRDF_MODE_IMPORTANCE = 1,
 } PbrdfMode;
 
+typedef enum {
+  /**
+   * 32-bit floats (read from the file mapping when the layout allows).
+   */
+  PBRDF_PRECISION_SINGLE = 0,
+  /**
+   * 16-bit floats (half the memory; relative error ≤ 2⁻¹¹ per entry).
+   */
+  PBRDF_PRECISION_HALF = 1,
+} PbrdfPrecision;
+
 /**
  * An opened table with its evaluation options.
  */
@@ -86,7 +97,8 @@ typedef struct PbrdfDesign PbrdfDesign;
  */
 typedef struct {
   /**
-   * GGX roughness of the sampling proxy (> 0).
+   * GGX roughness of the sampling proxy (> 0), or 0 to fit the proxy's
+   * roughness and lobe weight to the table.
    */
   float alpha_sample;
   /**
@@ -101,6 +113,10 @@ typedef struct {
    * A `PbrdfColor` value.
    */
   uint32_t color;
+  /**
+   * A `PbrdfPrecision` value: how the table is held in memory.
+   */
+  uint32_t precision;
 } PbrdfOptions;
 
 /**
@@ -127,6 +143,31 @@ typedef struct {
    * Whether the matrix data is read directly from the file mapping.
    */
   bool zero_copy;
+  /**
+   * Matrix entries held per node (16, or 1 when only M00 is needed).
+   */
+  size_t entries_held;
+  /**
+   * Wavelength bands held (all, or those around a fixed wavelength).
+   */
+  size_t bands_held;
+  /**
+   * The `PbrdfPrecision` the table is held in.
+   */
+  uint32_t precision;
+  /**
+   * Bytes of converted table data in memory (0 when zero-copy).
+   */
+  size_t table_bytes;
+  /**
+   * Seconds the conversion took (negative when there was none).
+   */
+  double convert_seconds;
+  /**
+   * The sampling proxy in use: GGX roughness and cosine-lobe probability.
+   */
+  float alpha_sample;
+  float cosine_weight;
 } PbrdfInfo;
 
 /**
@@ -193,7 +234,8 @@ const char *pbrdf_version(void);
 uint32_t pbrdf_abi_version(void);
 
 /**
- * Default options: alpha_sample 0.1, all wavelengths, polarized, spectral.
+ * Default options: alpha_sample 0.1, all wavelengths, polarized, spectral,
+ * single precision.
  */
 PbrdfOptions pbrdf_options_default(void);
 
@@ -224,6 +266,19 @@ void pbrdf_bsdf_free(PbrdfBsdf *bsdf);
  * `bsdf` and `info` must be valid pointers.
  */
 PbrdfResult pbrdf_bsdf_info(const PbrdfBsdf *bsdf, PbrdfInfo *info);
+
+/**
+ * The table's data error, if a query ran into an invalid entry: infinite
+ * values are found lazily, when a lookup first reaches their part of a
+ * memory-mapped table, and from then on every query returns
+ * `PBRDF_RESULT_INVALID_TABLE`. Writes the message (naming the file and the
+ * entry) and returns `PBRDF_RESULT_INVALID_TABLE`, or returns
+ * `PBRDF_RESULT_OK` and writes an empty string when there is none.
+ *
+ * # Safety
+ * `bsdf` must be a valid handle; `message` must hold `message_len` bytes (or be null).
+ */
+PbrdfResult pbrdf_bsdf_error(const PbrdfBsdf *bsdf, char *message, size_t message_len);
 
 /**
  * Number of load warnings (e.g. implicit grids) of a handle.

@@ -78,7 +78,7 @@ def test_core_library_loads_with_ctypes():
     lib = ctypes.CDLL(pbrdf_mitsuba.library_path())
     lib.pbrdf_version.restype = ctypes.c_char_p
     assert lib.pbrdf_version().decode() == pbrdf_mitsuba.__version__
-    assert lib.pbrdf_abi_version() == 1
+    assert lib.pbrdf_abi_version() == 2
 
 
 def _bad_tables(d):
@@ -89,10 +89,6 @@ def _bad_tables(d):
     out = {}
     tensor_file.write(d / "decreasing.pbsdf", {**good, "theta_h": th[::-1][None].copy()})
     out["decreasing"] = "not strictly increasing"
-    inf = m.copy()
-    inf[3, 2, 1, 0, 0, 0] = np.inf
-    tensor_file.write(d / "inf.pbsdf", {**good, "M": inf})
-    out["inf"] = "infinite value at index [3, 2, 1, 0, 0, 0]"
     tensor_file.write(d / "full.pbsdf", good)
     data = (d / "full.pbsdf").read_bytes()
     (d / "truncated.pbsdf").write_bytes(data[: len(data) // 2])
@@ -118,5 +114,45 @@ def test_bad_files_give_clear_errors(variant, tmp_path):
         with pytest.raises(RuntimeError) as e:
             mi.load_dict({"type": "pbrdf", "filename": str(path)})
         assert str(path) in str(e.value) and message in str(e.value), (name, str(e.value))
-    with pytest.raises(RuntimeError, match="alpha_sample must be a positive number"):
-        mi.load_dict({"type": "pbrdf", "filename": str(SPECTRALON), "alpha_sample": 0.0})
+    for bad, message in [({"alpha_sample": 0.0}, "alpha_sample must be positive"),
+                         ({"alpha_sample": "fit"}, "alpha_sample must be a number or \"auto\""),
+                         ({"precision": "double"}, "precision must be \"single\" or \"half\"")]:
+        with pytest.raises(RuntimeError, match=message):
+            mi.load_dict({"type": "pbrdf", "filename": str(SPECTRALON), **bad})
+
+
+@pytest.mark.parametrize("variant", ["scalar_spectral_polarized", "llvm_ad_spectral_polarized"])
+def test_infinite_entries_are_found_when_first_reached(variant, tmp_path):
+    """A mapped table is checked row by row on first use (so opening reads
+    nothing): the query that reaches an infinite entry fails with the file and
+    the entry; a query elsewhere, or a conversion that does not keep the
+    entry, is unaffected. A converted table is checked at load."""
+    require_variant(variant)
+    f = tensor_file.read(SPECTRALON)
+    phi, td, th = tensor_file.kaist_grids(*f["M"].shape[:3])
+    good = {"phi_d": phi[None], "theta_d": td[None], "theta_h": th[None], "wvls": f["wvls"]}
+    m = f["M"].copy()
+    m[:, 8, 4, 0, 0, 1] = np.inf  # M01 in the rows of the last θd node (π/2)
+    tensor_file.write(tmp_path / "m01.pbsdf", {**good, "M": m})
+    m00 = f["M"].copy()
+    m00[3, 2, 1, 0, 0, 0] = np.inf
+    tensor_file.write(tmp_path / "m00.pbsdf", {**good, "M": m00})
+
+    si = mi.SurfaceInteraction3f()
+    si.wavelengths = [450, 500, 550, 600]
+    bsdf = mi.load_dict({"type": "pbrdf", "filename": str(tmp_path / "m01.pbsdf")})
+    si.wi = mi.Vector3f(0.6, 0.0, 0.8)
+    value = bsdf.eval(mi.BSDFContext(), si, mi.Vector3f(-0.6, 0.0, 0.8))  # θd = 37°: rows of θd nodes 3, 4
+    assert np.isfinite(np.array(value)).all() and np.array(value)[0, 0, 0] > 0
+    si.wi = mi.Vector3f(0.99, 0.0, 0.141)
+    with pytest.raises(RuntimeError, match=r"m01\.pbsdf: field 'M' holds an infinite value at index \[\d+, 8, 4, 0, 0, 1\]"):
+        bsdf.eval(mi.BSDFContext(), si, mi.Vector3f(-0.99, 0.0, 0.141))  # θd = 82°: reaches the last θd node
+
+    # Half precision converts the whole table at load.
+    with pytest.raises(RuntimeError, match=r"m01\.pbsdf: field 'M' holds an infinite value at index \[0, 8, 4, 0, 0, 1\]"):
+        mi.load_dict({"type": "pbrdf", "filename": str(tmp_path / "m01.pbsdf"), "precision": "half"})
+    # Intensity-only variants keep only M00: M01 does not matter, an infinite M00 is found at load.
+    mi.set_variant(variant.replace("_polarized", ""))
+    mi.load_dict({"type": "pbrdf", "filename": str(tmp_path / "m01.pbsdf")})
+    with pytest.raises(RuntimeError, match=r"m00\.pbsdf: field 'M' holds an infinite value at index \[3, 2, 1, 0, 0, 0\]"):
+        mi.load_dict({"type": "pbrdf", "filename": str(tmp_path / "m00.pbsdf")})

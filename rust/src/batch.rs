@@ -121,17 +121,15 @@ pub fn sample(b: &Pbrdf, inp: &Inputs, mode: Mode, wo_out: &mut [f32], pdf_out: 
 mod tests {
     use super::*;
     use crate::bsdf::{Color, Options};
+    use crate::storage::Precision;
     use crate::table::Table;
     use std::sync::Arc;
 
     #[test]
     fn batch_equals_single_queries() {
         let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/data/spectralon_lowres.pbsdf");
-        let b = Pbrdf::new(
-            Arc::new(Table::open(&p).unwrap()),
-            Options { alpha_sample: 0.2, wavelength: None, polarized: true, color: Color::Spectral },
-        )
-        .unwrap();
+        let options = Options { alpha_sample: Some(0.2), wavelength: None, polarized: true, color: Color::Spectral, precision: Precision::Single };
+        let b = Pbrdf::new(Arc::new(Table::open(&p).unwrap()), options).unwrap();
         let n = 5000;
         let r = |k: usize, i: usize| (((i * 7919 + k * 104729) % 10007) as f32 / 10007.0) * 2.0 - 1.0;
         let cols: Vec<Vec<f32>> = (0..6).map(|k| (0..n).map(|i| r(k, i) + if k % 3 == 2 { 1.0 } else { 0.0 }).collect()).collect();

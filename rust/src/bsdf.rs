@@ -5,6 +5,7 @@ use crate::mueller::{rotate_basis, stokes_basis, Rotator};
 use crate::rusinkiewicz;
 use crate::sampling::Proxy;
 use crate::spectral::{band_luminance_weights, band_srgb_weights};
+use crate::storage::{Layout, Precision};
 use crate::table::{validate, Table};
 use glam::DVec3;
 use std::sync::Arc;
@@ -28,11 +29,13 @@ pub enum Mode {
 
 #[derive(Debug, Clone, Copy)]
 pub struct Options {
-    pub alpha_sample: f32,
+    /// GGX roughness of the sampling proxy; `None` fits the proxy to the table.
+    pub alpha_sample: Option<f32>,
     /// Render this one wavelength (nm) in every channel.
     pub wavelength: Option<f32>,
     pub polarized: bool,
     pub color: Color,
+    pub precision: Precision,
 }
 
 pub struct Pbrdf {
@@ -61,26 +64,56 @@ fn unit(v: [f32; 3]) -> Option<DVec3> {
 }
 
 impl Pbrdf {
-    pub fn new(table: Arc<Table>, options: Options) -> crate::error::Result<Pbrdf> {
-        if !(options.alpha_sample.is_finite() && options.alpha_sample > 0.0) {
-            return Err(crate::error::Error::argument(format!(
-                "alpha_sample must be a positive number, got {}",
-                options.alpha_sample
-            )));
+    /// Opens the table at `path` in the layout these options need (shared
+    /// with every other BSDF of the process that needs the same).
+    pub fn open(path: &std::path::Path, options: Options) -> crate::error::Result<Pbrdf> {
+        Self::check(&options)?;
+        let layout = {
+            let stored = Table::open_shared(path, None)?;
+            Layout {
+                entries: if options.polarized { 16 } else { 1 },
+                bands: options.wavelength.map_or((0, stored.bands.len()), |l| stored.bands_for(l as f64)),
+                precision: options.precision,
+            }
+        };
+        Pbrdf::new(Table::open_shared(path, Some(layout))?, options)
+    }
+
+    fn check(options: &Options) -> crate::error::Result<()> {
+        if let Some(a) = options.alpha_sample {
+            if !(a.is_finite() && a > 0.0) {
+                return Err(crate::error::Error::argument(format!("alpha_sample must be a positive number, got {a}")));
+            }
         }
         if let Some(w) = options.wavelength {
             if !(w.is_finite() && w > 0.0) {
                 return Err(crate::error::Error::argument(format!("wavelength must be a positive number of nm, got {w}")));
             }
         }
+        Ok(())
+    }
+
+    /// A BSDF on a table already in the layout `options` need.
+    pub fn new(table: Arc<Table>, options: Options) -> crate::error::Result<Pbrdf> {
+        Self::check(&options)?;
+        if options.polarized && table.entries() != 16 {
+            return Err(crate::error::Error::argument("a polarized BSDF needs all 16 Mueller entries"));
+        }
         let band_weights = match options.color {
             Color::Spectral => vec![],
             Color::Rgb => band_srgb_weights(&table.bands),
             Color::Mono => band_luminance_weights(&table.bands).into_iter().map(|y| [y; 3]).collect(),
         };
-        Ok(Pbrdf { proxy: Proxy::new(options.alpha_sample as f64), table, options, band_weights })
+        let proxy = match options.alpha_sample {
+            Some(a) => Proxy::new(a as f64),
+            None => Proxy::fit(&table),
+        };
+        Ok(Pbrdf { proxy, table, options, band_weights })
     }
 
+    pub fn proxy(&self) -> &Proxy {
+        &self.proxy
+    }
     pub fn table(&self) -> &Table {
         &self.table
     }
@@ -245,7 +278,8 @@ mod tests {
 
     fn spectralon(polarized: bool, color: Color) -> Pbrdf {
         let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/data/spectralon_lowres.pbsdf");
-        Pbrdf::new(Arc::new(Table::open(&p).unwrap()), Options { alpha_sample: 0.1, wavelength: None, polarized, color }).unwrap()
+        let options = Options { alpha_sample: Some(0.1), wavelength: None, polarized, color, precision: Precision::Single };
+        Pbrdf::open(&p, options).unwrap()
     }
 
     const WL: [f32; 4] = [450.0, 520.0, 580.0, 640.0];

@@ -12,13 +12,13 @@ use crate::batch::{self, Inputs};
 use crate::bsdf::{Color, Mode, Options, Pbrdf};
 use crate::error::ErrorKind;
 use crate::polarimetry::{solve_pixels, Azzam, Design, Setting};
-use crate::table::Table;
+use crate::storage::Precision;
 use std::ffi::{c_char, CStr, CString};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::Path;
 
 /// Version of this C ABI; bumped on every incompatible change.
-pub const PBRDF_ABI_VERSION: u32 = 1;
+pub const PBRDF_ABI_VERSION: u32 = 2;
 
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -51,6 +51,15 @@ pub enum PbrdfColor {
 
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PbrdfPrecision {
+    /// 32-bit floats (read from the file mapping when the layout allows).
+    Single = 0,
+    /// 16-bit floats (half the memory; relative error ≤ 2⁻¹¹ per entry).
+    Half = 1,
+}
+
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum PbrdfMode {
     Radiance = 0,
     Importance = 1,
@@ -60,7 +69,8 @@ pub enum PbrdfMode {
 #[repr(C)]
 #[derive(Debug, Clone, Copy)]
 pub struct PbrdfOptions {
-    /// GGX roughness of the sampling proxy (> 0).
+    /// GGX roughness of the sampling proxy (> 0), or 0 to fit the proxy's
+    /// roughness and lobe weight to the table.
     pub alpha_sample: f32,
     /// Render only this wavelength in nm; ≤ 0 renders all.
     pub wavelength: f32,
@@ -68,6 +78,8 @@ pub struct PbrdfOptions {
     pub polarized: bool,
     /// A `PbrdfColor` value.
     pub color: u32,
+    /// A `PbrdfPrecision` value: how the table is held in memory.
+    pub precision: u32,
 }
 
 /// Facts about an opened table.
@@ -84,6 +96,19 @@ pub struct PbrdfInfo {
     pub values_per_query: usize,
     /// Whether the matrix data is read directly from the file mapping.
     pub zero_copy: bool,
+    /// Matrix entries held per node (16, or 1 when only M00 is needed).
+    pub entries_held: usize,
+    /// Wavelength bands held (all, or those around a fixed wavelength).
+    pub bands_held: usize,
+    /// The `PbrdfPrecision` the table is held in.
+    pub precision: u32,
+    /// Bytes of converted table data in memory (0 when zero-copy).
+    pub table_bytes: usize,
+    /// Seconds the conversion took (negative when there was none).
+    pub convert_seconds: f64,
+    /// The sampling proxy in use: GGX roughness and cosine-lobe probability.
+    pub alpha_sample: f32,
+    pub cosine_weight: f32,
 }
 
 /// Structure-of-arrays queries of the batch calls. Every non-null pointer
@@ -141,10 +166,17 @@ pub extern "C" fn pbrdf_abi_version() -> u32 {
     PBRDF_ABI_VERSION
 }
 
-/// Default options: alpha_sample 0.1, all wavelengths, polarized, spectral.
+/// Default options: alpha_sample 0.1, all wavelengths, polarized, spectral,
+/// single precision.
 #[no_mangle]
 pub extern "C" fn pbrdf_options_default() -> PbrdfOptions {
-    PbrdfOptions { alpha_sample: 0.1, wavelength: -1.0, polarized: true, color: PbrdfColor::Spectral as u32 }
+    PbrdfOptions {
+        alpha_sample: 0.1,
+        wavelength: -1.0,
+        polarized: true,
+        color: PbrdfColor::Spectral as u32,
+        precision: PbrdfPrecision::Single as u32,
+    }
 }
 
 /// Opens the table at `path` (UTF-8). On success stores a new handle in
@@ -176,11 +208,17 @@ pub unsafe extern "C" fn pbrdf_bsdf_new(
             x if x == PbrdfColor::Mono as u32 => Color::Mono,
             c => return Err((PbrdfResult::InvalidArgument, format!("unknown colour mode {c}"))),
         };
+        let precision = match o.precision {
+            x if x == PbrdfPrecision::Single as u32 => Precision::Single,
+            x if x == PbrdfPrecision::Half as u32 => Precision::Half,
+            p => return Err((PbrdfResult::InvalidArgument, format!("unknown precision {p}"))),
+        };
         let opts = Options {
-            alpha_sample: o.alpha_sample,
+            alpha_sample: (o.alpha_sample != 0.0).then_some(o.alpha_sample),
             wavelength: (o.wavelength > 0.0 || o.wavelength.is_nan()).then_some(o.wavelength),
             polarized: o.polarized,
             color,
+            precision,
         };
         let code = |k: &ErrorKind| match k {
             ErrorKind::Io => PbrdfResult::Io,
@@ -188,9 +226,11 @@ pub unsafe extern "C" fn pbrdf_bsdf_new(
             ErrorKind::Table => PbrdfResult::InvalidTable,
             ErrorKind::Argument => PbrdfResult::InvalidArgument,
         };
-        let table = Table::open_shared(Path::new(path)).map_err(|e| (code(&e.kind), e.to_string()))?;
-        let warnings = table.warnings.iter().map(|w| CString::new(w.replace('\0', " ")).unwrap()).collect();
-        let bsdf = Pbrdf::new(table, opts).map_err(|e| (code(&e.kind), format!("{path}: {e}")))?;
+        let bsdf = Pbrdf::open(Path::new(path), opts).map_err(|e| {
+            let msg = if e.path.is_some() { e.to_string() } else { format!("{path}: {e}") };
+            (code(&e.kind), msg)
+        })?;
+        let warnings = bsdf.table().warnings.iter().map(|w| CString::new(w.replace('\0', " ")).unwrap()).collect();
         *out = Box::into_raw(Box::new(PbrdfBsdf { bsdf, warnings }));
         Ok(())
     }));
@@ -236,9 +276,54 @@ pub unsafe extern "C" fn pbrdf_bsdf_info(bsdf: *const PbrdfBsdf, info: *mut Pbrd
             entries: b.entries(),
             values_per_query: b.values_per_query(),
             zero_copy: b.table().is_zero_copy(),
+            entries_held: b.table().entries(),
+            bands_held: b.table().bands.len(),
+            precision: match b.table().layout().precision {
+                Precision::Single => PbrdfPrecision::Single as u32,
+                Precision::Half => PbrdfPrecision::Half as u32,
+            },
+            table_bytes: b.table().owned_bytes(),
+            convert_seconds: b.table().converted_in.unwrap_or(-1.0),
+            alpha_sample: b.proxy().ggx.alpha as f32,
+            cosine_weight: b.proxy().cosine_weight,
         };
         PbrdfResult::Ok
     })
+}
+
+/// The table's data error, if a query ran into an invalid entry: infinite
+/// values are found lazily, when a lookup first reaches their part of a
+/// memory-mapped table, and from then on every query returns
+/// `PBRDF_RESULT_INVALID_TABLE`. Writes the message (naming the file and the
+/// entry) and returns `PBRDF_RESULT_INVALID_TABLE`, or returns
+/// `PBRDF_RESULT_OK` and writes an empty string when there is none.
+///
+/// # Safety
+/// `bsdf` must be a valid handle; `message` must hold `message_len` bytes (or be null).
+#[no_mangle]
+pub unsafe extern "C" fn pbrdf_bsdf_error(bsdf: *const PbrdfBsdf, message: *mut c_char, message_len: usize) -> PbrdfResult {
+    guard(|| {
+        let Some(b) = bsdf.as_ref() else { return PbrdfResult::NullArgument };
+        match b.bsdf.table().error() {
+            Some(e) => {
+                write_message(&e.to_string(), message, message_len);
+                PbrdfResult::InvalidTable
+            }
+            None => {
+                write_message("", message, message_len);
+                PbrdfResult::Ok
+            }
+        }
+    })
+}
+
+/// `Ok`, or `InvalidTable` once a query has run into an invalid entry.
+fn table_status(b: &PbrdfBsdf) -> PbrdfResult {
+    if b.bsdf.table().error().is_some() {
+        PbrdfResult::InvalidTable
+    } else {
+        PbrdfResult::Ok
+    }
 }
 
 /// Number of load warnings (e.g. implicit grids) of a handle.
@@ -300,7 +385,7 @@ pub unsafe extern "C" fn pbrdf_eval(
         }
         let out = std::slice::from_raw_parts_mut(out, b.bsdf.values_per_query());
         b.bsdf.eval(wi, wo, &wl, m, out);
-        PbrdfResult::Ok
+        table_status(b)
     })
 }
 
@@ -362,7 +447,7 @@ pub unsafe extern "C" fn pbrdf_sample(
         let (wo, p) = b.bsdf.sample(wi, sample1, s2, &wl, m, w);
         std::ptr::copy_nonoverlapping(wo.as_ptr(), wo_out, 3);
         *pdf_out = p;
-        PbrdfResult::Ok
+        table_status(b)
     })
 }
 
@@ -403,7 +488,7 @@ pub unsafe extern "C" fn pbrdf_eval_batch(bsdf: *const PbrdfBsdf, batch: *const 
         }
         let out = std::slice::from_raw_parts_mut(out, b.bsdf.values_per_query() * q.n);
         batch::eval(&b.bsdf, &inp, m, out);
-        PbrdfResult::Ok
+        table_status(b)
     })
 }
 
@@ -454,7 +539,7 @@ pub unsafe extern "C" fn pbrdf_sample_batch(
             std::slice::from_raw_parts_mut(pdf_out, n),
             std::slice::from_raw_parts_mut(weight_out, b.bsdf.values_per_query() * n),
         );
-        PbrdfResult::Ok
+        table_status(b)
     })
 }
 
@@ -636,5 +721,60 @@ mod tests {
         let (r, _, m) = open(path, PbrdfOptions { alpha_sample: -1.0, ..pbrdf_options_default() });
         assert_eq!(r, PbrdfResult::InvalidArgument);
         assert!(m.contains("alpha_sample") && m.contains("spectralon_lowres"), "{m}");
+        let (r, _, m) = open(path, PbrdfOptions { precision: 7, ..pbrdf_options_default() });
+        assert!(r == PbrdfResult::InvalidArgument && m.contains("precision"), "{m}");
+    }
+
+    #[test]
+    fn layouts_and_fitted_proxy_are_reported() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../scenes/data/spectralon_lowres.pbsdf");
+        let opts = PbrdfOptions { alpha_sample: 0.0, polarized: false, wavelength: 520.0, precision: PbrdfPrecision::Half as u32, ..pbrdf_options_default() };
+        let (r, h, m) = open(path, opts);
+        assert_eq!(r, PbrdfResult::Ok, "{m}");
+        let mut info = PbrdfInfo::default();
+        unsafe {
+            assert_eq!(pbrdf_bsdf_info(h, &mut info), PbrdfResult::Ok);
+            let mut msg = [1 as c_char; 64];
+            assert_eq!(pbrdf_bsdf_error(h, msg.as_mut_ptr(), msg.len()), PbrdfResult::Ok);
+            assert_eq!(msg[0], 0);
+            pbrdf_bsdf_free(h);
+        }
+        assert_eq!((info.entries_held, info.bands_held, info.precision, info.zero_copy), (1, 2, 1, false));
+        assert_eq!(info.table_bytes, 22 * 9 * 9 * 2 * 2);
+        assert!(info.convert_seconds >= 0.0 && info.alpha_sample > 0.0 && info.cosine_weight >= 0.05);
+    }
+
+    #[test]
+    fn an_infinite_entry_is_reported_by_the_query_that_reaches_it() {
+        use crate::tensor_file::{write, Dtype};
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("inf.pbsdf");
+        // Infinite entries in the θd = π/2 rows only (3 × 3 × 2 nodes, implicit grids).
+        let mut m = vec![0.5f32; 3 * 3 * 2 * 16];
+        for p in 0..3 {
+            m[((p * 3 + 2) * 2 + 1) * 16] = f32::INFINITY;
+        }
+        let b: Vec<u8> = m.iter().flat_map(|x| x.to_le_bytes()).collect();
+        write(&p, &[("M", Dtype::F32, &[3, 3, 2, 1, 4, 4], &b)]).unwrap();
+        let (r, h, msg) = open(p.to_str().unwrap(), pbrdf_options_default());
+        assert_eq!(r, PbrdfResult::Ok, "{msg}");
+        let wl = [500f32; 4];
+        let mut out = [0f32; 64];
+        unsafe {
+            // Near θd = 0 the lookup stays in rows with finite entries.
+            let (wi, wo) = ([0.01f32, 0.0, 1.0], [-0.01f32, 0.0, 1.0]);
+            assert_eq!(pbrdf_eval(h, wi.as_ptr(), wo.as_ptr(), wl.as_ptr(), 0, out.as_mut_ptr()), PbrdfResult::Ok);
+            assert!((out[0] - 0.5).abs() < 1e-4, "{}", out[0]);
+            // A grazing pair reaches θd = π/2 in the last φd row.
+            let (wi, wo) = ([0.0f32, 1.0, 0.05], [0.0f32, -1.0, 0.05]);
+            let r = pbrdf_eval(h, wi.as_ptr(), wo.as_ptr(), wl.as_ptr(), 0, out.as_mut_ptr());
+            assert_eq!(r, PbrdfResult::InvalidTable);
+            assert!(out.iter().all(|v| v.is_finite()));
+            let mut buf = [0 as c_char; 512];
+            assert_eq!(pbrdf_bsdf_error(h, buf.as_mut_ptr(), buf.len()), PbrdfResult::InvalidTable);
+            let e = CStr::from_ptr(buf.as_ptr()).to_string_lossy().into_owned();
+            assert!(e.contains("inf.pbsdf") && e.contains("infinite") && e.contains(", 2, 1, 0, 0, 0]"), "{e}");
+            pbrdf_bsdf_free(h);
+        }
     }
 }

@@ -14,5 +14,6 @@ pub mod polarimetry;
 pub mod rusinkiewicz;
 pub mod sampling;
 pub mod spectral;
+pub mod storage;
 pub mod table;
 pub mod tensor_file;

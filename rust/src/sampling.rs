@@ -2,13 +2,15 @@
 //! cosine-weighted direction, otherwise the mirror direction about a GGX
 //! visible normal (Heitz 2018, as Mitsuba's `MicrofacetDistribution`).
 //! The warps follow Mitsuba's so that the same random numbers give the same
-//! direction as the built-in `measured_polarized`.
+//! direction as the built-in `measured_polarized`. `Proxy::fit` chooses the
+//! roughness and the lobe weight from the table instead.
 
+use crate::table::Table;
 use glam::DVec3;
 use std::f64::consts::{FRAC_1_PI, PI};
 
 /// Probability of the cosine lobe (the reference's COSINE_HEMISPHERE_PDF_WEIGHT).
-pub(crate) const COSINE_WEIGHT: f32 = 0.1;
+pub const COSINE_WEIGHT: f32 = 0.1;
 
 /// Shirley–Chiu concentric square-to-disk map (Dave Cline's branch-free form).
 pub fn square_to_disk_concentric(u: [f64; 2]) -> (f64, f64) {
@@ -93,17 +95,103 @@ impl Ggx {
 #[derive(Debug, Clone, Copy)]
 pub struct Proxy {
     pub ggx: Ggx,
+    /// Probability of the cosine lobe (compared in f32 against the sample,
+    /// as the reference does).
+    pub cosine_weight: f32,
 }
 
+/// Bounds of a fitted cosine weight: neither lobe is ever left out, so that
+/// the proxy covers the whole hemisphere and the table's peak.
+const FIT_COSINE_WEIGHT: (f32, f32) = (0.05, 0.95);
+const FIT_ALPHA: (f64, f64) = (2e-3, 1.0);
+
 impl Proxy {
+    /// The reference's proxy: cosine weight 0.1, GGX roughness `alpha`.
     pub fn new(alpha: f64) -> Proxy {
-        Proxy { ggx: Ggx { alpha } }
+        Proxy { ggx: Ggx { alpha }, cosine_weight: COSINE_WEIGHT }
+    }
+
+    /// Fits the proxy to the table's intensity: M00 near θd = 0 (averaged
+    /// over bands) as `c + s·D_α(θh)`, by least squares of the relative error
+    /// in (c, s) for each α of a log-spaced grid. Leaving out microfacet theory's 1/(4 cosθi cosθo)
+    /// makes α err towards a broader lobe, the safe side for variance. The
+    /// GGX weight is the lobe's share of the reflectance at normal incidence.
+    /// Reads a coarse subset of the nodes (≤ 16 φd × the θd ≤ 0.2 rad nodes ×
+    /// θh ≤ 1.2 rad), so it touches a small part of a mapped table.
+    pub fn fit(table: &Table) -> Proxy {
+        let (np, nd, nh) = (table.phi_d.len(), table.theta_d.len(), table.theta_h.len());
+        let mut samples = Vec::new();
+        let nd_fit = table.theta_d.values().iter().take_while(|&&t| t <= 0.2).count().clamp(1, nd);
+        for p in (0..np).step_by(np.div_ceil(16)) {
+            for d in 0..nd_fit {
+                for h in 0..nh {
+                    let th = table.theta_h.values()[h];
+                    let m = table.node_m00(p, d, h) as f64;
+                    if th <= 1.2 && m.is_finite() {
+                        samples.push((th.cos(), m.max(0.0)));
+                    }
+                }
+            }
+        }
+        let d_ggx = |cos_h: f64, a: f64| {
+            let a2 = a * a;
+            let k = cos_h * cos_h * (a2 - 1.0) + 1.0;
+            a2 / (PI * k * k)
+        };
+        // Relative errors, so that the diffuse floor counts as much as the peak.
+        let floor = 1e-3 * samples.iter().map(|s| s.1).fold(0.0, f64::max);
+        let steps = 96;
+        let mut best = (f64::INFINITY, 0.1, 0.0, 0.0);
+        for i in 0..steps {
+            let a = FIT_ALPHA.0 * (FIT_ALPHA.1 / FIT_ALPHA.0).powf(i as f64 / (steps - 1) as f64);
+            let (mut n, mut sx, mut sy, mut sxx, mut sxy, mut syy) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+            for &(ch, m) in &samples {
+                let (x, w) = (d_ggx(ch, a), 1.0 / (m * m + floor * floor));
+                n += w;
+                sx += w * x;
+                sy += w * m;
+                sxx += w * x * x;
+                sxy += w * x * m;
+                syy += w * m * m;
+            }
+            if n == 0.0 {
+                break;
+            }
+            // Weighted least squares of y ≈ c + s·x with c, s ≥ 0.
+            let det = n * sxx - sx * sx;
+            let (mut c, mut s) = if det > 0.0 { ((sy * sxx - sx * sxy) / det, (n * sxy - sx * sy) / det) } else { (sy / n, 0.0) };
+            if s < 0.0 {
+                (c, s) = (sy / n, 0.0);
+            } else if c < 0.0 {
+                (c, s) = (0.0, if sxx > 0.0 { sxy / sxx } else { 0.0 });
+            }
+            let sse = syy - 2.0 * c * sy - 2.0 * s * sxy + c * c * n + 2.0 * c * s * sx + s * s * sxx;
+            if sse < best.0 {
+                best = (sse, a, c, s);
+            }
+        }
+        let (_, alpha, c, s) = best;
+        // Reflectance of s·D at normal incidence: wo at 2θh, dωo = 4 cosθh dωh.
+        let n = 2048;
+        let spec: f64 = (0..n)
+            .map(|k| {
+                let th = (k as f64 + 0.5) / n as f64 * std::f64::consts::FRAC_PI_4;
+                d_ggx(th.cos(), alpha) * (2.0 * th).cos() * 4.0 * th.cos() * 2.0 * PI * th.sin()
+            })
+            .sum::<f64>()
+            * std::f64::consts::FRAC_PI_4
+            / n as f64
+            * s;
+        let diffuse = PI * c;
+        let w = if spec + diffuse > 0.0 { diffuse / (spec + diffuse) } else { 1.0 };
+        let cosine_weight = (w as f32).clamp(FIT_COSINE_WEIGHT.0, FIT_COSINE_WEIGHT.1);
+        Proxy { ggx: Ggx { alpha }, cosine_weight }
     }
 
     /// A direction for `wi`; may lie below the horizon (then its pdf is 0).
     pub fn sample(&self, wi: DVec3, s1: f32, s2: [f32; 2]) -> DVec3 {
         let u = [s2[0] as f64, s2[1] as f64];
-        if s1 < COSINE_WEIGHT {
+        if s1 < self.cosine_weight {
             square_to_cosine_hemisphere(u)
         } else {
             let m = self.ggx.sample_visible(wi, u);
@@ -118,7 +206,8 @@ impl Proxy {
         let h = (wi + wo).normalize();
         let cosine = wo.z * FRAC_1_PI;
         let ggx = self.ggx.pdf_visible(wi, h) / (4.0 * wo.dot(h));
-        COSINE_WEIGHT as f64 * cosine + (1.0 - COSINE_WEIGHT as f64) * ggx
+        let w = self.cosine_weight as f64;
+        w * cosine + (1.0 - w) * ggx
     }
 }
 
@@ -164,6 +253,41 @@ mod tests {
             prop_assert!((wo.length() - 1.0).abs() < 1e-9);
             if wo.z > 1e-6 { prop_assert!(p.pdf(wi, wo) > 0.0); }
         }
+    }
+
+    /// A table c + s·D_α(θh) on the KAIST grids.
+    fn lobe_table(alpha: f64, c: f32, s: f32) -> Table {
+        use crate::grid::Axis;
+        let (phi, td, th) = (Axis::kaist_phi_d(8), Axis::kaist_theta_d(12), Axis::kaist_theta_h(40));
+        let bands = Axis::new(vec![500.0, 600.0]).unwrap();
+        let mut v = Vec::new();
+        for _ in phi.values() {
+            for _ in td.values() {
+                for &h in th.values() {
+                    let d = Ggx { alpha }.d(DVec3::new(h.sin(), 0.0, h.cos()));
+                    for _ in 0..2 {
+                        v.push(c + s * d as f32);
+                        v.extend([0.0; 15]);
+                    }
+                }
+            }
+        }
+        Table::from_vec(phi, td, th, bands, v).unwrap()
+    }
+
+    #[test]
+    fn fit_recovers_a_ggx_lobe_and_its_weight() {
+        for alpha in [0.01, 0.05, 0.2, 0.6] {
+            // s·D_α reflects ≈ 4s at normal incidence (wo = 2θh): s = 0.25
+            // reflects ≈ 1 (less for broad lobes, which lose wo below the
+            // horizon), against the diffuse term's 0.05π ≈ 0.16.
+            let p = Proxy::fit(&lobe_table(alpha, 0.05, 0.25));
+            assert!((p.ggx.alpha / alpha - 1.0).abs() < 0.05, "alpha {alpha}: fitted {}", p.ggx.alpha);
+            assert!(p.cosine_weight > 0.12 && p.cosine_weight < 0.3, "alpha {alpha}: weight {}", p.cosine_weight);
+        }
+        // Purely diffuse: the cosine lobe takes the largest weight allowed.
+        assert_eq!(Proxy::fit(&lobe_table(0.1, 0.3, 0.0)).cosine_weight, FIT_COSINE_WEIGHT.1);
+        assert_eq!(Proxy::fit(&lobe_table(0.1, 0.0, 1.0)).cosine_weight, FIT_COSINE_WEIGHT.0);
     }
 
     #[test]

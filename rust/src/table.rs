@@ -4,44 +4,30 @@
 use crate::error::{Error, Result};
 use crate::grid::{Axis, Cell};
 use crate::rusinkiewicz::HalfDiff;
+use crate::storage::{Elem, Layout, Precision, Storage};
 use crate::tensor_file::{Dtype, Field, TensorFile};
-use memmap2::Mmap;
+use half::f16;
 use rayon::prelude::*;
 use std::borrow::Cow;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
-
-/// The matrix entries of the table, either borrowed from the file mapping
-/// (zero-copy) or converted into memory.
-enum Data {
-    Mapped { map: Arc<Mmap>, offset: usize, len: usize },
-    Owned(Vec<f32>),
-}
-
-impl Data {
-    #[inline]
-    fn as_slice(&self) -> &[f32] {
-        match self {
-            Data::Owned(v) => v,
-            // SAFETY: `offset`/`len` were validated against the mapping and the
-            // alignment checked when the view was made (TensorFile::to_f32).
-            Data::Mapped { map, offset, len } => unsafe {
-                std::slice::from_raw_parts(map.as_ptr().add(*offset) as *const f32, *len)
-            },
-        }
-    }
-}
+use std::sync::OnceLock;
 
 pub struct Table {
     pub path: PathBuf,
     pub phi_d: Axis,
     pub theta_d: Axis,
     pub theta_h: Axis,
-    /// Band centres in nm.
+    /// Band centres in nm (those kept by the layout).
     pub bands: Axis,
-    data: Data,
-    /// Strides (in f32 elements) of φd, θd, θh and band.
+    data: Storage,
+    layout: Layout,
+    /// Strides (in elements) of φd, θd, θh and band.
     strides: [usize; 4],
+    /// The first invalid entry a lookup ran into (checked lazily on mapped
+    /// tables); once set, every query through the C ABI reports it.
+    error: OnceLock<Error>,
+    /// Seconds the conversion into this layout took (None: as stored).
+    pub converted_in: Option<f64>,
     /// Things the user should know about the file (shown in Mitsuba's log).
     pub warnings: Vec<String>,
 }
@@ -54,6 +40,9 @@ pub struct Corners {
 }
 
 impl Table {
+    /// Opens a table as stored: zero-copy when the file holds aligned
+    /// little-endian f32 (then infinite entries are found lazily, see
+    /// `corners`), converted to f32 otherwise.
     pub fn open(path: &Path) -> Result<Table> {
         let tf = TensorFile::open(path)?;
         let m = tf
@@ -87,18 +76,20 @@ impl Table {
         let theta_h = grid("theta_h", dims[2], Axis::kaist_theta_h, "(i/(N-1))²·π/2")?;
         let bands = grid("wvls", dims[3], kaist_bands, "450–650 nm")?;
 
+        let layout = Layout::full(bands.len());
+        let row_len = theta_h.len() * bands.len() * 16;
         let data = match tf.to_f32(m) {
-            Cow::Borrowed(s) => Data::Mapped {
-                map: tf.mapping(),
-                offset: s.as_ptr() as usize - tf.mapping().as_ptr() as usize,
-                len: s.len(),
-            },
-            Cow::Owned(v) => Data::Owned(v),
+            Cow::Borrowed(s) => {
+                let offset = s.as_ptr() as usize - tf.mapping().as_ptr() as usize;
+                Storage::mapped(tf.mapping(), offset, s.len(), row_len)
+            }
+            Cow::Owned(v) => Storage::Single(v),
         };
-        let table = Table::from_parts(path, phi_d, theta_d, theta_h, bands, data, warnings);
-        if let Some(i) = table.data.as_slice().par_iter().position_any(|v| v.is_infinite()) {
-            let idx = table.unravel(i);
-            return Err(Error::table(path, format!("field 'M' holds an infinite value at index {idx:?}")));
+        let table = Table::from_parts(path, [phi_d, theta_d, theta_h, bands], data, layout, warnings);
+        if let Storage::Single(v) = &table.data {
+            if let Some(i) = v.par_iter().position_any(|v| v.is_infinite()) {
+                return Err(table.infinite_entry(i));
+            }
         }
         Ok(table)
     }
@@ -109,43 +100,157 @@ impl Table {
         if values.len() != n {
             return Err(Error::argument(format!("table needs {n} values, got {}", values.len())));
         }
-        Ok(Table::from_parts(Path::new("<memory>"), phi_d, theta_d, theta_h, bands, Data::Owned(values), vec![]))
+        let layout = Layout::full(bands.len());
+        Ok(Table::from_parts(Path::new("<memory>"), [phi_d, theta_d, theta_h, bands], Storage::Single(values), layout, vec![]))
     }
 
-    fn from_parts(
-        path: &Path,
-        phi_d: Axis,
-        theta_d: Axis,
-        theta_h: Axis,
-        bands: Axis,
-        data: Data,
-        warnings: Vec<String>,
-    ) -> Table {
-        let s_band = 16;
+    fn from_parts(path: &Path, axes: [Axis; 4], data: Storage, layout: Layout, warnings: Vec<String>) -> Table {
+        let [phi_d, theta_d, theta_h, bands] = axes;
+        let s_band = layout.entries;
         let s_th = s_band * bands.len();
         let s_td = s_th * theta_h.len();
         let s_phi = s_td * theta_d.len();
-        Table { path: path.to_path_buf(), phi_d, theta_d, theta_h, bands, data, strides: [s_phi, s_td, s_th, s_band], warnings }
+        Table {
+            path: path.to_path_buf(),
+            phi_d,
+            theta_d,
+            theta_h,
+            bands,
+            data,
+            layout,
+            strides: [s_phi, s_td, s_th, s_band],
+            error: OnceLock::new(),
+            converted_in: None,
+            warnings,
+        }
+    }
+
+    /// This table converted to `layout` (relative to this table's bands), in
+    /// parallel. Fails on an infinite entry, or one that half precision
+    /// cannot hold, naming its index.
+    pub fn convert(&self, layout: Layout) -> Result<Table> {
+        let (b0, b1) = layout.bands;
+        if layout.entries != 1 && layout.entries != 16 || b0 >= b1 || b1 > self.bands.len() || self.layout.entries < layout.entries {
+            return Err(Error::argument(format!("invalid layout {layout:?} for a table with {} bands", self.bands.len())));
+        }
+        let start = std::time::Instant::now();
+        let (e_out, nb) = (layout.entries, b1 - b0);
+        let n_nodes = self.phi_d.len() * self.theta_d.len() * self.theta_h.len();
+        // Source element of output element k of node `node`, band `b`.
+        let src = |node: usize, b: usize, e: usize| node * self.strides[2] + (b0 + b) * self.strides[3] + e;
+        let per_node = nb * e_out;
+        let fill = |out: &mut [f32], node: usize| -> std::result::Result<(), usize> {
+            for b in 0..nb {
+                for e in 0..e_out {
+                    let i = src(node, b, e);
+                    let v = self.data.get(i);
+                    if v.is_infinite() {
+                        return Err(i);
+                    }
+                    out[b * e_out + e] = v;
+                }
+            }
+            Ok(())
+        };
+        let mut single = vec![0f32; n_nodes * per_node];
+        single.par_chunks_mut(per_node * 64).enumerate().try_for_each(|(c, chunk)| {
+            chunk.chunks_mut(per_node).enumerate().try_for_each(|(k, out)| fill(out, c * 64 + k))
+        })
+        .map_err(|i| self.infinite_entry(i))?;
+        let data = match layout.precision {
+            Precision::Single => Storage::Single(single),
+            Precision::Half => {
+                if let Some(k) = single.par_iter().position_any(|v| v.abs() > f16::MAX.to_f32()) {
+                    let node = k / per_node;
+                    let i = src(node, k % per_node / e_out, k % e_out);
+                    return Err(Error::table(
+                        &self.path,
+                        format!(
+                            "precision 'half' cannot hold the value {} of field 'M' at index {:?} (largest: 65504); use precision 'single'",
+                            single[k],
+                            self.unravel(i)
+                        ),
+                    ));
+                }
+                Storage::Half(single.par_iter().map(|&v| f16::from_f32(v)).collect())
+            }
+        };
+        let bands = Axis::new(self.bands.values()[b0..b1].to_vec()).expect("a sub-range of a valid grid");
+        let axes = [self.phi_d.clone(), self.theta_d.clone(), self.theta_h.clone(), bands];
+        let mut t = Table::from_parts(&self.path, axes, data, layout, self.warnings.clone());
+        t.converted_in = Some(start.elapsed().as_secs_f64());
+        Ok(t)
     }
 
     pub fn shape(&self) -> [usize; 4] {
         [self.phi_d.len(), self.theta_d.len(), self.theta_h.len(), self.bands.len()]
     }
 
-    pub fn values(&self) -> &[f32] {
-        self.data.as_slice()
+    pub fn layout(&self) -> Layout {
+        self.layout
+    }
+
+    /// Matrix entries per node kept in memory (16 or 1).
+    pub fn entries(&self) -> usize {
+        self.layout.entries
+    }
+
+    /// Element `i` of the entries in storage order (tests and tools).
+    pub fn value(&self, i: usize) -> f32 {
+        self.data.get(i)
+    }
+
+    pub fn len(&self) -> usize {
+        self.data.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.data.len() == 0
     }
 
     pub fn is_zero_copy(&self) -> bool {
-        matches!(self.data, Data::Mapped { .. })
+        self.data.is_mapped()
     }
 
-    fn unravel(&self, i: usize) -> [usize; 6] {
+    /// Bytes the converted entries occupy (0 when read from the mapping).
+    pub fn owned_bytes(&self) -> usize {
+        self.data.owned_bytes()
+    }
+
+    /// (φd, θd) rows of a mapped table read so far.
+    pub fn rows_checked(&self) -> usize {
+        self.data.rows_checked()
+    }
+
+    /// M00 at a node, averaged over the kept bands (NaN if any band is NaN).
+    pub fn node_m00(&self, phi_d: usize, theta_d: usize, theta_h: usize) -> f32 {
+        let [sp, sd, sh, sb] = self.strides;
+        let base = phi_d * sp + theta_d * sd + theta_h * sh;
+        let n = self.bands.len();
+        (0..n).map(|b| self.data.get(base + b * sb)).sum::<f32>() / n as f32
+    }
+
+    /// The invalid entry a lookup ran into, if any.
+    pub fn error(&self) -> Option<&Error> {
+        self.error.get()
+    }
+
+    fn unravel(&self, i: usize) -> Vec<usize> {
         let [sp, std_, sth, sb] = self.strides;
-        [i / sp, i % sp / std_, i % std_ / sth, i % sth / sb, i % 16 / 4, i % 4]
+        let mut idx = vec![i / sp, i % sp / std_, i % std_ / sth, i % sth / sb];
+        if self.layout.entries == 16 {
+            idx.extend([i % 16 / 4, i % 4]);
+        }
+        idx
     }
 
-    /// The spatial cell of a Rusinkiewicz triple (shared by all bands).
+    fn infinite_entry(&self, i: usize) -> Error {
+        Error::table(&self.path, format!("field 'M' holds an infinite value at index {:?}", self.unravel(i)))
+    }
+
+    /// The spatial cell of a Rusinkiewicz triple (shared by all bands). On a
+    /// mapped table, the rows it reaches are checked on first use; a row with
+    /// an infinite entry gives zero weights and records the error.
     #[inline]
     pub fn corners(&self, a: &HalfDiff) -> Corners {
         let axes = [(&self.phi_d, a.phi_d), (&self.theta_d, a.theta_d), (&self.theta_h, a.theta_h)];
@@ -168,28 +273,32 @@ impl Table {
             *o = off;
             *w = wt;
         }
+        // Corners 0, 2, 4, 6 have the lower θh node: they cover the cell's rows.
+        for c in [0, 2, 4, 6] {
+            if let Err(i) = self.data.check_row(offsets[c]) {
+                let _ = self.error.set(self.infinite_entry(i));
+                weights = [0.0; 8];
+            }
+        }
         Corners { offsets, weights }
     }
 
-    /// The matrix of one band interpolated at the spatial corners, raw
-    /// (a NaN anywhere in the cell propagates, as in the reference).
+    /// The matrix of one band (an index into the kept bands) interpolated at
+    /// the spatial corners, raw (a NaN anywhere in the cell propagates, as in
+    /// the reference). Entries not kept are 0.
     #[inline]
     pub fn band_raw(&self, c: &Corners, band: usize) -> [f32; 16] {
-        let data = self.data.as_slice();
         let base = band * self.strides[3];
-        let mut m = [0f32; 16];
-        for k in 0..8 {
-            let src = &data[c.offsets[k] + base..c.offsets[k] + base + 16];
-            let w = c.weights[k];
-            for e in 0..16 {
-                m[e] += w * src[e];
-            }
+        match (&self.data, self.layout.entries) {
+            (Storage::Half(v), 16) => gather::<f16, 16>(v, c, base),
+            (Storage::Half(v), _) => gather::<f16, 1>(v, c, base),
+            (s, 16) => gather::<f32, 16>(s.f32_slice().unwrap(), c, base),
+            (s, _) => gather::<f32, 1>(s.f32_slice().unwrap(), c, base),
         }
-        m
     }
 
-    /// The matrix at `a` and wavelength `lambda` (nm), with the table's
-    /// validity rules applied (SPEC §3 step 5).
+    /// The matrix at wavelength `lambda` (nm), with the table's validity
+    /// rules applied (SPEC §3 step 5).
     pub fn lookup(&self, c: &Corners, lambda: f64) -> [f32; 16] {
         let cell = self.bands.locate(lambda);
         let lo = self.band_raw(c, cell.index);
@@ -202,6 +311,34 @@ impl Table {
         };
         validate(m)
     }
+
+    /// The kept bands (half-open range of this table's band indices) that a
+    /// lookup at `lambda` reads.
+    pub fn bands_for(&self, lambda: f64) -> (usize, usize) {
+        let n = self.bands.len();
+        if n == 1 {
+            return (0, 1);
+        }
+        let c = self.bands.locate(lambda);
+        match c.t {
+            t if t <= 0.0 => (c.index, c.index + 1),
+            t if t >= 1.0 => (c.index + 1, c.index + 2),
+            _ => (c.index, c.index + 2),
+        }
+    }
+}
+
+#[inline(always)]
+fn gather<T: Elem, const E: usize>(data: &[T], c: &Corners, base: usize) -> [f32; 16] {
+    let mut m = [0f32; 16];
+    for k in 0..8 {
+        let src = &data[c.offsets[k] + base..c.offsets[k] + base + E];
+        let w = c.weights[k];
+        for e in 0..E {
+            m[e] += w * src[e].f32();
+        }
+    }
+    m
 }
 
 /// NaN marks an invalid measurement: a NaN intensity zeroes the matrix, any
@@ -266,7 +403,7 @@ mod tests {
         let a = HalfDiff { phi_d: t.phi_d.values()[p], theta_d: t.theta_d.values()[d], theta_h: t.theta_h.values()[h] };
         let m = t.lookup(&t.corners(&a), t.bands.values()[b]);
         let base = ((p * 9 + d) * 9 + h) * 5 * 16 + b * 16;
-        let node = validate(t.values()[base..base + 16].try_into().unwrap());
+        let node = validate(std::array::from_fn(|e| t.value(base + e)));
         for e in 0..16 {
             assert!((m[e] - node[e]).abs() <= 1e-6 * node[e].abs().max(1.0), "entry {e}: {} vs {}", m[e], node[e]);
         }
@@ -342,6 +479,7 @@ mod tests {
 
     #[test]
     fn rejects_invalid_tables_naming_the_file() {
+        use crate::storage::{Layout, Precision};
         let dir = tempfile::tempdir().unwrap();
         let ones = vec![1.0f32; 256];
         let p = small_table(dir.path(), &[1.0, 0.5], &ones);
@@ -352,11 +490,27 @@ mod tests {
         let e = Table::open(&p).err().unwrap().to_string();
         assert!(e.contains("has 3 values"), "{e}");
 
-        let mut inf = ones.clone();
-        inf[17] = f32::INFINITY;
-        let p = small_table(dir.path(), &[0.0, 1.0], &inf);
-        let e = Table::open(&p).err().unwrap().to_string();
-        assert!(e.contains("infinite") && e.contains("[0, 0, 0, 1, 0, 1]"), "{e}");
+        // An infinite entry is found by the first lookup reaching its
+        // (φd, θd) row of the mapping, or at once by a conversion.
+        let p = dir.path().join("inf.pbsdf");
+        let mut m = vec![1.0f32; 3 * 3 * 2 * 16];
+        m[((2 * 3 + 2) * 2 + 1) * 16 + 5] = f32::INFINITY;
+        let bytes: Vec<u8> = m.iter().flat_map(|x| x.to_le_bytes()).collect();
+        write(&p, &[("M", Dtype::F32, &[3, 3, 2, 1, 4, 4], &bytes)]).unwrap();
+        let t = Table::open(&p).unwrap();
+        assert!(t.is_zero_copy() && t.error().is_none() && t.rows_checked() == 0);
+        let near = t.corners(&HalfDiff { phi_d: -3.0, theta_d: 0.1, theta_h: 0.5 });
+        assert_eq!(t.lookup(&near, 500.0)[0], 1.0);
+        assert!(t.error().is_none() && t.rows_checked() == 4);
+        let c = t.corners(&HalfDiff { phi_d: 3.0, theta_d: 1.5, theta_h: 0.5 });
+        assert_eq!(t.lookup(&c, 500.0), [0.0; 16]);
+        let e = t.error().unwrap().to_string();
+        assert!(e.contains("inf.pbsdf") && e.contains("infinite") && e.contains("[2, 2, 1, 0, 1, 1]"), "{e}");
+        assert_eq!(t.rows_checked(), 7);
+        let e = t.convert(Layout { entries: 16, bands: (0, 1), precision: Precision::Half }).err().unwrap().to_string();
+        assert!(e.contains("infinite") && e.contains("[2, 2, 1, 0, 1, 1]"), "{e}");
+        // M00 alone is finite.
+        assert!(t.convert(Layout { entries: 1, bands: (0, 1), precision: Precision::Single }).is_ok());
 
         let p = small_table(dir.path(), &[0.0, 1.0], &ones);
         assert!(Table::open(&p).unwrap().warnings.is_empty());
@@ -369,33 +523,110 @@ mod tests {
     }
 }
 
+#[cfg(test)]
+mod layout_tests {
+    use super::tests::spectralon;
+    use super::*;
+    use crate::rusinkiewicz::HalfDiff;
+    use proptest::prelude::*;
+
+    fn raw() -> Table {
+        Table::open(&spectralon()).unwrap()
+    }
+
+    proptest! {
+        /// M00-only and band subsets reproduce the full table's lookups
+        /// exactly; half precision within its rounding (2⁻¹¹ relative).
+        #[test]
+        fn converted_layouts_look_up_like_the_full_table(ph in -3.2f64..3.2, td in 0.0f64..1.6, th in 0.0f64..1.6, l in 440.0f64..660.0) {
+            let t = raw();
+            let a = HalfDiff { phi_d: ph, theta_d: td, theta_h: th };
+            let full = t.lookup(&t.corners(&a), l);
+            let m00 = t.convert(Layout { entries: 1, bands: (0, 5), precision: Precision::Single }).unwrap();
+            prop_assert_eq!(m00.lookup(&m00.corners(&a), l)[0], full[0]);
+            let (b0, b1) = t.bands_for(l);
+            let sub = t.convert(Layout { entries: 16, bands: (b0, b1), precision: Precision::Single }).unwrap();
+            let s = sub.lookup(&sub.corners(&a), l);
+            for e in 0..16 { prop_assert!((s[e] - full[e]).abs() <= 1e-6 * full[0].max(1e-3), "entry {}: {} vs {}", e, s[e], full[e]); }
+            let half = t.convert(Layout { entries: 16, bands: (0, 5), precision: Precision::Half }).unwrap();
+            let h = half.lookup(&half.corners(&a), l);
+            for e in 0..16 { prop_assert!((h[e] - full[e]).abs() <= 2f32.powi(-11) * 2.0 * full[0].max(1e-3), "entry {}: {} vs {}", e, h[e], full[e]); }
+        }
+    }
+
+    #[test]
+    fn layouts_report_their_memory() {
+        let t = raw();
+        assert_eq!(t.owned_bytes(), 0);
+        let n = 22 * 9 * 9 * 5;
+        let m00 = t.convert(Layout { entries: 1, bands: (0, 5), precision: Precision::Half }).unwrap();
+        assert_eq!((m00.owned_bytes(), m00.len(), m00.entries()), (2 * n, n, 1));
+        assert_eq!(t.bands_for(300.0), (0, 1));
+        assert_eq!(t.bands_for(900.0), (4, 5));
+        assert_eq!(t.bands_for(520.0), (1, 3));
+        let one = t.convert(Layout { entries: 16, bands: (4, 5), precision: Precision::Single }).unwrap();
+        assert_eq!((one.shape(), one.owned_bytes()), ([22, 9, 9, 1], 4 * 16 * n / 5));
+    }
+
+    #[test]
+    fn half_rejects_what_it_cannot_hold() {
+        let axis = || Axis::new(vec![0.0, 1.0]).unwrap();
+        let mut v = vec![1.0f32; 256];
+        v[5] = 1e5;
+        let t = Table::from_vec(axis(), axis(), axis(), axis(), v).unwrap();
+        let e = t.convert(Layout { entries: 16, bands: (0, 2), precision: Precision::Half }).err().unwrap().to_string();
+        assert!(e.contains("100000") && e.contains("[0, 0, 0, 0, 1, 1]") && e.contains("single"), "{e}");
+        // The intensity alone fits.
+        assert!(t.convert(Layout { entries: 1, bands: (0, 2), precision: Precision::Half }).is_ok());
+    }
+}
+
 mod shared {
     use super::Table;
     use crate::error::{Error, ErrorKind, Result};
+    use crate::storage::Layout;
     use std::collections::HashMap;
     use std::path::{Path, PathBuf};
     use std::sync::{Arc, Mutex, Weak};
     use std::time::SystemTime;
 
-    type Key = (PathBuf, u64, Option<SystemTime>);
+    type Key = (PathBuf, u64, Option<SystemTime>, Layout);
     static OPEN: Mutex<Option<HashMap<Key, Weak<Table>>>> = Mutex::new(None);
 
     impl Table {
-        /// Opens a table once per process: BSDFs referencing the same file
-        /// (same path, size and modification time) share one table.
-        pub fn open_shared(path: &Path) -> Result<Arc<Table>> {
+        /// Opens a table once per process in the layout a BSDF needs: BSDFs
+        /// referencing the same file (same path, size and modification time)
+        /// with the same layout share one table, converted once. `layout`
+        /// is `None` for the file as stored; its bands index the file's bands.
+        pub fn open_shared(path: &Path, layout: Option<Layout>) -> Result<Arc<Table>> {
             let io = |e: std::io::Error| Error::new(ErrorKind::Io, Some(path), e.to_string());
             let canonical = path.canonicalize().map_err(io)?;
             let meta = std::fs::metadata(&canonical).map_err(io)?;
-            let key = (canonical, meta.len(), meta.modified().ok());
+            let key = |l: Layout| (canonical.clone(), meta.len(), meta.modified().ok(), l);
             let mut open = OPEN.lock().unwrap_or_else(|e| e.into_inner());
             let map = open.get_or_insert_with(HashMap::new);
-            if let Some(t) = map.get(&key).and_then(Weak::upgrade) {
+            // The file as stored is cached under the full layout, which the
+            // grids only tell once it is open.
+            let stored = map.iter().find(|(k, w)| k.0 == canonical && k.1 == meta.len() && k.2 == meta.modified().ok()
+                && k.3 == Layout::full(k.3.bands.1) && w.strong_count() > 0);
+            let raw = match stored.and_then(|(_, w)| w.upgrade()) {
+                Some(t) => t,
+                None => {
+                    let t = Arc::new(Table::open(path)?);
+                    map.insert(key(t.layout()), Arc::downgrade(&t));
+                    t
+                }
+            };
+            let layout = layout.unwrap_or(raw.layout());
+            if layout == raw.layout() {
+                return Ok(raw);
+            }
+            if let Some(t) = map.get(&key(layout)).and_then(Weak::upgrade) {
                 return Ok(t);
             }
-            let t = Arc::new(Table::open(path)?);
+            let t = Arc::new(raw.convert(layout)?);
             map.retain(|_, w| w.strong_count() > 0);
-            map.insert(key, Arc::downgrade(&t));
+            map.insert(key(layout), Arc::downgrade(&t));
             Ok(t)
         }
     }
@@ -404,8 +635,12 @@ mod shared {
     #[test]
     fn opened_once() {
         let p = super::tests::spectralon();
-        let a = Table::open_shared(&p).unwrap();
-        let b = Table::open_shared(&p).unwrap();
+        let a = Table::open_shared(&p, None).unwrap();
+        let b = Table::open_shared(&p, None).unwrap();
         assert!(Arc::ptr_eq(&a, &b));
+        let m00 = Layout { entries: 1, bands: (0, 5), precision: crate::storage::Precision::Single };
+        let c = Table::open_shared(&p, Some(m00)).unwrap();
+        let d = Table::open_shared(&p, Some(m00)).unwrap();
+        assert!(Arc::ptr_eq(&c, &d) && !Arc::ptr_eq(&a, &c) && c.entries() == 1);
     }
 }
