@@ -34,31 +34,42 @@ add_custom_target(pbrdf_core ALL
   WORKING_DIRECTORY "${CMAKE_SOURCE_DIR}"
   COMMENT "cargo build (Rust core)")
 
-# --- Mitsuba plugin
+# Compiled against the wheel: its headers and libraries, its instruction set
+# (x86-64-v3: Dr.Jit's scalar array layouts depend on it), run from
+# site-packages next to the wheels.
+function(pbrdf_against_wheel target)
+  set_target_properties(${target} PROPERTIES CXX_STANDARD 17 CXX_STANDARD_REQUIRED ON
+    CXX_VISIBILITY_PRESET hidden
+    INSTALL_RPATH "$ORIGIN/../../mitsuba;$ORIGIN/../../drjit"
+    BUILD_RPATH "${MI_DIR};${DRJIT_DIR}")
+  target_include_directories(${target} PRIVATE
+    "${CMAKE_SOURCE_DIR}/include"
+    "${MI_DIR}/include" "${DRJIT_DIR}/include"
+    "${NB_DIR}/include" "${NB_DIR}/ext/robin_map/include"
+    "${Python_INCLUDE_DIRS}")
+  target_compile_options(${target} PRIVATE -march=x86-64-v3 -fno-math-errno -Wno-unused-parameter)
+  target_compile_definitions(${target} PRIVATE NDEBUG)
+  target_link_libraries(${target} PRIVATE
+    "${MI_DIR}/libmitsuba.so" "${DRJIT_DIR}/libdrjit-core.so"
+    "${DRJIT_DIR}/libdrjit-extra.so" "${DRJIT_DIR}/libnanothread.so"
+    pthread dl m)
+endfunction()
+
+# --- Mitsuba plugin (installed as <pkg>/plugins/pbrdf.so)
 add_library(pbrdf MODULE cpp_plugin/pbrdf.cpp)
 add_dependencies(pbrdf pbrdf_core)
-set_target_properties(pbrdf PROPERTIES PREFIX "" CXX_STANDARD 17 CXX_STANDARD_REQUIRED ON
-  CXX_VISIBILITY_PRESET hidden
-  # Installed next to the wheels in site-packages: <pkg>/plugins/pbrdf.so
-  INSTALL_RPATH "$ORIGIN/../../mitsuba;$ORIGIN/../../drjit"
-  BUILD_RPATH "${MI_DIR};${DRJIT_DIR}")
-target_include_directories(pbrdf PRIVATE
-  "${CMAKE_SOURCE_DIR}/include"
-  "${MI_DIR}/include" "${DRJIT_DIR}/include"
-  "${NB_DIR}/include" "${NB_DIR}/ext/robin_map/include"
-  "${Python_INCLUDE_DIRS}")
-# The wheel is built for x86-64-v3; Dr.Jit's scalar array layouts depend on it.
-target_compile_options(pbrdf PRIVATE -march=x86-64-v3 -fno-math-errno -Wno-unused-parameter)
-target_compile_definitions(pbrdf PRIVATE NDEBUG)
-target_link_libraries(pbrdf PRIVATE
-  "${PBRDF_STATIC}"
-  "${MI_DIR}/libmitsuba.so" "${DRJIT_DIR}/libdrjit-core.so"
-  "${DRJIT_DIR}/libdrjit-extra.so" "${DRJIT_DIR}/libnanothread.so"
-  pthread dl m)
+set_target_properties(pbrdf PROPERTIES PREFIX "")
+pbrdf_against_wheel(pbrdf)
+target_link_libraries(pbrdf PRIVATE "${PBRDF_STATIC}")
 target_link_options(pbrdf PRIVATE "-Wl,--exclude-libs,ALL")
+
+# --- Scalar C++ harness for benchmarks and the stress suite (<pkg>/bin)
+add_executable(pbrdf_harness bench/harness.cpp)
+pbrdf_against_wheel(pbrdf_harness)
 
 if(SKBUILD)
   install(TARGETS pbrdf LIBRARY DESTINATION pbrdf_mitsuba/plugins)
+  install(TARGETS pbrdf_harness RUNTIME DESTINATION pbrdf_mitsuba/bin)
   install(FILES "${PBRDF_SHARED}" DESTINATION pbrdf_mitsuba/lib)
   install(FILES "${CMAKE_SOURCE_DIR}/include/pbrdf.h" DESTINATION pbrdf_mitsuba/include)
 endif()

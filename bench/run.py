@@ -1,14 +1,15 @@
 """Benchmarks against Mitsuba's built-in measured_polarized, measured in the
 same run (this machine is shared and noisy: ratios are what count).
 
-    .venv/bin/python bench/run.py [--quick]
+    .venv/bin/pip install -r bench/requirements.txt   # matplotlib, for the plots
+    .venv/bin/python bench/run.py [--quick] [--only SECTION ...]
 
-writes bench/results.md. Measured so far (issue 4 will extend this):
-load time and resident memory in fresh processes, and LLVM batch
-eval/sample throughput on 2^20 direction pairs. The full-resolution table
-(361 × 91 × 91 × 5 × 4 × 4 float32, 912 MiB) is the Spectralon data
-resampled onto the full KAIST grid, generated into bench/data/ (not
-committed)."""
+writes bench/results.md and bench/*.png. Sections: load, scalar, llvm,
+storage, accuracy, convergence, render. Tables: the real Spectralon data
+(22×9×9×5), a full-resolution table (361×91×91×5×4×4 float32, 912 MiB: the
+Spectralon data resampled onto the full KAIST grid, generated into
+bench/data/, not committed) and synthetic gold-like specular tables (rough
+α = 0.15, sharp α = 0.02)."""
 
 from __future__ import annotations
 
@@ -25,13 +26,27 @@ import numpy as np
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 DATA = ROOT / "bench" / "data"
 LOWRES = ROOT / "scenes" / "data" / "spectralon_lowres.pbsdf"
+sys.path.insert(0, str(ROOT / "python"))
+sys.path.insert(0, str(ROOT / "python_tests"))
 
+
+def run_json(args, timeout=3600):
+    out = subprocess.run(args, capture_output=True, text=True, timeout=timeout)
+    if out.returncode != 0:
+        raise RuntimeError(f"{args[:3]}: {out.stderr[-3000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def python_json(code, *args, timeout=3600):
+    return run_json([sys.executable, "-c", code, *map(str, args)], timeout)
+
+
+# --- Tables -------------------------------------------------------------------
 
 def full_resolution_table(path: pathlib.Path) -> pathlib.Path:
     """Spectralon resampled (multilinear, clamped) onto the full KAIST grid."""
     if path.exists():
         return path
-    sys.path.insert(0, str(ROOT / "python"))
     from pbrdf_mitsuba import tensor_file
 
     src = tensor_file.read(LOWRES)
@@ -57,17 +72,27 @@ def full_resolution_table(path: pathlib.Path) -> pathlib.Path:
     return path
 
 
-def explicit_copy(path: pathlib.Path) -> pathlib.Path:
-    """The low-res table with its grids written in (the built-in needs them)."""
-    dst = DATA / "spectralon_lowres_grids.pbsdf"
-    if not dst.exists():
-        sys.path.insert(0, str(ROOT / "python"))
-        from pbrdf_mitsuba import tensor_file
+def tables(quick: bool) -> dict[str, pathlib.Path]:
+    from pbrdf_mitsuba import synthetic, tensor_file
 
-        DATA.mkdir(parents=True, exist_ok=True)
-        tensor_file.with_explicit_grids(path, dst)
-    return dst
+    DATA.mkdir(parents=True, exist_ok=True)
+    t = {"low-res": DATA / "spectralon_lowres_grids.pbsdf", "rough": DATA / "specular_rough.pbsdf",
+         "sharp": DATA / "specular_sharp.pbsdf"}
+    if not t["low-res"].exists():
+        tensor_file.with_explicit_grids(LOWRES, t["low-res"])
+    if not t["rough"].exists():
+        synthetic.specular_table(t["rough"], alpha=0.15)
+    if not t["sharp"].exists():
+        synthetic.specular_table(t["sharp"], alpha=0.02, shape=(24, 16, 48))
+    if not quick:
+        t["full"] = full_resolution_table(DATA / "spectralon_full.pbsdf")
+    return t
 
+
+NAMES = {"low-res": "Spectralon low-res (22×9×9×5)", "full": "Spectralon full (361×91×91×5)",
+         "rough": "rough specular α=0.15 (24×16×32×5)", "sharp": "sharp specular α=0.02 (24×16×48×5)"}
+
+# --- 1. Load -------------------------------------------------------------------
 
 LOAD_PROBE = r"""
 import json, sys, time
@@ -77,22 +102,75 @@ def rss():
 import mitsuba as mi
 mi.set_variant(sys.argv[1])
 import pbrdf_mitsuba
-r0, _ = rss()
+params = json.loads(sys.argv[4])
+r0, p0 = rss()
 t = time.perf_counter()
-b = mi.load_dict({'type': sys.argv[2], 'filename': sys.argv[3]})
+b = mi.load_dict({'type': sys.argv[2], 'filename': sys.argv[3], **params})
 dt = time.perf_counter() - t
 r1, peak = rss()
 print(json.dumps({'seconds': dt, 'rss_after': r1 - r0, 'peak': peak - r0}))
 """
 
 
-def load(variant, plugin, table):
-    out = subprocess.run([sys.executable, "-c", LOAD_PROBE, variant, plugin, str(table)], capture_output=True,
-                         text=True, timeout=600)
-    if out.returncode != 0:
-        raise RuntimeError(out.stderr[-2000:])
-    return json.loads(out.stdout.strip().splitlines()[-1])
+def load_section(t, lines):
+    lines += ["## 1. Load (fresh process each)", "",
+              "Wall time of `mi.load_dict` and resident memory right after it, above the process's before. "
+              "The LLVM symbolic path uploads the whole table into Dr.Jit memory at load.", "",
+              "| table | variant | pbrdf mode | pbrdf s | built-in s | speed-up | pbrdf RSS after load | "
+              "built-in RSS after load | built-in peak | file |", "|---|---|---|---|---|---|---|---|---|---|"]
+    modes = [("scalar_spectral_polarized", "default (mapped)", {}),
+             ("scalar_spectral_polarized", "precision=half", {"precision": "half"}),
+             ("scalar_rgb", "RGB (M00 only)", {}),
+             ("llvm_ad_spectral_polarized", "symbolic (upload)", {}),
+             ("llvm_ad_spectral_polarized", "batch (mapped)", {"jit_path": "batch"})]
+    for name in ("low-res", "full"):
+        if name not in t:
+            continue
+        size = t[name].stat().st_size
+        refs = {}
+        for variant, mode, params in modes:
+            ours = python_json(LOAD_PROBE, variant, "pbrdf", t[name], json.dumps(params))
+            if variant not in refs:
+                refs[variant] = python_json(LOAD_PROBE, variant, "measured_polarized", t[name], "{}")
+            ref = refs[variant]
+            lines.append(f"| {NAMES[name]} | {variant} | {mode} | {ours['seconds']:.3f} | {ref['seconds']:.3f} | "
+                         f"{ref['seconds'] / ours['seconds']:.1f}× | {ours['rss_after'] / 2**20:.1f} MiB "
+                         f"({ours['rss_after'] / size:.1%}) | {ref['rss_after'] / 2**20:.0f} MiB "
+                         f"({ref['rss_after'] / size:.0%}) | {ref['peak'] / 2**20:.0f} MiB | {size / 2**20:.0f} MiB |")
+            print(lines[-1], flush=True)
+    lines.append("")
 
+
+# --- 2. Scalar throughput (C++ harness) -------------------------------------------
+
+def harness(cmd, variant, plugin, table, *args):
+    import mitsuba
+    import pbrdf_mitsuba
+
+    dirs = f"{pbrdf_mitsuba.plugin_dir()}:{os.path.dirname(mitsuba.__file__)}"
+    return run_json([pbrdf_mitsuba.harness_path(), cmd, variant, dirs, plugin, str(table), *map(str, args)])
+
+
+def scalar_section(t, lines, n):
+    lines += ["## 2. Scalar throughput (single thread, Mitsuba's C++ interface)", "",
+              f"`bench/harness.cpp` creates each plugin through the PluginManager in scalar_spectral_polarized "
+              f"and calls it in a loop on {n} random pairs (M calls/s).", "",
+              "| table | op | pbrdf | built-in | ratio | pplastic |", "|---|---|---|---|---|---|"]
+    plastic = harness("bench", "scalar_spectral_polarized", "pplastic", "-", n)
+    for name in ("low-res", "full", "sharp"):
+        if name not in t:
+            continue
+        ours = harness("bench", "scalar_spectral_polarized", "pbrdf", t[name], n)
+        ref = harness("bench", "scalar_spectral_polarized", "measured_polarized", t[name], n)
+        for op in ("eval", "pdf", "sample"):
+            k = f"{op}_per_s"
+            lines.append(f"| {NAMES[name]} | {op} | {ours[k] / 1e6:.2f} | {ref[k] / 1e6:.2f} | "
+                         f"{ours[k] / ref[k]:.2f}× | {plastic[k] / 1e6:.2f} |")
+            print(lines[-1], flush=True)
+    lines.append("")
+
+
+# --- 3. LLVM throughput --------------------------------------------------------------
 
 THROUGHPUT_PROBE = r"""
 import json, sys, time
@@ -100,8 +178,9 @@ import numpy as np
 import mitsuba as mi, drjit as dr
 mi.set_variant('llvm_ad_spectral_polarized')
 import pbrdf_mitsuba
-plugin, table, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
-b = mi.load_dict({'type': plugin, 'filename': table})
+plugin, table, n, params = sys.argv[1], sys.argv[2], int(sys.argv[3]), json.loads(sys.argv[4])
+b = mi.load_dict({'type': plugin, 'filename': table, **params})
+symbolic = params.get('jit_path') != 'batch'
 rng = np.random.default_rng(0)
 def hemi():
     v = rng.normal(size=(3, n)); v[2] = np.abs(v[2]); return v / np.linalg.norm(v, axis=0)
@@ -109,63 +188,285 @@ si = dr.zeros(mi.SurfaceInteraction3f, n)
 si.wi = mi.Vector3f(hemi())
 si.wavelengths = mi.UnpolarizedSpectrum(*[mi.Float(rng.uniform(400, 700, n)) for _ in range(4)])
 wo = mi.Vector3f(hemi()); s1 = mi.Float(rng.uniform(size=n)); s2 = mi.Point2f(rng.uniform(size=(2, n)))
+dr.eval(si, wo, s1, s2)
 ctx = mi.BSDFContext()
 res = {}
-for name, f in [('eval', lambda: b.eval(ctx, si, wo)), ('sample', lambda: b.sample(ctx, si, s1, s2))]:
-    t = time.perf_counter(); dr.eval(f()); first = time.perf_counter() - t
-    best = 1e9
-    for _ in range(3):
-        t = time.perf_counter(); dr.eval(f()); dr.sync_thread(); best = min(best, time.perf_counter() - t)
-    res[name] = {'first_call_s': first, 'per_second': n / best}
+with dr.scoped_set_flag(dr.JitFlag.SymbolicCalls, symbolic), dr.scoped_set_flag(dr.JitFlag.SymbolicLoops, symbolic):
+    for name, f in [('eval', lambda: b.eval(ctx, si, wo)), ('sample', lambda: b.sample(ctx, si, s1, s2))]:
+        t = time.perf_counter(); dr.eval(f()); dr.sync_thread(); first = time.perf_counter() - t
+        best = 1e9
+        for _ in range(3):
+            t = time.perf_counter(); dr.eval(f()); dr.sync_thread(); best = min(best, time.perf_counter() - t)
+        res[name] = {'first_call_s': first, 'per_second': n / best}
 print(json.dumps(res))
 """
 
 
-def throughput(plugin, table, n):
-    out = subprocess.run([sys.executable, "-c", THROUGHPUT_PROBE, plugin, str(table), str(n)], capture_output=True,
-                         text=True, timeout=3600)
-    if out.returncode != 0:
-        raise RuntimeError(out.stderr[-2000:])
-    return json.loads(out.stdout.strip().splitlines()[-1])
+def llvm_section(t, lines, n):
+    lines += [f"## 3. LLVM throughput ({n} pairs, llvm_ad_spectral_polarized, 2 threads)", "",
+              "Best of 3 repeated calls (M/s); the first call includes kernel compilation.", "",
+              "| table | op | pbrdf symbolic | pbrdf batch | built-in | symbolic / built-in | batch / built-in | "
+              "first call s: symbolic / batch / built-in |", "|---|---|---|---|---|---|---|---|"]
+    for name in ("low-res", "full"):
+        if name not in t:
+            continue
+        sym = python_json(THROUGHPUT_PROBE, "pbrdf", t[name], n, "{}")
+        bat = python_json(THROUGHPUT_PROBE, "pbrdf", t[name], n, json.dumps({"jit_path": "batch"}))
+        ref = python_json(THROUGHPUT_PROBE, "measured_polarized", t[name], n, "{}")
+        for op in ("eval", "sample"):
+            s, b, r = (x[op]["per_second"] for x in (sym, bat, ref))
+            lines.append(f"| {NAMES[name]} | {op} | {s / 1e6:.2f} | {b / 1e6:.2f} | {r / 1e6:.2f} | {s / r:.2f}× | "
+                         f"{b / r:.2f}× | {sym[op]['first_call_s']:.1f} / {bat[op]['first_call_s']:.1f} / "
+                         f"{ref[op]['first_call_s']:.1f} |")
+            print(lines[-1], flush=True)
+    lines.append("")
+
+
+# --- 4. Storage modes: error against the full f32 table vs memory ---------------------
+
+def storage_section(t, lines, n=1 << 20):
+    from conftest import random_queries
+    from pbrdf_mitsuba.core import Bsdf
+
+    lines += ["## 4. Storage modes: accuracy against the f32 table vs memory", "",
+              f"Rust core (C ABI), {n} random pairs and wavelengths. Error: max and RMS over all queries and "
+              "entries of |M − M_f32|, relative to max(|M_f32| over the matrix).", "",
+              "| table | mode | memory held | of the file | max rel. error | RMS rel. error |",
+              "|---|---|---|---|---|---|"]
+    wi, wo, wl, _, _ = random_queries(n, seed=3)
+    for name in ("low-res", "sharp", "full"):
+        if name not in t:
+            continue
+        size = t[name].stat().st_size
+        ref = Bsdf(t[name]).eval(wi, wo, wl)
+        ref_m00 = ref[:, 0, 0, :]
+        scale = np.abs(ref).max(axis=(1, 2), keepdims=True) + 1e-30
+        for mode, kw in [("single (mapped, zero-copy)", {}), ("half", {"precision": "half"}),
+                         ("M00 only (unpolarized variants)", {"polarized": False}),
+                         ("M00 only, half", {"polarized": False, "precision": "half"}),
+                         ("bands around 550 nm (fixed wavelength)", {"wavelength": 550.0})]:
+            b = Bsdf(t[name], **kw)
+            held = b.info["table_bytes"] if not b.info["zero_copy"] else size
+            if kw.get("polarized") is False:
+                got = b.eval(wi, wo, wl)
+                err = np.abs(got - ref_m00) / scale[:, 0, 0, :]
+            elif "wavelength" in kw:
+                full = Bsdf(t[name]).eval(wi, wo, np.full_like(wl, 550.0))
+                err = np.abs(b.eval(wi, wo) - full) / (np.abs(full).max(axis=(1, 2), keepdims=True) + 1e-30)
+            else:
+                got = b.eval(wi, wo, wl)
+                err = np.abs(got - ref) / scale
+            lines.append(f"| {NAMES[name]} | {mode} | {held / 2**20:.1f} MiB | {held / size:.1%} | {err.max():.2e} | "
+                         f"{np.sqrt(np.mean(err ** 2)):.2e} |")
+            print(lines[-1], flush=True)
+            del b
+    lines.append("")
+
+
+# --- 5. f32 lookup against the float64 reference ------------------------------------
+
+def accuracy_section(t, lines, n=200_000):
+    from conftest import random_queries
+    from pbrdf_mitsuba.core import Bsdf
+    from reference import Table, normalize
+
+    lines += ["## 5. f32 lookup vs a float64 reference lookup", "",
+              f"{n} random pairs (python_tests/reference.py, float64 numpy); relative to the matrix's largest "
+              "entry. The stress suite asserts ≤ 1e-5 (python_tests/test_stress.py).", "",
+              "| table | 50 % | 99 % | 99.99 % | max |", "|---|---|---|---|---|"]
+    wi, wo, _, _, _ = random_queries(n, seed=5)
+    wi32, wo32 = (normalize(w.astype(np.float32).astype(float)) for w in (wi, wo))
+    wl = np.tile(np.array([[450.0], [520.0], [580.0], [640.0]]), n)
+    for name in ("low-res", "rough", "sharp"):
+        ours = np.moveaxis(Bsdf(t[name]).eval(wi32, wo32, wl), -1, 1)
+        ref = Table(t[name]).eval(wi32, wo32, wl)
+        rel = np.abs(ours - ref) / (np.abs(ref).max(axis=(2, 3), keepdims=True) + 1e-30)
+        q = np.quantile(rel, [0.5, 0.99, 0.9999, 1.0])
+        lines.append(f"| {NAMES[name]} | {q[0]:.1e} | {q[1]:.1e} | {q[2]:.1e} | {q[3]:.1e} |")
+        print(lines[-1], flush=True)
+    lines.append("")
+
+
+# --- 6. Run time against error ---------------------------------------------------------
+
+CONVERGENCE_PROBE = r"""
+import json, sys, time
+import numpy as np
+import mitsuba as mi
+mi.set_variant('scalar_spectral_polarized')
+import pbrdf_mitsuba
+scene_file, bsdf, table, alpha, res, spps, out = sys.argv[1:8]
+mi.file_resolver().append(str(__import__('pathlib').Path(scene_file).parent))
+xml = open(scene_file).read()
+if alpha == 'auto':
+    xml = xml.replace('<float name="alpha_sample" value="$alpha"/>', '<string name="alpha_sample" value="auto"/>')
+times, imgs = [], []
+for spp in map(int, spps.split(',')):
+    scene = mi.load_string(xml, bsdf=bsdf, table=table, alpha=alpha if alpha != 'auto' else '0.1', res=int(res), spp=spp)
+    t = time.perf_counter()
+    img = np.array(mi.render(scene, seed=spp))
+    times.append(time.perf_counter() - t)
+    imgs.append(img[..., 3:15])
+np.save(out, np.stack(imgs))
+print(json.dumps({'times': times}))
+"""
+
+
+def convergence_section(t, lines, quick, plots):
+    lines += ["## 6. Run time against error (scalar_spectral_polarized, scenes/sphere.xml)", "",
+              "Each material on the sphere, rendered at increasing spp; RMSE over the image of s0 and of "
+              "s1..s3 (all RGB channels) against a 4096 spp pbrdf render, against wall time. Ratios at equal "
+              "time are interpolated in log–log.", ""]
+    res = 48 if quick else 64
+    spps = [1, 2, 4, 8, 16, 32, 64, 128]
+    ref_spp = 1024 if quick else 4096
+    scene = ROOT / "scenes" / "sphere.xml"
+    curves = {}
+    for name in ("low-res", "rough", "sharp"):
+        out = DATA / f"ref_{name}.npy"
+        if not out.exists() or np.load(out).shape[1] != res:
+            python_json(CONVERGENCE_PROBE, scene, "pbrdf", t[name], "auto", res, ref_spp, out)
+        ref = np.load(out)[0]
+        curves[name] = {}
+        for label, bsdf, alpha in [("built-in, alpha_sample 0.1", "measured_polarized", "0.1"),
+                                   ("pbrdf, alpha_sample 0.1", "pbrdf", "0.1"),
+                                   ("pbrdf, alpha_sample auto", "pbrdf", "auto")]:
+            tmp = DATA / "conv.npy"
+            r = python_json(CONVERGENCE_PROBE, scene, bsdf, t[name], alpha, res, ",".join(map(str, spps)), tmp)
+            imgs = np.load(tmp)
+            s0 = [float(np.sqrt(np.mean((i[..., :3] - ref[..., :3]) ** 2))) for i in imgs]
+            pol = [float(np.sqrt(np.mean((i[..., 3:] - ref[..., 3:]) ** 2))) for i in imgs]
+            curves[name][label] = {"time": r["times"], "s0": s0, "s123": pol}
+            print(name, label, [f"{a:.2f}s:{b:.4f}" for a, b in zip(r["times"], s0)], flush=True)
+
+    def at_equal_time(c, ref_c, key):
+        """RMSE ratio c / ref_c at the times both curves cover (log–log interpolation)."""
+        lt, lr = np.log(c["time"]), np.log(c[key])
+        rt, rr = np.log(ref_c["time"]), np.log(ref_c[key])
+        grid = np.linspace(max(lt.min(), rt.min()), min(lt.max(), rt.max()), 5)
+        return np.exp(np.interp(grid, lt, lr) - np.interp(grid, rt, rr))
+
+    lines += ["| material | sampling | RMSE ratio vs built-in at equal time, s0 | s1..s3 |", "|---|---|---|---|"]
+    for name, c in curves.items():
+        base = c["built-in, alpha_sample 0.1"]
+        for label in ("pbrdf, alpha_sample 0.1", "pbrdf, alpha_sample auto"):
+            r0, r1 = at_equal_time(c[label], base, "s0"), at_equal_time(c[label], base, "s123")
+            lines.append(f"| {NAMES[name]} | {label} | {np.median(r0):.2f}× (range {r0.min():.2f}–{r0.max():.2f}) | "
+                         f"{np.median(r1):.2f}× (range {r1.min():.2f}–{r1.max():.2f}) |")
+    lines.append("")
+    (ROOT / "bench" / "convergence.json").write_text(json.dumps(curves, indent=1))
+    if plots:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, axes = plt.subplots(2, 3, figsize=(13, 7.5))
+        for col, (name, c) in enumerate(curves.items()):
+            for row, key in enumerate(("s0", "s123")):
+                ax = axes[row, col]
+                for label, d in c.items():
+                    ax.loglog(d["time"], d[key], "o-", label=label, markersize=3)
+                ax.set_title(f"{NAMES[name]}: {'s0' if key == 's0' else 's1..s3'}", fontsize=9)
+                ax.set_xlabel("render time (s)")
+                ax.set_ylabel("RMSE")
+                ax.grid(True, which="both", alpha=0.3)
+        axes[0, 0].legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(ROOT / "bench" / "convergence.png", dpi=110)
+        lines += ["![run time against error](convergence.png)", ""]
+
+
+# --- 7. Whole render time against a diffuse sphere ---------------------------------------
+
+RENDER_PROBE = r"""
+import json, sys, time
+import numpy as np
+import mitsuba as mi, drjit as dr
+mi.set_variant(sys.argv[1])
+import pbrdf_mitsuba
+bsdf, res, spp = json.loads(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
+def scene(b):
+    return mi.load_dict({
+        'type': 'scene',
+        'integrator': {'type': 'stokes', 'nested': {'type': 'path', 'max_depth': 4}},
+        'sensor': {'type': 'perspective', 'fov': 30,
+                   'to_world': mi.ScalarTransform4f().look_at(origin=[0, 1.2, 4.5], target=[0, 0.1, 0], up=[0, 1, 0]),
+                   'sampler': {'type': 'independent', 'sample_count': spp},
+                   'film': {'type': 'hdrfilm', 'width': res, 'height': res, 'rfilter': {'type': 'box'}}},
+        'sphere': {'type': 'sphere', 'center': [0, 0.5, 0], 'radius': 0.5, 'bsdf': b},
+        'ground': {'type': 'rectangle', 'to_world': mi.ScalarTransform4f().rotate([1, 0, 0], -90).scale(3),
+                   'bsdf': {'type': 'diffuse', 'reflectance': {'type': 'rgb', 'value': 0.4}}},
+        'light': {'type': 'point', 'position': [2, 3, 2], 'intensity': {'type': 'spectrum', 'value': 30}},
+        'env': {'type': 'constant', 'radiance': {'type': 'spectrum', 'value': 0.3}}})
+s = scene(bsdf)
+times = []
+for k in range(3):
+    t = time.perf_counter(); img = mi.render(s, seed=k); dr.eval(img); dr.sync_thread(); times.append(time.perf_counter() - t)
+out = {'first': times[0], 'warm': min(times[1:])}
+if 'alpha_sample' in bsdf and sys.argv[1].startswith('llvm'):
+    p = mi.traverse(s)
+    key = [k for k in p.keys() if k.endswith('alpha_sample')]
+    if key:
+        p[key[0]] = 0.35; p.update()
+        t = time.perf_counter(); img = mi.render(s, seed=9); dr.eval(img); dr.sync_thread()
+        out['after_alpha_change'] = time.perf_counter() - t
+print(json.dumps(out))
+"""
+
+
+def render_section(t, lines, quick):
+    res, spp = (128, 16) if quick else (256, 64)
+    lines += [f"## 7. Whole render time against a diffuse sphere ({res}², {spp} spp, stokes(path), 2 threads)", "",
+              "Same scene with the sphere's BSDF swapped; LLVM times are warm (best of two renders after the first, "
+              "which compiles). `after alpha change`: a render after `mi.traverse` changed alpha_sample.", "",
+              "| variant | BSDF | first s | warm s | vs diffuse | after alpha change s |", "|---|---|---|---|---|---|"]
+    table = str(t["low-res"])
+    bsdfs = [("diffuse", {"type": "diffuse"}), ("pplastic", {"type": "pplastic"}),
+             ("measured_polarized (built-in)", {"type": "measured_polarized", "filename": table, "alpha_sample": 0.6}),
+             ("pbrdf", {"type": "pbrdf", "filename": table, "alpha_sample": 0.6})]
+    for variant in ("scalar_spectral_polarized", "llvm_ad_spectral_polarized"):
+        diffuse = None
+        for label, b in bsdfs:
+            r = python_json(RENDER_PROBE, variant, json.dumps(b), res, spp)
+            diffuse = diffuse or r["warm"]
+            after = f"{r['after_alpha_change']:.2f}" if "after_alpha_change" in r else "–"
+            lines.append(f"| {variant} | {label} | {r['first']:.2f} | {r['warm']:.2f} | {r['warm'] / diffuse:.2f}× | "
+                         f"{after} |")
+            print(lines[-1], flush=True)
+    lines.append("")
+
+
+SECTIONS = ("load", "scalar", "llvm", "storage", "accuracy", "convergence", "render")
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser()
-    ap.add_argument("--quick", action="store_true", help="skip the full-resolution table")
+    ap.add_argument("--quick", action="store_true", help="skip the full-resolution table, smaller renders")
+    ap.add_argument("--only", nargs="*", choices=SECTIONS, default=list(SECTIONS))
     ap.add_argument("--pairs", type=int, default=1 << 20)
+    ap.add_argument("--out", default=str(ROOT / "bench" / "results.md"))
     a = ap.parse_args(argv)
-    tables = {"low-res (22×9×9×5)": explicit_copy(LOWRES)}
-    if not a.quick:
-        t = time.time()
-        tables["full (361×91×91×5)"] = full_resolution_table(DATA / "spectralon_full.pbsdf")
-        print(f"full-resolution table ready ({time.time() - t:.0f} s)", flush=True)
-    lines = ["# Benchmarks", "", f"Command: `.venv/bin/python bench/run.py{' --quick' if a.quick else ''}` "
-             f"({time.strftime('%Y-%m-%d')}, {os.cpu_count()} cores). Ratios are pbrdf / built-in, from the same run.", ""]
-    lines += ["## Load (fresh process each)", "",
-              "| table | variant | pbrdf s | built-in s | speed-up | pbrdf RSS after load | built-in RSS after load | file |",
-              "|---|---|---|---|---|---|---|---|"]
-    for name, table in tables.items():
-        size = table.stat().st_size
-        for variant in ("scalar_spectral_polarized", "llvm_ad_spectral_polarized"):
-            ours, ref = load(variant, "pbrdf", table), load(variant, "measured_polarized", table)
-            lines.append(f"| {name} | {variant} | {ours['seconds']:.3f} | {ref['seconds']:.3f} | "
-                         f"{ref['seconds'] / ours['seconds']:.1f}× | {ours['rss_after'] / 2**20:.0f} MiB "
-                         f"({ours['rss_after'] / size:.0%}) | {ref['rss_after'] / 2**20:.0f} MiB "
-                         f"({ref['rss_after'] / size:.0%}) | {size / 2**20:.0f} MiB |")
-            print(lines[-1], flush=True)
-    lines += ["", f"## LLVM batch throughput ({a.pairs} pairs, llvm_ad_spectral_polarized)", "",
-              "pbrdf runs evaluated (host batch API); the built-in's first call includes its kernel compile.", "",
-              "| table | op | pbrdf M/s | built-in M/s | ratio | pbrdf first call s | built-in first call s |",
-              "|---|---|---|---|---|---|---|"]
-    for name, table in tables.items():
-        ours, ref = throughput("pbrdf", table, a.pairs), throughput("measured_polarized", table, a.pairs)
-        for op in ("eval", "sample"):
-            lines.append(f"| {name} | {op} | {ours[op]['per_second'] / 1e6:.2f} | {ref[op]['per_second'] / 1e6:.2f} | "
-                         f"{ours[op]['per_second'] / ref[op]['per_second']:.2f}× | {ours[op]['first_call_s']:.2f} | "
-                         f"{ref[op]['first_call_s']:.2f} |")
-            print(lines[-1], flush=True)
-    (ROOT / "bench" / "results.md").write_text("\n".join(lines) + "\n")
-    print("wrote bench/results.md")
+    try:
+        import matplotlib  # noqa: F401
+        plots = True
+    except ImportError:
+        plots = False
+        print("matplotlib missing (pip install -r bench/requirements.txt): no plots", flush=True)
+    t = tables(a.quick)
+    cmd = "python bench/run.py" + (" --quick" if a.quick else "") + (
+        f" --only {' '.join(a.only)}" if a.only != list(SECTIONS) else "")
+    lines = ["# Benchmarks", "", f"Command: `.venv/bin/{cmd}` ({time.strftime('%Y-%m-%d')}, {os.cpu_count()} cores, "
+             "no GPU). Ratios are pbrdf / built-in from the same run.", ""]
+    for name, f in [("load", lambda: load_section(t, lines)), ("scalar", lambda: scalar_section(t, lines, 200_000)),
+                    ("llvm", lambda: llvm_section(t, lines, a.pairs)), ("storage", lambda: storage_section(t, lines)),
+                    ("accuracy", lambda: accuracy_section(t, lines)),
+                    ("convergence", lambda: convergence_section(t, lines, a.quick, plots)),
+                    ("render", lambda: render_section(t, lines, a.quick))]:
+        if name in a.only:
+            f()
+            pathlib.Path(a.out).write_text("\n".join(lines) + "\n")
+    print(f"wrote {a.out}")
 
 
 if __name__ == "__main__":

@@ -5,6 +5,9 @@
 
 #include <pbrdf.h>
 
+#include "jit_lookup.h"
+
+#include <memory>
 #include <vector>
 
 NAMESPACE_BEGIN(mitsuba)
@@ -30,6 +33,13 @@ Measured polarimetric BRDF (:monosp:`pbrdf`)
    - |float|
    - Render only this wavelength in nm in every channel; -1 renders all
      (Default: -1). Only the bands it lies between are kept in memory.
+ * - jit_path
+   - |string|
+   - JIT variants: ``"symbolic"`` evaluates the table in Dr.Jit operations
+     that fuse into Mitsuba's kernels (the table is uploaded once);
+     ``"batch"`` copies each call's inputs to the host and evaluates them in
+     the Rust core, which needs evaluated loops and calls (Default:
+     ``"symbolic"``).
  * - precision
    - |string|
    - ``"single"`` or ``"half"``: hold the table as 32- or 16-bit floats
@@ -57,9 +67,12 @@ file only marshals data in and out of it.
   sharing a file and a layout share one table.
 - Sampling: with probability 0.1 a cosine-weighted direction, otherwise a GGX
   visible-normal reflection with roughness ``alpha_sample``.
-- JIT variants evaluate on the host, so they require evaluated loops and
-  calls: render with ``pbrdf_mitsuba.render()`` or switch off
-  ``dr.JitFlag.SymbolicLoops`` and ``dr.JitFlag.SymbolicCalls``.
+- JIT variants run the symbolic path by default, held to the Rust core in
+  the tests. With ``jit_path="batch"`` they evaluate on the host and require
+  evaluated loops and calls: render with ``pbrdf_mitsuba.render()`` or switch
+  off ``dr.JitFlag.SymbolicLoops`` and ``dr.JitFlag.SymbolicCalls``.
+- ``alpha_sample`` is a scene parameter (``mi.traverse``); changing it does
+  not recompile kernels.
 
 .. code-block:: xml
 
@@ -95,6 +108,9 @@ public:
         if (precision != "single" && precision != "half")
             Throw("pbrdf: precision must be \"single\" or \"half\", got \"%s\"", precision);
         opts.precision = precision == "half" ? PBRDF_PRECISION_HALF : PBRDF_PRECISION_SINGLE;
+        std::string_view jit_path = props.get<std::string_view>("jit_path", "symbolic");
+        if (jit_path != "symbolic" && jit_path != "batch")
+            Throw("pbrdf: jit_path must be \"symbolic\" or \"batch\", got \"%s\"", jit_path);
         opts.polarized = is_polarized_v<Spectrum>;
         opts.color = is_spectral_v<Spectrum> ? PBRDF_COLOR_SPECTRAL
                      : is_rgb_v<Spectrum>    ? PBRDF_COLOR_RGB
@@ -116,6 +132,27 @@ public:
         if (opts.alpha_sample == 0.f)
             Log(Info, "%s: fitted sampling proxy: alpha_sample = %.4f, cosine lobe weight = %.3f",
                 m_filename, m_info.alpha_sample, m_info.cosine_weight);
+        m_alpha_sample = m_info.alpha_sample;
+        if constexpr (dr::is_jit_v<Float>) {
+            if (jit_path == "symbolic") {
+                PbrdfTableView view;
+                check(pbrdf_bsdf_table(m_handle, &view), "table");
+                m_jit = std::make_unique<Jit>(view, m_info.alpha_sample, m_info.cosine_weight, opts.wavelength);
+            }
+        }
+    }
+
+    void traverse(TraversalCallback *cb) override {
+        cb->put("alpha_sample", m_alpha_sample, ParamFlags::NonDifferentiable);
+    }
+
+    void parameters_changed(const std::vector<std::string> &) override {
+        if (!(m_alpha_sample > 0.f))
+            Throw("pbrdf: alpha_sample must be positive, got %f", m_alpha_sample);
+        check(pbrdf_bsdf_set_sampling(m_handle, m_alpha_sample, m_info.cosine_weight), "set_sampling");
+        m_info.alpha_sample = m_alpha_sample;
+        if (m_jit)
+            m_jit->set_sampling(m_alpha_sample, m_info.cosine_weight);
     }
 
     ~Pbrdf() { pbrdf_bsdf_free(m_handle); }
@@ -141,6 +178,11 @@ public:
             check(pbrdf_sample(m_handle, wi, sample1, s2, wl, mode(ctx), wo, &bs.pdf, out), "sample");
             bs.wo = Vector3f(wo[0], wo[1], wo[2]);
             weight = unpack([&](size_t k) { return out[k]; });
+        } else if (m_jit) {
+            auto r = m_jit->sample(si.wi, sample1, sample2, jit_wavelengths(si), ctx.mode == TransportMode::Radiance, active);
+            bs.wo = r.wo;
+            bs.pdf = r.pdf;
+            weight = from_mats(r.weight);
         } else {
             Batch b(si.wi, sample1, sample2, si, active);
             PbrdfBatch q = b.query();
@@ -168,6 +210,8 @@ public:
             wavelengths(si, wl);
             check(pbrdf_eval(m_handle, wi_, wo_, wl, mode(ctx), out), "eval");
             return unpack([&](size_t k) { return out[k]; });
+        } else if (m_jit) {
+            return from_mats(m_jit->eval(si.wi, wo, jit_wavelengths(si), ctx.mode == TransportMode::Radiance, active));
         } else {
             Batch b(si.wi, wo, si, active);
             PbrdfBatch q = b.query();
@@ -188,6 +232,8 @@ public:
             float wi_[3] = { si.wi.x(), si.wi.y(), si.wi.z() }, wo_[3] = { wo.x(), wo.y(), wo.z() }, p;
             check(pbrdf_pdf(m_handle, wi_, wo_, &p), "pdf");
             return p;
+        } else if (m_jit) {
+            return m_jit->pdf(si.wi, wo, active);
         } else {
             Batch b(si.wi, wo, si, active);
             PbrdfBatch q = b.query();
@@ -204,7 +250,8 @@ public:
             << "  shape = [" << m_info.shape[0] << ", " << m_info.shape[1] << ", " << m_info.shape[2]
             << ", " << m_info.shape[3] << "]," << std::endl
             << "  alpha_sample = " << m_info.alpha_sample << "," << std::endl
-            << "  cosine_weight = " << m_info.cosine_weight << std::endl
+            << "  cosine_weight = " << m_info.cosine_weight << "," << std::endl
+            << "  jit_path = " << (dr::is_jit_v<Float> ? (m_jit ? "symbolic" : "batch") : "none (scalar)") << std::endl
             << "]";
         return oss.str();
     }
@@ -213,6 +260,28 @@ public:
 
 private:
     static constexpr size_t Channels = dr::size_v<UnpolarizedSpectrum>;
+    using Jit = PbrdfJit<Float, Spectrum>;
+
+    static wavelength_t<Spectrum> jit_wavelengths(const SurfaceInteraction3f &si) {
+        if constexpr (is_spectral_v<Spectrum>)
+            return si.wavelengths;
+        else
+            return {};
+    }
+
+    static Spectrum from_mats(const typename Jit::Mats &m) {
+        Spectrum value(0.f);
+        for (size_t c = 0; c < Channels; ++c) {
+            if constexpr (is_polarized_v<Spectrum>) {
+                for (size_t i = 0; i < 4; ++i)
+                    for (size_t j = 0; j < 4; ++j)
+                        value(i, j)[c] = m[c][i * 4 + j];
+            } else {
+                value[c] = m[c][0];
+            }
+        }
+        return value;
+    }
 
     static uint32_t mode(const BSDFContext &ctx) {
         return ctx.mode == TransportMode::Radiance ? PBRDF_MODE_RADIANCE : PBRDF_MODE_IMPORTANCE;
@@ -333,6 +402,8 @@ private:
     std::string m_filename;
     PbrdfBsdf *m_handle = nullptr;
     PbrdfInfo m_info{};
+    ScalarFloat m_alpha_sample;
+    std::unique_ptr<Jit> m_jit;
 };
 
 MI_EXPORT_PLUGIN(Pbrdf)

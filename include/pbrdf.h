@@ -171,6 +171,61 @@ typedef struct {
 } PbrdfInfo;
 
 /**
+ * A grid axis of a table view.
+ */
+typedef struct {
+  /**
+   * `len` node values (owned by the handle).
+   */
+  const double *values;
+  size_t len;
+  /**
+   * 0: uniform, `i = floor((x − values[0])·inv_step)`; 1: Matusik's
+   * square mapping, `i = floor(√x·inv_step)`; 2: irregular (binary search).
+   * Either O(1) guess is then settled by the rule "largest i ≤ len − 2
+   * with values[i] < x" (one step at most).
+   */
+  uint32_t spacing;
+  double inv_step;
+} PbrdfAxis;
+
+/**
+ * The table as held by a handle, for other implementations of the lookup
+ * (the plugin's JIT kernels): everything needed to reproduce
+ * `pbrdf_eval` exactly. Pointers stay valid while the handle lives.
+ */
+typedef struct {
+  /**
+   * φd, θd, θh and the kept bands (nm).
+   */
+  PbrdfAxis axes[4];
+  /**
+   * Matrix entries per node (16 or 1: M00 only).
+   */
+  size_t entries;
+  /**
+   * Element strides of φd, θd, θh and band.
+   */
+  size_t strides[4];
+  /**
+   * `len` elements of type `precision` (a `PbrdfPrecision`: f32 or IEEE half).
+   */
+  const void *data;
+  size_t len;
+  uint32_t precision;
+  /**
+   * Rgb and Mono handles: 3 weights (f64) per kept band, channel-minor; else null.
+   */
+  const double *band_weights;
+  /**
+   * Approach directions averaged over where the frame is degenerate
+   * (h = n or a = b), at ψ = 2πj/k: `b` = (−sin ψ, cos ψ, 0) when h = n,
+   * `d` = t·cos ψ + b·sin ψ when a = b.
+   */
+  size_t degenerate_samples;
+} PbrdfTableView;
+
+/**
  * Structure-of-arrays queries of the batch calls. Every non-null pointer
  * points at `n` floats (or `n` bytes for `active`).
  */
@@ -279,6 +334,26 @@ PbrdfResult pbrdf_bsdf_info(const PbrdfBsdf *bsdf, PbrdfInfo *info);
  * `bsdf` must be a valid handle; `message` must hold `message_len` bytes (or be null).
  */
 PbrdfResult pbrdf_bsdf_error(const PbrdfBsdf *bsdf, char *message, size_t message_len);
+
+/**
+ * Fills `view` with the handle's table after checking every entry (a
+ * mapped table is otherwise checked lazily); on an infinite entry returns
+ * `PBRDF_RESULT_INVALID_TABLE` (message from `pbrdf_bsdf_error`).
+ *
+ * # Safety
+ * `bsdf` and `view` must be valid pointers.
+ */
+PbrdfResult pbrdf_bsdf_table(const PbrdfBsdf *bsdf, PbrdfTableView *view);
+
+/**
+ * Sets the sampling proxy: GGX roughness `alpha_sample` (> 0) and the
+ * probability `cosine_weight` (in [0, 1]) of the cosine lobe. A parameter
+ * update: the handle must not be queried meanwhile.
+ *
+ * # Safety
+ * `bsdf` must be a valid handle.
+ */
+PbrdfResult pbrdf_bsdf_set_sampling(PbrdfBsdf *bsdf, float alpha_sample, float cosine_weight);
 
 /**
  * Number of load warnings (e.g. implicit grids) of a handle.

@@ -76,11 +76,9 @@ class Table:
         out[:, 0, 0] = np.maximum(out[:, 0, 0], 0)
         return out
 
-    def eval(self, wi, wo, wavelengths, importance=False):
-        """BSDF·cosθo as (n, 4 wavelengths, 4, 4) for unit wi, wo of shape (3, n)."""
-        wo_hat, wi_hat = (wi, wo) if importance else (wo, wi)
-        phi = np.mod(np.arctan2(wi_hat[1], wi_hat[0]), 2 * np.pi)
-        a, b = rotate_z(wo_hat, -phi), rotate_z(wi_hat, -phi)
+    def coords(self, a, b):
+        """Rusinkiewicz (φd, θd, θh) of light arriving along −a, leaving along b,
+        both rotated so that b has azimuth 0, and the halfway vector."""
         h = normalize(a + b)
         n = np.array([0.0, 0.0, 1.0])[:, None]
         bb = normalize(cross(n, h))
@@ -89,6 +87,23 @@ class Table:
         theta_h = np.arccos(np.clip(h[2], -1, 1))
         ip = normalize(a - dot(a, h) * h)
         phi_d = np.arctan2(dot(bb, ip), dot(t, ip))
+        return phi_d, theta_d, theta_h
+
+    def cell_nodes(self, wi, wo):
+        """The table's nodes (all bands) at the 8 corners of the cell of each
+        radiance-mode query: (n, 8·bands, 4, 4)."""
+        phi = np.mod(np.arctan2(wi[1], wi[0]), 2 * np.pi)
+        coords = self.coords(rotate_z(wo, -phi), rotate_z(wi, -phi))
+        idx = [np.clip(np.searchsorted(g, x, side="left") - 1, 0, len(g) - 2) for g, x in zip(self.grids, coords)]
+        nodes = [self.m[idx[0] + (c >> 2 & 1), idx[1] + (c >> 1 & 1), idx[2] + (c & 1)] for c in range(8)]
+        return np.concatenate(nodes, axis=1)
+
+    def eval(self, wi, wo, wavelengths, importance=False):
+        """BSDF·cosθo as (n, 4 wavelengths, 4, 4) for unit wi, wo of shape (3, n)."""
+        wo_hat, wi_hat = (wi, wo) if importance else (wo, wi)
+        phi = np.mod(np.arctan2(wi_hat[1], wi_hat[0]), 2 * np.pi)
+        a, b = rotate_z(wo_hat, -phi), rotate_z(wi_hat, -phi)
+        phi_d, theta_d, theta_h = self.coords(a, b)
         # Table frames (paper §4): vertical axis in the plane of a and b.
         z1 = -a
         x1 = cross(normalize(cross(normalize(cross(a - b, z1)), z1)), z1)

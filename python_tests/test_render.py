@@ -69,9 +69,21 @@ def test_a_wrong_render_fails_the_check():
     assert not testing.compare(flipped, 32, ref).ok
 
 
-def test_symbolic_recording_is_refused_with_instructions():
+def _with_bsdf_strings(xml: str, **bsdf_params) -> str:
+    """scenes/sphere.xml's text with extra string parameters of its pbrdf BSDF."""
+    extra = "".join(f'<string name="{k}" value="{v}"/>' for k, v in bsdf_params.items())
+    anchor = '<float name="alpha_sample" value="$alpha"/>'
+    assert anchor in xml
+    return xml.replace(anchor, anchor + extra)
+
+
+def test_batch_path_recording_is_refused_with_instructions():
+    """The batch path evaluates on the host: recording it symbolically fails
+    with the flags to set; pbrdf_mitsuba.render() sets them."""
     require_variant("llvm_ad_spectral_polarized")
-    scene = mi.load_file(str(ROOT / "scenes" / "sphere.xml"), res=8, spp=1)
+    mi.file_resolver().append(str(ROOT / "scenes"))
+    scene = mi.load_string(_with_bsdf_strings((ROOT / "scenes" / "sphere.xml").read_text(), jit_path="batch"),
+                           res=8, spp=1)
     with pytest.raises(Exception) as info:
         mi.render(scene)
     chain, e = [], info.value
@@ -81,3 +93,18 @@ def test_symbolic_recording_is_refused_with_instructions():
     assert any("dr.JitFlag.SymbolicLoops, False" in m and "dr.JitFlag.SymbolicCalls, False" in m
                and "pbrdf_mitsuba.render" in m for m in chain), chain
     assert np.isfinite(np.array(pbrdf_mitsuba.render(scene))).all()
+
+
+@pytest.mark.parametrize("variant", ["llvm_ad_spectral_polarized", "llvm_ad_rgb"])
+def test_symbolic_and_batch_renders_agree(variant):
+    """The default symbolic render (a plain mi.render) and the batch path,
+    same seed: the same image up to float summation order."""
+    require_variant(variant)
+    mi.file_resolver().append(str(ROOT / "scenes"))
+    xml = (ROOT / "scenes" / "sphere.xml").read_text()
+    if not mi.is_polarized:
+        xml = testing._without_stokes(ROOT / "scenes" / "sphere.xml")
+    symbolic = np.array(mi.render(mi.load_string(xml, res=32, spp=16), seed=3))
+    batch = np.array(pbrdf_mitsuba.render(mi.load_string(_with_bsdf_strings(xml, jit_path="batch"), res=32, spp=16),
+                                          seed=3))
+    assert np.abs(symbolic - batch).max() <= 1e-4 * np.abs(batch).max()

@@ -7,8 +7,9 @@ Importing this package makes the ``pbrdf`` BSDF plugin visible to Mitsuba::
     import pbrdf_mitsuba
     bsdf = mi.load_dict({'type': 'pbrdf', 'filename': 'gold.pbsdf'})
 
-JIT variants evaluate the table on the host: render them with
-:func:`render`, which switches symbolic loops and calls off.
+JIT variants evaluate the table in Dr.Jit kernels (``jit_path="symbolic"``,
+the default) or on the host (``jit_path="batch"``, which needs symbolic loops
+and calls off: :func:`render` takes care of that).
 """
 
 from __future__ import annotations
@@ -47,6 +48,12 @@ def plugin_dir() -> str:
 def library_path() -> str:
     """The Rust core as a shared library (for ctypes)."""
     return os.path.join(_HERE, "lib", "libpbrdf.so")
+
+
+def harness_path() -> str:
+    """The scalar C++ harness (bench/harness.cpp) that drives plugins through
+    Mitsuba's C++ interface: benchmarks and the numerical stress suite."""
+    return os.path.join(_HERE, "bin", "pbrdf_harness")
 
 
 def _resolver_add(path: str, front: bool) -> None:
@@ -92,13 +99,19 @@ def register(replace_builtin: bool = False) -> None:
     _replace_dir = d
 
 
+def _uses_batch_path(scene) -> bool:
+    """Whether a pbrdf BSDF of the scene runs the JIT variants' batch path."""
+    return any("jit_path = batch" in str(shape.bsdf()) for shape in scene.shapes() if shape.bsdf() is not None)
+
+
 def render(scene, *args, **kwargs):
-    """``mitsuba.render`` that works for every variant: JIT variants run with
-    symbolic loops and calls switched off (the table lives on the host)."""
+    """``mitsuba.render`` that works for every configuration: JIT variants
+    render symbolically (megakernels), except when a pbrdf BSDF of the scene
+    uses ``jit_path="batch"``, which needs symbolic loops and calls off."""
     import drjit as dr
     import mitsuba as mi
 
-    if mi.variant().startswith(("llvm", "cuda")):
+    if mi.variant().startswith(("llvm", "cuda")) and _uses_batch_path(scene):
         with dr.scoped_set_flag(dr.JitFlag.SymbolicLoops, False), \
                 dr.scoped_set_flag(dr.JitFlag.SymbolicCalls, False):
             return mi.render(scene, *args, **kwargs)

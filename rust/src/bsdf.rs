@@ -47,20 +47,15 @@ pub struct Pbrdf {
 }
 
 /// A direction as given by the caller, made unit length; `None` for
-/// NaN/Inf/zero input.
+/// NaN/Inf/zero input. Subnormal components count as zero whatever the
+/// thread's floating-point mode (Mitsuba's host threads treat them as zero,
+/// JIT kernels do not): every path then agrees.
 #[inline]
 fn unit(v: [f32; 3]) -> Option<DVec3> {
-    let v = DVec3::new(v[0] as f64, v[1] as f64, v[2] as f64);
+    let flush = |x: f32| if x.is_subnormal() { 0.0 } else { x as f64 };
+    let v = DVec3::new(flush(v[0]), flush(v[1]), flush(v[2]));
     let l2 = v.length_squared();
-    if l2.is_finite() && l2 > 0.0 {
-        Some(v / l2.sqrt())
-    } else if v.is_finite() && v != DVec3::ZERO {
-        // Components so large that the squared length overflows.
-        let s = v.abs().max_element();
-        Some((v / s).normalize())
-    } else {
-        None
-    }
+    (l2.is_finite() && l2 > 0.0).then(|| v / l2.sqrt())
 }
 
 impl Pbrdf {
@@ -113,6 +108,21 @@ impl Pbrdf {
 
     pub fn proxy(&self) -> &Proxy {
         &self.proxy
+    }
+
+    /// Changes the sampling proxy (a scene parameter update; not while queries run).
+    pub fn set_proxy(&mut self, proxy: Proxy) {
+        self.proxy = proxy;
+    }
+
+    /// Per kept band, the weight of each colour channel (Rgb and Mono).
+    pub fn band_weights(&self) -> &[[f64; 3]] {
+        &self.band_weights
+    }
+
+    /// Approach directions averaged over at h = n or a = b.
+    pub fn degenerate_samples(&self) -> usize {
+        (2 * self.table.phi_d.len()).clamp(16, 64)
     }
     pub fn table(&self) -> &Table {
         &self.table
@@ -169,7 +179,7 @@ impl Pbrdf {
             // approach direction wherever the table is not exactly isotropic
             // (measured data at θd = 0 varies with φd): take the mean over
             // approach directions.
-            let k = (2 * self.table.phi_d.len()).clamp(16, 64);
+            let k = self.degenerate_samples();
             let mut acc = [[0f64; 16]; 4];
             for j in 0..k {
                 let psi = 2.0 * std::f64::consts::PI * j as f64 / k as f64;

@@ -326,6 +326,108 @@ fn table_status(b: &PbrdfBsdf) -> PbrdfResult {
     }
 }
 
+/// A grid axis of a table view.
+#[repr(C)]
+#[derive(Debug, Clone, Copy)]
+pub struct PbrdfAxis {
+    /// `len` node values (owned by the handle).
+    pub values: *const f64,
+    pub len: usize,
+    /// 0: uniform, `i = floor((x − values[0])·inv_step)`; 1: Matusik's
+    /// square mapping, `i = floor(√x·inv_step)`; 2: irregular (binary search).
+    /// Either O(1) guess is then settled by the rule "largest i ≤ len − 2
+    /// with values[i] < x" (one step at most).
+    pub spacing: u32,
+    pub inv_step: f64,
+}
+
+/// The table as held by a handle, for other implementations of the lookup
+/// (the plugin's JIT kernels): everything needed to reproduce
+/// `pbrdf_eval` exactly. Pointers stay valid while the handle lives.
+#[repr(C)]
+#[derive(Debug, Clone, Copy)]
+pub struct PbrdfTableView {
+    /// φd, θd, θh and the kept bands (nm).
+    pub axes: [PbrdfAxis; 4],
+    /// Matrix entries per node (16 or 1: M00 only).
+    pub entries: usize,
+    /// Element strides of φd, θd, θh and band.
+    pub strides: [usize; 4],
+    /// `len` elements of type `precision` (a `PbrdfPrecision`: f32 or IEEE half).
+    pub data: *const core::ffi::c_void,
+    pub len: usize,
+    pub precision: u32,
+    /// Rgb and Mono handles: 3 weights (f64) per kept band, channel-minor; else null.
+    pub band_weights: *const f64,
+    /// Approach directions averaged over where the frame is degenerate
+    /// (h = n or a = b), at ψ = 2πj/k: `b` = (−sin ψ, cos ψ, 0) when h = n,
+    /// `d` = t·cos ψ + b·sin ψ when a = b.
+    pub degenerate_samples: usize,
+}
+
+/// Fills `view` with the handle's table after checking every entry (a
+/// mapped table is otherwise checked lazily); on an infinite entry returns
+/// `PBRDF_RESULT_INVALID_TABLE` (message from `pbrdf_bsdf_error`).
+///
+/// # Safety
+/// `bsdf` and `view` must be valid pointers.
+#[no_mangle]
+pub unsafe extern "C" fn pbrdf_bsdf_table(bsdf: *const PbrdfBsdf, view: *mut PbrdfTableView) -> PbrdfResult {
+    guard(|| {
+        let (Some(b), Some(view)) = (bsdf.as_ref(), view.as_mut()) else { return PbrdfResult::NullArgument };
+        let t = b.bsdf.table();
+        if t.check_all().is_err() {
+            return PbrdfResult::InvalidTable;
+        }
+        let axis = |a: &crate::grid::Axis| PbrdfAxis {
+            values: a.values().as_ptr(),
+            len: a.len(),
+            spacing: match a.spacing() {
+                crate::grid::Spacing::Uniform => 0,
+                crate::grid::Spacing::Square => 1,
+                crate::grid::Spacing::Irregular => 2,
+            },
+            inv_step: a.inv_step(),
+        };
+        let (data, precision) = match t.raw() {
+            Ok(v) => (v.as_ptr() as *const core::ffi::c_void, PbrdfPrecision::Single),
+            Err(v) => (v.as_ptr() as *const core::ffi::c_void, PbrdfPrecision::Half),
+        };
+        let w = b.bsdf.band_weights();
+        *view = PbrdfTableView {
+            axes: [axis(&t.phi_d), axis(&t.theta_d), axis(&t.theta_h), axis(&t.bands)],
+            entries: t.entries(),
+            strides: t.strides(),
+            data,
+            len: t.len(),
+            precision: precision as u32,
+            band_weights: if w.is_empty() { std::ptr::null() } else { w.as_ptr() as *const f64 },
+            degenerate_samples: b.bsdf.degenerate_samples(),
+        };
+        PbrdfResult::Ok
+    })
+}
+
+/// Sets the sampling proxy: GGX roughness `alpha_sample` (> 0) and the
+/// probability `cosine_weight` (in [0, 1]) of the cosine lobe. A parameter
+/// update: the handle must not be queried meanwhile.
+///
+/// # Safety
+/// `bsdf` must be a valid handle.
+#[no_mangle]
+pub unsafe extern "C" fn pbrdf_bsdf_set_sampling(bsdf: *mut PbrdfBsdf, alpha_sample: f32, cosine_weight: f32) -> PbrdfResult {
+    guard(|| {
+        let Some(b) = bsdf.as_mut() else { return PbrdfResult::NullArgument };
+        if !(alpha_sample.is_finite() && alpha_sample > 0.0 && (0.0..=1.0).contains(&cosine_weight)) {
+            return PbrdfResult::InvalidArgument;
+        }
+        let mut p = crate::sampling::Proxy::new(alpha_sample as f64);
+        p.cosine_weight = cosine_weight;
+        b.bsdf.set_proxy(p);
+        PbrdfResult::Ok
+    })
+}
+
 /// Number of load warnings (e.g. implicit grids) of a handle.
 ///
 /// # Safety

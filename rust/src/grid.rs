@@ -100,6 +100,10 @@ impl Axis {
     pub fn spacing(&self) -> Spacing {
         self.spacing
     }
+    /// Scale from `x` (Uniform: `x − x₀`; Square: `√x`) to a fractional index.
+    pub fn inv_step(&self) -> f64 {
+        self.inv_step
+    }
 
     #[inline]
     pub fn locate(&self, x: f64) -> Cell {

@@ -171,6 +171,8 @@ impl Proxy {
             }
         }
         let (_, alpha, c, s) = best;
+        // Rounded to f32, the precision the C ABI reports it in (the JIT path uses that value).
+        let alpha = alpha as f32 as f64;
         // Reflectance of s·D at normal incidence: wo at 2θh, dωo = 4 cosθh dωh.
         let n = 2048;
         let spec: f64 = (0..n)

@@ -230,6 +230,33 @@ impl Table {
         (0..n).map(|b| self.data.get(base + b * sb)).sum::<f32>() / n as f32
     }
 
+    /// Checks every entry of a mapped table now (before handing all of it to
+    /// another implementation of the lookup, e.g. a JIT backend).
+    pub fn check_all(&self) -> Result<()> {
+        if let Some(e) = self.error() {
+            return Err(e.clone());
+        }
+        let row = self.strides[1];
+        if let Some(i) = (0..self.len().div_ceil(row)).into_par_iter().find_map_first(|r| self.data.check_row(r * row).err()) {
+            let _ = self.error.set(self.infinite_entry(i));
+            return Err(self.infinite_entry(i));
+        }
+        Ok(())
+    }
+
+    /// Strides (in elements) of φd, θd, θh and band.
+    pub fn strides(&self) -> [usize; 4] {
+        self.strides
+    }
+
+    /// The entries in storage order: f32 (`Ok`) or f16 (`Err`).
+    pub fn raw(&self) -> std::result::Result<&[f32], &[f16]> {
+        match &self.data {
+            Storage::Half(v) => Err(v),
+            s => Ok(s.f32_slice().unwrap()),
+        }
+    }
+
     /// The invalid entry a lookup ran into, if any.
     pub fn error(&self) -> Option<&Error> {
         self.error.get()
