@@ -3,6 +3,8 @@ z-test against its stored reference, Šidák-corrected), render parity with
 the built-in, and unpolarized/RGB variants against s0 of the polarized
 reference."""
 
+import re
+
 import numpy as np
 import pytest
 
@@ -72,9 +74,9 @@ def test_a_wrong_render_fails_the_check():
 def _with_bsdf_strings(xml: str, **bsdf_params) -> str:
     """scenes/sphere.xml's text with extra string parameters of its pbrdf BSDF."""
     extra = "".join(f'<string name="{k}" value="{v}"/>' for k, v in bsdf_params.items())
-    anchor = '<float name="alpha_sample" value="$alpha"/>'
-    assert anchor in xml
-    return xml.replace(anchor, anchor + extra)
+    xml, n = re.subn(r'(<float name="alpha_sample" value="\$alpha" ?/>)', lambda m: m.group(1) + extra, xml)
+    assert n == 1
+    return xml
 
 
 def test_batch_path_recording_is_refused_with_instructions():
