@@ -26,7 +26,6 @@ import numpy as np
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 DATA = ROOT / "bench" / "data"
 LOWRES = ROOT / "scenes" / "data" / "spectralon_lowres.pbsdf"
-sys.path.insert(0, str(ROOT / "python"))
 sys.path.insert(0, str(ROOT / "python_tests"))
 
 

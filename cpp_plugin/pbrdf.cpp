@@ -138,6 +138,7 @@ public:
                 PbrdfTableView view;
                 check(pbrdf_bsdf_table(m_handle, &view), "table");
                 m_jit = std::make_unique<Jit>(view, m_info.alpha_sample, m_info.cosine_weight, opts.wavelength);
+                check(pbrdf_bsdf_release_pages(m_handle), "release_pages"); // the JIT backend holds a copy
             }
         }
     }
@@ -345,10 +346,11 @@ private:
 
         void init(std::initializer_list<const Float *> in, const SurfaceInteraction3f &si, Mask active) {
             if (jit_flag(JitFlag::SymbolicScope))
-                Throw("pbrdf: the JIT variants evaluate the table on the host and cannot be "
-                      "recorded symbolically. Render with pbrdf_mitsuba.render(scene, ...), or "
-                      "set dr.set_flag(dr.JitFlag.SymbolicLoops, False) and "
-                      "dr.set_flag(dr.JitFlag.SymbolicCalls, False) before rendering.");
+                Throw("pbrdf: the JIT variants evaluate the table on the host (jit_path=\"batch\") "
+                      "and cannot be recorded symbolically. Render with pbrdf_mitsuba.render(scene, ...), "
+                      "or set dr.set_flag(dr.JitFlag.SymbolicLoops, False) and "
+                      "dr.set_flag(dr.JitFlag.SymbolicCalls, False) before rendering. (Dr.Jit traces "
+                      "every BSDF alive in the process: a batch-path BSDF of another scene counts too.)");
             std::vector<Float> arrays(in.size());
             size_t i = 0;
             for (const Float *f : in)

@@ -346,6 +346,16 @@ PbrdfResult pbrdf_bsdf_error(const PbrdfBsdf *bsdf, char *message, size_t messag
 PbrdfResult pbrdf_bsdf_table(const PbrdfBsdf *bsdf, PbrdfTableView *view);
 
 /**
+ * After the table of `pbrdf_bsdf_table` was copied elsewhere: lets the OS
+ * drop the memory-mapped table's pages from this process's resident memory
+ * (later lookups read them back from the file; converted tables are kept).
+ *
+ * # Safety
+ * `bsdf` must be a valid handle.
+ */
+PbrdfResult pbrdf_bsdf_release_pages(const PbrdfBsdf *bsdf);
+
+/**
  * Sets the sampling proxy: GGX roughness `alpha_sample` (> 0) and the
  * probability `cosine_weight` (in [0, 1]) of the cosine lobe. A parameter
  * update: the handle must not be queried meanwhile.

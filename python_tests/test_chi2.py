@@ -12,7 +12,7 @@ import pytest
 from conftest import require_variant
 
 
-@pytest.mark.parametrize("alpha", [0.02, 0.1, 0.5])
+@pytest.mark.parametrize("alpha", [0.02, 0.1, 0.5, "auto"])
 @pytest.mark.parametrize("table", ["spectralon", "specular"])
 @pytest.mark.parametrize("wi", [[0.17365, 0, 0.98481], [0.5, 0.0, 0.86603], [0.0, -0.86603, 0.5]])
 def test_chi2(alpha, table, wi, tables):
@@ -22,3 +22,19 @@ def test_chi2(alpha, table, wi, tables):
     sample, pdf = BSDFAdapter("pbrdf", {"type": "pbrdf", "filename": str(tables[table]), "alpha_sample": alpha}, wi=wi)
     chi2 = ChiSquareTest(domain=SphericalDomain(), sample_func=sample, pdf_func=pdf, sample_dim=3, res=101, ires=16)
     assert chi2.run(), chi2.messages
+
+
+def test_auto_fits_the_measured_lobe(tables, tmp_path):
+    """alpha_sample="auto" recovers the roughness of synthetic GGX lobes and
+    gives the near-Lambertian Spectralon a mostly cosine proxy."""
+    from pbrdf_mitsuba import synthetic
+    from pbrdf_mitsuba.core import Bsdf
+
+    for alpha in (0.02, 0.15, 0.4):
+        path = tmp_path / f"lobe_{alpha}.pbsdf"
+        synthetic.specular_table(path, alpha=alpha, shape=(24, 16, 48))
+        info = Bsdf(path, alpha_sample="auto").info
+        assert abs(info["alpha_sample"] / alpha - 1) < 0.1, (alpha, info["alpha_sample"])
+        assert info["cosine_weight"] < 0.3, (alpha, info["cosine_weight"])
+    info = Bsdf(tables["spectralon"], alpha_sample="auto").info
+    assert info["cosine_weight"] >= 0.5, info

@@ -126,7 +126,7 @@ def test_infinite_entries_are_found_when_first_reached(variant, tmp_path):
     """A mapped table is checked row by row on first use (so opening reads
     nothing): the query that reaches an infinite entry fails with the file and
     the entry; a query elsewhere, or a conversion that does not keep the
-    entry, is unaffected. A converted table is checked at load."""
+    entry, is unaffected. A converted or uploaded table is checked at load."""
     require_variant(variant)
     f = tensor_file.read(SPECTRALON)
     phi, td, th = tensor_file.kaist_grids(*f["M"].shape[:3])
@@ -140,7 +140,8 @@ def test_infinite_entries_are_found_when_first_reached(variant, tmp_path):
 
     si = mi.SurfaceInteraction3f()
     si.wavelengths = [450, 500, 550, 600]
-    bsdf = mi.load_dict({"type": "pbrdf", "filename": str(tmp_path / "m01.pbsdf")})
+    batch = {"jit_path": "batch"} if variant.startswith("llvm") else {}
+    bsdf = mi.load_dict({"type": "pbrdf", "filename": str(tmp_path / "m01.pbsdf"), **batch})
     si.wi = mi.Vector3f(0.6, 0.0, 0.8)
     value = bsdf.eval(mi.BSDFContext(), si, mi.Vector3f(-0.6, 0.0, 0.8))  # θd = 37°: rows of θd nodes 3, 4
     assert np.isfinite(np.array(value)).all() and np.array(value)[0, 0, 0] > 0
@@ -148,6 +149,10 @@ def test_infinite_entries_are_found_when_first_reached(variant, tmp_path):
     with pytest.raises(RuntimeError, match=r"m01\.pbsdf: field 'M' holds an infinite value at index \[\d+, 8, 4, 0, 0, 1\]"):
         bsdf.eval(mi.BSDFContext(), si, mi.Vector3f(-0.99, 0.0, 0.141))  # θd = 82°: reaches the last θd node
 
+    if variant.startswith("llvm"):
+        # The symbolic path uploads the whole table at load: checked then.
+        with pytest.raises(RuntimeError, match=r"m01\.pbsdf: field 'M' holds an infinite value at index \[\d+, 8, 4, 0, 0, 1\]"):
+            mi.load_dict({"type": "pbrdf", "filename": str(tmp_path / "m01.pbsdf")})
     # Half precision converts the whole table at load.
     with pytest.raises(RuntimeError, match=r"m01\.pbsdf: field 'M' holds an infinite value at index \[0, 8, 4, 0, 0, 1\]"):
         mi.load_dict({"type": "pbrdf", "filename": str(tmp_path / "m01.pbsdf"), "precision": "half"})

@@ -3,6 +3,7 @@ z-test against its stored reference, Šidák-corrected), render parity with
 the built-in, and unpolarized/RGB variants against s0 of the polarized
 reference."""
 
+import gc
 import re
 
 import numpy as np
@@ -95,6 +96,15 @@ def test_batch_path_recording_is_refused_with_instructions():
     assert any("dr.JitFlag.SymbolicLoops, False" in m and "dr.JitFlag.SymbolicCalls, False" in m
                and "pbrdf_mitsuba.render" in m for m in chain), chain
     assert np.isfinite(np.array(pbrdf_mitsuba.render(scene))).all()
+    # While that batch-path BSDF is alive, Dr.Jit traces it in every symbolic
+    # render, even of another scene: pbrdf_mitsuba.render() falls back then.
+    other = mi.load_file(str(ROOT / "scenes" / "sphere.xml"), res=8, spp=1)
+    with pytest.raises(RuntimeError):
+        mi.render(other)
+    assert np.isfinite(np.array(pbrdf_mitsuba.render(other))).all()
+    del scene, info, e
+    gc.collect()
+    assert np.isfinite(np.array(mi.render(other))).all()
 
 
 @pytest.mark.parametrize("variant", ["llvm_ad_spectral_polarized", "llvm_ad_rgb"])

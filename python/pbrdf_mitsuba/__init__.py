@@ -104,18 +104,37 @@ def _uses_batch_path(scene) -> bool:
     return any("jit_path = batch" in str(shape.bsdf()) for shape in scene.shapes() if shape.bsdf() is not None)
 
 
+_BATCH_REFUSAL = "pbrdf: the JIT variants evaluate the table on the host"
+
+
 def render(scene, *args, **kwargs):
     """``mitsuba.render`` that works for every configuration: JIT variants
-    render symbolically (megakernels), except when a pbrdf BSDF of the scene
-    uses ``jit_path="batch"``, which needs symbolic loops and calls off."""
+    render symbolically (megakernels), except when a pbrdf BSDF uses
+    ``jit_path="batch"``, which needs symbolic loops and calls off. Dr.Jit
+    traces every BSDF alive in the process, so a batch-path BSDF of another
+    scene counts too: a symbolic render it refuses is re-run evaluated."""
     import drjit as dr
     import mitsuba as mi
 
-    if mi.variant().startswith(("llvm", "cuda")) and _uses_batch_path(scene):
+    def evaluated():
         with dr.scoped_set_flag(dr.JitFlag.SymbolicLoops, False), \
                 dr.scoped_set_flag(dr.JitFlag.SymbolicCalls, False):
             return mi.render(scene, *args, **kwargs)
-    return mi.render(scene, *args, **kwargs)
+
+    if not mi.variant().startswith(("llvm", "cuda")):
+        return mi.render(scene, *args, **kwargs)
+    if _uses_batch_path(scene):
+        return evaluated()
+    try:
+        return mi.render(scene, *args, **kwargs)
+    except RuntimeError as e:
+        chain = []
+        while e is not None:
+            chain.append(str(e))
+            e = e.__cause__ or e.__context__
+        if any(_BATCH_REFUSAL in m for m in chain):
+            return evaluated()
+        raise
 
 
 register()

@@ -408,6 +408,21 @@ pub unsafe extern "C" fn pbrdf_bsdf_table(bsdf: *const PbrdfBsdf, view: *mut Pbr
     })
 }
 
+/// After the table of `pbrdf_bsdf_table` was copied elsewhere: lets the OS
+/// drop the memory-mapped table's pages from this process's resident memory
+/// (later lookups read them back from the file; converted tables are kept).
+///
+/// # Safety
+/// `bsdf` must be a valid handle.
+#[no_mangle]
+pub unsafe extern "C" fn pbrdf_bsdf_release_pages(bsdf: *const PbrdfBsdf) -> PbrdfResult {
+    guard(|| {
+        let Some(b) = bsdf.as_ref() else { return PbrdfResult::NullArgument };
+        b.bsdf.table().release_pages();
+        PbrdfResult::Ok
+    })
+}
+
 /// Sets the sampling proxy: GGX roughness `alpha_sample` (> 0) and the
 /// probability `cosine_weight` (in [0, 1]) of the cosine lobe. A parameter
 /// update: the handle must not be queried meanwhile.

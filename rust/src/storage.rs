@@ -109,6 +109,17 @@ impl Storage {
         }
     }
 
+    /// Lets the OS drop the mapping's pages from this process's memory (after
+    /// the table was copied elsewhere); later reads fault them back in from
+    /// the file. No effect on converted tables.
+    pub(crate) fn release_pages(&self) {
+        if let Storage::Mapped { map, .. } = self {
+            // SAFETY: a read-only private file mapping: MADV_DONTNEED only
+            // drops clean pages, whose content the file still holds.
+            let _ = unsafe { map.unchecked_advise(memmap2::UncheckedAdvice::DontNeed) };
+        }
+    }
+
     pub(crate) fn is_mapped(&self) -> bool {
         matches!(self, Storage::Mapped { .. })
     }

@@ -244,6 +244,11 @@ impl Table {
         Ok(())
     }
 
+    /// See `Storage::release_pages`.
+    pub fn release_pages(&self) {
+        self.data.release_pages()
+    }
+
     /// Strides (in elements) of φd, θd, θh and band.
     pub fn strides(&self) -> [usize; 4] {
         self.strides
