@@ -3,7 +3,7 @@
 //
 //   pbrdf_harness bench  VARIANT PLUGIN_DIR TYPE FILENAME N [ALPHA]
 //       single-thread eval, pdf and sample calls per second on N random
-//       direction pairs; prints one JSON object.
+//       direction pairs (best of 3 passes); prints one JSON object.
 //   pbrdf_harness stress VARIANT PLUGIN_DIR TYPE FILENAME QUERIES OUT
 //       runs eval, pdf and sample on every query of the binary file QUERIES
 //       (uint64 n, then float32 wi[3][n], wo[3][n], sample1[n], sample2[2][n],
@@ -104,11 +104,18 @@ int run(const std::string &cmd, const std::string &variant, char **argv, int arg
             s2[2 * i + 1] = u(rng);
         }
         double sink = 0.0;
+        // Best of 3 passes: the first also pays for faulting in the pages of
+        // a memory-mapped table that the queries reach.
         auto time = [&](auto &&f) {
-            auto t0 = std::chrono::steady_clock::now();
-            for (size_t i = 0; i < n; ++i)
-                f(i);
-            return n / std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+            double best = 0.0;
+            for (int pass = 0; pass < 3; ++pass) {
+                auto t0 = std::chrono::steady_clock::now();
+                for (size_t i = 0; i < n; ++i)
+                    f(i);
+                double dt = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+                best = std::max(best, n / dt);
+            }
+            return best;
         };
         double eval = time([&](size_t i) {
             si.wi = wi[i];

@@ -130,7 +130,9 @@ def load_section(t, lines):
         for variant, mode, params in modes:
             ours = python_json(LOAD_PROBE, variant, "pbrdf", t[name], json.dumps(params))
             if variant not in refs:
-                refs[variant] = python_json(LOAD_PROBE, variant, "measured_polarized", t[name], "{}")
+                # The built-in needs a fixed wavelength outside spectral variants.
+                ref_params = {} if "spectral" in variant else {"wavelength": 550.0}
+                refs[variant] = python_json(LOAD_PROBE, variant, "measured_polarized", t[name], json.dumps(ref_params))
             ref = refs[variant]
             lines.append(f"| {NAMES[name]} | {variant} | {mode} | {ours['seconds']:.3f} | {ref['seconds']:.3f} | "
                          f"{ref['seconds'] / ours['seconds']:.1f}× | {ours['rss_after'] / 2**20:.1f} MiB "
@@ -244,7 +246,12 @@ def storage_section(t, lines, n=1 << 20):
                          ("M00 only (unpolarized variants)", {"polarized": False}),
                          ("M00 only, half", {"polarized": False, "precision": "half"}),
                          ("bands around 550 nm (fixed wavelength)", {"wavelength": 550.0})]:
-            b = Bsdf(t[name], **kw)
+            try:
+                b = Bsdf(t[name], **kw)
+            except ValueError as e:  # e.g. half precision cannot hold a sharp peak
+                lines.append(f"| {NAMES[name]} | {mode} | – | – | refused: {str(e).split(': ', 1)[1]} | |")
+                print(lines[-1], flush=True)
+                continue
             held = b.info["table_bytes"] if not b.info["zero_copy"] else size
             if kw.get("polarized") is False:
                 got = b.eval(wi, wo, wl)
@@ -294,49 +301,54 @@ import numpy as np
 import mitsuba as mi
 mi.set_variant('scalar_spectral_polarized')
 import pbrdf_mitsuba
-scene_file, bsdf, table, alpha, res, spps, out = sys.argv[1:8]
+scene_file, bsdf, table, alpha, res, spps, repeats, out = sys.argv[1:9]
 mi.file_resolver().append(str(__import__('pathlib').Path(scene_file).parent))
 xml = open(scene_file).read()
 if alpha == 'auto':
     xml = xml.replace('<float name="alpha_sample" value="$alpha"/>', '<string name="alpha_sample" value="auto"/>')
 times, imgs = [], []
 for spp in map(int, spps.split(',')):
-    scene = mi.load_string(xml, bsdf=bsdf, table=table, alpha=alpha if alpha != 'auto' else '0.1', res=int(res), spp=spp)
-    t = time.perf_counter()
-    img = np.array(mi.render(scene, seed=spp))
-    times.append(time.perf_counter() - t)
-    imgs.append(img[..., 3:15])
+    kw = {} if alpha == 'auto' else {'alpha': alpha}
+    scene = mi.load_string(xml, bsdf=bsdf, table=table, res=int(res), spp=spp, **kw)
+    for r in range(int(repeats)):
+        t = time.perf_counter()
+        img = np.array(mi.render(scene, seed=1000 * r + spp))
+        times.append(time.perf_counter() - t)
+        imgs.append(img[..., 3:15])
 np.save(out, np.stack(imgs))
 print(json.dumps({'times': times}))
 """
 
 
 def convergence_section(t, lines, quick, plots):
+    res, repeats = (48, 2) if quick else (64, 4)
+    spps = [1, 4, 16, 64, 256]
+    ref_spp = 1024 if quick else 8192
     lines += ["## 6. Run time against error (scalar_spectral_polarized, scenes/sphere.xml)", "",
-              "Each material on the sphere, rendered at increasing spp; RMSE over the image of s0 and of "
-              "s1..s3 (all RGB channels) against a 4096 spp pbrdf render, against wall time. Ratios at equal "
-              "time are interpolated in log–log.", ""]
-    res = 48 if quick else 64
-    spps = [1, 2, 4, 8, 16, 32, 64, 128]
-    ref_spp = 1024 if quick else 4096
+              f"Each material on the sphere ({res}², point light and environment, path depth 4), rendered at "
+              f"{spps} spp, {repeats} independent renders each: RMSE over the image of s0 and of s1..s3 (all RGB "
+              f"channels, mean squared error averaged over the renders) against a {ref_spp} spp pbrdf render "
+              "(alpha_sample auto), against the mean wall time. Ratios at equal time are interpolated in log–log "
+              "over the time range both curves cover.", ""]
     scene = ROOT / "scenes" / "sphere.xml"
     curves = {}
     for name in ("low-res", "rough", "sharp"):
-        out = DATA / f"ref_{name}.npy"
-        if not out.exists() or np.load(out).shape[1] != res:
-            python_json(CONVERGENCE_PROBE, scene, "pbrdf", t[name], "auto", res, ref_spp, out)
+        out = DATA / f"ref_{name}_{res}_{ref_spp}.npy"
+        if not out.exists():
+            python_json(CONVERGENCE_PROBE, scene, "pbrdf", t[name], "auto", res, ref_spp, 1, out)
         ref = np.load(out)[0]
         curves[name] = {}
         for label, bsdf, alpha in [("built-in, alpha_sample 0.1", "measured_polarized", "0.1"),
                                    ("pbrdf, alpha_sample 0.1", "pbrdf", "0.1"),
                                    ("pbrdf, alpha_sample auto", "pbrdf", "auto")]:
             tmp = DATA / "conv.npy"
-            r = python_json(CONVERGENCE_PROBE, scene, bsdf, t[name], alpha, res, ",".join(map(str, spps)), tmp)
-            imgs = np.load(tmp)
+            r = python_json(CONVERGENCE_PROBE, scene, bsdf, t[name], alpha, res, ",".join(map(str, spps)), repeats, tmp)
+            imgs = np.load(tmp).reshape((len(spps), repeats) + ref.shape)
+            times = np.array(r["times"]).reshape(len(spps), repeats).mean(1)
             s0 = [float(np.sqrt(np.mean((i[..., :3] - ref[..., :3]) ** 2))) for i in imgs]
             pol = [float(np.sqrt(np.mean((i[..., 3:] - ref[..., 3:]) ** 2))) for i in imgs]
-            curves[name][label] = {"time": r["times"], "s0": s0, "s123": pol}
-            print(name, label, [f"{a:.2f}s:{b:.4f}" for a, b in zip(r["times"], s0)], flush=True)
+            curves[name][label] = {"time": times.tolist(), "s0": s0, "s123": pol}
+            print(name, label, [f"{a:.2f}s:{b:.4f}" for a, b in zip(times, s0)], flush=True)
 
     def at_equal_time(c, ref_c, key):
         """RMSE ratio c / ref_c at the times both curves cover (log–log interpolation)."""

@@ -140,26 +140,34 @@ def test_seams_are_continuous(variant, table, seam, tables):
 
 
 @pytest.mark.parametrize("variant", ["scalar_spectral_polarized", "llvm_ad_spectral_polarized"])
-@pytest.mark.parametrize("table", ["spectralon", "specular"])
+@pytest.mark.parametrize("table", ["spectralon", "specular", "sharp"])
 def test_f32_lookup_error(variant, table, tables):
     """The core computes angles and frames in float64 from the float32
-    directions and interpolates in float32: about 16 roundings of 2^-24 over
-    8 corners, 2 bands and the frame rotation, ≈ 1e-6 of the largest node of
-    the cell. The largest node exceeds the interpolated matrix's largest entry
-    by the cell's variation, which on these tables stays below 10×: so the
-    error stays below 1e-5 of the matrix's largest entry (plus 1e-7 absolute
-    for entries that cancel)."""
+    directions and interpolates in float32: the cell weights (3 rounded
+    factors, and 1 − t, whose relative error grows as t → 1), the sum over 8
+    corners, the band interpolation, the rotation and cosθo: some 40 float32
+    operations per entry, each relative to at most the cell's largest node.
+    Measured: ≤ 4e-6 of the largest node of the cells reached (times cosθo);
+    asserted: 1e-5 (+1e-7 absolute). An angle computed in float32 (the
+    built-in's acos) already errs by 5e-4 near the Matusik grid's first
+    cells, so the bound separates the two. Relative to the interpolated
+    matrix the error can be larger where a sharp lobe's value is much smaller
+    than its cell's peak node (printed)."""
     require_variant(variant)
     from test_degenerate import WL, Evaluator
 
     n = 5000 if variant.startswith("scalar") else 100_000
     wi, wo, _, _, _ = random_queries(n, seed=21)
-    wi32, wo32 = wi.astype(np.float32).astype(float), wo.astype(np.float32).astype(float)
+    wi32, wo32 = normalize(wi.astype(np.float32).astype(float)), normalize(wo.astype(np.float32).astype(float))
     ours = Evaluator("pbrdf", tables[table])(wi32.T, wo32.T)  # (n, 4, 4, 4 wavelengths)
+    ref_table = Table(tables[table])
     wl = np.repeat(WL[:, None], n, axis=1)
-    ref = np.moveaxis(Table(tables[table]).eval(normalize(wi32), normalize(wo32), wl), 1, -1)
-    scale = np.abs(ref).max(axis=(1, 2), keepdims=True)
-    rel = np.abs(ours - ref) / np.maximum(scale, 1e-30)
+    ref = np.moveaxis(ref_table.eval(wi32, wo32, wl), 1, -1)
+    err = np.abs(ours - ref)
+    rel = err / np.maximum(np.abs(ref).max(axis=(1, 2), keepdims=True), 1e-30)
     q = np.quantile(rel, [0.5, 0.99, 0.9999, 1.0])
-    print(f"{variant} {table}: relative error quantiles 50% {q[0]:.2e}, 99% {q[1]:.2e}, 99.99% {q[2]:.2e}, max {q[3]:.2e}")
-    assert (np.abs(ours - ref) <= 1e-5 * scale + 1e-7).all(), float(rel.max())
+    print(f"{variant} {table}: error relative to the matrix's largest entry: 50% {q[0]:.2e}, 99% {q[1]:.2e}, "
+          f"99.99% {q[2]:.2e}, max {q[3]:.2e}")
+    node = np.abs(ref_table.cell_nodes(wi32, wo32)).max(axis=(1, 2, 3)) * wo32[2]
+    bound = 1e-5 * node[:, None, None, None] + 1e-7
+    assert (err <= bound).all(), float((err / bound).max())
