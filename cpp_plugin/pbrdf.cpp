@@ -66,7 +66,8 @@ file only marshals data in and out of it.
   (16x less memory); conversions run once, in parallel, and are logged. BSDFs
   sharing a file and a layout share one table.
 - Sampling: with probability 0.1 a cosine-weighted direction, otherwise a GGX
-  visible-normal reflection with roughness ``alpha_sample``.
+  visible-normal reflection with roughness ``alpha_sample``; with ``"auto"``
+  the roughness and the cosine lobe's probability are fitted to the table.
 - JIT variants run the symbolic path by default, held to the Rust core in
   the tests. With ``jit_path="batch"`` they evaluate on the host and require
   evaluated loops and calls: render with ``pbrdf_mitsuba.render()`` or switch
@@ -271,17 +272,7 @@ private:
     }
 
     static Spectrum from_mats(const typename Jit::Mats &m) {
-        Spectrum value(0.f);
-        for (size_t c = 0; c < Channels; ++c) {
-            if constexpr (is_polarized_v<Spectrum>) {
-                for (size_t i = 0; i < 4; ++i)
-                    for (size_t j = 0; j < 4; ++j)
-                        value(i, j)[c] = m[c][i * 4 + j];
-            } else {
-                value[c] = m[c][0];
-            }
-        }
-        return value;
+        return unpack([&](size_t k) { return m[k % Channels][k / Channels]; });
     }
 
     static uint32_t mode(const BSDFContext &ctx) {
