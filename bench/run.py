@@ -102,7 +102,7 @@ import mitsuba as mi
 mi.set_variant(sys.argv[1])
 import pbrdf_mitsuba
 params = json.loads(sys.argv[4])
-r0, p0 = rss()
+r0, _ = rss()
 t = time.perf_counter()
 b = mi.load_dict({'type': sys.argv[2], 'filename': sys.argv[3], **params})
 dt = time.perf_counter() - t

@@ -136,45 +136,57 @@ impl Table {
         let start = std::time::Instant::now();
         let (e_out, nb) = (layout.entries, b1 - b0);
         let n_nodes = self.phi_d.len() * self.theta_d.len() * self.theta_h.len();
-        // Source element of output element k of node `node`, band `b`.
-        let src = |node: usize, b: usize, e: usize| node * self.strides[2] + (b0 + b) * self.strides[3] + e;
-        let per_node = nb * e_out;
-        let fill = |out: &mut [f32], node: usize| -> std::result::Result<(), usize> {
-            for b in 0..nb {
-                for e in 0..e_out {
-                    let i = src(node, b, e);
-                    let v = self.data.get(i);
-                    if v.is_infinite() {
-                        return Err(i);
+        // One parallel pass straight into the target precision; a failure is
+        // the source index of an infinite value or one the target cannot hold.
+        fn fill<T: Copy + Default + Send>(
+            raw: std::result::Result<&[f32], &[f16]>,
+            n_nodes: usize,
+            (nb, e_out): (usize, usize),
+            src: impl Fn(usize, usize) -> usize + Sync,
+            to: impl Fn(f32) -> Option<T> + Sync,
+        ) -> std::result::Result<Vec<T>, (usize, f32)> {
+            let per_node = nb * e_out;
+            let mut out = vec![T::default(); n_nodes * per_node];
+            out.par_chunks_mut(per_node * 64).enumerate().try_for_each(|(c, chunk)| {
+                for (k, node_out) in chunk.chunks_mut(per_node).enumerate() {
+                    for b in 0..nb {
+                        let base = src(c * 64 + k, b);
+                        for e in 0..e_out {
+                            let x = match raw {
+                                Ok(v) => v[base + e],
+                                Err(v) => v[base + e].to_f32(),
+                            };
+                            node_out[b * e_out + e] = if x.is_infinite() { None } else { to(x) }.ok_or((base + e, x))?;
+                        }
                     }
-                    out[b * e_out + e] = v;
                 }
-            }
-            Ok(())
-        };
-        let mut single = vec![0f32; n_nodes * per_node];
-        single.par_chunks_mut(per_node * 64).enumerate().try_for_each(|(c, chunk)| {
-            chunk.chunks_mut(per_node).enumerate().try_for_each(|(k, out)| fill(out, c * 64 + k))
-        })
-        .map_err(|i| self.infinite_entry(i))?;
+                Ok(())
+            })?;
+            Ok(out)
+        }
+        let src = |node: usize, b: usize| node * self.strides[2] + (b0 + b) * self.strides[3];
+        let shape = (nb, e_out);
         let data = match layout.precision {
-            Precision::Single => Storage::Single(single),
+            Precision::Single => fill(self.raw(), n_nodes, shape, src, Some).map(Storage::Single),
             Precision::Half => {
-                if let Some(k) = single.par_iter().position_any(|v| v.abs() > f16::MAX.to_f32()) {
-                    let node = k / per_node;
-                    let i = src(node, k % per_node / e_out, k % e_out);
-                    return Err(Error::table(
-                        &self.path,
-                        format!(
-                            "precision 'half' cannot hold the value {} of field 'M' at index {:?} (largest: 65504); use precision 'single'",
-                            single[k],
-                            self.unravel(i)
-                        ),
-                    ));
-                }
-                Storage::Half(single.par_iter().map(|&v| f16::from_f32(v)).collect())
+                let max = f16::MAX.to_f32();
+                fill(self.raw(), n_nodes, shape, src, |x| (x.abs() <= max || x.is_nan()).then(|| f16::from_f32(x)))
+                    .map(Storage::Half)
             }
-        };
+        }
+        .map_err(|(i, x)| {
+            if x.is_infinite() {
+                self.infinite_entry(i)
+            } else {
+                Error::table(
+                    &self.path,
+                    format!(
+                        "precision 'half' cannot hold the value {x} of field 'M' at index {:?} (largest: 65504); use precision 'single'",
+                        self.unravel(i)
+                    ),
+                )
+            }
+        })?;
         let bands = Axis::new(self.bands.values()[b0..b1].to_vec()).expect("a sub-range of a valid grid");
         let axes = [self.phi_d.clone(), self.theta_d.clone(), self.theta_h.clone(), bands];
         let mut t = Table::from_parts(&self.path, axes, data, layout, self.warnings.clone());
@@ -582,7 +594,9 @@ mod layout_tests {
             for e in 0..16 { prop_assert!((s[e] - full[e]).abs() <= 1e-6 * full[0].max(1e-3), "entry {}: {} vs {}", e, s[e], full[e]); }
             let half = t.convert(Layout { entries: 16, bands: (0, 5), precision: Precision::Half }).unwrap();
             let h = half.lookup(&half.corners(&a), l);
-            for e in 0..16 { prop_assert!((h[e] - full[e]).abs() <= 2f32.powi(-11) * 2.0 * full[0].max(1e-3), "entry {}: {} vs {}", e, h[e], full[e]); }
+            // Each node rounds by 2⁻¹¹ of itself; measured entries may exceed M00 (grazing θd).
+            let scale = full.iter().fold(1e-3f32, |m, v| m.max(v.abs()));
+            for e in 0..16 { prop_assert!((h[e] - full[e]).abs() <= 2f32.powi(-11) * 2.0 * scale, "entry {}: {} vs {}", e, h[e], full[e]); }
         }
     }
 
