@@ -31,8 +31,9 @@ Measured polarimetric BRDF (:monosp:`pbrdf`)
      (logged) (Default: 0.1, the built-in's proxy).
  * - wavelength
    - |float|
-   - Render only this wavelength in nm in every channel; -1 renders all
-     (Default: -1). Only the bands it lies between are kept in memory.
+   - Render only this wavelength in nm (360-830) in every channel; outside
+     the table's bands the nearest band is used, with a warning (Default:
+     all wavelengths). Only the bands it lies between are kept in memory.
  * - jit_path
    - |string|
    - JIT variants: ``"symbolic"`` evaluates the table in Dr.Jit operations
@@ -59,10 +60,13 @@ file only marshals data in and out of it.
   and convert XYZ to linear sRGB (a flat reflectance of 1 gives white);
   monochrome variants use luminance Y. No fixed ``wavelength`` is needed.
 - Tables without grid fields use the implicit KAIST grid, with a warning.
-- Memory: a polarized single-precision table is read straight from the
-  memory-mapped file; only the pages that lookups reach are loaded, and each
-  part is checked for infinite entries on first use (an error naming the file
-  and the entry then ends the render). Unpolarized variants keep only M00
+- Memory: a polarized single-precision table is read from the file as
+  lookups first reach each part of it (loading reads only the header and
+  grids), and each part is checked for infinite entries when read. If the
+  file is truncated or rewritten while the BSDF holds it, the first query
+  needing a part not yet read ends the render with an error naming the file
+  ("changed on disk since it was loaded"); parts read before keep their
+  loaded values, and a file replaced by renaming keeps being read as loaded. Unpolarized variants keep only M00
   (16x less memory); conversions run once, in parallel, and are logged. BSDFs
   sharing a file and a layout share one table.
 - Sampling: with probability 0.1 a cosine-weighted direction, otherwise a GGX
@@ -104,7 +108,8 @@ public:
             if (!(opts.alpha_sample > 0.f))
                 Throw("pbrdf: alpha_sample must be positive or \"auto\", got %f", opts.alpha_sample);
         }
-        opts.wavelength = props.get<ScalarFloat>("wavelength", -1.f);
+        if (props.has_property("wavelength")) // otherwise 0: all wavelengths
+            opts.wavelength = props.get<ScalarFloat>("wavelength");
         std::string_view precision = props.get<std::string_view>("precision", "single");
         if (precision != "single" && precision != "half")
             Throw("pbrdf: precision must be \"single\" or \"half\", got \"%s\"", precision);
@@ -116,9 +121,8 @@ public:
         opts.color = is_spectral_v<Spectrum> ? PBRDF_COLOR_SPECTRAL
                      : is_rgb_v<Spectrum>    ? PBRDF_COLOR_RGB
                                              : PBRDF_COLOR_MONO;
-        char msg[2048];
-        if (pbrdf_bsdf_new(m_filename.c_str(), &opts, &m_handle, msg, sizeof(msg)) != PBRDF_RESULT_OK)
-            Throw("%s", msg);
+        if (pbrdf_bsdf_new(m_filename.c_str(), &opts, &m_handle) != PBRDF_RESULT_OK)
+            Throw("%s", last_error());
         for (size_t i = 0; i < pbrdf_bsdf_warning_count(m_handle); ++i)
             Log(Warn, "%s: %s", m_filename, pbrdf_bsdf_warning(m_handle, i));
         check(pbrdf_bsdf_info(m_handle, &m_info), "info");
@@ -139,7 +143,7 @@ public:
                 PbrdfTableView view;
                 check(pbrdf_bsdf_table(m_handle, &view), "table");
                 m_jit = std::make_unique<Jit>(view, m_info.alpha_sample, m_info.cosine_weight, opts.wavelength);
-                check(pbrdf_bsdf_release_pages(m_handle), "release_pages"); // the JIT backend holds a copy
+                check(pbrdf_bsdf_release_table(m_handle), "release_table"); // the JIT backend holds a copy
             }
         }
     }
@@ -279,14 +283,16 @@ private:
         return ctx.mode == TransportMode::Radiance ? PBRDF_MODE_RADIANCE : PBRDF_MODE_IMPORTANCE;
     }
 
+    static std::string last_error() {
+        char msg[2048];
+        pbrdf_last_error(msg, sizeof(msg));
+        return msg;
+    }
+
+    /// Throws the core's message (naming the file and the problem) on failure.
     void check(PbrdfResult r, const char *what) const {
-        if (r == PBRDF_RESULT_INVALID_TABLE) {
-            char msg[2048];
-            pbrdf_bsdf_error(m_handle, msg, sizeof(msg));
-            Throw("pbrdf: %s", msg);
-        }
         if (r != PBRDF_RESULT_OK)
-            Throw("pbrdf: %s failed with code %d (%s)", what, (int) r, m_filename);
+            Throw("pbrdf: %s (%s, in %s)", last_error(), pbrdf_result_description(r), what);
     }
 
     static void wavelengths(const SurfaceInteraction3f &si, float *wl) {

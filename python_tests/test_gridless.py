@@ -20,8 +20,9 @@ def test_loads_with_a_warning_in_mitsubas_log(capfd):
     cap = capfd.readouterr()
     err = cap.out + cap.err
     assert "spectralon_lowres.pbsdf" in err and "implicit KAIST grid" in err, err
-    for name in ("phi_d", "theta_d", "theta_h"):
-        assert f"'{name}' is empty" in err
+    # One line names every axis without a grid field.
+    lines = [line for line in err.splitlines() if "implicit KAIST grid" in line]
+    assert len(lines) == 1 and all(name in lines[0] for name in ("phi_d", "theta_d", "theta_h")), err
 
 
 def test_matches_numpy_lookup_on_the_implicit_grid():

@@ -11,6 +11,7 @@ import pytest
 
 import mitsuba as mi
 import pbrdf_mitsuba
+import pbrdf_mitsuba.core
 from conftest import ROOT, SPECTRALON, require_variant
 from pbrdf_mitsuba import tensor_file
 
@@ -56,6 +57,7 @@ def test_replace_builtin_makes_existing_scenes_use_pbrdf():
 import mitsuba as mi
 mi.set_variant('scalar_spectral_polarized')
 import pbrdf_mitsuba
+import pbrdf_mitsuba.core
 pbrdf_mitsuba.register(replace_builtin=True)
 b = mi.load_dict({{'type': 'measured_polarized', 'filename': {str(SPECTRALON)!r}}})
 print(str(b).splitlines()[0])
@@ -68,6 +70,7 @@ def test_replace_builtin_after_the_builtin_loaded_is_a_clear_error():
 import mitsuba as mi
 mi.set_variant('scalar_spectral_polarized')
 import pbrdf_mitsuba
+import pbrdf_mitsuba.core
 mi.load_dict({{'type': 'measured_polarized', 'filename': {str(SPECTRALON)!r}}})
 pbrdf_mitsuba.register(replace_builtin=True)
 """)
@@ -78,7 +81,7 @@ def test_core_library_loads_with_ctypes():
     lib = ctypes.CDLL(pbrdf_mitsuba.library_path())
     lib.pbrdf_version.restype = ctypes.c_char_p
     assert lib.pbrdf_version().decode() == pbrdf_mitsuba.__version__
-    assert lib.pbrdf_abi_version() == 2
+    assert lib.pbrdf_abi_version() == pbrdf_mitsuba.core.ABI_VERSION
 
 
 def _bad_tables(d):

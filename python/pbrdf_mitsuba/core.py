@@ -19,7 +19,7 @@ class _Options(ctypes.Structure):
 
 class _Info(ctypes.Structure):
     _fields_ = [("shape", ctypes.c_size_t * 4), ("channels", ctypes.c_size_t), ("entries", ctypes.c_size_t),
-                ("values_per_query", ctypes.c_size_t), ("zero_copy", ctypes.c_bool), ("entries_held", ctypes.c_size_t),
+                ("values_per_query", ctypes.c_size_t), ("read_on_demand", ctypes.c_bool), ("entries_held", ctypes.c_size_t),
                 ("bands_held", ctypes.c_size_t), ("precision", ctypes.c_uint32), ("table_bytes", ctypes.c_size_t),
                 ("convert_seconds", ctypes.c_double), ("alpha_sample", ctypes.c_float),
                 ("cosine_weight", ctypes.c_float)]
@@ -33,24 +33,53 @@ class _Batch(ctypes.Structure):
                 ("sample1", _FP), ("sample2", _FP * 2), ("active", ctypes.POINTER(ctypes.c_uint8))]
 
 
+ABI_VERSION = 3
 _lib = None
 
 
-def _core():
+class CoreError(RuntimeError):
+    """A failed call into the core; ``code`` is its PbrdfResult."""
+
+    def __init__(self, message: str, code: int):
+        super().__init__(message)
+        self.code = code
+
+
+def library():
+    """The Rust core (ctypes), loaded once; its C ABI version is checked."""
     global _lib
     if _lib is None:
         lib = ctypes.CDLL(library_path())
+        lib.pbrdf_abi_version.restype = ctypes.c_uint32
+        if lib.pbrdf_abi_version() != ABI_VERSION:
+            raise ImportError(f"{library_path()}: C ABI version {lib.pbrdf_abi_version()}, expected {ABI_VERSION}: "
+                              "reinstall pbrdf_mitsuba")
+        lib.pbrdf_last_error.argtypes = [ctypes.c_char_p, ctypes.c_size_t]
+        lib.pbrdf_last_error.restype = ctypes.c_size_t
+        lib.pbrdf_result_description.argtypes = [ctypes.c_uint32]
+        lib.pbrdf_result_description.restype = ctypes.c_char_p
         lib.pbrdf_options_default.restype = _Options
-        lib.pbrdf_bsdf_new.argtypes = [ctypes.c_char_p, ctypes.POINTER(_Options), ctypes.POINTER(ctypes.c_void_p),
-                                       ctypes.c_char_p, ctypes.c_size_t]
+        lib.pbrdf_bsdf_new.argtypes = [ctypes.c_char_p, ctypes.POINTER(_Options), ctypes.POINTER(ctypes.c_void_p)]
         lib.pbrdf_bsdf_info.argtypes = [ctypes.c_void_p, ctypes.POINTER(_Info)]
         lib.pbrdf_bsdf_free.argtypes = [ctypes.c_void_p]
+        lib.pbrdf_bsdf_warning_count.argtypes = [ctypes.c_void_p]
+        lib.pbrdf_bsdf_warning_count.restype = ctypes.c_size_t
+        lib.pbrdf_bsdf_warning.argtypes = [ctypes.c_void_p, ctypes.c_size_t]
+        lib.pbrdf_bsdf_warning.restype = ctypes.c_char_p
         lib.pbrdf_eval_batch.argtypes = [ctypes.c_void_p, ctypes.POINTER(_Batch), ctypes.c_uint32, _FP]
-        lib.pbrdf_bsdf_error.argtypes = [ctypes.c_void_p, ctypes.c_char_p, ctypes.c_size_t]
-        if lib.pbrdf_abi_version() != 2:
-            raise ImportError(f"{library_path()}: C ABI version {lib.pbrdf_abi_version()}, expected 2")
         _lib = lib
     return _lib
+
+
+def check(code: int, what: str) -> None:
+    """Raises CoreError with the core's message (naming the file and the
+    problem) unless ``code`` is PBRDF_RESULT_OK."""
+    if code != 0:
+        lib = library()
+        msg = ctypes.create_string_buffer(2048)
+        lib.pbrdf_last_error(msg, len(msg))
+        desc = lib.pbrdf_result_description(code).decode()
+        raise CoreError(f"{msg.value.decode(errors='replace') or desc} ({desc}, in {what})", code)
 
 
 class Bsdf:
@@ -61,34 +90,52 @@ class Bsdf:
 
     def __init__(self, filename, wavelength: float | None = None, polarized: bool = True,
                  alpha_sample: float | str = 0.1, precision: str = "single"):
-        lib = _core()
+        lib = library()
         o = lib.pbrdf_options_default()
-        o.wavelength = -1.0 if wavelength is None else float(wavelength)
+        if wavelength is not None:
+            o.wavelength = float(wavelength)
+            if o.wavelength == 0.0:  # the C ABI's "all wavelengths"
+                raise ValueError(f"{filename}: wavelength must be in 360–830 nm, got 0")
         o.polarized = polarized
-        o.alpha_sample = 0.0 if alpha_sample == "auto" else float(alpha_sample)
+        if alpha_sample != "auto":
+            o.alpha_sample = float(alpha_sample)
+            if o.alpha_sample == 0.0:  # the C ABI's "auto"
+                raise ValueError(f"{filename}: alpha_sample must be positive or 'auto', got 0")
+        else:
+            o.alpha_sample = 0.0
+        if precision not in ("single", "half"):
+            raise ValueError(f"{filename}: precision must be 'single' or 'half', got {precision!r}")
         o.precision = {"single": 0, "half": 1}[precision]
         self._h = ctypes.c_void_p()
-        msg = ctypes.create_string_buffer(2048)
-        if lib.pbrdf_bsdf_new(str(filename).encode(), ctypes.byref(o), ctypes.byref(self._h), msg, len(msg)) != 0:
-            raise ValueError(msg.value.decode())
+        code = lib.pbrdf_bsdf_new(str(filename).encode(), ctypes.byref(o), ctypes.byref(self._h))
+        if code != 0:
+            self._h = None
+            check(code, "pbrdf_bsdf_new")
         info = _Info()
-        lib.pbrdf_bsdf_info(self._h, ctypes.byref(info))
+        check(lib.pbrdf_bsdf_info(self._h, ctypes.byref(info)), "pbrdf_bsdf_info")
         self.info = {name: getattr(info, name) for name, _ in _Info._fields_}
+        self.info["shape"] = tuple(info.shape)
+        self.warnings = [lib.pbrdf_bsdf_warning(self._h, i).decode()
+                         for i in range(lib.pbrdf_bsdf_warning_count(self._h))]
         self.shape = tuple(info.shape)
         self.values_per_query = info.values_per_query
         self.polarized = polarized
+        self.fixed_wavelength = wavelength is not None
 
     def __del__(self):
         if getattr(self, "_h", None):
-            _core().pbrdf_bsdf_free(self._h)
+            library().pbrdf_bsdf_free(self._h)
 
     def eval(self, wi, wo, wavelengths=None, mode: int = RADIANCE) -> np.ndarray:
-        """BSDF·cosθo for local directions wi, wo (3, n): (n, 4, 4, channels)
-        when polarized, else (n, channels)."""
+        """BSDF·cosθo for local directions wi, wo (3, n) at ``wavelengths``
+        (nm, broadcast to (4, n); needed unless the BSDF has a fixed
+        wavelength): (n, 4, 4, channels) when polarized, else (n, channels)."""
         wi = np.ascontiguousarray(wi, np.float32)
         wo = np.ascontiguousarray(wo, np.float32)
         n = wi.shape[1]
-        wl = np.ascontiguousarray(np.broadcast_to(550.0 if wavelengths is None else wavelengths, (4, n)), np.float32)
+        if wavelengths is None and not self.fixed_wavelength:
+            raise ValueError("Bsdf.eval: wavelengths are needed (the BSDF renders all bands)")
+        wl = np.ascontiguousarray(np.broadcast_to(0.0 if wavelengths is None else wavelengths, (4, n)), np.float32)
         q = _Batch()
         q.n = n
         for k in range(3):
@@ -97,10 +144,6 @@ class Bsdf:
         for k in range(4):
             q.wavelengths[k] = wl[k].ctypes.data_as(_FP)
         out = np.empty((self.values_per_query, n), np.float32)
-        r = _core().pbrdf_eval_batch(self._h, ctypes.byref(q), mode, out.ctypes.data_as(_FP))
-        if r != 0:
-            msg = ctypes.create_string_buffer(2048)
-            _core().pbrdf_bsdf_error(self._h, msg, len(msg))
-            raise RuntimeError(msg.value.decode() or f"pbrdf_eval_batch failed with code {r}")
+        check(library().pbrdf_eval_batch(self._h, ctypes.byref(q), mode, out.ctypes.data_as(_FP)), "pbrdf_eval_batch")
         ch = self.values_per_query // (16 if self.polarized else 1)
         return out.T.reshape((n, 4, 4, ch) if self.polarized else (n, ch))

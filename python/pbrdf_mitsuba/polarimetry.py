@@ -9,9 +9,7 @@ import warnings
 
 import numpy as np
 
-from . import library_path
-
-_lib = None
+from .core import check, library
 
 
 class _DesignInfo(ctypes.Structure):
@@ -20,22 +18,16 @@ class _DesignInfo(ctypes.Structure):
 
 
 def _core():
-    global _lib
-    if _lib is None:
-        lib = ctypes.CDLL(library_path())
+    lib = library()
+    if not getattr(lib, "_pbrdf_rig_bound", False):
         P, D, F = ctypes.c_void_p, ctypes.c_double, ctypes.POINTER(ctypes.c_float)
         lib.pbrdf_design_new.argtypes = [ctypes.POINTER(D), ctypes.c_size_t, D, D, D, D, ctypes.POINTER(P)]
         lib.pbrdf_design_info.argtypes = [P, ctypes.POINTER(_DesignInfo)]
         lib.pbrdf_design_solve.argtypes = [P, ctypes.c_size_t, F, F]
         lib.pbrdf_design_free.argtypes = [P]
         lib.pbrdf_azzam_solve.argtypes = [ctypes.POINTER(D), ctypes.c_size_t, D, D, D, ctypes.c_size_t, F, F]
-        _lib = lib
-    return _lib
-
-
-def _check(code: int, what: str) -> None:
-    if code != 0:
-        raise ValueError(f"pbrdf core: {what} failed with code {code}")
+        lib._pbrdf_rig_bound = True
+    return lib
 
 
 def retarder_angles(k: int, jitter_deg: float = 0.0, seed: int = 0) -> np.ndarray:
@@ -61,10 +53,10 @@ class Design:
         self.ratio, self.delta_light, self.delta_camera = ratio, delta_light, delta_camera
         lib = _core()
         self._h = ctypes.c_void_p()
-        _check(lib.pbrdf_design_new(self.thetas.ctypes.data_as(ctypes.POINTER(ctypes.c_double)), len(self.thetas),
+        check(lib.pbrdf_design_new(self.thetas.ctypes.data_as(ctypes.POINTER(ctypes.c_double)), len(self.thetas),
                                     ratio, delta_light, delta_camera, rcond, ctypes.byref(self._h)), "design_new")
         info = _DesignInfo()
-        _check(lib.pbrdf_design_info(self._h, ctypes.byref(info)), "design_info")
+        check(lib.pbrdf_design_info(self._h, ctypes.byref(info)), "design_info")
         self.rank, self.condition = int(info.rank), float(info.condition)
         self.singular_values = np.array(info.singular_values[:])
         if warn and self.rank < 16:
@@ -87,7 +79,7 @@ class Design:
         n = f.size // len(self.thetas)
         out = np.empty(f.shape[:-1] + (4, 4), np.float32)
         fp = ctypes.POINTER(ctypes.c_float)
-        _check(_core().pbrdf_design_solve(self._h, n, f.ctypes.data_as(fp), out.ctypes.data_as(fp)), "design_solve")
+        check(_core().pbrdf_design_solve(self._h, n, f.ctypes.data_as(fp), out.ctypes.data_as(fp)), "design_solve")
         return out
 
 
@@ -97,7 +89,7 @@ def azzam(thetas, f, ratio: float = 5.0, delta_light: float = np.pi / 2, delta_c
     f = np.ascontiguousarray(f, dtype=np.float32)
     out = np.empty(f.shape[:-1] + (4, 4), np.float32)
     fp = ctypes.POINTER(ctypes.c_float)
-    _check(_core().pbrdf_azzam_solve(thetas.ctypes.data_as(ctypes.POINTER(ctypes.c_double)), len(thetas), ratio,
+    check(_core().pbrdf_azzam_solve(thetas.ctypes.data_as(ctypes.POINTER(ctypes.c_double)), len(thetas), ratio,
                                      delta_light, delta_camera, f.size // len(thetas), f.ctypes.data_as(fp),
                                      out.ctypes.data_as(fp)), "azzam_solve")
     return out

@@ -6,6 +6,7 @@ use crate::rusinkiewicz;
 use crate::sampling::Proxy;
 use crate::spectral::{band_luminance_weights, band_srgb_weights};
 use crate::storage::{Layout, Precision};
+use crate::shared;
 use crate::table::{validate, Table};
 use glam::DVec3;
 use std::sync::Arc;
@@ -44,7 +45,12 @@ pub struct Pbrdf {
     proxy: Proxy,
     /// Per band, the weights of each colour channel (Rgb/Mono).
     band_weights: Vec<[f64; 3]>,
+    warnings: Vec<String>,
 }
+
+/// Wavelengths Mitsuba's spectral variants render (nm), which a fixed
+/// `wavelength` must lie in.
+pub const VISIBLE: (f32, f32) = (360.0, 830.0);
 
 /// A direction as given by the caller, made unit length; `None` for
 /// NaN/Inf/zero input. Subnormal components count as zero whatever the
@@ -63,15 +69,26 @@ impl Pbrdf {
     /// with every other BSDF of the process that needs the same).
     pub fn open(path: &std::path::Path, options: Options) -> crate::error::Result<Pbrdf> {
         Self::check(&options)?;
-        let layout = {
-            let stored = Table::open_shared(path, None)?;
-            Layout {
-                entries: if options.polarized { 16 } else { 1 },
-                bands: options.wavelength.map_or((0, stored.bands.len()), |l| stored.bands_for(l as f64)),
-                precision: options.precision,
+        let stored = shared::open(path)?;
+        let mut warnings = stored.warnings.clone();
+        if let Some(l) = options.wavelength {
+            let b = stored.bands.values();
+            let (lo, hi) = (b[0], b[b.len() - 1]);
+            if (l as f64) < lo || l as f64 > hi {
+                let used = if (l as f64) < lo { lo } else { hi };
+                warnings.push(format!(
+                    "wavelength {l} nm lies outside the table's bands ({lo}–{hi} nm): the {used} nm band is used (constant extrapolation)"
+                ));
             }
+        }
+        let layout = Layout {
+            entries: if options.polarized { 16 } else { 1 },
+            bands: options.wavelength.map_or((0, stored.bands.len()), |l| stored.bands_for(l as f64)),
+            precision: options.precision,
         };
-        Pbrdf::new(Table::open_shared(path, Some(layout))?, options)
+        let mut bsdf = Pbrdf::new(shared::in_layout(&stored, layout)?, options)?;
+        bsdf.warnings = warnings;
+        Ok(bsdf)
     }
 
     fn check(options: &Options) -> crate::error::Result<()> {
@@ -81,8 +98,11 @@ impl Pbrdf {
             }
         }
         if let Some(w) = options.wavelength {
-            if !(w.is_finite() && w > 0.0) {
-                return Err(crate::error::Error::argument(format!("wavelength must be a positive number of nm, got {w}")));
+            if !(VISIBLE.0..=VISIBLE.1).contains(&w) {
+                return Err(crate::error::Error::argument(format!(
+                    "wavelength must be in Mitsuba's spectral range {}–{} nm, got {w}",
+                    VISIBLE.0, VISIBLE.1
+                )));
             }
         }
         Ok(())
@@ -101,11 +121,18 @@ impl Pbrdf {
         };
         let proxy = match options.alpha_sample {
             Some(a) => Proxy::new(a as f64),
-            None => Proxy::fit(&table),
+            None => Proxy::fit(&table)?,
         };
-        Ok(Pbrdf { proxy, table, options, band_weights })
+        let warnings = table.warnings.clone();
+        Ok(Pbrdf { proxy, table, options, band_weights, warnings })
     }
 
+    /// What the user should know about this BSDF (implicit grids, clamped wavelength).
+    pub fn warnings(&self) -> &[String] {
+        &self.warnings
+    }
+
+    /// The sampling proxy in use.
     pub fn proxy(&self) -> &Proxy {
         &self.proxy
     }

@@ -6,6 +6,7 @@ use std::fmt;
 use std::path::{Path, PathBuf};
 
 #[derive(Debug, Clone, PartialEq, Eq)]
+/// What kind of failure an `Error` is (each maps to one C ABI result code).
 pub enum ErrorKind {
     /// The file could not be opened or mapped.
     Io,
@@ -15,9 +16,12 @@ pub enum ErrorKind {
     Table,
     /// A caller passed an invalid argument.
     Argument,
+    /// The file changed on disk (truncated, rewritten) after it was loaded.
+    Changed,
 }
 
 #[derive(Debug, Clone)]
+/// An error with the file it concerns (if any) and what went wrong.
 pub struct Error {
     pub kind: ErrorKind,
     pub path: Option<PathBuf>,
@@ -25,6 +29,7 @@ pub struct Error {
 }
 
 impl Error {
+    /// An error of `kind`, about `path` when there is one.
     pub fn new(kind: ErrorKind, path: Option<&Path>, message: impl Into<String>) -> Self {
         Error { kind, path: path.map(Path::to_path_buf), message: message.into() }
     }
@@ -33,6 +38,9 @@ impl Error {
     }
     pub fn table(path: &Path, message: impl Into<String>) -> Self {
         Self::new(ErrorKind::Table, Some(path), message)
+    }
+    pub fn io(path: &Path, e: &std::io::Error) -> Self {
+        Self::new(ErrorKind::Io, Some(path), e.to_string())
     }
     pub fn argument(message: impl Into<String>) -> Self {
         Self::new(ErrorKind::Argument, None, message)

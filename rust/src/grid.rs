@@ -16,6 +16,7 @@ pub enum Spacing {
     Irregular,
 }
 
+/// A grid axis: strictly increasing finite node values.
 #[derive(Debug, Clone)]
 pub struct Axis {
     values: Vec<f64>,
@@ -29,6 +30,59 @@ pub struct Axis {
 pub struct Cell {
     pub index: usize,
     pub t: f64,
+}
+
+/// The four axes of a pBRDF table, in storage order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TableAxis {
+    PhiD,
+    ThetaD,
+    ThetaH,
+    Wavelength,
+}
+
+impl TableAxis {
+    pub const ALL: [TableAxis; 4] = [TableAxis::PhiD, TableAxis::ThetaD, TableAxis::ThetaH, TableAxis::Wavelength];
+
+    /// The TensorFile field holding this axis's nodes.
+    pub fn field(self) -> &'static str {
+        match self {
+            TableAxis::PhiD => "phi_d",
+            TableAxis::ThetaD => "theta_d",
+            TableAxis::ThetaH => "theta_h",
+            TableAxis::Wavelength => "wvls",
+        }
+    }
+
+    /// The KAIST dataset's grid of `n` nodes, used when a file has no grid
+    /// field: φd uniform on [−π, π], θd uniform on [0, π/2], θh =
+    /// (i/(n−1))²·π/2 (Matusik's mapping), bands 450–650 nm. Angles are
+    /// rounded to f32 as if they had been stored in the file, so a grid this
+    /// large can be invalid (nodes rounding to equal values): an error.
+    pub fn implicit(self, n: usize) -> Result<Axis, String> {
+        let denom = (n.max(2) - 1) as f64;
+        let f = |i: usize| -> f64 {
+            let u = i as f64 / denom;
+            match self {
+                TableAxis::PhiD => (-PI + 2.0 * PI * u) as f32 as f64,
+                TableAxis::ThetaD => (FRAC_PI_2 * u) as f32 as f64,
+                TableAxis::ThetaH => (FRAC_PI_2 * u * u) as f32 as f64,
+                TableAxis::Wavelength if n == 5 => [450.0, 500.0, 550.0, 600.0, 650.0][i],
+                TableAxis::Wavelength => 450.0 + 200.0 * u,
+            }
+        };
+        Axis::new((0..n).map(f).collect()).map_err(|e| format!("the implicit {} grid of {n} nodes is invalid: {e}", self.field()))
+    }
+
+    /// How `implicit` lays out the nodes (for the user's log).
+    pub fn implicit_description(self) -> &'static str {
+        match self {
+            TableAxis::PhiD => "φd uniform on [-π, π]",
+            TableAxis::ThetaD => "θd uniform on [0, π/2]",
+            TableAxis::ThetaH => "θh = (i/(N-1))²·π/2",
+            TableAxis::Wavelength => "bands 450–650 nm",
+        }
+    }
 }
 
 impl Axis {
@@ -70,22 +124,6 @@ impl Axis {
             }
         }
         Ok(Axis { values, spacing, inv_step })
-    }
-
-    /// The implicit KAIST grids (SPEC §2).
-    pub fn kaist_phi_d(n: usize) -> Axis {
-        Self::implicit(n, |u| -PI + 2.0 * PI * u)
-    }
-    pub fn kaist_theta_d(n: usize) -> Axis {
-        Self::implicit(n, |u| FRAC_PI_2 * u)
-    }
-    pub fn kaist_theta_h(n: usize) -> Axis {
-        Self::implicit(n, |u| FRAC_PI_2 * u * u)
-    }
-    fn implicit(n: usize, f: impl Fn(f64) -> f64) -> Axis {
-        let denom = (n.max(2) - 1) as f64;
-        // Values are rounded to f32 as if they had been stored in the file.
-        Axis::new((0..n).map(|i| f(i as f64 / denom) as f32 as f64).collect()).expect("implicit grid is valid")
     }
 
     pub fn len(&self) -> usize {
@@ -149,11 +187,23 @@ mod tests {
         Cell { index: i, t: ((x - v[i]) / (v[i + 1] - v[i])).clamp(0.0, 1.0) }
     }
 
+    fn implicit(a: TableAxis, n: usize) -> Axis {
+        a.implicit(n).unwrap()
+    }
+
+    #[test]
+    fn implicit_grids_too_fine_for_f32_are_an_error() {
+        // Neighbouring θd nodes round to the same f32 near π/2 for n ≳ 2·10⁷.
+        let e = TableAxis::ThetaD.implicit(20_000_000).unwrap_err();
+        assert!(e.contains("theta_d") && e.contains("not strictly increasing"), "{e}");
+        assert_eq!(implicit(TableAxis::Wavelength, 5).values(), &[450.0, 500.0, 550.0, 600.0, 650.0]);
+    }
+
     #[test]
     fn detects_spacing() {
-        assert_eq!(Axis::kaist_phi_d(361).spacing(), Spacing::Uniform);
-        assert_eq!(Axis::kaist_theta_d(91).spacing(), Spacing::Uniform);
-        assert_eq!(Axis::kaist_theta_h(91).spacing(), Spacing::Square);
+        assert_eq!(implicit(TableAxis::PhiD, 361).spacing(), Spacing::Uniform);
+        assert_eq!(implicit(TableAxis::ThetaD, 91).spacing(), Spacing::Uniform);
+        assert_eq!(implicit(TableAxis::ThetaH, 91).spacing(), Spacing::Square);
         assert_eq!(Axis::new(vec![0.0, 1.0, 5.0]).unwrap().spacing(), Spacing::Irregular);
     }
 
@@ -167,7 +217,7 @@ mod tests {
 
     #[test]
     fn at_nodes_and_between() {
-        let a = Axis::kaist_theta_h(9);
+        let a = implicit(TableAxis::ThetaH, 9);
         for (k, &x) in a.values().iter().enumerate() {
             let c = a.locate(x);
             // A node is reached from the cell below it, with weight 1.
@@ -189,9 +239,9 @@ mod tests {
         #[test]
         fn matches_linear_scan(x in -4.0f64..4.0, which in 0usize..4) {
             let a = match which {
-                0 => Axis::kaist_phi_d(22),
-                1 => Axis::kaist_theta_d(9),
-                2 => Axis::kaist_theta_h(91),
+                0 => implicit(TableAxis::PhiD, 22),
+                1 => implicit(TableAxis::ThetaD, 9),
+                2 => implicit(TableAxis::ThetaH, 91),
                 _ => Axis::new(vec![-1.0, -0.5, 0.1, 0.2, 3.0]).unwrap(),
             };
             let c = a.locate(x);

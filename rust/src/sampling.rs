@@ -118,7 +118,7 @@ impl Proxy {
     /// GGX weight is the lobe's share of the reflectance at normal incidence.
     /// Reads a coarse subset of the nodes (≤ 16 φd × the θd ≤ 0.2 rad nodes ×
     /// θh ≤ 1.2 rad), so it touches a small part of a mapped table.
-    pub fn fit(table: &Table) -> Proxy {
+    pub fn fit(table: &Table) -> crate::error::Result<Proxy> {
         let (np, nd, nh) = (table.phi_d.len(), table.theta_d.len(), table.theta_h.len());
         let mut samples = Vec::new();
         let nd_fit = table.theta_d.values().iter().take_while(|&&t| t <= 0.2).count().clamp(1, nd);
@@ -126,7 +126,7 @@ impl Proxy {
             for d in 0..nd_fit {
                 for h in 0..nh {
                     let th = table.theta_h.values()[h];
-                    let m = table.node_m00(p, d, h) as f64;
+                    let m = table.node_m00(p, d, h)? as f64;
                     if th <= 1.2 && m.is_finite() {
                         samples.push((th.cos(), m.max(0.0)));
                     }
@@ -187,7 +187,7 @@ impl Proxy {
         let diffuse = PI * c;
         let w = if spec + diffuse > 0.0 { diffuse / (spec + diffuse) } else { 1.0 };
         let cosine_weight = (w as f32).clamp(FIT_COSINE_WEIGHT.0, FIT_COSINE_WEIGHT.1);
-        Proxy { ggx: Ggx { alpha }, cosine_weight }
+        Ok(Proxy { ggx: Ggx { alpha }, cosine_weight })
     }
 
     /// A direction for `wi`; may lie below the horizon (then its pdf is 0).
@@ -259,8 +259,8 @@ mod tests {
 
     /// A table c + s·D_α(θh) on the KAIST grids.
     fn lobe_table(alpha: f64, c: f32, s: f32) -> Table {
-        use crate::grid::Axis;
-        let (phi, td, th) = (Axis::kaist_phi_d(8), Axis::kaist_theta_d(12), Axis::kaist_theta_h(40));
+        use crate::grid::{Axis, TableAxis};
+        let (phi, td, th) = (TableAxis::PhiD.implicit(8).unwrap(), TableAxis::ThetaD.implicit(12).unwrap(), TableAxis::ThetaH.implicit(40).unwrap());
         let bands = Axis::new(vec![500.0, 600.0]).unwrap();
         let mut v = Vec::new();
         for _ in phi.values() {
@@ -283,13 +283,13 @@ mod tests {
             // s·D_α reflects ≈ 4s at normal incidence (wo = 2θh): s = 0.25
             // reflects ≈ 1 (less for broad lobes, which lose wo below the
             // horizon), against the diffuse term's 0.05π ≈ 0.16.
-            let p = Proxy::fit(&lobe_table(alpha, 0.05, 0.25));
+            let p = Proxy::fit(&lobe_table(alpha, 0.05, 0.25)).unwrap();
             assert!((p.ggx.alpha / alpha - 1.0).abs() < 0.05, "alpha {alpha}: fitted {}", p.ggx.alpha);
             assert!(p.cosine_weight > 0.12 && p.cosine_weight < 0.3, "alpha {alpha}: weight {}", p.cosine_weight);
         }
         // Purely diffuse: the cosine lobe takes the largest weight allowed.
-        assert_eq!(Proxy::fit(&lobe_table(0.1, 0.3, 0.0)).cosine_weight, FIT_COSINE_WEIGHT.1);
-        assert_eq!(Proxy::fit(&lobe_table(0.1, 0.0, 1.0)).cosine_weight, FIT_COSINE_WEIGHT.0);
+        assert_eq!(Proxy::fit(&lobe_table(0.1, 0.3, 0.0)).unwrap().cosine_weight, FIT_COSINE_WEIGHT.1);
+        assert_eq!(Proxy::fit(&lobe_table(0.1, 0.0, 1.0)).unwrap().cosine_weight, FIT_COSINE_WEIGHT.0);
     }
 
     #[test]

@@ -1,16 +1,15 @@
-//! How a table's matrix entries are held in memory: read straight from the
-//! file mapping (zero-copy; pages are touched only when a lookup reaches
-//! them), or converted once into what a scene needs — intensity only, the
-//! bands around a fixed wavelength, half precision.
-//!
-//! A mapped table is checked for infinite entries lazily, one (φd, θd) row
-//! at a time on first use, so that opening a 1 GB table does not read it.
+//! How a table's matrix entries are held in memory: read through a row
+//! cache from the file (single-precision files: only the rows lookups reach
+//! are read, each checked on first use), or converted once into what a
+//! scene needs — intensity only, the bands around a fixed wavelength, half
+//! precision — in one parallel pass over the file's rows.
 
+use crate::error::Error;
+use crate::row_cache::RowCache;
 use half::f16;
-use memmap2::Mmap;
-use std::sync::atomic::{AtomicU8, Ordering};
-use std::sync::Arc;
+use rayon::prelude::*;
 
+/// The element type a table is held in.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Precision {
     Single,
@@ -34,16 +33,39 @@ impl Layout {
     }
 }
 
-const UNCHECKED: u8 = 0;
-const FINITE: u8 = 1;
-const INFINITE: u8 = 2;
+/// Why entries cannot be served or converted; element indices are in the
+/// source's storage order.
+#[derive(Debug)]
+pub(crate) enum Fault {
+    /// Element `i` is infinite.
+    Infinite(usize),
+    /// Element `i` holds a value the target precision cannot hold.
+    Unrepresentable(usize, f32),
+    /// The file could not be read as loaded (changed on disk, I/O error).
+    Read(Error),
+    /// An earlier read of this part failed (its error was reported then).
+    Failed,
+}
+
+/// `Err(Infinite)` with the index (offset by `start`) of the first infinite value.
+pub(crate) fn first_infinite(v: &[f32], start: usize) -> Result<(), Fault> {
+    match v.iter().position(|x| x.is_infinite()) {
+        Some(k) => Err(Fault::Infinite(start + k)),
+        None => Ok(()),
+    }
+}
 
 pub(crate) enum Storage {
-    /// Little-endian f32 inside the file mapping; `rows[r]` records whether
-    /// row `r` (`row_len` elements) was checked for infinite values.
-    Mapped { map: Arc<Mmap>, offset: usize, len: usize, row_len: usize, rows: Box<[AtomicU8]> },
+    /// Little-endian f32 rows read from the file on first use.
+    Cached(RowCache),
     Single(Vec<f32>),
     Half(Vec<f16>),
+}
+
+/// The entries of a table in memory, in storage order.
+pub enum Entries<'a> {
+    Single(&'a [f32]),
+    Half(&'a [f16]),
 }
 
 /// An element type of the in-memory forms.
@@ -64,122 +86,133 @@ impl Elem for f16 {
 }
 
 impl Storage {
-    pub(crate) fn mapped(map: Arc<Mmap>, offset: usize, len: usize, row_len: usize) -> Storage {
-        let rows = (0..len.div_ceil(row_len.max(1))).map(|_| AtomicU8::new(UNCHECKED)).collect();
-        Storage::Mapped { map, offset, len, row_len, rows }
-    }
-
-    /// The f32 elements (`Mapped` and `Single`).
-    #[inline]
-    pub(crate) fn f32_slice(&self) -> Option<&[f32]> {
-        match self {
-            // SAFETY: `offset`/`len` were validated against the mapping and
-            // the alignment checked when the view was made (TensorFile::to_f32).
-            Storage::Mapped { map, offset, len, .. } => {
-                Some(unsafe { std::slice::from_raw_parts(map.as_ptr().add(*offset) as *const f32, *len) })
-            }
-            Storage::Single(v) => Some(v),
-            Storage::Half(_) => None,
-        }
-    }
-
     pub(crate) fn len(&self) -> usize {
         match self {
-            Storage::Mapped { len, .. } => *len,
+            Storage::Cached(c) => c.len(),
             Storage::Single(v) => v.len(),
             Storage::Half(v) => v.len(),
         }
     }
 
-    /// Element `i` as f32 (tests and conversions; lookups use the slices).
-    pub(crate) fn get(&self, i: usize) -> f32 {
+    /// Makes the part holding element `i` readable (a no-op unless cached).
+    #[inline(always)]
+    pub(crate) fn ensure(&self, i: usize) -> Result<(), Fault> {
         match self {
-            Storage::Half(v) => v[i].to_f32(),
-            s => s.f32_slice().unwrap()[i],
+            Storage::Cached(c) => c.ensure_row(i),
+            _ => Ok(()),
         }
     }
 
-    /// Bytes held in memory for the entries (0 for the mapping: the page
-    /// cache holds what was touched).
+    /// Element `i` as f32.
+    pub(crate) fn get(&self, i: usize) -> Result<f32, Fault> {
+        Ok(match self {
+            Storage::Cached(c) => {
+                c.ensure_row(i)?;
+                assert!(i < c.len());
+                // SAFETY: in bounds, and its row is READY (see RowCache).
+                unsafe { *c.ptr().add(i) }
+            }
+            Storage::Single(v) => v[i],
+            Storage::Half(v) => v[i].to_f32(),
+        })
+    }
+
+    /// The entries when they are all in memory (`None` for the row cache).
+    pub(crate) fn entries(&self) -> Option<Entries<'_>> {
+        match self {
+            Storage::Cached(_) => None,
+            Storage::Single(v) => Some(Entries::Single(v)),
+            Storage::Half(v) => Some(Entries::Half(v)),
+        }
+    }
+
+    pub(crate) fn cache(&self) -> Option<&RowCache> {
+        match self {
+            Storage::Cached(c) => Some(c),
+            _ => None,
+        }
+    }
+
+    /// Bytes held in memory for converted entries (0 for the row cache,
+    /// which commits memory as rows are read: see `rows_read`).
     pub(crate) fn owned_bytes(&self) -> usize {
         match self {
-            Storage::Mapped { .. } => 0,
+            Storage::Cached(_) => 0,
             Storage::Single(v) => 4 * v.len(),
             Storage::Half(v) => 2 * v.len(),
         }
     }
 
-    /// Lets the OS drop the mapping's pages from this process's memory (after
-    /// the table was copied elsewhere); later reads fault them back in from
-    /// the file. No effect on converted tables.
-    pub(crate) fn release_pages(&self) {
-        if let Storage::Mapped { map, .. } = self {
-            // SAFETY: a read-only private file mapping: MADV_DONTNEED only
-            // drops clean pages, whose content the file still holds.
-            let _ = unsafe { map.unchecked_advise(memmap2::UncheckedAdvice::DontNeed) };
-        }
+    /// Rows of the row cache read so far (0 otherwise).
+    pub(crate) fn rows_read(&self) -> usize {
+        self.cache().map_or(0, RowCache::rows_filled)
     }
 
-    pub(crate) fn is_mapped(&self) -> bool {
-        matches!(self, Storage::Mapped { .. })
-    }
-
-    /// Checks the row holding element `i` on its first use. Returns the
-    /// index of an infinite element of that row, if any.
-    #[inline]
-    pub(crate) fn check_row(&self, i: usize) -> Result<(), usize> {
-        let Storage::Mapped { row_len, rows, .. } = self else { return Ok(()) };
-        let r = i / row_len;
-        match rows[r].load(Ordering::Acquire) {
-            FINITE => Ok(()),
-            INFINITE => Err(self.first_infinite(r).unwrap_or(r * row_len)),
-            _ => self.scan_row(r),
-        }
-    }
-
-    #[cold]
-    fn scan_row(&self, r: usize) -> Result<(), usize> {
-        let Storage::Mapped { rows, .. } = self else { return Ok(()) };
-        // Racing scans of the same row agree; the state only ever moves away from UNCHECKED.
-        match self.first_infinite(r) {
-            None => {
-                rows[r].store(FINITE, Ordering::Release);
-                Ok(())
+    /// Converts full-layout entries (16 per band, `row_nodes` nodes of
+    /// `n_bands` bands per row of `row_len` elements) into `layout`, one
+    /// parallel pass over the rows.
+    pub(crate) fn convert(&self, row_len: usize, n_bands: usize, layout: Layout) -> Result<Storage, Fault> {
+        let (b0, nb, e_out) = (layout.bands.0, layout.bands.1 - layout.bands.0, layout.entries);
+        let node_len = 16 * n_bands;
+        let row_nodes = row_len / node_len;
+        let out_row = row_nodes * nb * e_out;
+        let rows = self.len() / row_len;
+        let fill = |buf: &mut Vec<f32>, r: usize, out: &mut dyn FnMut(usize, usize, f32) -> Result<(), Fault>| {
+            let row: &[f32] = match self {
+                Storage::Cached(c) => {
+                    buf.resize(row_len, 0.0);
+                    c.read_rows(r, buf)?;
+                    buf
+                }
+                Storage::Single(v) => &v[r * row_len..(r + 1) * row_len],
+                Storage::Half(v) => {
+                    buf.clear();
+                    buf.extend(v[r * row_len..(r + 1) * row_len].iter().map(|x| x.to_f32()));
+                    buf
+                }
+            };
+            for h in 0..row_nodes {
+                for b in 0..nb {
+                    for e in 0..e_out {
+                        let i = h * node_len + (b0 + b) * 16 + e;
+                        out((h * nb + b) * e_out + e, r * row_len + i, row[i])?;
+                    }
+                }
             }
-            Some(i) => {
-                rows[r].store(INFINITE, Ordering::Release);
-                Err(i)
+            Ok(())
+        };
+        fn pass<T: Copy + Default + Send>(
+            rows: usize,
+            out_row: usize,
+            fill: &(dyn Fn(&mut Vec<f32>, usize, &mut dyn FnMut(usize, usize, f32) -> Result<(), Fault>) -> Result<(), Fault> + Sync),
+            to: impl Fn(f32) -> Option<T> + Sync,
+        ) -> Result<Vec<T>, Fault> {
+            let mut out = vec![T::default(); rows * out_row];
+            // The first failing row in storage order, so the index reported is the first.
+            let failed = out
+                .par_chunks_mut(out_row.max(1))
+                .enumerate()
+                .map_init(Vec::new, |buf, (r, o)| {
+                    fill(buf, r, &mut |k, src, x| {
+                        if x.is_infinite() {
+                            return Err(Fault::Infinite(src));
+                        }
+                        o[k] = to(x).ok_or(Fault::Unrepresentable(src, x))?;
+                        Ok(())
+                    })
+                })
+                .find_first(Result::is_err);
+            match failed {
+                Some(Err(f)) => Err(f),
+                _ => Ok(out),
             }
         }
-    }
-
-    fn first_infinite(&self, r: usize) -> Option<usize> {
-        let Storage::Mapped { row_len, .. } = self else { return None };
-        let data = self.f32_slice().unwrap();
-        let start = r * row_len;
-        let row = &data[start..(start + row_len).min(data.len())];
-        row.iter().position(|v| v.is_infinite()).map(|k| start + k)
-    }
-
-    /// Rows checked so far (tests: only what lookups reached is read).
-    pub(crate) fn rows_checked(&self) -> usize {
-        match self {
-            Storage::Mapped { rows, .. } => rows.iter().filter(|r| r.load(Ordering::Relaxed) != UNCHECKED).count(),
-            _ => 0,
-        }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn half_elements_round_to_nearest() {
-        let v = [0.1f32, 1.0, 1234.5, 6.0e-5];
-        for x in v {
-            let h = f16::from_f32(x);
-            assert!((h.f32() - x).abs() <= x.abs() * 2f32.powi(-11) + 6e-8, "{x} -> {}", h.f32());
+        match layout.precision {
+            Precision::Single => pass(rows, out_row, &fill, Some).map(Storage::Single),
+            Precision::Half => {
+                let max = f16::MAX.to_f32();
+                pass(rows, out_row, &fill, |x| (x.abs() <= max || x.is_nan()).then(|| f16::from_f32(x))).map(Storage::Half)
+            }
         }
     }
 }

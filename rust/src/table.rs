@@ -1,17 +1,19 @@
 //! A pBRDF table: grids over (φd, θd, θh, λ) and a 4×4 Mueller matrix per
-//! node, with the multilinear lookup of SPEC §3 step 4–5.
+//! node, with the multilinear lookup of the paper's Rusinkiewicz
+//! parameterization (`docs/ARCHITECTURE.md`, "Lookup").
 
-use crate::error::{Error, Result};
-use crate::grid::{Axis, Cell};
+use crate::error::{Error, ErrorKind, Result};
+use crate::grid::{Axis, Cell, TableAxis};
+use crate::row_cache::RowCache;
 use crate::rusinkiewicz::HalfDiff;
-use crate::storage::{Elem, Layout, Precision, Storage};
-use crate::tensor_file::{Dtype, Field, TensorFile};
+use crate::storage::{Elem, Entries, Fault, Layout, Storage};
+use crate::tensor_file::{Dtype, Identity, TensorFile};
 use half::f16;
-use rayon::prelude::*;
-use std::borrow::Cow;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
+/// A table as held in memory, in one `Layout`, with its grids. Shared by
+/// every BSDF that needs the same file in the same layout (`shared`).
 pub struct Table {
     pub path: PathBuf,
     pub phi_d: Axis,
@@ -23,8 +25,11 @@ pub struct Table {
     layout: Layout,
     /// Strides (in elements) of φd, θd, θh and band.
     strides: [usize; 4],
-    /// The first invalid entry a lookup ran into (checked lazily on mapped
-    /// tables); once set, every query through the C ABI reports it.
+    /// The file's identity when it was loaded (None: made in memory).
+    pub(crate) identity: Option<Identity>,
+    /// The first failure a lookup ran into (an infinite entry, or a file
+    /// changed on disk, found when its row is first read); once set, every
+    /// query through the C ABI reports it.
     error: OnceLock<Error>,
     /// Seconds the conversion into this layout took (None: as stored).
     pub converted_in: Option<f64>,
@@ -37,12 +42,15 @@ pub struct Table {
 pub struct Corners {
     offsets: [usize; 8],
     weights: [f32; 8],
+    /// False when a row of the cell could not be read: lookups give zero.
+    readable: bool,
 }
 
 impl Table {
-    /// Opens a table as stored: zero-copy when the file holds aligned
-    /// little-endian f32 (then infinite entries are found lazily, see
-    /// `corners`), converted to f32 otherwise.
+    /// Opens a table as stored. Little-endian f32 entries are read through
+    /// a row cache (only the header and grids are read now; each row is
+    /// read and checked for infinite values on first use); other float
+    /// types are converted to f32 and checked now.
     pub fn open(path: &Path) -> Result<Table> {
         let tf = TensorFile::open(path)?;
         let m = tf
@@ -57,40 +65,46 @@ impl Table {
         if !matches!(m.dtype, Dtype::F16 | Dtype::F32 | Dtype::F64) {
             return Err(Error::table(path, format!("field 'M' has dtype {:?}; expected a float type", m.dtype)));
         }
-        let dims: Vec<usize> = m.shape[..4].iter().map(|&d| d as usize).collect();
-        let mut warnings = Vec::new();
-        let mut grid = |name: &str, n: usize, implicit: fn(usize) -> Axis, what: &str| -> Result<Axis> {
-            match tf.field(name).filter(|f| f.len > 0) {
-                Some(f) => axis_from_field(&tf, f, n, path),
-                None => {
-                    warnings.push(format!(
-                        "grid field '{name}' is {}; using the implicit KAIST grid ({what}, {n} points)",
-                        if tf.field(name).is_some() { "empty" } else { "missing" }
-                    ));
-                    Ok(implicit(n))
+        let mut implicit = Vec::new();
+        let mut axes = Vec::with_capacity(4);
+        for (k, which) in TableAxis::ALL.into_iter().enumerate() {
+            let n = m.shape[k] as usize;
+            let name = which.field();
+            let axis = match tf.field(name).filter(|f| f.len > 0) {
+                Some(f) if f.len != n => {
+                    return Err(Error::table(
+                        path,
+                        format!("grid field '{name}' has {} values (shape {:?}) but 'M' has {n} along that axis", f.len, f.shape),
+                    ))
                 }
-            }
-        };
-        let phi_d = grid("phi_d", dims[0], Axis::kaist_phi_d, "uniform on [-π, π]")?;
-        let theta_d = grid("theta_d", dims[1], Axis::kaist_theta_d, "uniform on [0, π/2]")?;
-        let theta_h = grid("theta_h", dims[2], Axis::kaist_theta_h, "(i/(N-1))²·π/2")?;
-        let bands = grid("wvls", dims[3], kaist_bands, "450–650 nm")?;
-
-        let layout = Layout::full(bands.len());
-        let row_len = theta_h.len() * bands.len() * 16;
-        let data = match tf.to_f32(m) {
-            Cow::Borrowed(s) => {
-                let offset = s.as_ptr() as usize - tf.mapping().as_ptr() as usize;
-                Storage::mapped(tf.mapping(), offset, s.len(), row_len)
-            }
-            Cow::Owned(v) => Storage::Single(v),
-        };
-        let table = Table::from_parts(path, [phi_d, theta_d, theta_h, bands], data, layout, warnings);
-        if let Storage::Single(v) = &table.data {
-            if let Some(i) = v.par_iter().position_any(|v| v.is_infinite()) {
-                return Err(table.infinite_entry(i));
-            }
+                Some(f) => Axis::new(tf.convert_f64(f)?),
+                None => {
+                    implicit.push(format!("{name} ({}, {n} nodes)", which.implicit_description()));
+                    which.implicit(n)
+                }
+            };
+            axes.push(axis.map_err(|e| Error::table(path, format!("grid field '{name}': {e}")))?);
         }
+        let warnings = if implicit.is_empty() {
+            vec![]
+        } else {
+            vec![format!("no grid field for {}: using the implicit KAIST grid", implicit.join(", "))]
+        };
+        let axes: [Axis; 4] = axes.try_into().map_err(|_| Error::table(path, "expected 4 grids"))?;
+        let row_len = axes[2].len() * axes[3].len() * 16;
+        let data = if m.dtype == Dtype::F32 {
+            Storage::Cached(RowCache::new(tf.source(), m.offset, m.len, row_len)?)
+        } else {
+            let v = tf.convert_f32(m)?;
+            if let Some(i) = v.iter().position(|x| x.is_infinite()) {
+                let layout = Layout::full(axes[3].len());
+                return Err(Table::from_parts(path, axes, Storage::Single(vec![]), layout, vec![]).infinite_entry(i));
+            }
+            Storage::Single(v)
+        };
+        let layout = Layout::full(axes[3].len());
+        let mut table = Table::from_parts(path, axes, data, layout, warnings);
+        table.identity = Some(tf.source().identity());
         Ok(table)
     }
 
@@ -119,85 +133,37 @@ impl Table {
             data,
             layout,
             strides: [s_phi, s_td, s_th, s_band],
+            identity: None,
             error: OnceLock::new(),
             converted_in: None,
             warnings,
         }
     }
 
-    /// This table converted to `layout` (relative to this table's bands), in
-    /// parallel. Fails on an infinite entry, or one that half precision
-    /// cannot hold, naming its index.
+    /// This table (in its full layout) converted to `layout`, in parallel.
+    /// Fails on an infinite entry, one that half precision cannot hold, or
+    /// a file changed on disk, naming the file (and the entry's index).
     pub fn convert(&self, layout: Layout) -> Result<Table> {
         let (b0, b1) = layout.bands;
-        if layout.entries != 1 && layout.entries != 16 || b0 >= b1 || b1 > self.bands.len() || self.layout.entries < layout.entries {
+        if layout.entries != 1 && layout.entries != 16 || b0 >= b1 || b1 > self.bands.len() || self.layout != Layout::full(self.bands.len()) {
             return Err(Error::argument(format!("invalid layout {layout:?} for a table with {} bands", self.bands.len())));
         }
         let start = std::time::Instant::now();
-        let (e_out, nb) = (layout.entries, b1 - b0);
-        let n_nodes = self.phi_d.len() * self.theta_d.len() * self.theta_h.len();
-        // One parallel pass straight into the target precision; a failure is
-        // the source index of an infinite value or one the target cannot hold.
-        fn fill<T: Copy + Default + Send>(
-            raw: std::result::Result<&[f32], &[f16]>,
-            n_nodes: usize,
-            (nb, e_out): (usize, usize),
-            src: impl Fn(usize, usize) -> usize + Sync,
-            to: impl Fn(f32) -> Option<T> + Sync,
-        ) -> std::result::Result<Vec<T>, (usize, f32)> {
-            let per_node = nb * e_out;
-            let mut out = vec![T::default(); n_nodes * per_node];
-            out.par_chunks_mut(per_node * 64).enumerate().try_for_each(|(c, chunk)| {
-                for (k, node_out) in chunk.chunks_mut(per_node).enumerate() {
-                    for b in 0..nb {
-                        let base = src(c * 64 + k, b);
-                        for e in 0..e_out {
-                            let x = match raw {
-                                Ok(v) => v[base + e],
-                                Err(v) => v[base + e].to_f32(),
-                            };
-                            node_out[b * e_out + e] = if x.is_infinite() { None } else { to(x) }.ok_or((base + e, x))?;
-                        }
-                    }
-                }
-                Ok(())
-            })?;
-            Ok(out)
-        }
-        let src = |node: usize, b: usize| node * self.strides[2] + (b0 + b) * self.strides[3];
-        let shape = (nb, e_out);
-        let data = match layout.precision {
-            Precision::Single => fill(self.raw(), n_nodes, shape, src, Some).map(Storage::Single),
-            Precision::Half => {
-                let max = f16::MAX.to_f32();
-                fill(self.raw(), n_nodes, shape, src, |x| (x.abs() <= max || x.is_nan()).then(|| f16::from_f32(x)))
-                    .map(Storage::Half)
-            }
-        }
-        .map_err(|(i, x)| {
-            if x.is_infinite() {
-                self.infinite_entry(i)
-            } else {
-                Error::table(
-                    &self.path,
-                    format!(
-                        "precision 'half' cannot hold the value {x} of field 'M' at index {:?} (largest: 65504); use precision 'single'",
-                        self.unravel(i)
-                    ),
-                )
-            }
-        })?;
+        let data = self.data.convert(self.strides[1], self.bands.len(), layout).map_err(|f| self.describe(f))?;
         let bands = Axis::new(self.bands.values()[b0..b1].to_vec()).expect("a sub-range of a valid grid");
         let axes = [self.phi_d.clone(), self.theta_d.clone(), self.theta_h.clone(), bands];
         let mut t = Table::from_parts(&self.path, axes, data, layout, self.warnings.clone());
+        t.identity = self.identity;
         t.converted_in = Some(start.elapsed().as_secs_f64());
         Ok(t)
     }
 
+    /// Grid sizes of φd, θd, θh and the kept bands.
     pub fn shape(&self) -> [usize; 4] {
         [self.phi_d.len(), self.theta_d.len(), self.theta_h.len(), self.bands.len()]
     }
 
+    /// What of the file this table holds.
     pub fn layout(&self) -> Layout {
         self.layout
     }
@@ -208,10 +174,11 @@ impl Table {
     }
 
     /// Element `i` of the entries in storage order (tests and tools).
-    pub fn value(&self, i: usize) -> f32 {
-        self.data.get(i)
+    pub fn value(&self, i: usize) -> Result<f32> {
+        self.data.get(i).map_err(|f| self.record(f))
     }
 
+    /// Number of entries held (nodes × kept bands × kept entries).
     pub fn len(&self) -> usize {
         self.data.len()
     }
@@ -220,45 +187,50 @@ impl Table {
         self.data.len() == 0
     }
 
-    pub fn is_zero_copy(&self) -> bool {
-        self.data.is_mapped()
+    /// Whether entries are read from the file as lookups reach them (the
+    /// file as stored, single precision), rather than converted at load.
+    pub fn is_read_on_demand(&self) -> bool {
+        self.data.cache().is_some()
     }
 
-    /// Bytes the converted entries occupy (0 when read from the mapping).
+    /// Bytes the converted entries occupy (0 when read on demand).
     pub fn owned_bytes(&self) -> usize {
         self.data.owned_bytes()
     }
 
-    /// (φd, θd) rows of a mapped table read so far.
-    pub fn rows_checked(&self) -> usize {
-        self.data.rows_checked()
+    /// (φd, θd) rows read on demand so far.
+    pub fn rows_read(&self) -> usize {
+        self.data.rows_read()
     }
 
     /// M00 at a node, averaged over the kept bands (NaN if any band is NaN).
-    pub fn node_m00(&self, phi_d: usize, theta_d: usize, theta_h: usize) -> f32 {
+    pub fn node_m00(&self, phi_d: usize, theta_d: usize, theta_h: usize) -> Result<f32> {
         let [sp, sd, sh, sb] = self.strides;
         let base = phi_d * sp + theta_d * sd + theta_h * sh;
         let n = self.bands.len();
-        (0..n).map(|b| self.data.get(base + b * sb)).sum::<f32>() / n as f32
+        let mut sum = 0.0;
+        for b in 0..n {
+            sum += self.value(base + b * sb)?;
+        }
+        Ok(sum / n as f32)
     }
 
-    /// Checks every entry of a mapped table now (before handing all of it to
-    /// another implementation of the lookup, e.g. a JIT backend).
-    pub fn check_all(&self) -> Result<()> {
+    /// The entries as one array in memory, checked, for a copy elsewhere
+    /// (e.g. a JIT backend's lookup): `Ok(None)` when they are in memory
+    /// already (`entries`); otherwise read from the file now, in parallel.
+    pub fn read_all(&self) -> Result<Option<Vec<f32>>> {
         if let Some(e) = self.error() {
             return Err(e.clone());
         }
-        let row = self.strides[1];
-        if let Some(i) = (0..self.len().div_ceil(row)).into_par_iter().find_map_first(|r| self.data.check_row(r * row).err()) {
-            let _ = self.error.set(self.infinite_entry(i));
-            return Err(self.infinite_entry(i));
+        match self.data.cache() {
+            None => Ok(None),
+            Some(c) => c.read_all().map(Some).map_err(|f| self.describe(f)),
         }
-        Ok(())
     }
 
-    /// See `Storage::release_pages`.
-    pub fn release_pages(&self) {
-        self.data.release_pages()
+    /// The entries in storage order, when they are held in memory.
+    pub fn entries_in_memory(&self) -> Option<Entries<'_>> {
+        self.data.entries()
     }
 
     /// Strides (in elements) of φd, θd, θh and band.
@@ -266,15 +238,7 @@ impl Table {
         self.strides
     }
 
-    /// The entries in storage order: f32 (`Ok`) or f16 (`Err`).
-    pub fn raw(&self) -> std::result::Result<&[f32], &[f16]> {
-        match &self.data {
-            Storage::Half(v) => Err(v),
-            s => Ok(s.f32_slice().unwrap()),
-        }
-    }
-
-    /// The invalid entry a lookup ran into, if any.
+    /// The failure a lookup ran into, if any.
     pub fn error(&self) -> Option<&Error> {
         self.error.get()
     }
@@ -292,9 +256,32 @@ impl Table {
         Error::table(&self.path, format!("field 'M' holds an infinite value at index {:?}", self.unravel(i)))
     }
 
-    /// The spatial cell of a Rusinkiewicz triple (shared by all bands). On a
-    /// mapped table, the rows it reaches are checked on first use; a row with
-    /// an infinite entry gives zero weights and records the error.
+    /// The error a storage fault means.
+    fn describe(&self, f: Fault) -> Error {
+        match f {
+            Fault::Infinite(i) => self.infinite_entry(i),
+            Fault::Unrepresentable(i, x) => Error::table(
+                &self.path,
+                format!(
+                    "precision 'half' cannot hold the value {x} of field 'M' at index {:?} (largest: 65504); use precision 'single'",
+                    self.unravel(i)
+                ),
+            ),
+            Fault::Read(e) => e,
+            Fault::Failed => self.error().cloned().unwrap_or_else(|| Error::new(ErrorKind::Io, Some(&self.path), "read failed")),
+        }
+    }
+
+    /// A lookup's fault, recorded as the table's error (the first one wins).
+    fn record(&self, f: Fault) -> Error {
+        let e = self.describe(f);
+        self.error.get_or_init(|| e).clone()
+    }
+
+    /// The spatial cell of a Rusinkiewicz triple (shared by all bands). The
+    /// rows it reaches are read on first use; a row that cannot be read
+    /// (infinite entry, file changed on disk) records the error and gives a
+    /// cell whose lookups are zero.
     #[inline]
     pub fn corners(&self, a: &HalfDiff) -> Corners {
         let axes = [(&self.phi_d, a.phi_d), (&self.theta_d, a.theta_d), (&self.theta_h, a.theta_h)];
@@ -318,13 +305,14 @@ impl Table {
             *w = wt;
         }
         // Corners 0, 2, 4, 6 have the lower θh node: they cover the cell's rows.
+        let mut readable = true;
         for c in [0, 2, 4, 6] {
-            if let Err(i) = self.data.check_row(offsets[c]) {
-                let _ = self.error.set(self.infinite_entry(i));
-                weights = [0.0; 8];
+            if let Err(f) = self.data.ensure(offsets[c]) {
+                self.record(f);
+                readable = false;
             }
         }
-        Corners { offsets, weights }
+        Corners { offsets, weights, readable }
     }
 
     /// The matrix of one band (an index into the kept bands) interpolated at
@@ -332,12 +320,22 @@ impl Table {
     /// the reference). Entries not kept are 0.
     #[inline]
     pub fn band_raw(&self, c: &Corners, band: usize) -> [f32; 16] {
+        if !c.readable {
+            return [0.0; 16];
+        }
         let base = band * self.strides[3];
-        match (&self.data, self.layout.entries) {
-            (Storage::Half(v), 16) => gather::<f16, 16>(v, c, base),
-            (Storage::Half(v), _) => gather::<f16, 1>(v, c, base),
-            (s, 16) => gather::<f32, 16>(s.f32_slice().unwrap(), c, base),
-            (s, _) => gather::<f32, 1>(s.f32_slice().unwrap(), c, base),
+        let n = self.data.len();
+        // SAFETY: `corners` keeps every offset + base + entries within the
+        // table (cell indices ≤ N − 1 per axis, band < kept bands), and made
+        // the rows readable.
+        unsafe {
+            match (&self.data, self.layout.entries) {
+                (Storage::Half(v), 16) => gather::<f16, 16>(v.as_ptr(), n, c, base),
+                (Storage::Half(v), _) => gather::<f16, 1>(v.as_ptr(), n, c, base),
+                (Storage::Single(v), 16) => gather::<f32, 16>(v.as_ptr(), n, c, base),
+                (Storage::Single(v), _) => gather::<f32, 1>(v.as_ptr(), n, c, base),
+                (Storage::Cached(r), _) => gather::<f32, 16>(r.ptr(), n, c, base),
+            }
         }
     }
 
@@ -372,14 +370,17 @@ impl Table {
     }
 }
 
+/// SAFETY: `data` holds `len` elements, every `offsets[k] + base + E ≤ len`,
+/// and the elements read are not being written.
 #[inline(always)]
-fn gather<T: Elem, const E: usize>(data: &[T], c: &Corners, base: usize) -> [f32; 16] {
+unsafe fn gather<T: Elem, const E: usize>(data: *const T, len: usize, c: &Corners, base: usize) -> [f32; 16] {
     let mut m = [0f32; 16];
     for k in 0..8 {
-        let src = &data[c.offsets[k] + base..c.offsets[k] + base + E];
+        debug_assert!(c.offsets[k] + base + E <= len);
+        let src = data.add(c.offsets[k] + base);
         let w = c.weights[k];
-        for e in 0..E {
-            m[e] += w * src[e].f32();
+        for (e, v) in m.iter_mut().take(E).enumerate() {
+            *v += w * (*src.add(e)).f32();
         }
     }
     m
@@ -401,25 +402,6 @@ pub fn validate(mut m: [f32; 16]) -> [f32; 16] {
     m
 }
 
-fn kaist_bands(n: usize) -> Axis {
-    let v: Vec<f64> = if n == 5 {
-        vec![450.0, 500.0, 550.0, 600.0, 650.0]
-    } else {
-        (0..n).map(|i| 450.0 + 200.0 * i as f64 / (n.max(2) - 1) as f64).collect()
-    };
-    Axis::new(v).expect("valid band grid")
-}
-
-fn axis_from_field(tf: &TensorFile, f: &Field, n: usize, path: &Path) -> Result<Axis> {
-    if f.len != n {
-        return Err(Error::table(
-            path,
-            format!("grid field '{}' has {} values (shape {:?}) but 'M' has {n} along that axis", f.name, f.len, f.shape),
-        ));
-    }
-    Axis::new(tf.convert_f64(f)).map_err(|e| Error::table(path, format!("grid field '{}': {e}", f.name)))
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -431,11 +413,11 @@ mod tests {
     }
 
     #[test]
-    fn spectralon_loads_zero_copy_with_implicit_grids() {
+    fn spectralon_loads_on_demand_with_implicit_grids() {
         let t = Table::open(&spectralon()).unwrap();
         assert_eq!(t.shape(), [22, 9, 9, 5]);
-        assert!(t.is_zero_copy());
-        assert_eq!(t.warnings.len(), 3, "{:?}", t.warnings);
+        assert!(t.is_read_on_demand() && t.rows_read() == 0);
+        assert_eq!(t.warnings.len(), 1, "{:?}", t.warnings);
         assert!(t.warnings[0].contains("implicit KAIST grid"));
         assert_eq!(t.theta_h.spacing(), crate::grid::Spacing::Square);
     }
@@ -447,7 +429,7 @@ mod tests {
         let a = HalfDiff { phi_d: t.phi_d.values()[p], theta_d: t.theta_d.values()[d], theta_h: t.theta_h.values()[h] };
         let m = t.lookup(&t.corners(&a), t.bands.values()[b]);
         let base = ((p * 9 + d) * 9 + h) * 5 * 16 + b * 16;
-        let node = validate(std::array::from_fn(|e| t.value(base + e)));
+        let node = validate(std::array::from_fn(|e| t.value(base + e).unwrap()));
         for e in 0..16 {
             assert!((m[e] - node[e]).abs() <= 1e-6 * node[e].abs().max(1.0), "entry {e}: {} vs {}", m[e], node[e]);
         }
@@ -456,9 +438,9 @@ mod tests {
     #[test]
     fn lookup_between_nodes_is_multilinear() {
         // A table linear in every coordinate is reproduced exactly.
-        let phi = Axis::kaist_phi_d(5);
-        let td = Axis::kaist_theta_d(4);
-        let th = Axis::kaist_theta_h(6);
+        let phi = TableAxis::PhiD.implicit(5).unwrap();
+        let td = TableAxis::ThetaD.implicit(4).unwrap();
+        let th = TableAxis::ThetaH.implicit(6).unwrap();
         let bands = Axis::new(vec![450.0, 550.0, 650.0]).unwrap();
         let f = |p: f64, d: f64, h: f64, l: f64, e: usize| (p + 2.0 * d - h + 0.01 * l) * (e as f64 + 1.0);
         let mut v = Vec::new();
@@ -542,15 +524,15 @@ mod tests {
         let bytes: Vec<u8> = m.iter().flat_map(|x| x.to_le_bytes()).collect();
         write(&p, &[("M", Dtype::F32, &[3, 3, 2, 1, 4, 4], &bytes)]).unwrap();
         let t = Table::open(&p).unwrap();
-        assert!(t.is_zero_copy() && t.error().is_none() && t.rows_checked() == 0);
+        assert!(t.is_read_on_demand() && t.error().is_none() && t.rows_read() == 0);
         let near = t.corners(&HalfDiff { phi_d: -3.0, theta_d: 0.1, theta_h: 0.5 });
         assert_eq!(t.lookup(&near, 500.0)[0], 1.0);
-        assert!(t.error().is_none() && t.rows_checked() == 4);
+        assert!(t.error().is_none() && t.rows_read() == 4);
         let c = t.corners(&HalfDiff { phi_d: 3.0, theta_d: 1.5, theta_h: 0.5 });
         assert_eq!(t.lookup(&c, 500.0), [0.0; 16]);
         let e = t.error().unwrap().to_string();
         assert!(e.contains("inf.pbsdf") && e.contains("infinite") && e.contains("[2, 2, 1, 0, 1, 1]"), "{e}");
-        assert_eq!(t.rows_checked(), 7);
+        assert_eq!(t.rows_read(), 7);
         let e = t.convert(Layout { entries: 16, bands: (0, 1), precision: Precision::Half }).err().unwrap().to_string();
         assert!(e.contains("infinite") && e.contains("[2, 2, 1, 0, 1, 1]"), "{e}");
         // M00 alone is finite.
@@ -571,6 +553,7 @@ mod tests {
 mod layout_tests {
     use super::tests::spectralon;
     use super::*;
+    use crate::storage::Precision;
     use crate::rusinkiewicz::HalfDiff;
     use proptest::prelude::*;
 
@@ -624,69 +607,5 @@ mod layout_tests {
         assert!(e.contains("100000") && e.contains("[0, 0, 0, 0, 1, 1]") && e.contains("single"), "{e}");
         // The intensity alone fits.
         assert!(t.convert(Layout { entries: 1, bands: (0, 2), precision: Precision::Half }).is_ok());
-    }
-}
-
-mod shared {
-    use super::Table;
-    use crate::error::{Error, ErrorKind, Result};
-    use crate::storage::Layout;
-    use std::collections::HashMap;
-    use std::path::{Path, PathBuf};
-    use std::sync::{Arc, Mutex, Weak};
-    use std::time::SystemTime;
-
-    type Key = (PathBuf, u64, Option<SystemTime>, Layout);
-    static OPEN: Mutex<Option<HashMap<Key, Weak<Table>>>> = Mutex::new(None);
-
-    impl Table {
-        /// Opens a table once per process in the layout a BSDF needs: BSDFs
-        /// referencing the same file (same path, size and modification time)
-        /// with the same layout share one table, converted once. `layout`
-        /// is `None` for the file as stored; its bands index the file's bands.
-        pub fn open_shared(path: &Path, layout: Option<Layout>) -> Result<Arc<Table>> {
-            let io = |e: std::io::Error| Error::new(ErrorKind::Io, Some(path), e.to_string());
-            let canonical = path.canonicalize().map_err(io)?;
-            let meta = std::fs::metadata(&canonical).map_err(io)?;
-            let key = |l: Layout| (canonical.clone(), meta.len(), meta.modified().ok(), l);
-            let mut open = OPEN.lock().unwrap_or_else(|e| e.into_inner());
-            let map = open.get_or_insert_with(HashMap::new);
-            // The file as stored is cached under the full layout, which the
-            // grids only tell once it is open.
-            let stored = map.iter().find(|(k, w)| k.0 == canonical && k.1 == meta.len() && k.2 == meta.modified().ok()
-                && k.3 == Layout::full(k.3.bands.1) && w.strong_count() > 0);
-            let raw = match stored.and_then(|(_, w)| w.upgrade()) {
-                Some(t) => t,
-                None => {
-                    let t = Arc::new(Table::open(path)?);
-                    map.insert(key(t.layout()), Arc::downgrade(&t));
-                    t
-                }
-            };
-            let layout = layout.unwrap_or(raw.layout());
-            if layout == raw.layout() {
-                return Ok(raw);
-            }
-            if let Some(t) = map.get(&key(layout)).and_then(Weak::upgrade) {
-                return Ok(t);
-            }
-            let t = Arc::new(raw.convert(layout)?);
-            map.retain(|_, w| w.strong_count() > 0);
-            map.insert(key(layout), Arc::downgrade(&t));
-            Ok(t)
-        }
-    }
-
-    #[cfg(test)]
-    #[test]
-    fn opened_once() {
-        let p = super::tests::spectralon();
-        let a = Table::open_shared(&p, None).unwrap();
-        let b = Table::open_shared(&p, None).unwrap();
-        assert!(Arc::ptr_eq(&a, &b));
-        let m00 = Layout { entries: 1, bands: (0, 5), precision: crate::storage::Precision::Single };
-        let c = Table::open_shared(&p, Some(m00)).unwrap();
-        let d = Table::open_shared(&p, Some(m00)).unwrap();
-        assert!(Arc::ptr_eq(&c, &d) && !Arc::ptr_eq(&a, &c) && c.entries() == 1);
     }
 }

@@ -1,6 +1,8 @@
 //! The checked-in C header is exactly what cbindgen generates from the
 //! source: a stale header fails CI. Regenerate with
-//! `cbindgen --config cbindgen.toml --crate pbrdf --output include/pbrdf.h`.
+//! `PBRDF_REGENERATE_HEADER=1 cargo test --release --test header` (or the
+//! cbindgen command line: `cbindgen --config cbindgen.toml --crate pbrdf
+//! --output include/pbrdf.h`).
 
 use std::path::Path;
 
@@ -15,9 +17,12 @@ fn header_is_current() {
         .generate()
         .expect("cbindgen failed")
         .write(&mut generated);
+    if std::env::var_os("PBRDF_REGENERATE_HEADER").is_some() {
+        std::fs::write(root.join("include/pbrdf.h"), &generated).unwrap();
+    }
     let checked_in = std::fs::read(root.join("include/pbrdf.h")).unwrap();
     assert!(
         generated == checked_in,
-        "include/pbrdf.h is stale: regenerate it with cbindgen --config cbindgen.toml --crate pbrdf --output include/pbrdf.h"
+        "include/pbrdf.h is stale: regenerate it with PBRDF_REGENERATE_HEADER=1 cargo test --release --test header"
     );
 }

@@ -1,0 +1,161 @@
+//! The capture rig's Mueller solvers (paper Eq. 4 and Azzam's Fourier
+//! method) on per-pixel intensity stacks.
+
+use super::result::{free_handle, guard, Fail, PbrdfResult};
+use crate::polarimetry::{solve_pixels, Azzam, Design, Setting};
+
+/// A least-squares Mueller reconstruction for one set of retarder settings
+/// of the dual-rotating-retarder rig (paper Eq. 4).
+pub struct PbrdfDesign {
+    design: Design,
+}
+
+/// Facts about a design.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct PbrdfDesignInfo {
+    /// Number of retarder settings K.
+    pub settings: usize,
+    /// Rank of the K × 16 design matrix; below 16 the reconstruction is the
+    /// minimum-norm solution and some entries are not determined.
+    pub rank: usize,
+    /// σ_max / σ_min of the design matrix (infinite when rank-deficient).
+    pub condition: f64,
+    pub singular_values: [f64; 16],
+}
+
+unsafe fn settings_from(call: &str, thetas: *const f64, k: usize, ratio: f64, delta_light: f64, delta_camera: f64) -> Result<Vec<Setting>, Fail> {
+    if thetas.is_null() {
+        return Err(Fail::null(call));
+    }
+    if k == 0 {
+        return Err(Fail::argument(format!("{call}: needs at least one retarder setting (k = 0)")));
+    }
+    let t = std::slice::from_raw_parts(thetas, k);
+    if !t.iter().chain([&ratio, &delta_light, &delta_camera]).all(|x| x.is_finite()) {
+        return Err(Fail::argument(format!("{call}: angles, ratio and retardances must be finite")));
+    }
+    Ok(t.iter().map(|&x| Setting::dual_rotating(x, ratio, delta_light, delta_camera)).collect())
+}
+
+/// Builds the least-squares solver for K light-side retarder angles
+/// `thetas` (radians), camera-side angles `ratio * theta`, and the two
+/// retardances (π/2 for ideal quarter-wave plates). Singular directions with
+/// σ < `rcond`·σ_max are dropped (truncated SVD); `rcond` ≤ 1e-6 keeps every
+/// direction that is not numerically zero (plain least squares).
+///
+/// # Safety
+/// `thetas` must hold `k` doubles; `out` must be valid.
+#[no_mangle]
+pub unsafe extern "C" fn pbrdf_design_new(
+    thetas: *const f64,
+    k: usize,
+    ratio: f64,
+    delta_light: f64,
+    delta_camera: f64,
+    rcond: f64,
+    out: *mut *mut PbrdfDesign,
+) -> PbrdfResult {
+    guard("pbrdf_design_new", || {
+        let Some(out) = out.as_mut() else { return Err(Fail::null("pbrdf_design_new")) };
+        *out = std::ptr::null_mut();
+        let s = settings_from("pbrdf_design_new", thetas, k, ratio, delta_light, delta_camera)?;
+        if !(rcond.is_finite() && (0.0..1.0).contains(&rcond)) {
+            return Err(Fail::argument(format!("pbrdf_design_new: rcond must be in [0, 1), got {rcond}")));
+        }
+        *out = Box::into_raw(Box::new(PbrdfDesign { design: Design::from_rows(s.iter().map(Setting::row).collect(), rcond) }));
+        Ok(())
+    })
+}
+
+/// # Safety
+/// `design` must come from `pbrdf_design_new` and not be used afterwards.
+#[no_mangle]
+pub unsafe extern "C" fn pbrdf_design_free(design: *mut PbrdfDesign) {
+    free_handle("pbrdf_design_free", design)
+}
+
+/// # Safety
+/// Pointers must be valid.
+#[no_mangle]
+pub unsafe extern "C" fn pbrdf_design_info(design: *const PbrdfDesign, info: *mut PbrdfDesignInfo) -> PbrdfResult {
+    guard("pbrdf_design_info", || {
+        let (Some(d), Some(info)) = (design.as_ref(), info.as_mut()) else { return Err(Fail::null("pbrdf_design_info")) };
+        let d = &d.design;
+        *info = PbrdfDesignInfo { settings: d.settings(), rank: d.rank, condition: d.condition(), singular_values: d.singular_values };
+        Ok(())
+    })
+}
+
+/// Reconstructs M (16 floats per pixel, row-major) from `f` (K intensities
+/// per pixel, pixel-major), in parallel over pixels.
+///
+/// # Safety
+/// `f` must hold `pixels * K` floats and `out` `pixels * 16`.
+#[no_mangle]
+pub unsafe extern "C" fn pbrdf_design_solve(design: *const PbrdfDesign, pixels: usize, f: *const f32, out: *mut f32) -> PbrdfResult {
+    guard("pbrdf_design_solve", || {
+        let Some(d) = design.as_ref() else { return Err(Fail::null("pbrdf_design_solve")) };
+        if f.is_null() || out.is_null() {
+            return Err(Fail::null("pbrdf_design_solve"));
+        }
+        let k = d.design.settings();
+        d.design.solve_many(std::slice::from_raw_parts(f, pixels * k), std::slice::from_raw_parts_mut(out, pixels * 16));
+        Ok(())
+    })
+}
+
+/// Azzam's Fourier reconstruction (12 harmonics, angles taken as uniformly
+/// spaced on [0, π)), for comparison with least squares (paper Fig. 14).
+///
+/// # Safety
+/// `thetas` must hold `k` doubles, `f` `pixels * k` floats, `out` `pixels * 16`.
+#[no_mangle]
+pub unsafe extern "C" fn pbrdf_azzam_solve(
+    thetas: *const f64,
+    k: usize,
+    ratio: f64,
+    delta_light: f64,
+    delta_camera: f64,
+    pixels: usize,
+    f: *const f32,
+    out: *mut f32,
+) -> PbrdfResult {
+    guard("pbrdf_azzam_solve", || {
+        settings_from("pbrdf_azzam_solve", thetas, k, ratio, delta_light, delta_camera)?;
+        if f.is_null() || out.is_null() {
+            return Err(Fail::null("pbrdf_azzam_solve"));
+        }
+        let t = std::slice::from_raw_parts(thetas, k);
+        let az = Azzam::new(ratio, delta_light, delta_camera);
+        solve_pixels(k, std::slice::from_raw_parts(f, pixels * k), std::slice::from_raw_parts_mut(out, pixels * 16), |fi| {
+            az.solve(t, fi)
+        });
+        Ok(())
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ffi::test_util::last_error;
+
+    #[test]
+    fn bad_designs_say_why() {
+        let mut d = std::ptr::null_mut();
+        let t = [0.0f64, 0.5];
+        unsafe {
+            assert_eq!(pbrdf_design_new(t.as_ptr(), 0, 5.0, 1.57, 1.57, 0.0, &mut d), PbrdfResult::InvalidArgument);
+            assert!(last_error().contains("k = 0"));
+            assert_eq!(pbrdf_design_new(t.as_ptr(), 2, 5.0, 1.57, 1.57, 2.0, &mut d), PbrdfResult::InvalidArgument);
+            assert!(last_error().contains("rcond"));
+            assert_eq!(pbrdf_design_new(t.as_ptr(), 2, f64::NAN, 1.57, 1.57, 0.0, &mut d), PbrdfResult::InvalidArgument);
+            assert!(last_error().contains("finite") && d.is_null());
+            assert_eq!(pbrdf_design_new(t.as_ptr(), 2, 5.0, 1.57, 1.57, 0.0, &mut d), PbrdfResult::Ok);
+            let mut info = PbrdfDesignInfo::default();
+            assert_eq!(pbrdf_design_info(d, &mut info), PbrdfResult::Ok);
+            assert!(info.settings == 2 && info.rank <= 2);
+            pbrdf_design_free(d);
+        }
+    }
+}

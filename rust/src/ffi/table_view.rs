@@ -1,0 +1,143 @@
+//! The table handed to another implementation of the lookup (the plugin's
+//! JIT kernels), with everything needed to reproduce `pbrdf_eval` exactly.
+
+use super::handle::{PbrdfBsdf, PbrdfPrecision};
+use super::result::{guard, Fail, PbrdfResult};
+use crate::grid::{Axis, Spacing};
+use crate::storage::Entries;
+
+/// A grid axis of a table view.
+#[repr(C)]
+#[derive(Debug, Clone, Copy)]
+pub struct PbrdfAxis {
+    /// `len` node values (owned by the handle).
+    pub values: *const f64,
+    pub len: usize,
+    /// 0: uniform, `i = floor((x − values[0])·inv_step)`; 1: Matusik's
+    /// square mapping, `i = floor(√x·inv_step)`; 2: irregular (binary search).
+    /// Either O(1) guess is then settled by the rule "largest i ≤ len − 2
+    /// with values[i] < x" (one step at most).
+    pub spacing: u32,
+    pub inv_step: f64,
+}
+
+/// The table as held by a handle. Pointers stay valid while the handle
+/// lives, and `data` until `pbrdf_bsdf_release_table`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy)]
+pub struct PbrdfTableView {
+    /// φd, θd, θh and the kept bands (nm).
+    pub axes: [PbrdfAxis; 4],
+    /// Matrix entries per node (16 or 1: M00 only).
+    pub entries: usize,
+    /// Element strides of φd, θd, θh and band.
+    pub strides: [usize; 4],
+    /// `len` elements of type `precision` (a `PbrdfPrecision`: f32 or IEEE half).
+    pub data: *const core::ffi::c_void,
+    pub len: usize,
+    pub precision: u32,
+    /// Rgb and Mono handles: 3 weights (f64) per kept band, channel-minor; else null.
+    pub band_weights: *const f64,
+    /// Approach directions averaged over where the frame is degenerate
+    /// (h = n or a = b), at ψ = 2πj/k: `b` = (−sin ψ, cos ψ, 0) when h = n,
+    /// `d` = t·cos ψ + b·sin ψ when a = b.
+    pub degenerate_samples: usize,
+}
+
+fn axis(a: &Axis) -> PbrdfAxis {
+    PbrdfAxis {
+        values: a.values().as_ptr(),
+        len: a.len(),
+        spacing: match a.spacing() {
+            Spacing::Uniform => 0,
+            Spacing::Square => 1,
+            Spacing::Irregular => 2,
+        },
+        inv_step: a.inv_step(),
+    }
+}
+
+/// Fills `view` with the handle's table, every entry checked. A table read
+/// on demand is read from the file in full now into a copy owned by the
+/// handle (free it with `pbrdf_bsdf_release_table` once copied elsewhere);
+/// a converted table is handed out in place. Fails with the file's problem
+/// (an infinite entry, a file changed on disk).
+///
+/// # Safety
+/// `bsdf` and `view` must be valid pointers.
+#[no_mangle]
+pub unsafe extern "C" fn pbrdf_bsdf_table(bsdf: *const PbrdfBsdf, view: *mut PbrdfTableView) -> PbrdfResult {
+    guard("pbrdf_bsdf_table", || {
+        let (Some(b), Some(view)) = (bsdf.as_ref(), view.as_mut()) else { return Err(Fail::null("pbrdf_bsdf_table")) };
+        let t = b.bsdf.table();
+        let mut copy = b.copy.lock().unwrap_or_else(|e| e.into_inner());
+        if copy.is_none() {
+            *copy = t.read_all()?;
+        }
+        let (data, precision) = match (copy.as_deref(), t.entries_in_memory()) {
+            (Some(v), _) | (None, Some(Entries::Single(v))) => (v.as_ptr() as *const core::ffi::c_void, PbrdfPrecision::Single),
+            (None, Some(Entries::Half(v))) => (v.as_ptr() as *const core::ffi::c_void, PbrdfPrecision::Half),
+            (None, None) => return Err(Fail::argument("pbrdf_bsdf_table: the table is not in memory")),
+        };
+        let w = b.bsdf.band_weights();
+        *view = PbrdfTableView {
+            axes: [axis(&t.phi_d), axis(&t.theta_d), axis(&t.theta_h), axis(&t.bands)],
+            entries: t.entries(),
+            strides: t.strides(),
+            data,
+            len: t.len(),
+            precision: precision as u32,
+            band_weights: if w.is_empty() { std::ptr::null() } else { w.as_ptr() as *const f64 },
+            degenerate_samples: b.bsdf.degenerate_samples(),
+        };
+        Ok(())
+    })
+}
+
+/// Frees the copy `pbrdf_bsdf_table` made of a table read on demand (no
+/// effect otherwise); the view's `data` is invalid afterwards.
+///
+/// # Safety
+/// `bsdf` must be a valid handle.
+#[no_mangle]
+pub unsafe extern "C" fn pbrdf_bsdf_release_table(bsdf: *const PbrdfBsdf) -> PbrdfResult {
+    guard("pbrdf_bsdf_release_table", || {
+        let Some(b) = bsdf.as_ref() else { return Err(Fail::null("pbrdf_bsdf_release_table")) };
+        *b.copy.lock().unwrap_or_else(|e| e.into_inner()) = None;
+        Ok(())
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ffi::handle::{pbrdf_bsdf_free, pbrdf_options_default};
+    use crate::ffi::test_util::{last_error, open, SPECTRALON};
+
+    #[test]
+    fn a_copy_of_the_loaded_contents_or_an_error() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("t.pbsdf");
+        std::fs::copy(SPECTRALON, &p).unwrap();
+        let (r, h, m) = open(p.to_str().unwrap(), pbrdf_options_default());
+        assert_eq!(r, PbrdfResult::Ok, "{m}");
+        let expect = std::fs::read(&p).unwrap();
+        let mut view = std::mem::MaybeUninit::<PbrdfTableView>::uninit();
+        unsafe {
+            assert_eq!(pbrdf_bsdf_table(h, view.as_mut_ptr()), PbrdfResult::Ok);
+            let v = view.assume_init();
+            assert_eq!((v.len, v.entries, v.precision), (22 * 9 * 9 * 5 * 16, 16, 0));
+            let data = std::slice::from_raw_parts(v.data as *const f32, v.len);
+            // The field M ends the file: the copy is its last bytes.
+            let tail: Vec<f32> = expect[expect.len() - 4 * v.len..].chunks(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect();
+            assert!(data.iter().zip(&tail).all(|(a, b)| a.to_bits() == b.to_bits()));
+            assert_eq!(pbrdf_bsdf_release_table(h), PbrdfResult::Ok);
+            // Truncated before the upload: an error naming the file, not SIGBUS.
+            std::fs::OpenOptions::new().write(true).open(&p).unwrap().set_len(1000).unwrap();
+            assert_eq!(pbrdf_bsdf_table(h, view.as_mut_ptr()), PbrdfResult::FileChanged);
+            let e = last_error();
+            assert!(e.contains("t.pbsdf") && e.contains("changed on disk"), "{e}");
+            pbrdf_bsdf_free(h);
+        }
+    }
+}
