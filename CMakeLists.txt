@@ -1,5 +1,5 @@
 # Builds the `pbrdf` Mitsuba plugin against the installed mitsuba/drjit wheels
-# (SPEC §5), with the Rust core linked in as a static library, plus the core
+# (their headers, libraries and instruction set), with the Rust core linked in as a static library, plus the core
 # as a shared library for Python (ctypes).
 cmake_minimum_required(VERSION 3.18)
 project(pbrdf_mitsuba LANGUAGES CXX)
@@ -69,6 +69,9 @@ pbrdf_against_wheel(pbrdf_harness)
 
 if(SKBUILD)
   install(TARGETS pbrdf LIBRARY DESTINATION pbrdf_mitsuba/plugins)
+  # The same plugin under the built-in's name, for register(replace_builtin=True):
+  # Mitsuba loads a plugin by file name, and the loader must see a distinct file.
+  install(FILES "$<TARGET_FILE:pbrdf>" DESTINATION pbrdf_mitsuba/replace/plugins RENAME measured_polarized.so)
   install(TARGETS pbrdf_harness RUNTIME DESTINATION pbrdf_mitsuba/bin)
   install(FILES "${PBRDF_SHARED}" DESTINATION pbrdf_mitsuba/lib)
   install(FILES "${CMAKE_SOURCE_DIR}/include/pbrdf.h" DESTINATION pbrdf_mitsuba/include)

@@ -1,5 +1,5 @@
 // Drives BSDF plugins through Mitsuba's C++ interface in scalar variants, so
-// that neither Python nor the JIT is what is measured (SPEC §5):
+// that neither Python nor the JIT is what is measured:
 //
 //   pbrdf_harness bench  VARIANT PLUGIN_DIR TYPE FILENAME N [ALPHA]
 //       single-thread eval, pdf and sample calls per second on N random
@@ -105,7 +105,7 @@ int run(const std::string &cmd, const std::string &variant, char **argv, int arg
         }
         double sink = 0.0;
         // Best of 3 passes: the first also pays for faulting in the pages of
-        // a memory-mapped table that the queries reach.
+        // the rows of a table read on demand that the queries reach.
         auto time = [&](auto &&f) {
             double best = 0.0;
             for (int pass = 0; pass < 3; ++pass) {

@@ -117,11 +117,11 @@ def load_section(t, lines):
               "The LLVM symbolic path uploads the whole table into Dr.Jit memory at load.", "",
               "| table | variant | pbrdf mode | pbrdf s | built-in s | speed-up | pbrdf RSS after load | "
               "built-in RSS after load | built-in peak | file |", "|---|---|---|---|---|---|---|---|---|---|"]
-    modes = [("scalar_spectral_polarized", "default (mapped)", {}),
+    modes = [("scalar_spectral_polarized", "default (read on demand)", {}),
              ("scalar_spectral_polarized", "precision=half", {"precision": "half"}),
              ("scalar_rgb", "RGB (M00 only)", {}),
              ("llvm_ad_spectral_polarized", "symbolic (upload)", {}),
-             ("llvm_ad_spectral_polarized", "batch (mapped)", {"jit_path": "batch"})]
+             ("llvm_ad_spectral_polarized", "batch (read on demand)", {"jit_path": "batch"})]
     for name in ("low-res", "full"):
         if name not in t:
             continue
@@ -242,7 +242,7 @@ def storage_section(t, lines, n=1 << 20):
         ref = Bsdf(t[name]).eval(wi, wo, wl)
         ref_m00 = ref[:, 0, 0, :]
         scale = np.abs(ref).max(axis=(1, 2), keepdims=True) + 1e-30
-        for mode, kw in [("single (mapped, zero-copy)", {}), ("half", {"precision": "half"}),
+        for mode, kw in [("single (read on demand)", {}), ("half", {"precision": "half"}),
                          ("M00 only (unpolarized variants)", {"polarized": False}),
                          ("M00 only, half", {"polarized": False, "precision": "half"}),
                          ("bands around 550 nm (fixed wavelength)", {"wavelength": 550.0})]:
@@ -252,7 +252,7 @@ def storage_section(t, lines, n=1 << 20):
                 lines.append(f"| {NAMES[name]} | {mode} | – | – | refused: {str(e).split(': ', 1)[1]} | |")
                 print(lines[-1], flush=True)
                 continue
-            held = b.info["table_bytes"] if not b.info["zero_copy"] else size
+            held = b.info["table_bytes"] if not b.info["read_on_demand"] else size
             if kw.get("polarized") is False:
                 got = b.eval(wi, wo, wl)
                 err = np.abs(got - ref_m00) / scale[:, 0, 0, :]

@@ -8,6 +8,8 @@
 #include "jit_lookup.h"
 
 #include <memory>
+#include <mutex>
+#include <unordered_set>
 #include <vector>
 
 NAMESPACE_BEGIN(mitsuba)
@@ -59,7 +61,8 @@ file only marshals data in and out of it.
   spectrum against the CIE 1931 2-degree colour matching functions under D65
   and convert XYZ to linear sRGB (a flat reflectance of 1 gives white);
   monochrome variants use luminance Y. No fixed ``wavelength`` is needed.
-- Tables without grid fields use the implicit KAIST grid, with a warning.
+- Tables without grid fields use the implicit KAIST grid, with a warning
+  (each distinct warning is logged once per process).
 - Memory: a polarized single-precision table is read from the file as
   lookups first reach each part of it (loading reads only the header and
   grids), and each part is checked for infinite entries when read. If the
@@ -124,7 +127,7 @@ public:
         if (pbrdf_bsdf_new(m_filename.c_str(), &opts, &m_handle) != PBRDF_RESULT_OK)
             Throw("%s", last_error());
         for (size_t i = 0; i < pbrdf_bsdf_warning_count(m_handle); ++i)
-            Log(Warn, "%s: %s", m_filename, pbrdf_bsdf_warning(m_handle, i));
+            warn_once(m_filename + ": " + pbrdf_bsdf_warning(m_handle, i));
         check(pbrdf_bsdf_info(m_handle, &m_info), "info");
         if (m_info.values_per_query != Channels * (is_polarized_v<Spectrum> ? 16 : 1))
             Throw("pbrdf: the core returns %zu values per query for this variant",
@@ -283,6 +286,15 @@ private:
         return ctx.mode == TransportMode::Radiance ? PBRDF_MODE_RADIANCE : PBRDF_MODE_IMPORTANCE;
     }
 
+    /// Logs each distinct warning once per process (scenes are reloaded often).
+    static void warn_once(const std::string &line) {
+        static std::mutex mutex;
+        static std::unordered_set<std::string> seen;
+        std::lock_guard<std::mutex> guard(mutex);
+        if (seen.insert(line).second)
+            Log(Warn, "%s", line);
+    }
+
     static std::string last_error() {
         char msg[2048];
         pbrdf_last_error(msg, sizeof(msg));
@@ -292,7 +304,7 @@ private:
     /// Throws the core's message (naming the file and the problem) on failure.
     void check(PbrdfResult r, const char *what) const {
         if (r != PBRDF_RESULT_OK)
-            Throw("pbrdf: %s (%s, in %s)", last_error(), pbrdf_result_description(r), what);
+            Throw("pbrdf: %s (in %s)", last_error(), what);
     }
 
     static void wavelengths(const SurfaceInteraction3f &si, float *wl) {
@@ -323,7 +335,7 @@ private:
         return dr::load<Float>(v.data() + k * n, n);
     }
 
-    /// JIT arrays of one call, evaluated and copied to the host (SPEC §5: host
+    /// JIT arrays of one call, evaluated and copied to the host (host
     /// code can only see evaluated arrays, so symbolic recording is refused).
     struct Batch {
         using Bool = dr::mask_t<Float>;

@@ -16,6 +16,11 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 SPECTRALON = ROOT / "scenes" / "data" / "spectralon_lowres.pbsdf"
 
 
+#: Set by CI (.ci/run): a test that cannot run is a failure, not a skip, so
+#: that a green run cannot hide an untested variant family.
+STRICT = os.environ.get("PBRDF_STRICT") == "1"
+
+
 def has_llvm() -> bool:
     return "llvm_ad_rgb" in mi.variants() and bool(os.environ.get("DRJIT_LIBLLVM_PATH"))
 
@@ -24,8 +29,21 @@ def require_variant(variant: str) -> None:
     if variant.startswith("llvm") and not has_llvm():
         pytest.skip("LLVM variants need libLLVM 19 (apt-get install libllvm19); DRJIT_LIBLLVM_PATH is unset")
     if variant.startswith("cuda"):
-        pytest.skip("CUDA variants need a GPU")
+        pytest.skip("CUDA variants need a GPU (scripts/device_check.sh runs them on one)")
     mi.set_variant(variant)
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """In strict mode any skipped test fails the run, listing what did not run."""
+    if not STRICT:
+        return
+    skipped = [r for r in session.config.pluginmanager.get_plugin("terminalreporter").stats.get("skipped", [])]
+    if skipped:
+        tr = session.config.pluginmanager.get_plugin("terminalreporter")
+        tr.write_line(f"PBRDF_STRICT: {len(skipped)} tests were skipped, which CI counts as failures:", red=True)
+        for r in skipped:
+            tr.write_line(f"  {r.nodeid}: {r.longrepr[-1] if isinstance(r.longrepr, tuple) else r.longrepr}", red=True)
+        session.exitstatus = 1
 
 
 @pytest.fixture(scope="session")

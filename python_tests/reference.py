@@ -1,4 +1,4 @@
-"""An independent float64 numpy implementation of the lookup of SPEC §3,
+"""An independent float64 numpy implementation of the lookup (docs/ARCHITECTURE.md),
 written from the spec (not from the Rust core): the ground truth that the
 tests hold both plugins to where they disagree, and the reference for
 grid-less files."""
@@ -122,7 +122,7 @@ class Table:
 
 
 def proxy_pdf(wi, wo, alpha, normalize_inputs=True):
-    """The sampling proxy's density (SPEC §3) in float64."""
+    """The sampling proxy's density in float64."""
     if normalize_inputs:
         wi, wo = normalize(wi), normalize(wo)
     h = normalize(wi + wo)

@@ -1,5 +1,5 @@
 """Sampling and pdf are consistent: Mitsuba's chi-square test (run in an
-unpolarized variant, SPEC §5; sampling does not depend on polarization).
+unpolarized variant; sampling does not depend on polarization).
 
 The pdf is integrated with 16×16 points per cell (the default 4×4
 overestimates narrow lobes: the built-in fails the same way), and wi stays

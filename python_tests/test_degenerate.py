@@ -1,5 +1,5 @@
 """Degenerate and invalid directions give finite values equal to the limit of
-their neighbourhood (scalar and LLVM), unlike the built-in (SPEC §4)."""
+their neighbourhood (scalar and LLVM), unlike the built-in."""
 
 import numpy as np
 import pytest
@@ -78,7 +78,7 @@ def test_degenerate_configurations_are_the_neighbourhood_limit(variant, table, c
 
 @pytest.mark.parametrize("variant", VARIANTS)
 def test_reference_fails_where_we_do_not(variant, tables):
-    """SPEC §4: the built-in gives NaN at θd = 0, and in scalar variants zero
+    """The built-in gives NaN at θd = 0, and in scalar variants zero
     at h = n (its LLVM kernels happen to pick some φd there instead)."""
     require_variant(variant)
     builtin = Evaluator("measured_polarized", tables["spectralon"])

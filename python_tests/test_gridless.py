@@ -1,6 +1,9 @@
-"""The shipped Spectralon file has empty grid fields (SPEC §2): pbrdf warns,
+"""The shipped Spectralon file has empty grid fields: pbrdf warns,
 uses the implicit KAIST grid, and then agrees with an independent numpy
-lookup on that grid, while the built-in interpolates on garbage (SPEC §4)."""
+lookup on that grid, while the built-in interpolates on garbage."""
+
+import subprocess
+import sys
 
 import numpy as np
 
@@ -14,15 +17,22 @@ def sph(theta_deg, phi_deg=0.0):
     return np.array([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)])
 
 
-def test_loads_with_a_warning_in_mitsubas_log(capfd):
-    require_variant("scalar_spectral_polarized")
-    mi.load_dict({"type": "pbrdf", "filename": str(SPECTRALON)})
-    cap = capfd.readouterr()
-    err = cap.out + cap.err
-    assert "spectralon_lowres.pbsdf" in err and "implicit KAIST grid" in err, err
-    # One line names every axis without a grid field.
+def test_loads_with_one_warning_line_per_file_and_process():
+    """One line names every axis without a grid field, once per process
+    however often the file is loaded (a fresh process: the log is per process)."""
+    code = f"""
+import mitsuba as mi
+mi.set_variant('scalar_spectral_polarized')
+import pbrdf_mitsuba
+for _ in range(3):
+    mi.load_dict({{'type': 'pbrdf', 'filename': {str(SPECTRALON)!r}}})
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    err = r.stdout + r.stderr
+    assert r.returncode == 0, err
     lines = [line for line in err.splitlines() if "implicit KAIST grid" in line]
-    assert len(lines) == 1 and all(name in lines[0] for name in ("phi_d", "theta_d", "theta_h")), err
+    assert len(lines) == 1 and "spectralon_lowres.pbsdf" in lines[0], err
+    assert all(name in lines[0] for name in ("phi_d", "theta_d", "theta_h")), err
 
 
 def test_matches_numpy_lookup_on_the_implicit_grid():
@@ -55,5 +65,5 @@ def test_known_reference_defects_are_absent():
         truth = ref.eval(wi[:, None], wo[:, None], np.full((4, 1), 550.0))[0, 0, 0, 0] / wo[2]
         bad = np.array(builtin.eval(ctx, si, mi.Vector3f(wo)))[0, 0, 0] / wo[2]
         assert truth > 0.1 and abs(m - truth) < 1e-5 * truth, (ti, to, m, truth)
-        # The built-in reads the empty grid fields as data (SPEC §4).
+        # The built-in reads the empty grid fields as data.
         assert abs(bad - truth) > 0.01, (ti, to, bad, truth)

@@ -52,17 +52,22 @@ def test_mitsuba_command_line(tmp_path):
     assert out.exists()
 
 
-def test_replace_builtin_makes_existing_scenes_use_pbrdf():
+def test_replace_builtin_makes_existing_scenes_use_pbrdf(tmp_path):
+    """... and writes nothing at run time (it used to leave a 2.3 MB temporary folder per process)."""
     r = run_python(f"""
+import os
+os.environ['TMPDIR'] = {str(tmp_path)!r}
+import tempfile
+tempfile.tempdir = None
 import mitsuba as mi
 mi.set_variant('scalar_spectral_polarized')
 import pbrdf_mitsuba
-import pbrdf_mitsuba.core
 pbrdf_mitsuba.register(replace_builtin=True)
 b = mi.load_dict({{'type': 'measured_polarized', 'filename': {str(SPECTRALON)!r}}})
 print(str(b).splitlines()[0])
 """)
     assert r.returncode == 0 and r.stdout.strip().endswith("Pbrdf["), r.stdout + r.stderr
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_replace_builtin_after_the_builtin_loaded_is_a_clear_error():
@@ -70,7 +75,6 @@ def test_replace_builtin_after_the_builtin_loaded_is_a_clear_error():
 import mitsuba as mi
 mi.set_variant('scalar_spectral_polarized')
 import pbrdf_mitsuba
-import pbrdf_mitsuba.core
 mi.load_dict({{'type': 'measured_polarized', 'filename': {str(SPECTRALON)!r}}})
 pbrdf_mitsuba.register(replace_builtin=True)
 """)

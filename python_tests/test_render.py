@@ -41,12 +41,12 @@ def test_render_parity_with_builtin(tables):
     scene = ROOT / "scenes" / "sphere.xml"
     ref = testing.Reference.load(REFS / "sphere.npz")
     kw = dict(passes=8, spp=32, res=ref.res, table=str(tables["spectralon"]))
-    ours = testing._render_passes(scene, "scalar_spectral_polarized", **kw)
-    builtin = testing._render_passes(scene, "scalar_spectral_polarized", bsdf="measured_polarized", **kw)
+    ours, _ = testing._render_passes(scene, "scalar_spectral_polarized", **kw)
+    builtin, channels = testing._render_passes(scene, "scalar_spectral_polarized", bsdf="measured_polarized", **kw)
     for name, imgs in (("pbrdf", ours), ("measured_polarized", builtin)):
         c = testing.compare(imgs, 32, ref)
         assert c.ok, f"{name}: {c}"
-    as_ref = testing.Reference(builtin.mean(0), builtin.var(0, ddof=1), 8, 32, ref.res, "builtin")
+    as_ref = testing.Reference.from_passes(builtin, channels, 32, "builtin")
     c = testing.compare(ours, 32, as_ref)
     assert c.ok, f"pbrdf vs built-in: {c}"
     # The comparison has power: the sphere's s1, s2 are clearly non-zero.
@@ -60,7 +60,7 @@ def test_a_wrong_render_fails_the_check():
     require_variant("scalar_spectral_polarized")
     scene = ROOT / "scenes" / "sphere.xml"
     ref = testing.Reference.load(REFS / "sphere.npz")
-    imgs = testing._render_passes(scene, "scalar_spectral_polarized", passes=8, spp=32, res=ref.res)
+    imgs, _ = testing._render_passes(scene, "scalar_spectral_polarized", passes=8, spp=32, res=ref.res)
     mask = np.zeros(imgs.shape[1:3], bool)
     mask[ref.res // 4: ref.res // 2, ref.res // 3: 2 * ref.res // 3] = True  # the sphere
     assert testing.compare(imgs, 32, ref).ok

@@ -1,4 +1,4 @@
-"""The capture rig re-rendered (issue 3): renders through the rig's optics
+"""The capture rig re-rendered: renders through the rig's optics
 against the "recording" (the table's prediction computed from the geometry
 with the core's C ABI, without Mitsuba's light transport), both acquisition
 modes, and the frame conversion of paper Eq. 6 against the raw table.

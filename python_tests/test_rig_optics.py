@@ -1,4 +1,4 @@
-"""Groundwork of the capture rig (issue 3): next-event estimation reaches a
+"""Groundwork of the capture rig: next-event estimation reaches a
 point light through Mitsuba's null-transmission optics with the volpath
 integrator (path renders it black), and the optics obey Mueller calculus
 (paper Eq. 2) at normal incidence: Malus's law through two polarizers, and a

@@ -1,6 +1,7 @@
 <!-- A measured pBRDF sphere on a diffuse ground plane, lit by a point light
      and a uniform environment; the stokes integrator writes s0..s3.
-     Parameters: bsdf (pbrdf or measured_polarized), table, alpha, spp, res. -->
+     Parameters: bsdf (pbrdf or measured_polarized), table, alpha, spp, res,
+     light (the point light's intensity), albedo (the ground's reflectance). -->
 <scene version="3.0.0">
     <default name="bsdf" value="pbrdf"/>
     <default name="table" value="data/spectralon_lowres.pbsdf"/>
@@ -8,6 +9,8 @@
     <default name="spp" value="64"/>
     <default name="res" value="64"/>
     <default name="max_depth" value="4"/>
+    <default name="light" value="12"/>
+    <default name="albedo" value="0.4"/>
 
     <integrator type="stokes">
         <integrator type="path">
@@ -45,13 +48,13 @@
             <scale value="3"/>
         </transform>
         <bsdf type="diffuse">
-            <rgb name="reflectance" value="0.4"/>
+            <rgb name="reflectance" value="$albedo"/>
         </bsdf>
     </shape>
 
     <emitter type="point">
         <point name="position" x="2" y="3" z="2.5"/>
-        <rgb name="intensity" value="12"/>
+        <rgb name="intensity" value="$light"/>
     </emitter>
 
     <emitter type="constant">

@@ -8,7 +8,7 @@ cd "$(dirname "$0")/.."
 command -v cargo >/dev/null || { echo "error: cargo (Rust toolchain) is required: https://rustup.rs" >&2; exit 1; }
 command -v c++ >/dev/null || { echo "error: a C++17 compiler (g++) is required" >&2; exit 1; }
 
-# LLVM variants need libLLVM 19 (Debian's default 15 crashes, SPEC §5).
+# LLVM variants need libLLVM 19 (they crash with Debian's default LLVM 15).
 if ! compgen -G "/usr/lib/*/libLLVM-19.so*" >/dev/null && ! compgen -G "/usr/lib/llvm-19/lib/libLLVM*.so*" >/dev/null; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
     (apt-get update -qq && apt-get install -y -qq libllvm19 >/dev/null) \

@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import glob
 import os
-import shutil
-import tempfile
 
 __version__ = "0.1.0"
 
@@ -25,7 +23,7 @@ _HERE = os.path.dirname(os.path.abspath(__file__))
 
 
 def _find_libllvm() -> str | None:
-    """libLLVM 19 from Debian's package (LLVM variants crash with LLVM 15, SPEC §5)."""
+    """libLLVM 19 from Debian's package (the LLVM variants of the Mitsuba 3.9 wheels crash with Debian's default LLVM 15)."""
     for pattern in ("/usr/lib/x86_64-linux-gnu/libLLVM-19.so", "/usr/lib/llvm-19/lib/libLLVM-19.so",
                     "/usr/lib/*/libLLVM-19.so*", "/usr/lib/llvm-19/lib/libLLVM.so*"):
         hits = sorted(glob.glob(pattern))
@@ -74,7 +72,7 @@ def _builtin_loaded() -> bool:
         return False
 
 
-_replace_dir: str | None = None
+_replacing = False
 
 
 def register(replace_builtin: bool = False) -> None:
@@ -82,21 +80,18 @@ def register(replace_builtin: bool = False) -> None:
     the type name ``measured_polarized`` resolves to this plugin too, so that
     scenes written for the built-in run unchanged; this only works before the
     built-in was loaded in this process."""
-    global _replace_dir
+    global _replacing
     _resolver_add(_HERE, front=False)
-    if not replace_builtin or _replace_dir:
+    if not replace_builtin or _replacing:
         return
     if _builtin_loaded():
         raise RuntimeError(
             "pbrdf_mitsuba.register(replace_builtin=True): Mitsuba's built-in measured_polarized "
             "plugin is already loaded in this process, so its name can no longer be redirected. "
             "Call register() before loading any scene that uses measured_polarized.")
-    d = tempfile.mkdtemp(prefix="pbrdf_mitsuba_")
-    os.makedirs(os.path.join(d, "plugins"))
-    # A copy (not a link): the loader must see a distinct library for the new name.
-    shutil.copy2(os.path.join(_HERE, "plugins", "pbrdf.so"), os.path.join(d, "plugins", "measured_polarized.so"))
-    _resolver_add(d, front=True)
-    _replace_dir = d
+    # A copy of the plugin installed under the built-in's name (nothing is written at run time).
+    _resolver_add(os.path.join(_HERE, "replace"), front=True)
+    _replacing = True
 
 
 def _uses_batch_path(scene) -> bool:

@@ -5,7 +5,6 @@ s1, s2, s3 in false colour, red positive and blue negative)."""
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import time
@@ -34,38 +33,52 @@ def preview(img: np.ndarray, polarized: bool) -> np.ndarray:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m pbrdf_mitsuba", description=__doc__.split("\n\n")[0])
+    from ._cli import Parser, positive_int, run
+
+    ap = Parser(prog="python -m pbrdf_mitsuba", description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
-    r = sub.add_parser("render", help="render a scene to EXR and PNG")
-    r.add_argument("scene")
-    r.add_argument("--out", default="out/render", help="output path without extension")
-    r.add_argument("--variant", default="scalar_spectral_polarized")
-    r.add_argument("--spp", type=int, default=None)
-    r.add_argument("--res", type=int, default=None)
-    r.add_argument("-D", action="append", default=[], metavar="NAME=VALUE", help="scene parameter")
+    r = sub.add_parser("render", help="render a scene to EXR and PNG", description=__doc__.split("\n\n")[0])
+    r.add_argument("scene", help="a Mitsuba scene XML file")
+    r.add_argument("--out", default="out/render",
+                   help="output path; .exr and .png are written (an .exr or .png extension given is dropped)")
+    r.add_argument("--variant", default="scalar_spectral_polarized", help="Mitsuba variant")
+    r.add_argument("--spp", type=positive_int, default=None, help="samples per pixel (default: the scene's)")
+    r.add_argument("--res", type=positive_int, default=None, help="image width and height (default: the scene's)")
+    r.add_argument("-D", action="append", default=[], metavar="NAME=VALUE",
+                   help="scene parameter ($NAME in the XML); repeatable")
     a = ap.parse_args(argv)
-
-    import mitsuba as mi
-
-    mi.set_variant(a.variant)
-    import pbrdf_mitsuba
-
-    params = dict(kv.split("=", 1) for kv in a.D)
+    params = {}
+    for kv in a.D:
+        name, eq, value = kv.partition("=")
+        if not eq or not name:
+            r.error(f"-D {kv}: expected NAME=VALUE")
+        params[name] = value
     if a.spp:
         params["spp"] = a.spp
     if a.res:
         params["res"] = a.res
-    if not os.path.exists(a.scene):
-        print(f"error: {a.scene}: no such scene file", file=sys.stderr)
-        return 2
+    if not os.path.isfile(a.scene):
+        r.error(f"{a.scene}: no such scene file")
+    out = a.out[:-4] if a.out.lower().endswith((".exr", ".png")) else a.out
+    return run(ap.prog, lambda: _render(a.scene, a.variant, out, params))
+
+
+def _render(scene_file, variant, out, params) -> int:
+    import mitsuba as mi
+
+    if variant not in mi.variants():
+        raise ValueError(f"unknown variant {variant!r}; this Mitsuba has {', '.join(mi.variants())}")
+    mi.set_variant(variant)
+    import pbrdf_mitsuba
+
     t = time.time()
-    scene = mi.load_file(a.scene, **params)
+    scene = mi.load_file(scene_file, **params)
     img = pbrdf_mitsuba.render(scene)
-    os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
     bitmap = scene.sensors()[0].film().bitmap()
-    bitmap.write(a.out + ".exr")
-    mi.Bitmap(preview(np.array(img), mi.is_polarized)).write(a.out + ".png")
-    print(f"{a.scene} ({a.variant}) rendered in {time.time() - t:.1f} s -> {a.out}.exr, {a.out}.png "
+    bitmap.write(out + ".exr")
+    mi.Bitmap(preview(np.array(img), mi.is_polarized)).write(out + ".png")
+    print(f"{scene_file} ({variant}) rendered in {time.time() - t:.1f} s -> {out}.exr, {out}.png "
           f"[{bitmap.channel_count()} channels]")
     return 0
 

@@ -66,6 +66,7 @@ def library():
         lib.pbrdf_bsdf_warning_count.restype = ctypes.c_size_t
         lib.pbrdf_bsdf_warning.argtypes = [ctypes.c_void_p, ctypes.c_size_t]
         lib.pbrdf_bsdf_warning.restype = ctypes.c_char_p
+        lib.pbrdf_bsdf_bands.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.POINTER(ctypes.c_double))]
         lib.pbrdf_eval_batch.argtypes = [ctypes.c_void_p, ctypes.POINTER(_Batch), ctypes.c_uint32, _FP]
         _lib = lib
     return _lib
@@ -79,7 +80,7 @@ def check(code: int, what: str) -> None:
         msg = ctypes.create_string_buffer(2048)
         lib.pbrdf_last_error(msg, len(msg))
         desc = lib.pbrdf_result_description(code).decode()
-        raise CoreError(f"{msg.value.decode(errors='replace') or desc} ({desc}, in {what})", code)
+        raise CoreError(f"{msg.value.decode(errors='replace') or desc} (in {what})", code)
 
 
 class Bsdf:
@@ -117,6 +118,9 @@ class Bsdf:
         self.info["shape"] = tuple(info.shape)
         self.warnings = [lib.pbrdf_bsdf_warning(self._h, i).decode()
                          for i in range(lib.pbrdf_bsdf_warning_count(self._h))]
+        bands = ctypes.POINTER(ctypes.c_double)()
+        check(lib.pbrdf_bsdf_bands(self._h, ctypes.byref(bands)), "pbrdf_bsdf_bands")
+        self.band_centres = [bands[i] for i in range(info.bands_held)]
         self.shape = tuple(info.shape)
         self.values_per_query = info.values_per_query
         self.polarized = polarized

@@ -31,7 +31,7 @@ def _core():
 
 
 def retarder_angles(k: int, jitter_deg: float = 0.0, seed: int = 0) -> np.ndarray:
-    """K light-side retarder angles uniformly on [0, π) (SPEC §6: the paper's
+    """K light-side retarder angles uniformly on [0, π) (the paper's
     [0, π/2] is ill-conditioned), optionally jittered by N(0, jitter_deg)."""
     t = np.pi * np.arange(k) / k
     if jitter_deg:

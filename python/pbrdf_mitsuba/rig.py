@@ -1,4 +1,4 @@
-"""A digital replica of the acquisition rig (paper §5, §7, Fig. 6; SPEC §6).
+"""A digital replica of the acquisition rig (paper §5, §7, Fig. 6).
 
 A sphere with a measured pBRDF, a static camera, a point light on an arm at
 longitude α in the camera's horizontal plane (0° = camera direction), light
@@ -363,35 +363,66 @@ def run(material, angles, band=550.0, mode="direct", out="out/rig", res=64, spp=
     return report
 
 
-def main(argv=None):
-    import argparse
+def table_bands(material) -> list[float]:
+    """The band centres (nm) of a table, as the core reads them."""
+    from .core import Bsdf
 
-    ap = argparse.ArgumentParser(prog="python -m pbrdf_mitsuba.rig", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--material", required=True, help="a .pbsdf table")
-    ap.add_argument("--angles", default=",".join(f"{a:g}" for a in PAPER_ANGLES),
-                    help="light arm longitudes in degrees (default: the paper's 147)")
-    ap.add_argument("--band", default="550", help="band centre(s) in nm, comma-separated")
-    ap.add_argument("--mode", choices=["direct", "physical"], default="direct")
-    ap.add_argument("--out", default="out/rig")
-    ap.add_argument("--res", type=int, default=64)
-    ap.add_argument("--spp", type=int, default=256)
-    ap.add_argument("--k", type=int, default=36, help="retarder settings (physical mode)")
-    ap.add_argument("--plugin", default="pbrdf", help="pbrdf or measured_polarized")
-    ap.add_argument("--retardance", default="90",
-                    help="QWP retardance in degrees, one value or one per band (achromatic plates deviate)")
-    a = ap.parse_args(argv)
+    return Bsdf(material).band_centres  # reads the header and grids only
+
+
+def main(argv=None):
     import os
 
-    if not os.path.exists(a.material):
+    from ._cli import Parser, float_list, positive_int
+    from ._cli import run as run_cli
+
+    ap = Parser(prog="python -m pbrdf_mitsuba.rig", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--material", required=True, help="a .pbsdf table")
+    ap.add_argument("--angles", type=float_list(0, 180, "--angles"), default=list(PAPER_ANGLES),
+                    help="light arm longitudes in degrees, comma-separated, each strictly between 0 (the camera) "
+                         "and 180 (default: the paper's 147 positions, 9 to 173)")
+    ap.add_argument("--band", default="550",
+                    help="band centre(s) in nm, comma-separated, each one of the table's bands; or 'all'")
+    ap.add_argument("--mode", choices=["direct", "physical"], default="direct",
+                    help="direct: 4 illumination states and the stokes integrator; physical: K retarder "
+                         "settings and least squares (paper Eq. 4)")
+    ap.add_argument("--out", default="out/rig", help="output folder (one subfolder per band)")
+    ap.add_argument("--res", type=positive_int, default=64, help="image width and height in pixels")
+    ap.add_argument("--spp", type=positive_int, default=256, help="samples per pixel")
+    ap.add_argument("--k", type=positive_int, default=36,
+                    help="retarder settings in physical mode (at least 16: M has 16 entries)")
+    ap.add_argument("--plugin", choices=["pbrdf", "measured_polarized"], default="pbrdf",
+                    help="the BSDF plugin rendering the material")
+    ap.add_argument("--retardance", type=float_list(0, 180, "--retardance"), default=[90.0],
+                    help="QWP retardance in degrees, one value or one per band (achromatic plates deviate)")
+    a = ap.parse_args(argv)
+    if not os.path.isfile(a.material):
         ap.error(f"{a.material}: no such file")
-    angles = [float(x) for x in a.angles.split(",")]
-    bands = [float(b) for b in a.band.split(",")]
-    ret = [float(r) for r in a.retardance.split(",")]
-    if len(ret) not in (1, len(bands)):
-        ap.error("--retardance needs one value or one per band")
-    for band, r in zip(bands, ret * len(bands) if len(ret) == 1 else ret):
-        run(a.material, angles, band, a.mode, os.path.join(a.out, f"{band:.0f}nm"), a.res, a.spp, a.k, a.plugin, r)
-    return 0
+    if a.mode == "physical" and a.k < 16:
+        ap.error(f"--k {a.k}: physical mode needs at least 16 retarder settings to determine the 16 Mueller entries")
+
+    def body():
+        have = table_bands(a.material)
+        if a.band.strip() == "all":
+            bands = have
+        else:
+            try:
+                bands = [float(b) for b in a.band.split(",")]
+            except ValueError:
+                ap.error(f"--band {a.band}: expected numbers in nm or 'all'")
+            missing = [b for b in bands if not any(abs(b - h) < 1e-3 for h in have)]
+            if missing:
+                ap.error(f"--band {missing[0]:g}: not one of the table's bands ({', '.join(f'{h:g}' for h in have)} nm); "
+                         "the rig renders the table's bands, it does not extrapolate")
+        ret = a.retardance
+        if len(ret) not in (1, len(bands)):
+            ap.error("--retardance needs one value or one per band")
+        for band, r in zip(bands, ret * len(bands) if len(ret) == 1 else ret):
+            run(a.material, a.angles, band, a.mode, os.path.join(a.out, f"{band:.0f}nm"), a.res, a.spp, a.k,
+                a.plugin, r)
+        return 0
+
+    return run_cli(ap.prog, body)
 
 
 if __name__ == "__main__":

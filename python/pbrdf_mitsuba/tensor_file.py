@@ -1,4 +1,5 @@
-"""Reading and writing Mitsuba TensorFiles (``.pbsdf``) with numpy (SPEC §2)."""
+"""Reading and writing Mitsuba TensorFiles (``.pbsdf``) with numpy
+(format: docs/ARCHITECTURE.md, "Conventions")."""
 
 from __future__ import annotations
 
@@ -62,7 +63,7 @@ def write(path, fields: dict[str, np.ndarray]) -> None:
 
 
 def kaist_grids(n_phi: int, n_theta_d: int, n_theta_h: int):
-    """The implicit KAIST grids (φd, θd, θh) of SPEC §2, as float32."""
+    """The implicit KAIST grids (φd, θd, θh) (docs/ARCHITECTURE.md), as float32."""
     phi_d = np.linspace(-np.pi, np.pi, n_phi)
     theta_d = np.linspace(0, np.pi / 2, n_theta_d)
     theta_h = np.linspace(0, 1, n_theta_h) ** 2 * (np.pi / 2)

@@ -1,4 +1,4 @@
-"""False-colour images of Stokes and Mueller data (SPEC §7, Wilkie &
+"""False-colour images of Stokes and Mueller data (Wilkie &
 Weidlich 2010; paper Fig. 5), as uint8 RGB arrays."""
 
 from __future__ import annotations

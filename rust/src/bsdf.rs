@@ -1,5 +1,5 @@
 //! The measured pBRDF as a BSDF: eval (Mueller matrix on Mitsuba's Stokes
-//! bases, times cosθo), pdf and sample of the proxy (SPEC §3).
+//! bases, times cosθo), pdf and sample of the proxy (docs/ARCHITECTURE.md).
 
 use crate::mueller::{rotate_basis, stokes_basis, Rotator};
 use crate::rusinkiewicz;
@@ -193,7 +193,7 @@ impl Pbrdf {
     }
 
     fn eval_unit(&self, wi: DVec3, wo: DVec3, wavelengths: &[f32; 4], mode: Mode, out: &mut [f32]) {
-        // Light arrives along −a and leaves along b (SPEC §3 step 1).
+        // Light arrives along −a and leaves along b (docs/ARCHITECTURE.md, "Transport modes").
         let (a, b) = match mode {
             Mode::Radiance => (wo, wi),
             Mode::Importance => (wi, wo),
@@ -264,7 +264,7 @@ impl Pbrdf {
         }
         if self.options.polarized {
             // Table frames have their vertical axis in the plane of a and b
-            // (paper §4, SPEC §3 step 6), which works out to
+            // (paper §4), which works out to
             // x = normalize(d × propagation direction) with d ∝ a − b.
             let x_in = frame.d.cross(a).normalize();
             let x_out = frame.d.cross(b).normalize();

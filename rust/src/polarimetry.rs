@@ -1,4 +1,4 @@
-//! Mueller polarimetry of the acquisition rig (paper §3, Eq. 2–4; SPEC §6):
+//! Mueller polarimetry of the acquisition rig (paper §3, Eq. 2–4):
 //! light → linear polarizer at 0° → QWP at θ → sample → QWP at θ' = 5θ →
 //! linear polarizer at 0° → camera. Each retarder setting k gives one
 //! intensity `f_k = a_kᵀ M p_k` (a_k: first row of the camera optics, p_k: the
@@ -274,7 +274,7 @@ mod tests {
 
     #[test]
     fn condition_and_rank_match_the_spec() {
-        // SPEC §6: K = 36 on [0, π) has condition ≈ 13.0; K = 16, 20, 21 are
+        // K = 36 on [0, π) has condition ≈ 13.0; K = 16, 20, 21 are
         // rank-deficient (rank 14, 12, 14).
         let d = design(36);
         assert_eq!(d.rank, 16);

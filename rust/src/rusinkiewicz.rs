@@ -1,6 +1,6 @@
 //! Rusinkiewicz half/difference angles (θh, θd, φd) of a direction pair.
 //!
-//! Conventions follow SPEC §3 step 3: `i` is the incident-side direction and
+//! Conventions (docs/ARCHITECTURE.md): `i` is the incident-side direction and
 //! `o` the other one, both pointing away from the surface (normal = +z),
 //! `b = normalize(n × h)`, `t = normalize(b × h)`,
 //! `φd = atan2(b·i', t·i')` with `i'` the part of `i` orthogonal to `h`.

@@ -1,4 +1,4 @@
-//! The importance-sampling proxy of SPEC §3: with probability 0.1 a
+//! The importance-sampling proxy: with probability 0.1 a
 //! cosine-weighted direction, otherwise the mirror direction about a GGX
 //! visible normal (Heitz 2018, as Mitsuba's `MicrofacetDistribution`).
 //! The warps follow Mitsuba's so that the same random numbers give the same

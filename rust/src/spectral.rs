@@ -1,4 +1,4 @@
-//! Spectral handling (SPEC §8): bands are interpolated linearly in
+//! Spectral handling: bands are interpolated linearly in
 //! wavelength and clamped outside the measured range. For RGB and
 //! monochrome renders the interpolated spectrum of each matrix entry is
 //! integrated against the CIE 1931 colour matching functions under D65 and

@@ -340,7 +340,7 @@ impl Table {
     }
 
     /// The matrix at wavelength `lambda` (nm), with the table's validity
-    /// rules applied (SPEC §3 step 5).
+    /// rules applied (`validate`).
     pub fn lookup(&self, c: &Corners, lambda: f64) -> [f32; 16] {
         let cell = self.bands.locate(lambda);
         let lo = self.band_raw(c, cell.index);

@@ -196,6 +196,20 @@ pub unsafe extern "C" fn pbrdf_bsdf_info(bsdf: *const PbrdfBsdf, info: *mut Pbrd
     })
 }
 
+/// The centres (nm) of the bands the handle holds (`bands_held` of
+/// `PbrdfInfo`): stores a pointer to them, owned by the handle, in `*values`.
+///
+/// # Safety
+/// `bsdf` and `values` must be valid pointers.
+#[no_mangle]
+pub unsafe extern "C" fn pbrdf_bsdf_bands(bsdf: *const PbrdfBsdf, values: *mut *const f64) -> PbrdfResult {
+    guard("pbrdf_bsdf_bands", || {
+        let (Some(b), Some(values)) = (bsdf.as_ref(), values.as_mut()) else { return Err(Fail::null("pbrdf_bsdf_bands")) };
+        *values = b.bsdf.table().bands.values().as_ptr();
+        Ok(())
+    })
+}
+
 /// The table's error, if a query ran into one: an infinite entry or a file
 /// changed on disk, found when a lookup first reaches that part of a table
 /// read on demand. From then on every query on every handle sharing the
@@ -282,6 +296,9 @@ mod tests {
             let w = CStr::from_ptr(pbrdf_bsdf_warning(h, 0)).to_str().unwrap();
             assert!(w.contains("implicit KAIST grid") && w.contains("phi_d") && w.contains("theta_h"), "{w}");
             assert!(pbrdf_bsdf_warning(h, 1).is_null());
+            let mut bands = std::ptr::null();
+            assert_eq!(pbrdf_bsdf_bands(h, &mut bands), PbrdfResult::Ok);
+            assert_eq!(std::slice::from_raw_parts(bands, info.bands_held), &[450.0, 500.0, 550.0, 600.0, 650.0]);
             pbrdf_bsdf_free(h);
         }
     }

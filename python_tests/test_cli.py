@@ -1,0 +1,94 @@
+"""Every command-line entry point answers a bad argument or a bad input file
+with one line and exit status 2, never a traceback; and does what it says
+with good ones."""
+
+import subprocess
+import sys
+
+import pytest
+
+from conftest import ROOT, SPECTRALON, has_llvm
+
+SCENE = str(ROOT / "scenes" / "sphere.xml")
+
+
+def run(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", *args], capture_output=True, text=True, timeout=300, cwd=cwd)
+
+
+def assert_user_error(r, *needles):
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
+    assert len(lines) == 1 and "Traceback" not in r.stderr and "error:" in lines[0], r.stderr[-2000:]
+    for n in needles:
+        assert n in lines[0], (n, lines[0])
+
+
+@pytest.mark.parametrize("args, needles", [
+    (["--spp", "0"], ["--spp", "positive integer"]),
+    (["--res", "0"], ["--res", "positive integer"]),
+    (["-D", "alpha"], ["-D alpha", "NAME=VALUE"]),
+    (["--variant", "scalar_nonsense"], ["unknown variant"]),
+    (["-D", "table=/nonexistent/t.pbsdf"], ["/nonexistent/t.pbsdf"]),
+])
+def test_render_cli_refuses_bad_arguments(args, needles, tmp_path):
+    assert_user_error(run("pbrdf_mitsuba", "render", SCENE, "--out", str(tmp_path / "x"), *args), *needles)
+
+
+def test_render_cli_refuses_a_missing_scene(tmp_path):
+    assert_user_error(run("pbrdf_mitsuba", "render", str(tmp_path / "none.xml")), "none.xml", "no such scene file")
+
+
+def test_render_cli_takes_an_extension_in_out(tmp_path):
+    r = run("pbrdf_mitsuba", "render", SCENE, "--out", str(tmp_path / "x.exr"), "--res", "8", "--spp", "2")
+    assert r.returncode == 0, r.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["x.exr", "x.png"]
+
+
+@pytest.mark.parametrize("args, needles", [
+    (["--spp", "0"], ["--spp"]),
+    (["--res", "-3"], ["--res"]),
+    (["--band", "700"], ["700", "not one of the table's bands", "450, 500, 550, 600, 650"]),
+    (["--band", "55o"], ["--band"]),
+    (["--angles", "0"], ["--angles", "outside (0, 180)"]),
+    (["--angles", "180"], ["--angles", "outside (0, 180)"]),
+    (["--angles", "60,abc"], ["--angles", "'abc' is not a number"]),
+    (["--mode", "physical", "--k", "0"], ["--k"]),
+    (["--mode", "physical", "--k", "8"], ["--k 8", "at least 16"]),
+    (["--plugin", "diffuse"], ["--plugin", "diffuse"]),
+    (["--retardance", "0"], ["--retardance"]),
+    (["--band", "550,600", "--retardance", "90,91,92"], ["--retardance"]),
+])
+def test_rig_cli_refuses_bad_arguments(args, needles, tmp_path):
+    r = run("pbrdf_mitsuba.rig", "--material", str(SPECTRALON), "--angles", "60", "--out", str(tmp_path), *args)
+    assert_user_error(r, *needles)
+
+
+def test_rig_cli_refuses_a_missing_or_bad_table(tmp_path):
+    assert_user_error(run("pbrdf_mitsuba.rig", "--material", str(tmp_path / "no.pbsdf")), "no.pbsdf", "no such file")
+    bad = tmp_path / "bad.pbsdf"
+    bad.write_bytes(b"not a table")
+    assert_user_error(run("pbrdf_mitsuba.rig", "--material", str(bad), "--angles", "60"), "bad.pbsdf", "TensorFile")
+
+
+def test_testing_cli_refuses_bad_arguments(tmp_path):
+    assert_user_error(run("pbrdf_mitsuba.testing", "regenerate", SCENE, "--passes", "1"), "--passes", "at least 2")
+    assert_user_error(run("pbrdf_mitsuba.testing", "regenerate", str(tmp_path / "none.xml")), "none.xml")
+    no_res = tmp_path / "fixed.xml"
+    no_res.write_text(open(SCENE).read().replace("$res", "16"))
+    assert_user_error(run("pbrdf_mitsuba.testing", "regenerate", str(no_res), "--out", str(tmp_path)),
+                      "fixed.xml", "'res'")
+
+
+def test_help_shows_defaults():
+    for mod in (["pbrdf_mitsuba", "render"], ["pbrdf_mitsuba.rig"], ["pbrdf_mitsuba.testing", "regenerate"]):
+        r = run(*mod, "--help")
+        assert r.returncode == 0 and "default:" in r.stdout, r.stdout
+
+
+@pytest.mark.skipif(not has_llvm(), reason="the rig renders in llvm_ad_mono_polarized")
+def test_rig_cli_runs_all_bands(tmp_path):
+    r = run("pbrdf_mitsuba.rig", "--material", str(SPECTRALON), "--angles", "60", "--band", "all",
+            "--res", "16", "--spp", "4", "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["450nm", "500nm", "550nm", "600nm", "650nm"]
