@@ -24,7 +24,8 @@ list(GET WHEEL_DIRS 2 NB_DIR)
 
 # --- Rust core (cargo is incremental: it runs every build, rebuilds on change)
 find_program(CARGO cargo HINTS $ENV{HOME}/.cargo/bin REQUIRED)
-set(CARGO_TARGET_DIR "${CMAKE_BINARY_DIR}/cargo")
+# The project's own target/ (shared with `cargo test`: the crate is compiled once).
+set(CARGO_TARGET_DIR "${CMAKE_SOURCE_DIR}/target")
 set(PBRDF_STATIC "${CARGO_TARGET_DIR}/release/libpbrdf.a")
 set(PBRDF_SHARED "${CARGO_TARGET_DIR}/release/libpbrdf.so")
 add_custom_target(pbrdf_core ALL
@@ -34,9 +35,14 @@ add_custom_target(pbrdf_core ALL
   WORKING_DIRECTORY "${CMAKE_SOURCE_DIR}"
   COMMENT "cargo build (Rust core)")
 
-# Compiled against the wheel: its headers and libraries, its instruction set
-# (x86-64-v3: Dr.Jit's scalar array layouts depend on it), run from
-# site-packages next to the wheels.
+# Compiled against the wheel: its headers and libraries, run from
+# site-packages next to the wheels. On x86-64 the wheels are built for
+# x86-64-v3 (AVX2), and Dr.Jit's packet types change layout with the
+# instruction set, so the plugin must match it; other processors (aarch64)
+# use the compiler's default, as the wheels do.
+if(CMAKE_SYSTEM_PROCESSOR MATCHES "^(x86_64|AMD64|amd64)$")
+  set(PBRDF_ARCH_FLAGS -march=x86-64-v3)
+endif()
 function(pbrdf_against_wheel target)
   set_target_properties(${target} PROPERTIES CXX_STANDARD 17 CXX_STANDARD_REQUIRED ON
     CXX_VISIBILITY_PRESET hidden
@@ -45,10 +51,8 @@ function(pbrdf_against_wheel target)
   target_include_directories(${target} PRIVATE
     "${CMAKE_SOURCE_DIR}/include"
     "${MI_DIR}/include" "${DRJIT_DIR}/include"
-    "${NB_DIR}/include" "${NB_DIR}/ext/robin_map/include"
-    "${Python_INCLUDE_DIRS}")
-  target_compile_options(${target} PRIVATE -march=x86-64-v3 -fno-math-errno -Wno-unused-parameter)
-  target_compile_definitions(${target} PRIVATE NDEBUG)
+    "${NB_DIR}/include" "${NB_DIR}/ext/robin_map/include")
+  target_compile_options(${target} PRIVATE ${PBRDF_ARCH_FLAGS} -fno-math-errno -Wno-unused-parameter)
   target_link_libraries(${target} PRIVATE
     "${MI_DIR}/libmitsuba.so" "${DRJIT_DIR}/libdrjit-core.so"
     "${DRJIT_DIR}/libdrjit-extra.so" "${DRJIT_DIR}/libnanothread.so"

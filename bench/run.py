@@ -278,7 +278,9 @@ def accuracy_section(t, lines, n=200_000):
 
     lines += ["## 5. f32 lookup vs a float64 reference lookup", "",
               f"{n} random pairs (python_tests/reference.py, float64 numpy); relative to the matrix's largest "
-              "entry. The stress suite (python_tests/test_stress.py) asserts ≤ 1e-5 of the largest node of the cells reached; relative to the matrix's own largest entry the error is larger where a sharp lobe's value lies far below its cell's peak node.", "",
+              "entry. The stress suite (python_tests/test_stress.py) asserts ≤ 1e-5 of the largest node of the cells "
+              "reached; relative to the matrix's own largest entry the error is larger where a sharp lobe's value lies "
+              "far below its cell's peak node.", "",
               "| table | 50 % | 99 % | 99.99 % | max |", "|---|---|---|---|---|"]
     wi, wo, _, _, _ = random_queries(n, seed=5)
     wi32, wo32 = (normalize(w.astype(np.float32).astype(float)) for w in (wi, wo))

@@ -372,6 +372,15 @@ void pbrdf_bsdf_free(PbrdfBsdf *bsdf);
 PbrdfResult pbrdf_bsdf_info(const PbrdfBsdf *bsdf, PbrdfInfo *info);
 
 /**
+ * The centres (nm) of the bands the handle holds (`bands_held` of
+ * `PbrdfInfo`): stores a pointer to them, owned by the handle, in `*values`.
+ *
+ * # Safety
+ * `bsdf` and `values` must be valid pointers.
+ */
+PbrdfResult pbrdf_bsdf_bands(const PbrdfBsdf *bsdf, const double **values);
+
+/**
  * The table's error, if a query ran into one: an infinite entry or a file
  * changed on disk, found when a lookup first reaches that part of a table
  * read on demand. From then on every query on every handle sharing the

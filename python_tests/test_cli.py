@@ -5,6 +5,7 @@ with good ones."""
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from conftest import ROOT, SPECTRALON, has_llvm
@@ -92,3 +93,20 @@ def test_rig_cli_runs_all_bands(tmp_path):
             "--res", "16", "--spp", "4", "--out", str(tmp_path))
     assert r.returncode == 0, r.stderr[-2000:]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["450nm", "500nm", "550nm", "600nm", "650nm"]
+
+
+@pytest.mark.parametrize("variant", ["scalar_rgb", "scalar_spectral", "llvm_ad_mono_polarized", "llvm_ad_rgb"])
+def test_the_demo_renders_in_every_variant(variant, tmp_path):
+    """The README's demo scene renders in unpolarized and mono variants too
+    (the stokes integrator is dropped where it cannot load), and the preview
+    reads the right channels (mono polarized: Y, then S0.R …)."""
+    if variant.startswith("llvm") and not has_llvm():
+        pytest.skip("LLVM variants need libLLVM 19")
+    r = run("pbrdf_mitsuba", "render", SCENE, "--variant", variant, "--out", str(tmp_path / "x"), "--res", "16",
+            "--spp", "4")
+    assert r.returncode == 0, r.stderr[-2000:]
+    import mitsuba as mi
+
+    png = np.array(mi.Bitmap(str(tmp_path / "x.png")))
+    panels = 4 if variant.endswith("polarized") else 1
+    assert png.shape[:2] == (16, 16 * panels) and png[:, :16].max() > 100, png.shape

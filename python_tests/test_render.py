@@ -115,7 +115,7 @@ def test_symbolic_and_batch_renders_agree(variant):
     mi.file_resolver().append(str(ROOT / "scenes"))
     xml = (ROOT / "scenes" / "sphere.xml").read_text()
     if not mi.is_polarized:
-        xml = testing._without_stokes(ROOT / "scenes" / "sphere.xml")
+        xml = pbrdf_mitsuba._without_stokes(ROOT / "scenes" / "sphere.xml")
     symbolic = np.array(mi.render(mi.load_string(xml, res=32, spp=16), seed=3))
     batch = np.array(pbrdf_mitsuba.render(mi.load_string(_with_bsdf_strings(xml, jit_path="batch"), res=32, spp=16),
                                           seed=3))

@@ -43,9 +43,7 @@ fuzz_target!(|data: &[u8]| {
     let n = t.bands.len();
     let _ = t.convert(Layout { entries: 1, bands: (0, n), precision: Precision::Half });
     let _ = t.convert(Layout { entries: 16, bands: (n - 1, n), precision: Precision::Single });
-    for (polarized, color, wavelength, alpha) in
-        [(true, Color::Spectral, None, Some(0.1)), (false, Color::Rgb, Some(600.0), None)]
-    {
+    for (polarized, color, wavelength, alpha) in [(true, Color::Spectral, None, Some(0.1)), (false, Color::Rgb, Some(600.0), None)] {
         let opts = Options { alpha_sample: alpha, wavelength, polarized, color, precision: Precision::Single };
         if let Ok(b) = Pbrdf::open(&path, opts) {
             let mut out = vec![0f32; b.values_per_query()];

@@ -94,6 +94,42 @@ def register(replace_builtin: bool = False) -> None:
     _replacing = True
 
 
+def load_scene(path, **params):
+    """``mitsuba.load_file`` that works in every variant: unpolarized
+    variants cannot load the ``stokes`` integrator, so a top-level one is
+    replaced by the integrator it wraps."""
+    import mitsuba as mi
+
+    path = os.fspath(path)
+    if mi.is_polarized:
+        return mi.load_file(path, **params)
+    _resolver_add(os.path.dirname(os.path.abspath(path)), front=False)
+    return mi.load_string(_without_stokes(path), **params)
+
+
+def _without_stokes(scene_file) -> str:
+    """The scene's XML with a top-level ``stokes`` integrator replaced by the
+    integrator it wraps."""
+    import xml.etree.ElementTree as ET
+
+    root = ET.parse(scene_file).getroot()
+    for i, el in enumerate(list(root)):
+        if el.tag == "integrator" and el.get("type") == "stokes":
+            inner = el.find("integrator")
+            root.remove(el)
+            if inner is not None:
+                root.insert(i, inner)
+    return ET.tostring(root, encoding="unicode")
+
+
+def channel_names(scene) -> list[str]:
+    """The names of the channels of the scene's film, in the order of a
+    render's last axis: e.g. R, G, B, then S0.R … S3.B with the ``stokes``
+    integrator (mono variants: Y, then S0.R … S3.B with Y in each)."""
+    b = scene.sensors()[0].film().bitmap()
+    return [b.struct_()[i].name for i in range(b.channel_count())]
+
+
 def _uses_batch_path(scene) -> bool:
     """Whether a pbrdf BSDF of the scene runs the JIT variants' batch path."""
     return any("jit_path = batch" in str(shape.bsdf()) for shape in scene.shapes() if shape.bsdf() is not None)

@@ -17,15 +17,21 @@ def _srgb(x):
     return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
 
 
-def preview(img: np.ndarray, polarized: bool) -> np.ndarray:
-    """uint8 RGB preview of a rendered image (H, W, C)."""
-    s0 = img[..., 3:6] if polarized else img[..., :3]
+def preview(img: np.ndarray, channels: list[str]) -> np.ndarray:
+    """uint8 RGB preview of a rendered image (H, W, C) with the given
+    channel names: s0 tonemapped, then (with Stokes channels) s1/s0, s2/s0
+    and s3/s0 in false colour, red positive and blue negative, saturating
+    at ±0.25."""
+    idx = {c: i for i, c in enumerate(channels)}
+    polarized = "S0.R" in idx
+    colour = [f"S0.{c}" for c in "RGB"] if polarized else [c for c in ("R", "G", "B") if c in idx] or ["Y"] * 3
+    s0 = img[..., [idx[c] for c in colour]]
     scale = 1.0 / max(float(np.percentile(s0, 99.5)), 1e-8)
     panels = [_srgb(s0 * scale)]
     if polarized:
-        lum = img[..., 3:6].mean(-1)
+        lum = s0.mean(-1)
         for k in (1, 2, 3):
-            s = img[..., 3 + 3 * k: 6 + 3 * k].mean(-1) / np.maximum(lum, 1e-8)
+            s = img[..., [idx[f"S{k}.{c}"] for c in "RGB"]].mean(-1) / np.maximum(lum, 1e-8)
             v = np.clip(np.abs(s) * 4, 0, 1)  # |s_k|/s0 = 0.25 saturates
             rgb = np.stack([np.where(s > 0, v, 0), np.zeros_like(v), np.where(s < 0, v, 0)], -1)
             panels.append(_srgb(rgb) * (lum > 0)[..., None])
@@ -72,12 +78,12 @@ def _render(scene_file, variant, out, params) -> int:
     import pbrdf_mitsuba
 
     t = time.time()
-    scene = mi.load_file(scene_file, **params)
+    scene = pbrdf_mitsuba.load_scene(scene_file, **params)
     img = pbrdf_mitsuba.render(scene)
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
     bitmap = scene.sensors()[0].film().bitmap()
     bitmap.write(out + ".exr")
-    mi.Bitmap(preview(np.array(img), mi.is_polarized)).write(out + ".png")
+    mi.Bitmap(preview(np.array(img), pbrdf_mitsuba.channel_names(scene))).write(out + ".png")
     print(f"{scene_file} ({variant}) rendered in {time.time() - t:.1f} s -> {out}.exr, {out}.png "
           f"[{bitmap.channel_count()} channels]")
     return 0

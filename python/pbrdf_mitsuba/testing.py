@@ -13,8 +13,9 @@ shifts that per-pixel tests cannot (a 2 % change of a light or an albedo);
 
 Channels: scenes with the ``stokes`` integrator give s0..s3 per colour
 (``S0.R`` … ``S3.B``); others, and every unpolarized variant (which renders
-the ``stokes`` integrator's inner integrator), give ``R``, ``G``, ``B``. An
-RGB render is checked against the s0 channels of a Stokes reference.
+the ``stokes`` integrator's inner integrator), give ``R``, ``G``, ``B`` (mono
+variants: ``Y``). An RGB render is checked against the s0 channels of a
+Stokes reference.
 
 Scenes take the image size as a parameter ``res`` (``<default name="res"
 value="..."/>``, used as the film's width and height); the sample count is
@@ -36,7 +37,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import pathlib
 import sys
 import time
@@ -50,18 +50,14 @@ SCALES = (0, 8, 4)
 
 
 def _load_scene(scene_file, res: int, **params):
-    """The scene in the current variant; unpolarized variants get the
-    ``stokes`` integrator's inner integrator."""
-    import mitsuba as mi
+    """The scene in the current variant (see ``pbrdf_mitsuba.load_scene``) at ``res``² pixels."""
+    import pbrdf_mitsuba
 
-    scene_file = pathlib.Path(scene_file)
-    text = scene_file.read_text()
+    text = pathlib.Path(scene_file).read_text()
     if "$res" not in text:
         raise ValueError(f"{scene_file}: render checks set the image size through a parameter 'res': declare "
                          "<default name=\"res\" value=\"64\"/> and use value=\"$res\" for the film's width and height")
-    mi.file_resolver().append(str(scene_file.resolve().parent))
-    xml = text if mi.is_polarized else _without_stokes(scene_file)
-    return mi.load_string(xml, res=res, **params)
+    return pbrdf_mitsuba.load_scene(scene_file, res=res, **params)
 
 
 def _render_passes(scene_file, variant: str, passes: int, spp: int, res: int, seed: int = 0, **params):
@@ -73,27 +69,15 @@ def _render_passes(scene_file, variant: str, passes: int, spp: int, res: int, se
 
     mi.set_variant(variant)
     scene = _load_scene(scene_file, res, **params)
-    out = []
+    out, sel = [], None
     for k in range(passes):
         img = np.array(pbrdf_mitsuba.render(scene, seed=seed + k, spp=spp))
-        out.append(img[..., 3:15] if mi.is_polarized and img.shape[-1] >= 15 else img[..., :3])
-    imgs = np.stack(out)
-    return imgs, (STOKES_CHANNELS if imgs.shape[-1] == 12 else RGB_CHANNELS)
-
-
-def _without_stokes(scene_file) -> str:
-    """The scene's XML with a top-level ``stokes`` integrator replaced by the
-    integrator it wraps (``stokes`` refuses to load in unpolarized variants)."""
-    import xml.etree.ElementTree as ET
-
-    root = ET.parse(scene_file).getroot()
-    for i, el in enumerate(list(root)):
-        if el.tag == "integrator" and el.get("type") == "stokes":
-            inner = el.find("integrator")
-            root.remove(el)
-            if inner is not None:
-                root.insert(i, inner)
-    return ET.tostring(root, encoding="unicode")
+        if sel is None:
+            names = pbrdf_mitsuba.channel_names(scene)
+            channels = STOKES_CHANNELS if "S0.R" in names else [c for c in names if c in ("R", "G", "B", "Y")]
+            sel = [names.index(c) for c in channels]
+        out.append(img[..., sel])
+    return np.stack(out), channels
 
 
 def block_means(imgs: np.ndarray, block: int) -> np.ndarray:
@@ -241,10 +225,12 @@ def compare(imgs: np.ndarray, spp: int, ref: Reference, alpha: float = 0.01, cha
     against ``ref``: every pixel channel and every block mean, at overall
     false-positive rate ``alpha``. ``channels`` names the image's channels
     (default: the reference's; RGB images are matched to S0.R, S0.G, S0.B).
-    A test's variance per pass is the larger of the reference's (scaled to
-    ``spp``) and the test's own estimate; p-values are Student's t with
-    Welch–Satterthwaite degrees of freedom, since 8 passes estimate a
-    variance poorly."""
+    p-values are Student's t: per pixel with the larger of the reference's
+    (scaled to ``spp``) and the test's own variance and Welch–Satterthwaite
+    degrees of freedom (pixels are heavy-tailed, and 8 passes estimate a
+    variance poorly); per block mean with the pooled variance of test and
+    reference (the classical two-sample t-test: block means are
+    near-Gaussian)."""
     channels = list(ref.channels if channels is None else channels)
     names = {c: c for c in ref.channels}
     names.update({c: f"S0.{c}" for c in RGB_CHANNELS if f"S0.{c}" in ref.channels})
@@ -265,16 +251,27 @@ def compare(imgs: np.ndarray, spp: int, ref: Reference, alpha: float = 0.01, cha
         t_mean = t_all.mean(0)
         rm, rv = r_mean[..., sel], r_var[..., sel]
         own = t_all.var(0, ddof=1)
-        scaled = rv * ref.spp / spp
-        test_term, ref_term = np.maximum(scaled, own) / k, rv / ref.passes
+        scaled = rv * ref.spp / spp  # the reference's per-pass variance at the test's spp
+        p1, k1 = ref.passes - 1, k - 1
+        if what == "pixel":
+            # Pixels are heavy-tailed (a rare bright path inflates both a
+            # pass's mean and the test's own variance): the larger variance,
+            # Welch–Satterthwaite degrees of freedom (k − 1 for the test's
+            # term when its own variance is used).
+            test_term, ref_term = np.maximum(scaled, own) / k, rv / ref.passes
+            dof_test = np.where(own >= scaled, k1, p1)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                dof = (test_term + ref_term) ** 2 / (test_term ** 2 / dof_test + ref_term ** 2 / p1)
+            dof = np.where(np.isfinite(dof) & (dof > 0), dof, p1)
+        else:
+            # Block means are near-Gaussian and, under the null, test and
+            # reference share one per-pass variance: the pooled estimate
+            # (the classical two-sample t-test, k + passes − 2 dof).
+            pooled = (k1 * own * spp / ref.spp + p1 * rv) / (k1 + p1)
+            test_term, ref_term = pooled * ref.spp / spp / k, pooled / ref.passes
+            dof = np.full(rm.shape, float(k1 + p1))
         se2 = test_term + ref_term
         z = _z(t_mean - rm, se2, rm)
-        # Welch–Satterthwaite: the test's term has k − 1 degrees of freedom
-        # when its own variance is used, the reference's passes − 1 otherwise.
-        dof_test = np.where(own >= scaled, k - 1, ref.passes - 1)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            dof = se2 ** 2 / (test_term ** 2 / dof_test + ref_term ** 2 / (ref.passes - 1))
-        dof = np.where(np.isfinite(dof) & (dof > 0), dof, ref.passes - 1)
         valid = np.isfinite(rm) & np.isfinite(rv)
         zs.append(np.where(valid, z, 0))
         tests.append((what, t_mean, rm, valid, dof))

@@ -128,7 +128,8 @@ mod tests {
     #[test]
     fn batch_equals_single_queries() {
         let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/data/spectralon_lowres.pbsdf");
-        let options = Options { alpha_sample: Some(0.2), wavelength: None, polarized: true, color: Color::Spectral, precision: Precision::Single };
+        let options =
+            Options { alpha_sample: Some(0.2), wavelength: None, polarized: true, color: Color::Spectral, precision: Precision::Single };
         let b = Pbrdf::new(Arc::new(Table::open(&p).unwrap()), options).unwrap();
         let n = 5000;
         let r = |k: usize, i: usize| (((i * 7919 + k * 104729) % 10007) as f32 / 10007.0) * 2.0 - 1.0;

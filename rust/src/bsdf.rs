@@ -4,9 +4,9 @@
 use crate::mueller::{rotate_basis, stokes_basis, Rotator};
 use crate::rusinkiewicz;
 use crate::sampling::Proxy;
+use crate::shared;
 use crate::spectral::{band_luminance_weights, band_srgb_weights};
 use crate::storage::{Layout, Precision};
-use crate::shared;
 use crate::table::{validate, Table};
 use glam::DVec3;
 use std::sync::Arc;
@@ -335,7 +335,7 @@ mod tests {
     proptest! {
         /// Finite over the whole sphere of directions, zero below the horizon.
         #[test]
-        fn finite_everywhere(t1 in 0.0f64..3.1416, p1 in -3.2f64..3.2, t2 in 0.0f64..3.1416, p2 in -3.2f64..3.2, imp in any::<bool>()) {
+        fn finite_everywhere(t1 in 0.0f64..std::f64::consts::PI, p1 in -3.2f64..3.2, t2 in 0.0f64..std::f64::consts::PI, p2 in -3.2f64..3.2, imp in any::<bool>()) {
             let b = spectralon(true, Color::Spectral);
             let (wi, wo) = (sph(t1, p1), sph(t2, p2));
             let out = eval(&b, wi, wo, if imp { Mode::Importance } else { Mode::Radiance });
@@ -364,9 +364,23 @@ mod tests {
         let a = eval(&pol, wi, wo, Mode::Radiance);
         let b = eval(&unp, wi, wo, Mode::Radiance);
         assert_eq!(&a[..4], &b[..]);
-        let rgb = eval(&spectralon(false, Color::Rgb), wi, wo, Mode::Radiance);
-        // Spectralon is nearly white: the three channels are close to each other.
-        assert!(rgb.iter().all(|&v| v > 0.0) && (rgb[0] - rgb[2]).abs() < 0.1 * rgb[1], "{rgb:?}");
+        let rgb_bsdf = spectralon(false, Color::Rgb);
+        let rgb = eval(&rgb_bsdf, wi, wo, Mode::Radiance);
+        // Each channel is the band weights applied to M00 at the band centres.
+        let bands = rgb_bsdf.table().bands.values().to_vec();
+        let mut m00 = Vec::new();
+        for chunk in bands.chunks(4) {
+            let wl: [f32; 4] = std::array::from_fn(|k| chunk.get(k).copied().unwrap_or(chunk[0]) as f32);
+            let mut out = vec![0.0; 4];
+            let f = |v: DVec3| [v.x as f32, v.y as f32, v.z as f32];
+            unp.eval(f(wi), f(wo), &wl, Mode::Radiance, &mut out);
+            m00.extend_from_slice(&out[..chunk.len()]);
+        }
+        for c in 0..3 {
+            let expect: f64 = rgb_bsdf.band_weights().iter().zip(&m00).map(|(w, &m)| w[c] * m as f64).sum();
+            assert!((rgb[c] as f64 - expect).abs() <= 1e-5 * expect.abs().max(1e-3), "channel {c}: {} vs {expect}", rgb[c]);
+        }
+        assert!(rgb.iter().all(|&v| v > 0.0), "{rgb:?}");
     }
 
     #[test]

@@ -95,12 +95,7 @@ impl Axis {
             return Err(format!("grid value {i} is not finite ({})", values[i]));
         }
         if let Some(i) = values.windows(2).position(|w| !(w[1] > w[0])) {
-            return Err(format!(
-                "grid is not strictly increasing (value {} = {} is followed by {})",
-                i,
-                values[i],
-                values[i + 1]
-            ));
+            return Err(format!("grid is not strictly increasing (value {} = {} is followed by {})", i, values[i], values[i + 1]));
         }
         let n = values.len();
         let (first, last) = (values[0], values[n - 1]);

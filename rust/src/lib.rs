@@ -2,6 +2,12 @@
 //! and Modeling of Polarimetric Reflectance"): loading KAIST pBRDF tables,
 //! Rusinkiewicz lookup with Stokes frame rotations onto Mitsuba 3's bases,
 //! and the Lambert+GGX importance-sampling proxy, behind a C ABI.
+//! `docs/ARCHITECTURE.md` describes the layers and conventions.
+
+// `!(x > 0.0)` is deliberate throughout: NaN takes the rejecting branch.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+// Index loops mirror the formulas (and the JIT mirror's code) they implement.
+#![allow(clippy::needless_range_loop)]
 
 pub mod batch;
 pub mod bsdf;

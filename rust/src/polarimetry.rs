@@ -12,12 +12,7 @@ use crate::mueller::{mul, Mueller};
 pub fn linear_polarizer(angle: f64) -> Mueller {
     let (s, c) = (2.0 * angle).sin_cos();
     let h = 0.5;
-    [
-        [h, h * c, h * s, 0.0],
-        [h * c, h * c * c, h * c * s, 0.0],
-        [h * s, h * c * s, h * s * s, 0.0],
-        [0.0, 0.0, 0.0, 0.0],
-    ]
+    [[h, h * c, h * s, 0.0], [h * c, h * c * c, h * c * s, 0.0], [h * s, h * c * s, h * s * s, 0.0], [0.0, 0.0, 0.0, 0.0]]
 }
 
 /// Linear retarder with its fast axis at `angle` and retardance `delta`

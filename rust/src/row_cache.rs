@@ -23,7 +23,6 @@ const FILLING: u8 = 1;
 const READY: u8 = 2;
 const FAILED: u8 = 3;
 
-
 pub(crate) struct RowCache {
     source: Arc<Source>,
     /// Byte offset of element 0 in the file (little-endian f32 elements).

@@ -88,7 +88,7 @@ mod tests {
 
     proptest! {
         #[test]
-        fn round_trip(th in 0.001f64..1.5, td in 0.001f64..1.5, pd in -3.14f64..3.14, ph in -3.0f64..3.0) {
+        fn round_trip(th in 0.001f64..1.5, td in 0.001f64..1.5, pd in -3.1f64..3.1, ph in -3.0f64..3.0) {
             let (i, o) = to_directions(HalfDiff { theta_h: th, theta_d: td, phi_d: pd }, ph);
             let (a, _) = from_directions(i, o);
             prop_assert!((a.theta_h - th).abs() < 1e-9);

@@ -219,16 +219,17 @@ mod tests {
     use proptest::prelude::*;
 
     /// Integrates a density over the hemisphere with a midpoint rule in
-    /// (cosθ, φ).
+    /// (t, φ), cosθ = 1 − t², which resolves lobes near the normal.
     fn integrate(f: impl Fn(DVec3) -> f64) -> f64 {
-        let n = 600;
+        let n = 800;
         let mut s = 0.0;
         for i in 0..n {
-            let z = (i as f64 + 0.5) / n as f64;
+            let t = (i as f64 + 0.5) / n as f64;
+            let z = 1.0 - t * t;
             let r = (1.0 - z * z).sqrt();
             for j in 0..n {
                 let p = 2.0 * PI * (j as f64 + 0.5) / n as f64;
-                s += f(DVec3::new(r * p.cos(), r * p.sin(), z));
+                s += 2.0 * t * f(DVec3::new(r * p.cos(), r * p.sin(), z));
             }
         }
         s * 2.0 * PI / (n * n) as f64
@@ -240,8 +241,20 @@ mod tests {
             for wi in [DVec3::Z, DVec3::new(0.6, 0.0, 0.8), DVec3::new(0.0, -0.8, 0.6)] {
                 let p = Proxy::new(alpha);
                 let total = integrate(|wo| p.pdf(wi, wo));
-                // Only the GGX part's reflections below the horizon are lost.
-                assert!(total <= 1.0 + 2e-3 && total > 0.75, "alpha {alpha} wi {wi}: {total}");
+                // What sampling loses: GGX reflections below the horizon
+                // (the lobe's tails), counted over 2·10⁶ random samples.
+                let (n, mut state, mut lost) = (2_000_000usize, 0x9e37_79b9_7f4a_7c15u64, 0usize);
+                let mut u = || {
+                    state ^= state << 13;
+                    state ^= state >> 7;
+                    state ^= state << 17;
+                    (state >> 40) as f32 / (1u64 << 24) as f32
+                };
+                for _ in 0..n {
+                    lost += (p.sample(wi, u(), [u(), u()]).z <= 0.0) as usize;
+                }
+                let kept = 1.0 - lost as f64 / n as f64;
+                assert!((total - kept).abs() < 1e-3, "alpha {alpha} wi {wi}: pdf integrates to {total}, sampling keeps {kept}");
             }
         }
     }
@@ -260,7 +273,8 @@ mod tests {
     /// A table c + s·D_α(θh) on the KAIST grids.
     fn lobe_table(alpha: f64, c: f32, s: f32) -> Table {
         use crate::grid::{Axis, TableAxis};
-        let (phi, td, th) = (TableAxis::PhiD.implicit(8).unwrap(), TableAxis::ThetaD.implicit(12).unwrap(), TableAxis::ThetaH.implicit(40).unwrap());
+        let (phi, td, th) =
+            (TableAxis::PhiD.implicit(8).unwrap(), TableAxis::ThetaD.implicit(12).unwrap(), TableAxis::ThetaH.implicit(40).unwrap());
         let bands = Axis::new(vec![500.0, 600.0]).unwrap();
         let mut v = Vec::new();
         for _ in phi.values() {

@@ -10,11 +10,8 @@ use crate::cie_tables::{CIE_FIRST_NM, CIE_STEP_NM, CIE_XYZ_D65};
 use crate::grid::Axis;
 
 /// XYZ → linear sRGB (IEC 61966-2-1, D65 white).
-pub(crate) const XYZ_TO_SRGB: [[f64; 3]; 3] = [
-    [3.2404542, -1.5371385, -0.4985314],
-    [-0.9692660, 1.8760108, 0.0415560],
-    [0.0556434, -0.2040259, 1.0572252],
-];
+pub(crate) const XYZ_TO_SRGB: [[f64; 3]; 3] =
+    [[3.2404542, -1.5371385, -0.4985314], [-0.9692660, 1.8760108, 0.0415560], [0.0556434, -0.2040259, 1.0572252]];
 
 /// Per band, the weights that turn band values into (X, Y, Z): the
 /// integral of that band's interpolation hat function times D65 times the
@@ -46,10 +43,7 @@ pub fn band_xyz_weights(bands: &Axis) -> Vec<[f64; 3]> {
 
 /// Per band, the weights that turn band values into linear sRGB.
 pub fn band_srgb_weights(bands: &Axis) -> Vec<[f64; 3]> {
-    band_xyz_weights(bands)
-        .into_iter()
-        .map(|xyz| std::array::from_fn(|c| (0..3).map(|k| XYZ_TO_SRGB[c][k] * xyz[k]).sum()))
-        .collect()
+    band_xyz_weights(bands).into_iter().map(|xyz| std::array::from_fn(|c| (0..3).map(|k| XYZ_TO_SRGB[c][k] * xyz[k]).sum())).collect()
 }
 
 /// Per band, the weight of luminance Y.

@@ -148,71 +148,73 @@ impl Storage {
         self.cache().map_or(0, RowCache::rows_filled)
     }
 
-    /// Converts full-layout entries (16 per band, `row_nodes` nodes of
-    /// `n_bands` bands per row of `row_len` elements) into `layout`, one
-    /// parallel pass over the rows.
+    /// Converts full-layout entries (16 per band, nodes of `n_bands` bands
+    /// in rows of `row_len` elements) into `layout`, in one parallel pass
+    /// over the rows.
     pub(crate) fn convert(&self, row_len: usize, n_bands: usize, layout: Layout) -> Result<Storage, Fault> {
+        match layout.precision {
+            Precision::Single => self.convert_into(row_len, n_bands, layout, Some).map(Storage::Single),
+            Precision::Half => {
+                let max = f16::MAX.to_f32();
+                self.convert_into(row_len, n_bands, layout, |x| (x.abs() <= max || x.is_nan()).then(|| f16::from_f32(x))).map(Storage::Half)
+            }
+        }
+    }
+
+    fn convert_into<T: Copy + Default + Send>(
+        &self,
+        row_len: usize,
+        n_bands: usize,
+        layout: Layout,
+        to: impl Fn(f32) -> Option<T> + Sync,
+    ) -> Result<Vec<T>, Fault> {
         let (b0, nb, e_out) = (layout.bands.0, layout.bands.1 - layout.bands.0, layout.entries);
         let node_len = 16 * n_bands;
         let row_nodes = row_len / node_len;
         let out_row = row_nodes * nb * e_out;
-        let rows = self.len() / row_len;
-        let fill = |buf: &mut Vec<f32>, r: usize, out: &mut dyn FnMut(usize, usize, f32) -> Result<(), Fault>| {
-            let row: &[f32] = match self {
-                Storage::Cached(c) => {
-                    buf.resize(row_len, 0.0);
-                    c.read_rows(r, buf)?;
-                    buf
-                }
-                Storage::Single(v) => &v[r * row_len..(r + 1) * row_len],
-                Storage::Half(v) => {
-                    buf.clear();
-                    buf.extend(v[r * row_len..(r + 1) * row_len].iter().map(|x| x.to_f32()));
-                    buf
-                }
-            };
-            for h in 0..row_nodes {
-                for b in 0..nb {
-                    for e in 0..e_out {
-                        let i = h * node_len + (b0 + b) * 16 + e;
-                        out((h * nb + b) * e_out + e, r * row_len + i, row[i])?;
+        let mut out = vec![T::default(); self.len() / row_len * out_row];
+        // The first failing row in storage order, so the index reported is the first.
+        let failed = out
+            .par_chunks_mut(out_row.max(1))
+            .enumerate()
+            .map_init(Vec::new, |buf, (r, o)| {
+                let row = self.row(r, row_len, buf)?;
+                for h in 0..row_nodes {
+                    for b in 0..nb {
+                        for e in 0..e_out {
+                            let i = h * node_len + (b0 + b) * 16 + e;
+                            let (x, src) = (row[i], r * row_len + i);
+                            if x.is_infinite() {
+                                return Err(Fault::Infinite(src));
+                            }
+                            o[(h * nb + b) * e_out + e] = to(x).ok_or(Fault::Unrepresentable(src, x))?;
+                        }
                     }
                 }
-            }
-            Ok(())
-        };
-        fn pass<T: Copy + Default + Send>(
-            rows: usize,
-            out_row: usize,
-            fill: &(dyn Fn(&mut Vec<f32>, usize, &mut dyn FnMut(usize, usize, f32) -> Result<(), Fault>) -> Result<(), Fault> + Sync),
-            to: impl Fn(f32) -> Option<T> + Sync,
-        ) -> Result<Vec<T>, Fault> {
-            let mut out = vec![T::default(); rows * out_row];
-            // The first failing row in storage order, so the index reported is the first.
-            let failed = out
-                .par_chunks_mut(out_row.max(1))
-                .enumerate()
-                .map_init(Vec::new, |buf, (r, o)| {
-                    fill(buf, r, &mut |k, src, x| {
-                        if x.is_infinite() {
-                            return Err(Fault::Infinite(src));
-                        }
-                        o[k] = to(x).ok_or(Fault::Unrepresentable(src, x))?;
-                        Ok(())
-                    })
-                })
-                .find_first(Result::is_err);
-            match failed {
-                Some(Err(f)) => Err(f),
-                _ => Ok(out),
-            }
+                Ok(())
+            })
+            .find_first(Result::is_err);
+        match failed {
+            Some(Err(f)) => Err(f),
+            _ => Ok(out),
         }
-        match layout.precision {
-            Precision::Single => pass(rows, out_row, &fill, Some).map(Storage::Single),
-            Precision::Half => {
-                let max = f16::MAX.to_f32();
-                pass(rows, out_row, &fill, |x| (x.abs() <= max || x.is_nan()).then(|| f16::from_f32(x))).map(Storage::Half)
+    }
+
+    /// Row `r` (`row_len` elements) as f32: in place, or read into `buf`.
+    fn row<'a>(&'a self, r: usize, row_len: usize, buf: &'a mut Vec<f32>) -> Result<&'a [f32], Fault> {
+        let range = r * row_len..(r + 1) * row_len;
+        Ok(match self {
+            Storage::Cached(c) => {
+                buf.resize(row_len, 0.0);
+                c.read_rows(r, buf)?;
+                buf
             }
-        }
+            Storage::Single(v) => &v[range],
+            Storage::Half(v) => {
+                buf.clear();
+                buf.extend(v[range].iter().map(|x| x.to_f32()));
+                buf
+            }
+        })
     }
 }

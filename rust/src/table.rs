@@ -53,14 +53,9 @@ impl Table {
     /// types are converted to f32 and checked now.
     pub fn open(path: &Path) -> Result<Table> {
         let tf = TensorFile::open(path)?;
-        let m = tf
-            .field("M")
-            .ok_or_else(|| Error::table(path, "no field 'M' (the Mueller matrices); is this a pBRDF table?"))?;
+        let m = tf.field("M").ok_or_else(|| Error::table(path, "no field 'M' (the Mueller matrices); is this a pBRDF table?"))?;
         if m.shape.len() != 6 || m.shape[4] != 4 || m.shape[5] != 4 || m.shape[..4].contains(&0) {
-            return Err(Error::table(
-                path,
-                format!("field 'M' has shape {:?}; expected (Nφd, Nθd, Nθh, Nλ, 4, 4)", m.shape),
-            ));
+            return Err(Error::table(path, format!("field 'M' has shape {:?}; expected (Nφd, Nθd, Nθh, Nλ, 4, 4)", m.shape)));
         }
         if !matches!(m.dtype, Dtype::F16 | Dtype::F32 | Dtype::F64) {
             return Err(Error::table(path, format!("field 'M' has dtype {:?}; expected a float type", m.dtype)));
@@ -145,7 +140,8 @@ impl Table {
     /// a file changed on disk, naming the file (and the entry's index).
     pub fn convert(&self, layout: Layout) -> Result<Table> {
         let (b0, b1) = layout.bands;
-        if layout.entries != 1 && layout.entries != 16 || b0 >= b1 || b1 > self.bands.len() || self.layout != Layout::full(self.bands.len()) {
+        if layout.entries != 1 && layout.entries != 16 || b0 >= b1 || b1 > self.bands.len() || self.layout != Layout::full(self.bands.len())
+        {
             return Err(Error::argument(format!("invalid layout {layout:?} for a table with {} bands", self.bands.len())));
         }
         let start = std::time::Instant::now();
@@ -553,8 +549,8 @@ mod tests {
 mod layout_tests {
     use super::tests::spectralon;
     use super::*;
-    use crate::storage::Precision;
     use crate::rusinkiewicz::HalfDiff;
+    use crate::storage::Precision;
     use proptest::prelude::*;
 
     fn raw() -> Table {

@@ -100,12 +100,7 @@ pub struct Identity {
 impl Identity {
     /// The identity of the file `meta` describes.
     pub fn of(meta: &Metadata) -> Identity {
-        Identity {
-            dev: meta.dev(),
-            ino: meta.ino(),
-            size: meta.size(),
-            mtime: (meta.mtime(), meta.mtime_nsec()),
-        }
+        Identity { dev: meta.dev(), ino: meta.ino(), size: meta.size(), mtime: (meta.mtime(), meta.mtime_nsec()) }
     }
 }
 
@@ -296,12 +291,11 @@ fn parse_header(bytes: &[u8], size: u64, path: &Path) -> std::result::Result<Vec
     let mut names = HashSet::new();
     for k in 0..count {
         let name_len = u16::from_le_bytes(c.array()?) as usize;
-        let name = String::from_utf8(c.take(name_len)?.to_vec())
-            .map_err(|_| Error::format(path, format!("field {k}: name is not UTF-8")))?;
+        let name =
+            String::from_utf8(c.take(name_len)?.to_vec()).map_err(|_| Error::format(path, format!("field {k}: name is not UTF-8")))?;
         let ndim = u16::from_le_bytes(c.array()?) as usize;
         let [code] = c.array()?;
-        let dtype = Dtype::from_code(code)
-            .ok_or_else(|| Error::format(path, format!("field '{name}': unknown dtype code {code}")))?;
+        let dtype = Dtype::from_code(code).ok_or_else(|| Error::format(path, format!("field '{name}': unknown dtype code {code}")))?;
         let offset = u64::from_le_bytes(c.array()?);
         let mut shape = Vec::with_capacity(ndim.min(16));
         for _ in 0..ndim {
@@ -319,7 +313,9 @@ fn parse_header(bytes: &[u8], size: u64, path: &Path) -> std::result::Result<Vec
         if len > 0 && end > size {
             return Err(Error::format(
                 path,
-                format!("field '{name}' (shape {shape:?}) needs bytes {offset}..{end} but the file has {size} bytes (truncated or corrupt)"),
+                format!(
+                    "field '{name}' (shape {shape:?}) needs bytes {offset}..{end} but the file has {size} bytes (truncated or corrupt)"
+                ),
             )
             .into());
         }
@@ -337,8 +333,7 @@ pub fn write(path: &Path, fields: &[(&str, Dtype, &[u64], &[u8])]) -> std::io::R
     header.extend_from_slice(MAGIC);
     header.extend_from_slice(&[1u8, 0u8]);
     header.extend_from_slice(&(fields.len() as u32).to_le_bytes());
-    let header_len: usize = header.len()
-        + fields.iter().map(|(n, _, s, _)| 2 + n.len() + 2 + 1 + 8 + 8 * s.len()).sum::<usize>();
+    let header_len: usize = header.len() + fields.iter().map(|(n, _, s, _)| 2 + n.len() + 2 + 1 + 8 + 8 * s.len()).sum::<usize>();
     let mut offset = header_len.next_multiple_of(8);
     let mut offsets = Vec::new();
     for (name, dtype, shape, data) in fields {

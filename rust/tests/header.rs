@@ -11,12 +11,7 @@ fn header_is_current() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let config = cbindgen::Config::from_file(root.join("cbindgen.toml")).unwrap();
     let mut generated = Vec::new();
-    cbindgen::Builder::new()
-        .with_crate(root.join("rust"))
-        .with_config(config)
-        .generate()
-        .expect("cbindgen failed")
-        .write(&mut generated);
+    cbindgen::Builder::new().with_crate(root.join("rust")).with_config(config).generate().expect("cbindgen failed").write(&mut generated);
     if std::env::var_os("PBRDF_REGENERATE_HEADER").is_some() {
         std::fs::write(root.join("include/pbrdf.h"), &generated).unwrap();
     }

@@ -339,7 +339,13 @@ mod tests {
 
     #[test]
     fn layouts_and_fitted_proxy_are_reported() {
-        let opts = PbrdfOptions { alpha_sample: 0.0, polarized: false, wavelength: 520.0, precision: PbrdfPrecision::Half as u32, ..pbrdf_options_default() };
+        let opts = PbrdfOptions {
+            alpha_sample: 0.0,
+            polarized: false,
+            wavelength: 520.0,
+            precision: PbrdfPrecision::Half as u32,
+            ..pbrdf_options_default()
+        };
         let (r, h, m) = open(SPECTRALON, opts);
         assert_eq!(r, PbrdfResult::Ok, "{m}");
         let mut info = PbrdfInfo::default();
@@ -352,6 +358,11 @@ mod tests {
         }
         assert_eq!((info.entries_held, info.bands_held, info.precision, info.read_on_demand), (1, 2, 1, false));
         assert_eq!(info.table_bytes, 22 * 9 * 9 * 2 * 2);
-        assert!(info.convert_seconds >= 0.0 && info.alpha_sample > 0.0 && info.cosine_weight >= 0.05);
+        assert!(info.convert_seconds >= 0.0);
+        // The proxy reported is the one fitted to the table held (M00 of the two bands around 520 nm).
+        let raw = crate::shared::open(Path::new(SPECTRALON)).unwrap();
+        let held = raw.convert(crate::storage::Layout { entries: 1, bands: (1, 3), precision: Precision::Half }).unwrap();
+        let fit = Proxy::fit(&held).unwrap();
+        assert_eq!((info.alpha_sample, info.cosine_weight), (fit.ggx.alpha as f32, fit.cosine_weight));
     }
 }

@@ -24,7 +24,14 @@ pub struct PbrdfDesignInfo {
     pub singular_values: [f64; 16],
 }
 
-unsafe fn settings_from(call: &str, thetas: *const f64, k: usize, ratio: f64, delta_light: f64, delta_camera: f64) -> Result<Vec<Setting>, Fail> {
+unsafe fn settings_from(
+    call: &str,
+    thetas: *const f64,
+    k: usize,
+    ratio: f64,
+    delta_light: f64,
+    delta_camera: f64,
+) -> Result<Vec<Setting>, Fail> {
     if thetas.is_null() {
         return Err(Fail::null(call));
     }
@@ -128,9 +135,7 @@ pub unsafe extern "C" fn pbrdf_azzam_solve(
         }
         let t = std::slice::from_raw_parts(thetas, k);
         let az = Azzam::new(ratio, delta_light, delta_camera);
-        solve_pixels(k, std::slice::from_raw_parts(f, pixels * k), std::slice::from_raw_parts_mut(out, pixels * 16), |fi| {
-            az.solve(t, fi)
-        });
+        solve_pixels(k, std::slice::from_raw_parts(f, pixels * k), std::slice::from_raw_parts_mut(out, pixels * 16), |fi| az.solve(t, fi));
         Ok(())
     })
 }
