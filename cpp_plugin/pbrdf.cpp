@@ -79,8 +79,9 @@ file only marshals data in and out of it.
   the tests. With ``jit_path="batch"`` they evaluate on the host and require
   evaluated loops and calls: render with ``pbrdf_mitsuba.render()`` or switch
   off ``dr.JitFlag.SymbolicLoops`` and ``dr.JitFlag.SymbolicCalls``.
-- ``alpha_sample`` is a scene parameter (``mi.traverse``); changing it does
-  not recompile kernels.
+- ``alpha_sample`` is a scene parameter (``mi.traverse``; with ``"auto"`` it
+  holds the fitted value, next to the read-only ``cosine_weight``); changing
+  it does not recompile kernels.
 
 .. code-block:: xml
 
@@ -153,6 +154,8 @@ public:
 
     void traverse(TraversalCallback *cb) override {
         cb->put("alpha_sample", m_alpha_sample, ParamFlags::NonDifferentiable);
+        // The proxy's cosine-lobe probability (fitted with "auto"), for inspection.
+        cb->put("cosine_weight", m_info.cosine_weight, ParamFlags::NonDifferentiable | ParamFlags::ReadOnly);
     }
 
     void parameters_changed(const std::vector<std::string> &) override {

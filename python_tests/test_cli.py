@@ -109,4 +109,13 @@ def test_the_demo_renders_in_every_variant(variant, tmp_path):
 
     png = np.array(mi.Bitmap(str(tmp_path / "x.png")))
     panels = 4 if variant.endswith("polarized") else 1
-    assert png.shape[:2] == (16, 16 * panels) and png[:, :16].max() > 100, png.shape
+    assert png.shape[1] == 256 * panels and png.shape[0] > 256 and png[-256:, :256].max() > 100, png.shape
+
+
+def test_a_cuda_variant_without_a_gpu_says_so(tmp_path):
+    import drjit as dr
+
+    if dr.has_backend(dr.JitBackend.CUDA):
+        pytest.skip("this machine has a GPU: scripts/device_check.sh covers the CUDA variants")
+    r = run("pbrdf_mitsuba", "render", SCENE, "--variant", "cuda_ad_rgb", "--out", str(tmp_path / "x"))
+    assert_user_error(r, "no CUDA device or driver was found")

@@ -15,9 +15,13 @@ and calls off: :func:`render` takes care of that).
 from __future__ import annotations
 
 import glob
+import importlib.metadata
 import os
 
-__version__ = "0.1.0"
+try:  # the version of rust/Cargo.toml, through the package metadata
+    __version__ = importlib.metadata.version("pbrdf-mitsuba")
+except importlib.metadata.PackageNotFoundError:  # not installed (a source checkout)
+    __version__ = "unknown"
 
 _HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -92,6 +96,25 @@ def register(replace_builtin: bool = False) -> None:
     # A copy of the plugin installed under the built-in's name (nothing is written at run time).
     _resolver_add(os.path.join(_HERE, "replace"), front=True)
     _replacing = True
+
+
+def set_variant(variant: str) -> None:
+    """``mitsuba.set_variant`` with clear errors: an unknown variant lists the
+    available ones; a CUDA variant without a GPU says that no CUDA device or
+    driver was found (instead of Dr.Jit's "backend hasn't been initialized");
+    an LLVM variant without libLLVM says which library is missing."""
+    import drjit as dr
+    import mitsuba as mi
+
+    if variant not in mi.variants():
+        raise ValueError(f"unknown variant {variant!r}; this Mitsuba has {', '.join(mi.variants())}")
+    if variant.startswith("cuda") and not dr.has_backend(dr.JitBackend.CUDA):
+        raise RuntimeError(f"variant {variant} needs an NVIDIA GPU: no CUDA device or driver was found "
+                           "(use an llvm_ad_* or scalar_* variant on this machine)")
+    if variant.startswith("llvm") and not dr.has_backend(dr.JitBackend.LLVM):
+        raise RuntimeError(f"variant {variant} needs libLLVM (version 19 for these wheels; e.g. apt-get install "
+                           "libllvm19), which was not found")
+    mi.set_variant(variant)
 
 
 def load_scene(path, **params):

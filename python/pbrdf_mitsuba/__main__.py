@@ -19,23 +19,25 @@ def _srgb(x):
 
 def preview(img: np.ndarray, channels: list[str]) -> np.ndarray:
     """uint8 RGB preview of a rendered image (H, W, C) with the given
-    channel names: s0 tonemapped, then (with Stokes channels) s1/s0, s2/s0
-    and s3/s0 in false colour, red positive and blue negative, saturating
-    at ±0.25."""
+    channel names, each panel labelled and at least 256 pixels wide: s0
+    tonemapped, then (with Stokes channels) s1/s0, s2/s0 and s3/s0 in false
+    colour, red positive and blue negative, full at ±0.25."""
+    from .visualize import labelled
+
     idx = {c: i for i, c in enumerate(channels)}
     polarized = "S0.R" in idx
     colour = [f"S0.{c}" for c in "RGB"] if polarized else [c for c in ("R", "G", "B") if c in idx] or ["Y"] * 3
     s0 = img[..., [idx[c] for c in colour]]
-    scale = 1.0 / max(float(np.percentile(s0, 99.5)), 1e-8)
-    panels = [_srgb(s0 * scale)]
+    top = max(float(np.percentile(s0, 99.5)), 1e-8)
+    panels = [labelled(_srgb(s0 / top), ["S0" if polarized else "INTENSITY", f"SRGB, WHITE = {top:.3g}"])]
     if polarized:
         lum = s0.mean(-1)
         for k in (1, 2, 3):
             s = img[..., [idx[f"S{k}.{c}"] for c in "RGB"]].mean(-1) / np.maximum(lum, 1e-8)
             v = np.clip(np.abs(s) * 4, 0, 1)  # |s_k|/s0 = 0.25 saturates
             rgb = np.stack([np.where(s > 0, v, 0), np.zeros_like(v), np.where(s < 0, v, 0)], -1)
-            panels.append(_srgb(rgb) * (lum > 0)[..., None])
-    return (np.concatenate(panels, axis=1) * 255 + 0.5).astype(np.uint8)
+            panels.append(labelled(_srgb(rgb) * (lum > 0)[..., None], [f"S{k}/S0", "RED +, BLUE -, FULL AT 0.25"]))
+    return np.concatenate(panels, axis=1)
 
 
 def main(argv=None) -> int:
@@ -72,20 +74,34 @@ def main(argv=None) -> int:
 def _render(scene_file, variant, out, params) -> int:
     import mitsuba as mi
 
-    if variant not in mi.variants():
-        raise ValueError(f"unknown variant {variant!r}; this Mitsuba has {', '.join(mi.variants())}")
-    mi.set_variant(variant)
     import pbrdf_mitsuba
+
+    pbrdf_mitsuba.set_variant(variant)
 
     t = time.time()
     scene = pbrdf_mitsuba.load_scene(scene_file, **params)
-    img = pbrdf_mitsuba.render(scene)
+    p = mi.traverse(scene)
+    for key in sorted(k for k in p.keys() if k.endswith(".cosine_weight")):
+        stem = key[: -len(".cosine_weight")]
+        print(f"{stem}: sampling proxy alpha_sample = {p[stem + '.alpha_sample']:.4g}, "
+              f"cosine_weight = {p[key]:.3g}", flush=True)
+    spp = scene.sensors()[0].sampler().sample_count()
+    passes = max(1, -(-spp // 256))  # passes of ≤ 256 spp, with progress
+    total = None
+    for k in range(passes):
+        n = spp // passes + (k < spp % passes)
+        img = np.array(pbrdf_mitsuba.render(scene, seed=k, spp=n), np.float64)
+        total = img * n if total is None else total + img * n
+        if passes > 1:
+            el = time.time() - t
+            print(f"pass {k + 1}/{passes}: {el:.0f} s, about {el / (k + 1) * (passes - k - 1):.0f} s left", flush=True)
+    img = (total / spp).astype(np.float32)
+    names = pbrdf_mitsuba.channel_names(scene)
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-    bitmap = scene.sensors()[0].film().bitmap()
-    bitmap.write(out + ".exr")
-    mi.Bitmap(preview(np.array(img), pbrdf_mitsuba.channel_names(scene))).write(out + ".png")
-    print(f"{scene_file} ({variant}) rendered in {time.time() - t:.1f} s -> {out}.exr, {out}.png "
-          f"[{bitmap.channel_count()} channels]")
+    mi.Bitmap(img, mi.Bitmap.PixelFormat.MultiChannel, names).write(out + ".exr")
+    mi.Bitmap(preview(img, names)).write(out + ".png")
+    print(f"{scene_file} ({variant}, {spp} spp) rendered in {time.time() - t:.1f} s -> {out}.exr, {out}.png "
+          f"[{len(names)} channels: {', '.join(names)}]")
     return 0
 
 

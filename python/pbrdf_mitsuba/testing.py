@@ -63,11 +63,9 @@ def _load_scene(scene_file, res: int, **params):
 def _render_passes(scene_file, variant: str, passes: int, spp: int, res: int, seed: int = 0, **params):
     """(passes, H, W, C) images and their channel names: s0..s3 per colour
     with the ``stokes`` integrator in a polarized variant, RGB otherwise."""
-    import mitsuba as mi
-
     import pbrdf_mitsuba
 
-    mi.set_variant(variant)
+    pbrdf_mitsuba.set_variant(variant)
     scene = _load_scene(scene_file, res, **params)
     out, sel = [], None
     for k in range(passes):
