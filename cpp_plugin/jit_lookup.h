@@ -7,7 +7,9 @@
 // interpolation in float32 — and python_tests/test_jit_path.py holds the two
 // to 1e-6. The table, its grids and every parameter are kernel inputs
 // (evaluated or opaque arrays), never literals, so changing them does not
-// recompile; only the table's shape and axis kinds are compiled in.
+// recompile; only the table's shape and axis kinds are compiled in. The
+// core's thresholds and axis kinds come through pbrdf.h (PBRDF_DEGENERATE_LENGTH2,
+// PBRDF_GGX_D_MIN, PBRDF_VNDF_*, PbrdfSpacing), never retyped here.
 
 #pragma once
 
@@ -115,7 +117,7 @@ private:
             uint32_t last = n - 2;
             x = dr::select(dr::isnan(x), x0, x);
             UInt32 i;
-            if (spacing == 2) {
+            if (spacing == PBRDF_SPACING_IRREGULAR) {
                 UInt32 base(0);
                 for (uint32_t len = n; len > 1; len -= len / 2) {
                     UInt32 mid = base + len / 2;
@@ -125,9 +127,12 @@ private:
                 i = dr::select(count > 0u, count - 1u, 0u);
                 i = dr::minimum(i, last);
             } else {
-                Float64 g = spacing == 0 ? (x - x0) * inv_step : dr::sqrt(dr::maximum(x, 0.0)) * inv_step;
+                Float64 g = spacing == PBRDF_SPACING_UNIFORM ? (x - x0) * inv_step
+                                                             : dr::sqrt(dr::maximum(x, 0.0)) * inv_step;
                 i = UInt32(dr::clip(dr::floor(g), 0.0, (double) last));
             }
+            // One step each way: the core reports O(1) spacings only where
+            // the guess is at most one cell off (grid.rs).
             i = dr::select(i > 0u && !(dr::gather<Float64>(values, i) < x), i - 1u, i);
             i = dr::select(i < last && dr::gather<Float64>(values, i + 1u) < x, i + 1u, i);
             Float64 lo = dr::gather<Float64>(values, i), hi = dr::gather<Float64>(values, i + 1u);
@@ -151,7 +156,7 @@ private:
 
     /// rusinkiewicz.rs `frame`, with (sin ψ, cos ψ) choosing degenerate frames.
     static Frame frame(const Vector3d &i, const Vector3d &o, const Float64 &sp, const Float64 &cp) {
-        const double eps2 = 1e-28;
+        const double eps2 = PBRDF_DEGENERATE_LENGTH2;
         Vector3d h = normalize_exact(i + o);
         Vector3d nxh(-h.y(), h.x(), 0.0);
         Mask64 deg_h = dot3(nxh, nxh) <= eps2;
@@ -352,7 +357,7 @@ private:
         Float64 a2 = m_alpha * m_alpha;
         Float64 k = (m.x() * m.x() + m.y() * m.y()) / a2 + m.z() * m.z();
         Float64 d = 1.0 / (dr::Pi<double> * a2 * k * k);
-        return dr::select(d * m.z() > 1e-20, d, 0.0);
+        return dr::select(d * m.z() > PBRDF_GGX_D_MIN, d, 0.0);
     }
 
     Float64 ggx_g1(const Vector3d &v, const Vector3d &m) const {
@@ -389,7 +394,7 @@ private:
         const Float64 &a = m_alpha;
         Vector3d wp = normalize_exact(Vector3d(a * wi.x(), a * wi.y(), wi.z()));
         Float64 sin2 = wp.x() * wp.x() + wp.y() * wp.y();
-        Mask64 straight = sin2 <= 4.0 * (double) std::numeric_limits<float>::epsilon() / 2.0;
+        Mask64 straight = sin2 <= PBRDF_VNDF_STRAIGHT_SIN2;
         Float64 inv = 1.0 / dr::sqrt(sin2);
         Float64 sin_phi = dr::select(straight, 0.0, dr::clip(wp.y() * inv, -1.0, 1.0)),
                 cos_phi = dr::select(straight, 1.0, dr::clip(wp.x() * inv, -1.0, 1.0));
@@ -399,7 +404,7 @@ private:
         Float64 py = (1.0 - s) * dr::sqrt(dr::maximum(1.0 - px * px, 0.0)) + s * py0;
         Float64 pz = dr::sqrt(dr::maximum(1.0 - px * px - py * py, 0.0));
         Float64 sin_t = dr::sqrt(dr::maximum(1.0 - cos_t * cos_t, 0.0));
-        Float64 norm = 1.0 / dr::maximum(sin_t * py + cos_t * pz, 1e-30);
+        Float64 norm = 1.0 / dr::maximum(sin_t * py + cos_t * pz, PBRDF_VNDF_NORM_MIN);
         Float64 sx = (cos_t * py - sin_t * pz) * norm, sy = px * norm;
         Float64 rx = (cos_phi * sx - sin_phi * sy) * a, ry = (sin_phi * sx + cos_phi * sy) * a;
         return normalize_exact(Vector3d(-rx, -ry, 1.0));

@@ -24,10 +24,36 @@
 #define PBRDF_ABI_VERSION 3
 
 /**
+ * Below this squared length a cross product or difference is treated as
+ * exactly degenerate; unit inputs in f64 are accurate to ~1e-16. (In the
+ * C header for the JIT mirror.)
+ */
+#define PBRDF_DEGENERATE_LENGTH2 1e-28
+
+/**
+ * D(m)·cosθm below this counts as 0 (no overflow at grazing normals).
+ */
+#define PBRDF_GGX_D_MIN 1e-20
+
+/**
+ * sin²θ of the stretched direction below which its azimuth is taken as 0
+ * (2·f32::EPSILON, Mitsuba's threshold).
+ */
+#define PBRDF_VNDF_STRAIGHT_SIN2 2.384185791015625e-7
+
+/**
+ * The floor of the VNDF slope's denominator on the disk's rim.
+ */
+#define PBRDF_VNDF_NORM_MIN 1e-30
+
+/**
  * The result of every fallible call. On anything but `Ok`,
  * `pbrdf_last_error` gives the message on the same thread.
  */
 typedef enum {
+  /**
+   * Success.
+   */
   PBRDF_RESULT_OK = 0,
   /**
    * A required pointer argument was null.
@@ -60,6 +86,9 @@ typedef enum {
   PBRDF_RESULT_FILE_CHANGED = 7,
 } PbrdfResult;
 
+/**
+ * What the colour channels of a handle are.
+ */
 typedef enum {
   /**
    * Four wavelengths per query.
@@ -75,11 +104,23 @@ typedef enum {
   PBRDF_COLOR_MONO = 2,
 } PbrdfColor;
 
+/**
+ * The transport mode of a query.
+ */
 typedef enum {
+  /**
+   * Light arrives along −wo and leaves along wi (camera paths).
+   */
   PBRDF_MODE_RADIANCE = 0,
+  /**
+   * Light arrives along −wi and leaves along wo (light paths).
+   */
   PBRDF_MODE_IMPORTANCE = 1,
 } PbrdfMode;
 
+/**
+ * How a table is held in memory.
+ */
 typedef enum {
   /**
    * 32-bit floats (the file as stored is read on demand).
@@ -90,6 +131,24 @@ typedef enum {
    */
   PBRDF_PRECISION_HALF = 1,
 } PbrdfPrecision;
+
+/**
+ * How an axis's cell is found (`PbrdfAxis::spacing`).
+ */
+typedef enum {
+  /**
+   * `i = floor((x − values[0])·inv_step)`.
+   */
+  PBRDF_SPACING_UNIFORM = 0,
+  /**
+   * Matusik's square mapping, `i = floor(√x·inv_step)`.
+   */
+  PBRDF_SPACING_SQUARE = 1,
+  /**
+   * Binary search.
+   */
+  PBRDF_SPACING_IRREGULAR = 2,
+} PbrdfSpacing;
 
 /**
  * An opened table with its evaluation options.
@@ -112,7 +171,13 @@ typedef struct TableAxis TableAxis;
  * points at `n` floats (or `n` bytes for `active`).
  */
 typedef struct {
+  /**
+   * Number of queries.
+   */
   size_t n;
+  /**
+   * Incident directions, one array per component.
+   */
   const float *wi[3];
   /**
    * Used by eval and pdf.
@@ -214,6 +279,9 @@ typedef struct {
    * The sampling proxy in use: GGX roughness and cosine-lobe probability.
    */
   float alpha_sample;
+  /**
+   * The probability of the cosine lobe (the rest is GGX).
+   */
   float cosine_weight;
 } PbrdfInfo;
 
@@ -234,6 +302,9 @@ typedef struct {
    * σ_max / σ_min of the design matrix (infinite when rank-deficient).
    */
   double condition;
+  /**
+   * The singular values of the design matrix, largest first.
+   */
   double singular_values[16];
 } PbrdfDesignInfo;
 
@@ -245,14 +316,20 @@ typedef struct {
    * `len` node values (owned by the handle).
    */
   const double *values;
+  /**
+   * Number of nodes.
+   */
   size_t len;
   /**
-   * 0: uniform, `i = floor((x − values[0])·inv_step)`; 1: Matusik's
-   * square mapping, `i = floor(√x·inv_step)`; 2: irregular (binary search).
-   * Either O(1) guess is then settled by the rule "largest i ≤ len − 2
-   * with values[i] < x" (one step at most).
+   * A `PbrdfSpacing`. Either O(1) guess (clamped to [0, len − 2]) is
+   * then settled by the rule "largest i ≤ len − 2 with values[i] < x" in
+   * one step each way: the core only reports these spacings where that is
+   * exact for every x.
    */
   uint32_t spacing;
+  /**
+   * Scale from x (uniform: x − values[0]; square: √x) to a fractional index.
+   */
   double inv_step;
 } PbrdfAxis;
 
@@ -277,7 +354,13 @@ typedef struct {
    * `len` elements of type `precision` (a `PbrdfPrecision`: f32 or IEEE half).
    */
   const void *data;
+  /**
+   * Number of elements of `data`.
+   */
   size_t len;
+  /**
+   * A `PbrdfPrecision`: the element type of `data`.
+   */
   uint32_t precision;
   /**
    * Rgb and Mono handles: 3 weights (f64) per kept band, channel-minor; else null.

@@ -33,7 +33,7 @@ def test_a_table_changed_on_disk(route, tables, tmp_path):
     p = subprocess.run([sys.executable, str(WORKER), route, str(tables["spectralon"]), str(tmp_path)],
                        capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, f"worker died with status {p.returncode}:\n{p.stderr[-3000:]}"
-    res = json.loads(p.stdout.strip().splitlines()[-1])
+    res = json.loads(p.stdout[p.stdout.index('{"truncate"'):])  # Mitsuba's log may share stdout
     for how, r in res.items():
         assert r["before_equal"] and r["after_equal"], (how, r)
         if how != "truncate":

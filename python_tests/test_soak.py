@@ -15,8 +15,8 @@ def test_thousand_cycles_keep_memory_flat():
     require_variant("scalar_spectral_polarized")
     p = subprocess.run([sys.executable, str(WORKER), "1000"], capture_output=True, text=True, timeout=1200)
     assert p.returncode == 0, p.stderr[-3000:]
-    rss = json.loads(p.stdout.strip().splitlines()[-1])["rss_mib"]
+    rss = json.loads(p.stdout[p.stdout.index('{"rss_mib"'):])["rss_mib"]  # Mitsuba's log may share stdout
     print("resident MiB every 100 cycles:", [round(r, 1) for r in rss])
     # After warm-up (allocator pools, Mitsuba's caches), 900 cycles add less
-    # than 8 MiB (measured: see docs/ARCHITECTURE.md, "Memory").
+    # than 8 MiB (measured: +0.5 MiB, see docs/ARCHITECTURE.md, "Memory").
     assert rss[-1] - rss[0] < 8.0, rss

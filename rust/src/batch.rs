@@ -6,12 +6,19 @@ use crate::bsdf::{Mode, Pbrdf};
 
 /// Input arrays of a batch, each of length `n` (optional ones may be absent).
 pub struct Inputs<'a> {
+    /// Number of queries.
     pub n: usize,
+    /// Incident directions (x, y, z components).
     pub wi: [&'a [f32]; 3],
+    /// Outgoing directions (eval, pdf).
     pub wo: Option<[&'a [f32]; 3]>,
+    /// Four wavelengths per query (spectral without a fixed wavelength).
     pub wavelengths: Option<[&'a [f32]; 4]>,
+    /// The lobe-choice random numbers (sample).
     pub sample1: Option<&'a [f32]>,
+    /// The direction random numbers (sample).
     pub sample2: Option<[&'a [f32]; 2]>,
+    /// 0 marks an inactive query (zero output); absent: all active.
     pub active: Option<&'a [u8]>,
 }
 

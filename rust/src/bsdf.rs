@@ -1,5 +1,8 @@
 //! The measured pBRDF as a BSDF: eval (Mueller matrix on Mitsuba's Stokes
 //! bases, times cosθo), pdf and sample of the proxy (docs/ARCHITECTURE.md).
+//!
+//! Mirrored step by step in Dr.Jit operations by `cpp_plugin/jit_lookup.h`
+//! (held to this code by `python_tests/test_jit_path.py`): change both.
 
 use crate::mueller::{rotate_basis, stokes_basis, Rotator};
 use crate::rusinkiewicz;
@@ -22,23 +25,31 @@ pub enum Color {
     Mono,
 }
 
+/// The transport mode of a query (which of wi, wo the light comes from).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Mode {
+    /// Light arrives along −wo and leaves along wi (camera paths).
     Radiance,
+    /// Light arrives along −wi and leaves along wo (light paths).
     Importance,
 }
 
+/// How a BSDF is opened.
 #[derive(Debug, Clone, Copy)]
 pub struct Options {
     /// GGX roughness of the sampling proxy; `None` fits the proxy to the table.
     pub alpha_sample: Option<f32>,
     /// Render this one wavelength (nm) in every channel.
     pub wavelength: Option<f32>,
+    /// Return 4×4 Mueller matrices (true) or intensities only.
     pub polarized: bool,
+    /// What the colour channels are.
     pub color: Color,
+    /// How the table is held in memory.
     pub precision: Precision,
 }
 
+/// The measured pBRDF as a BSDF: a shared table, its options and the sampling proxy.
 pub struct Pbrdf {
     table: Arc<Table>,
     options: Options,
@@ -151,9 +162,11 @@ impl Pbrdf {
     pub fn degenerate_samples(&self) -> usize {
         (2 * self.table.phi_d.len()).clamp(16, 64)
     }
+    /// The table in the layout this BSDF needs.
     pub fn table(&self) -> &Table {
         &self.table
     }
+    /// The options the BSDF was opened with.
     pub fn options(&self) -> &Options {
         &self.options
     }
@@ -276,6 +289,7 @@ impl Pbrdf {
         }
     }
 
+    /// Density (solid angle) of `sample` choosing `wo` given `wi`.
     pub fn pdf(&self, wi: [f32; 3], wo: [f32; 3]) -> f32 {
         match (unit(wi), unit(wo)) {
             (Some(wi), Some(wo)) => self.proxy.pdf(wi, wo) as f32,

@@ -23,8 +23,11 @@ pub enum ErrorKind {
 #[derive(Debug, Clone)]
 /// An error with the file it concerns (if any) and what went wrong.
 pub struct Error {
+    /// What kind of failure.
     pub kind: ErrorKind,
+    /// The file concerned, if any.
     pub path: Option<PathBuf>,
+    /// What went wrong, for the user.
     pub message: String,
 }
 
@@ -33,15 +36,19 @@ impl Error {
     pub fn new(kind: ErrorKind, path: Option<&Path>, message: impl Into<String>) -> Self {
         Error { kind, path: path.map(Path::to_path_buf), message: message.into() }
     }
+    /// The file is not a well-formed TensorFile.
     pub fn format(path: &Path, message: impl Into<String>) -> Self {
         Self::new(ErrorKind::Format, Some(path), message)
     }
+    /// The file is a TensorFile but not a valid table.
     pub fn table(path: &Path, message: impl Into<String>) -> Self {
         Self::new(ErrorKind::Table, Some(path), message)
     }
+    /// An I/O error reading `path`.
     pub fn io(path: &Path, e: &std::io::Error) -> Self {
         Self::new(ErrorKind::Io, Some(path), e.to_string())
     }
+    /// A caller passed an invalid argument.
     pub fn argument(message: impl Into<String>) -> Self {
         Self::new(ErrorKind::Argument, None, message)
     }
@@ -58,4 +65,5 @@ impl fmt::Display for Error {
 
 impl std::error::Error for Error {}
 
+/// The crate's result type.
 pub type Result<T> = std::result::Result<T, Error>;

@@ -3,9 +3,13 @@
 //! `locate` reproduces the reference's cell choice exactly: the cell index is
 //! the largest `i` in `[0, n-2]` with `x_i < x`, and the weight of the upper
 //! node is clamped to `[0, 1]` (constant extrapolation outside the grid).
+//!
+//! Mirrored step by step in Dr.Jit operations by `cpp_plugin/jit_lookup.h`
+//! (held to this code by `python_tests/test_jit_path.py`): change both.
 
 use std::f64::consts::{FRAC_PI_2, PI};
 
+/// How an axis's nodes are spaced, which decides how a cell is found.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Spacing {
     /// `x_i = x_0 + i·dx`.
@@ -28,20 +32,27 @@ pub struct Axis {
 /// A cell of an axis: lower node index and the weight of the upper node.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Cell {
+    /// Index of the cell's lower node.
     pub index: usize,
+    /// Weight of the upper node, in [0, 1].
     pub t: f64,
 }
 
 /// The four axes of a pBRDF table, in storage order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum TableAxis {
+    /// φd, the difference azimuth (radians).
     PhiD,
+    /// θd, the difference angle (radians).
     ThetaD,
+    /// θh, the half-vector angle (radians).
     ThetaH,
+    /// The band centres (nm).
     Wavelength,
 }
 
 impl TableAxis {
+    /// The axes in storage order.
     pub const ALL: [TableAxis; 4] = [TableAxis::PhiD, TableAxis::ThetaD, TableAxis::ThetaH, TableAxis::Wavelength];
 
     /// The TensorFile field holding this axis's nodes.
@@ -118,18 +129,51 @@ impl Axis {
                 inv_step = (n - 1) as f64 / last.sqrt();
             }
         }
-        Ok(Axis { values, spacing, inv_step })
+        let mut axis = Axis { values, spacing, inv_step };
+        if !axis.guess_is_within_one_cell() {
+            axis.spacing = Spacing::Irregular;
+        }
+        Ok(axis)
     }
 
+    /// The O(1) guess of the cell of `x` (Uniform and Square), clamped to [0, n − 2].
+    #[inline]
+    fn guess(&self, x: f64) -> usize {
+        let last = (self.values.len().max(2) - 2) as f64;
+        match self.spacing {
+            Spacing::Uniform => ((x - self.values[0]) * self.inv_step).floor(),
+            Spacing::Square => (x.max(0.0).sqrt() * self.inv_step).floor(),
+            Spacing::Irregular => 0.0,
+        }
+        .clamp(0.0, last) as usize
+    }
+
+    /// Whether the O(1) guess is at most one cell off everywhere, so that one
+    /// step each way settles it (as `locate` and the JIT mirror do). The
+    /// guess is monotone in x, so it suffices that for every cell i, whose
+    /// points are (values[i], values[i + 1]], guess(values[i]) ≥ i − 1 and
+    /// guess(values[i + 1]) ≤ i + 1.
+    fn guess_is_within_one_cell(&self) -> bool {
+        if self.spacing == Spacing::Irregular {
+            return true;
+        }
+        let v = &self.values;
+        (0..v.len().saturating_sub(1)).all(|i| self.guess(v[i]) + 1 >= i && self.guess(v[i + 1]) <= i + 1)
+    }
+
+    /// Number of nodes.
     pub fn len(&self) -> usize {
         self.values.len()
     }
+    /// Whether the axis has no nodes (never, for a valid axis).
     pub fn is_empty(&self) -> bool {
         self.values.is_empty()
     }
+    /// The node values, strictly increasing.
     pub fn values(&self) -> &[f64] {
         &self.values
     }
+    /// How the nodes are spaced.
     pub fn spacing(&self) -> Spacing {
         self.spacing
     }
@@ -138,6 +182,7 @@ impl Axis {
         self.inv_step
     }
 
+    /// The cell holding `x`: the largest `i` ≤ n − 2 with `values[i] < x`, and the clamped weight of node `i + 1`.
     #[inline]
     pub fn locate(&self, x: f64) -> Cell {
         let v = &self.values;
@@ -149,16 +194,15 @@ impl Axis {
         // NaN lands on the first node; callers reject NaN queries earlier.
         let x = if x.is_nan() { v[0] } else { x };
         let mut i = match self.spacing {
-            Spacing::Uniform => ((x - v[0]) * self.inv_step).floor(),
-            Spacing::Square => (x.max(0.0).sqrt() * self.inv_step).floor(),
-            Spacing::Irregular => v.partition_point(|&g| g < x) as f64 - 1.0,
-        }
-        .clamp(0.0, last as f64) as usize;
-        // The O(1) guess can be one off near nodes: settle on the exact rule.
-        while i > 0 && !(v[i] < x) {
+            Spacing::Irregular => v.partition_point(|&g| g < x).clamp(1, last + 1) - 1,
+            _ => self.guess(x),
+        };
+        // The guess is at most one off (checked at construction): one step
+        // each way settles it on the exact rule, as in the JIT mirror.
+        if i > 0 && !(v[i] < x) {
             i -= 1;
         }
-        while i < last && v[i + 1] < x {
+        if i < last && v[i + 1] < x {
             i += 1;
         }
         let t = ((x - v[i]) / (v[i + 1] - v[i])).clamp(0.0, 1.0);
@@ -231,6 +275,32 @@ mod tests {
     }
 
     proptest! {
+        /// Grids detected as uniform or square-spaced (here: perturbed within
+        /// the detection tolerance, up to 600 nodes) are located exactly with
+        /// one settling step; where the guess could be two off, the axis
+        /// falls back to binary search.
+        #[test]
+        fn one_step_settles_every_detected_grid(n in 2usize..600, square in any::<bool>(), seed in 0u64..1000, x in -0.1f64..1.7) {
+            let mut state = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            let mut jitter = || {
+                state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                ((state >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 1.9e-5 * 1.5
+            };
+            let v: Vec<f64> = (0..n).map(|i| {
+                let u = i as f64 / (n - 1) as f64;
+                let base = if square { u * u * 1.5 } else { u * 1.5 };
+                if i == 0 && square { 0.0 } else { base + jitter() }
+            }).collect();
+            if let Ok(a) = Axis::new(v) {
+                let c = a.locate(x);
+                let r = reference(a.values(), x);
+                prop_assert_eq!(c.index, r.index);
+                if a.spacing() != Spacing::Irregular {
+                    prop_assert!(a.guess_is_within_one_cell());
+                }
+            }
+        }
+
         #[test]
         fn matches_linear_scan(x in -4.0f64..4.0, which in 0usize..4) {
             let a = match which {

@@ -4,6 +4,7 @@
 //! and the Lambert+GGX importance-sampling proxy, behind a C ABI.
 //! `docs/ARCHITECTURE.md` describes the layers and conventions.
 
+#![warn(missing_docs)]
 // `!(x > 0.0)` is deliberate throughout: NaN takes the rejecting branch.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 // Index loops mirror the formulas (and the JIT mirror's code) they implement.

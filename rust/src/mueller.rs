@@ -1,5 +1,8 @@
 //! Mueller matrices and changes of Stokes reference frames, matching the
 //! conventions of Mitsuba 3 (`include/mitsuba/render/mueller.h`).
+//!
+//! Mirrored step by step in Dr.Jit operations by `cpp_plugin/jit_lookup.h`
+//! (held to this code by `python_tests/test_jit_path.py`): change both.
 
 use glam::DVec3;
 
@@ -21,11 +24,14 @@ pub fn stokes_basis(w: DVec3) -> DVec3 {
 /// when looking against `forward`, Mitsuba's `rotate_stokes_basis`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Rotator {
+    /// cos 2θ of the rotation angle θ.
     pub c2: f64,
+    /// sin 2θ of the rotation angle θ.
     pub s2: f64,
 }
 
 impl Rotator {
+    /// The rotator taking the Stokes basis `current` to `target` about `forward`.
     pub fn between(forward: DVec3, current: DVec3, target: DVec3) -> Rotator {
         let c = current.dot(target);
         let s = forward.dot(current.cross(target));
@@ -67,7 +73,9 @@ where
     }
 }
 
+/// Conversion from f64 (Mueller matrices in f32 or f64).
 pub trait FromF64 {
+    /// The value of `v` in this type.
     fn from_f64(v: f64) -> Self;
 }
 impl FromF64 for f32 {
@@ -81,6 +89,7 @@ impl FromF64 for f64 {
     }
 }
 
+/// The product `a · b`.
 pub fn mul(a: &Mueller, b: &Mueller) -> Mueller {
     let mut r = [[0.0; 4]; 4];
     for i in 0..4 {
@@ -91,6 +100,7 @@ pub fn mul(a: &Mueller, b: &Mueller) -> Mueller {
     r
 }
 
+/// The transpose of `a`.
 pub fn transpose(a: &Mueller) -> Mueller {
     let mut r = [[0.0; 4]; 4];
     for i in 0..4 {

@@ -38,6 +38,7 @@ pub struct Setting {
 }
 
 impl Setting {
+    /// The light- and camera-side optics of the dual-rotating-retarder rig at light QWP angle `theta` (camera QWP at `ratio`·`theta`) with the given retardances.
     pub fn dual_rotating(theta: f64, ratio: f64, delta_light: f64, delta_camera: f64) -> Setting {
         let gen = mul(&retarder(theta, delta_light), &linear_polarizer(0.0));
         let ana = mul(&linear_polarizer(0.0), &retarder(ratio * theta, delta_camera));
@@ -63,6 +64,7 @@ pub struct Design {
     pinv: Vec<f64>,
     /// Singular values, descending.
     pub singular_values: [f64; 16],
+    /// Rank of the design matrix (16 when every entry of M is determined).
     pub rank: usize,
 }
 
@@ -71,6 +73,7 @@ pub struct Design {
 pub(crate) const RANK_TOLERANCE: f64 = 1e-6;
 
 impl Design {
+    /// The least-squares solver of `settings` (plain least squares).
     pub fn new(settings: &[Setting]) -> Design {
         Design::from_rows(settings.iter().map(Setting::row).collect(), RANK_TOLERANCE)
     }
@@ -112,6 +115,7 @@ impl Design {
         Design { rows, pinv, singular_values: sv, rank }
     }
 
+    /// Number of retarder settings K.
     pub fn settings(&self) -> usize {
         self.rows.len()
     }
@@ -161,6 +165,7 @@ pub struct Azzam {
 pub(crate) const AZZAM_HARMONICS: usize = 12;
 
 impl Azzam {
+    /// Azzam's method for camera angles `ratio`·θ and the given retardances.
     pub fn new(ratio: f64, delta_light: f64, delta_camera: f64) -> Azzam {
         // The exact map from M to the coefficients, by Fourier sums over
         // enough uniform samples that they are exact for degree 12.

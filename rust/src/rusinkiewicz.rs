@@ -12,13 +12,20 @@
 //! angle `psi`: `h = n` takes `b` = +y rotated by `psi` about n, and `θd = 0`
 //! takes `i' = t·cos psi + b·sin psi`. The BSDF averages over `psi`, which is
 //! the mean of the limits from all approach directions.
+//!
+//! Mirrored step by step in Dr.Jit operations by `cpp_plugin/jit_lookup.h`
+//! (held to this code by `python_tests/test_jit_path.py`): change both.
 
 use glam::DVec3;
 
+/// Rusinkiewicz's half/difference angles of a direction pair.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct HalfDiff {
+    /// Angle between the half vector and the normal.
     pub theta_h: f64,
+    /// Angle between the half vector and either direction.
     pub theta_d: f64,
+    /// Azimuth of the incident direction about the half vector, in [−π, π].
     pub phi_d: f64,
 }
 
@@ -26,8 +33,11 @@ pub struct HalfDiff {
 /// `i'`, shared with the Stokes frame construction.
 #[derive(Debug, Clone, Copy)]
 pub struct Frame {
+    /// The half vector.
     pub h: DVec3,
+    /// `normalize(n × h)`, or the chosen direction when `h = n`.
     pub b: DVec3,
+    /// `b × h`.
     pub t: DVec3,
     /// `normalize(i − o)`, or the chosen direction when `i = o`.
     pub d: DVec3,
@@ -36,8 +46,9 @@ pub struct Frame {
 }
 
 /// Below this squared length a cross product or difference is treated as
-/// exactly degenerate; unit inputs in f64 are accurate to ~1e-16.
-const DEGENERATE2: f64 = 1e-28;
+/// exactly degenerate; unit inputs in f64 are accurate to ~1e-16. (In the
+/// C header for the JIT mirror.)
+pub const PBRDF_DEGENERATE_LENGTH2: f64 = 1e-28;
 
 /// The frame of `(i, o)`, with `psi` selecting the choice in degenerate
 /// configurations (ignored otherwise).
@@ -45,15 +56,16 @@ pub fn frame(i: DVec3, o: DVec3, psi: f64) -> Frame {
     let h = (i + o).normalize();
     let nxh = DVec3::new(-h.y, h.x, 0.0);
     let (sp, cp) = psi.sin_cos();
-    let degenerate_h = nxh.length_squared() <= DEGENERATE2;
+    let degenerate_h = nxh.length_squared() <= PBRDF_DEGENERATE_LENGTH2;
     let b = if degenerate_h { DVec3::new(-sp, cp, 0.0) } else { nxh.normalize() };
     let t = b.cross(h).normalize();
     let diff = i - o;
-    let degenerate_d = diff.length_squared() <= DEGENERATE2;
+    let degenerate_d = diff.length_squared() <= PBRDF_DEGENERATE_LENGTH2;
     let d = if degenerate_d { t * cp + b * sp } else { diff.normalize() };
     Frame { h, b, t, d, degenerate: degenerate_h || degenerate_d }
 }
 
+/// The angles of `(i, o)` in the frame `f` (from `frame`).
 pub fn angles(i: DVec3, o: DVec3, f: &Frame) -> HalfDiff {
     let theta_h = f.h.truncate().length().atan2(f.h.z);
     let theta_d = (i - o).length().atan2((i + o).length());
@@ -61,6 +73,7 @@ pub fn angles(i: DVec3, o: DVec3, f: &Frame) -> HalfDiff {
     HalfDiff { theta_h, theta_d, phi_d }
 }
 
+/// The angles and the frame of `(i, o)` (ψ = 0 at degenerate frames).
 pub fn from_directions(i: DVec3, o: DVec3) -> (HalfDiff, Frame) {
     let f = frame(i, o, 0.0);
     (angles(i, o, &f), f)

@@ -4,6 +4,9 @@
 //! The warps follow Mitsuba's so that the same random numbers give the same
 //! direction as the built-in `measured_polarized`. `Proxy::fit` chooses the
 //! roughness and the lobe weight from the table instead.
+//!
+//! Mirrored step by step in Dr.Jit operations by `cpp_plugin/jit_lookup.h`
+//! (held to this code by `python_tests/test_jit_path.py`): change both.
 
 use crate::table::Table;
 use glam::DVec3;
@@ -24,6 +27,7 @@ pub fn square_to_disk_concentric(u: [f64; 2]) -> (f64, f64) {
     (r * c, r * s)
 }
 
+/// Mitsuba's cosine-weighted hemisphere warp (concentric disk, then lifted).
 pub fn square_to_cosine_hemisphere(u: [f64; 2]) -> DVec3 {
     let (x, y) = square_to_disk_concentric(u);
     DVec3::new(x, y, (1.0 - x * x - y * y).max(0.0).sqrt())
@@ -32,8 +36,17 @@ pub fn square_to_cosine_hemisphere(u: [f64; 2]) -> DVec3 {
 /// Isotropic GGX with visible-normal sampling.
 #[derive(Debug, Clone, Copy)]
 pub struct Ggx {
+    /// The roughness.
     pub alpha: f64,
 }
+
+/// D(m)·cosθm below this counts as 0 (no overflow at grazing normals).
+pub const PBRDF_GGX_D_MIN: f64 = 1e-20;
+/// sin²θ of the stretched direction below which its azimuth is taken as 0
+/// (2·f32::EPSILON, Mitsuba's threshold).
+pub const PBRDF_VNDF_STRAIGHT_SIN2: f64 = 2.384185791015625e-7;
+/// The floor of the VNDF slope's denominator on the disk's rim.
+pub const PBRDF_VNDF_NORM_MIN: f64 = 1e-30;
 
 impl Ggx {
     /// Normal distribution D(m).
@@ -41,7 +54,7 @@ impl Ggx {
         let a2 = self.alpha * self.alpha;
         let k = (m.x * m.x + m.y * m.y) / a2 + m.z * m.z;
         let d = 1.0 / (PI * a2 * k * k);
-        if d * m.z > 1e-20 {
+        if d * m.z > PBRDF_GGX_D_MIN {
             d
         } else {
             0.0
@@ -65,12 +78,13 @@ impl Ggx {
         self.d(m) * self.g1(wi, m) * wi.dot(m).abs() / wi.z
     }
 
+    /// A visible normal for `wi` (Heitz 2018) from `u` in [0, 1)²: Mitsuba's VNDF sampling, in f64.
     pub fn sample_visible(&self, wi: DVec3, u: [f64; 2]) -> DVec3 {
         let a = self.alpha;
         // Stretch, sample the unit-roughness slope, rotate back, unstretch.
         let wp = DVec3::new(a * wi.x, a * wi.y, wi.z).normalize();
         let sin2 = wp.x * wp.x + wp.y * wp.y;
-        let (sin_phi, cos_phi) = if sin2 <= 4.0 * f32::EPSILON as f64 / 2.0 {
+        let (sin_phi, cos_phi) = if sin2 <= PBRDF_VNDF_STRAIGHT_SIN2 {
             (0.0, 1.0)
         } else {
             let inv = 1.0 / sin2.sqrt();
@@ -84,7 +98,7 @@ impl Ggx {
         let sin_t = (1.0 - cos_t * cos_t).max(0.0).sqrt();
         // On the disk's rim at normal incidence the slope is infinite: keep it
         // finite (a horizontal normal, whose reflection then has pdf 0).
-        let norm = 1.0 / (sin_t * py + cos_t * pz).max(1e-30);
+        let norm = 1.0 / (sin_t * py + cos_t * pz).max(PBRDF_VNDF_NORM_MIN);
         let (sx, sy) = ((cos_t * py - sin_t * pz) * norm, px * norm);
         let (sx, sy) = ((cos_phi * sx - sin_phi * sy) * a, (sin_phi * sx + cos_phi * sy) * a);
         DVec3::new(-sx, -sy, 1.0).normalize()
@@ -94,6 +108,7 @@ impl Ggx {
 /// The mixture proxy. Directions are in the local frame (normal = +z).
 #[derive(Debug, Clone, Copy)]
 pub struct Proxy {
+    /// The GGX lobe.
     pub ggx: Ggx,
     /// Probability of the cosine lobe (compared in f32 against the sample,
     /// as the reference does).
@@ -201,6 +216,7 @@ impl Proxy {
         }
     }
 
+    /// Density (solid angle) of `sample` choosing `wo` given `wi` (0 below the horizon).
     pub fn pdf(&self, wi: DVec3, wo: DVec3) -> f64 {
         if wi.z <= 0.0 || wo.z <= 0.0 {
             return 0.0;
@@ -233,6 +249,11 @@ mod tests {
             }
         }
         s * 2.0 * PI / (n * n) as f64
+    }
+
+    #[test]
+    fn exported_thresholds_are_what_they_say() {
+        assert_eq!(PBRDF_VNDF_STRAIGHT_SIN2, 2.0 * f32::EPSILON as f64);
     }
 
     #[test]

@@ -12,7 +12,9 @@ use rayon::prelude::*;
 /// The element type a table is held in.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Precision {
+    /// 32-bit floats.
     Single,
+    /// IEEE half floats (half the memory; relative error ≤ 2⁻¹¹).
     Half,
 }
 
@@ -23,6 +25,7 @@ pub struct Layout {
     pub entries: usize,
     /// The file's bands kept, as a half-open index range.
     pub bands: (usize, usize),
+    /// The element type.
     pub precision: Precision,
 }
 
@@ -64,7 +67,9 @@ pub(crate) enum Storage {
 
 /// The entries of a table in memory, in storage order.
 pub enum Entries<'a> {
+    /// 32-bit floats.
     Single(&'a [f32]),
+    /// IEEE half floats.
     Half(&'a [f16]),
 }
 

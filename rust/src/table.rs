@@ -1,6 +1,9 @@
 //! A pBRDF table: grids over (φd, θd, θh, λ) and a 4×4 Mueller matrix per
 //! node, with the multilinear lookup of the paper's Rusinkiewicz
 //! parameterization (`docs/ARCHITECTURE.md`, "Lookup").
+//!
+//! Mirrored step by step in Dr.Jit operations by `cpp_plugin/jit_lookup.h`
+//! (held to this code by `python_tests/test_jit_path.py`): change both.
 
 use crate::error::{Error, ErrorKind, Result};
 use crate::grid::{Axis, Cell, TableAxis};
@@ -15,9 +18,13 @@ use std::sync::OnceLock;
 /// A table as held in memory, in one `Layout`, with its grids. Shared by
 /// every BSDF that needs the same file in the same layout (`shared`).
 pub struct Table {
+    /// The file the table came from (`<memory>` for tables made in memory).
     pub path: PathBuf,
+    /// The φd grid.
     pub phi_d: Axis,
+    /// The θd grid.
     pub theta_d: Axis,
+    /// The θh grid.
     pub theta_h: Axis,
     /// Band centres in nm (those kept by the layout).
     pub bands: Axis,
@@ -179,6 +186,7 @@ impl Table {
         self.data.len()
     }
 
+    /// Whether the table holds no entries (never, for a valid table).
     pub fn is_empty(&self) -> bool {
         self.data.len() == 0
     }

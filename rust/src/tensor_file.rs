@@ -28,16 +28,27 @@ const MAX_HEADER: u64 = 1 << 24;
 /// Element types of the format (Mitsuba's `Struct::Type` numbering).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Dtype {
+    /// uint8
     U8,
+    /// int8
     I8,
+    /// uint16
     U16,
+    /// int16
     I16,
+    /// uint32
     U32,
+    /// int32
     I32,
+    /// uint64
     U64,
+    /// int64
     I64,
+    /// IEEE half
     F16,
+    /// float32
     F32,
+    /// float64
     F64,
 }
 
@@ -78,10 +89,13 @@ impl Dtype {
 /// One field of the header.
 #[derive(Debug, Clone)]
 pub struct Field {
+    /// The field's name.
     pub name: String,
+    /// The element type.
     pub dtype: Dtype,
     /// Byte offset of the first element in the file (0 for empty fields).
     pub offset: u64,
+    /// The shape (row-major).
     pub shape: Vec<u64>,
     /// Number of elements (product of `shape`, overflow-checked).
     pub len: usize,
@@ -91,9 +105,13 @@ pub struct Field {
 /// replacement changes at least one of these.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct Identity {
+    /// Device.
     pub dev: u64,
+    /// Inode.
     pub ino: u64,
+    /// Size in bytes.
     pub size: u64,
+    /// Modification time (seconds, nanoseconds).
     pub mtime: (i64, i64),
 }
 
@@ -124,6 +142,7 @@ impl Source {
         Ok(Source { path: path.to_path_buf(), file, identity: Identity::of(&meta) })
     }
 
+    /// The file's path.
     pub fn path(&self) -> &Path {
         &self.path
     }
@@ -223,12 +242,15 @@ impl TensorFile {
         }
     }
 
+    /// The file's path.
     pub fn path(&self) -> &Path {
         self.source.path()
     }
+    /// The header's fields, in file order.
     pub fn fields(&self) -> &[Field] {
         &self.fields
     }
+    /// The field named `name`, if any.
     pub fn field(&self, name: &str) -> Option<&Field> {
         self.fields.iter().find(|f| f.name == name)
     }

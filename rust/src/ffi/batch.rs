@@ -12,7 +12,9 @@ use crate::bsdf::Pbrdf;
 #[repr(C)]
 #[derive(Debug, Clone, Copy)]
 pub struct PbrdfBatch {
+    /// Number of queries.
     pub n: usize,
+    /// Incident directions, one array per component.
     pub wi: [*const f32; 3],
     /// Used by eval and pdf.
     pub wo: [*const f32; 3],

@@ -10,6 +10,7 @@ use std::ffi::{c_char, CStr, CString};
 use std::path::Path;
 use std::sync::Mutex;
 
+/// What the colour channels of a handle are.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum PbrdfColor {
@@ -21,6 +22,7 @@ pub enum PbrdfColor {
     Mono = 2,
 }
 
+/// How a table is held in memory.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum PbrdfPrecision {
@@ -76,6 +78,7 @@ pub struct PbrdfInfo {
     pub convert_seconds: f64,
     /// The sampling proxy in use: GGX roughness and cosine-lobe probability.
     pub alpha_sample: f32,
+    /// The probability of the cosine lobe (the rest is GGX).
     pub cosine_weight: f32,
 }
 

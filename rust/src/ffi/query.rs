@@ -4,10 +4,13 @@ use super::handle::PbrdfBsdf;
 use super::result::{code_of, guard, Fail, PbrdfResult};
 use crate::bsdf::{Color, Mode, Pbrdf};
 
+/// The transport mode of a query.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum PbrdfMode {
+    /// Light arrives along −wo and leaves along wi (camera paths).
     Radiance = 0,
+    /// Light arrives along −wi and leaves along wo (light paths).
     Importance = 1,
 }
 

@@ -11,6 +11,7 @@ use std::panic::{catch_unwind, AssertUnwindSafe};
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum PbrdfResult {
+    /// Success.
     Ok = 0,
     /// A required pointer argument was null.
     NullArgument = 1,

@@ -21,6 +21,7 @@ pub struct PbrdfDesignInfo {
     pub rank: usize,
     /// σ_max / σ_min of the design matrix (infinite when rank-deficient).
     pub condition: f64,
+    /// The singular values of the design matrix, largest first.
     pub singular_values: [f64; 16],
 }
 

@@ -6,18 +6,32 @@ use super::result::{guard, Fail, PbrdfResult};
 use crate::grid::{Axis, Spacing};
 use crate::storage::Entries;
 
+/// How an axis's cell is found (`PbrdfAxis::spacing`).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PbrdfSpacing {
+    /// `i = floor((x − values[0])·inv_step)`.
+    Uniform = 0,
+    /// Matusik's square mapping, `i = floor(√x·inv_step)`.
+    Square = 1,
+    /// Binary search.
+    Irregular = 2,
+}
+
 /// A grid axis of a table view.
 #[repr(C)]
 #[derive(Debug, Clone, Copy)]
 pub struct PbrdfAxis {
     /// `len` node values (owned by the handle).
     pub values: *const f64,
+    /// Number of nodes.
     pub len: usize,
-    /// 0: uniform, `i = floor((x − values[0])·inv_step)`; 1: Matusik's
-    /// square mapping, `i = floor(√x·inv_step)`; 2: irregular (binary search).
-    /// Either O(1) guess is then settled by the rule "largest i ≤ len − 2
-    /// with values[i] < x" (one step at most).
+    /// A `PbrdfSpacing`. Either O(1) guess (clamped to [0, len − 2]) is
+    /// then settled by the rule "largest i ≤ len − 2 with values[i] < x" in
+    /// one step each way: the core only reports these spacings where that is
+    /// exact for every x.
     pub spacing: u32,
+    /// Scale from x (uniform: x − values[0]; square: √x) to a fractional index.
     pub inv_step: f64,
 }
 
@@ -34,7 +48,9 @@ pub struct PbrdfTableView {
     pub strides: [usize; 4],
     /// `len` elements of type `precision` (a `PbrdfPrecision`: f32 or IEEE half).
     pub data: *const core::ffi::c_void,
+    /// Number of elements of `data`.
     pub len: usize,
+    /// A `PbrdfPrecision`: the element type of `data`.
     pub precision: u32,
     /// Rgb and Mono handles: 3 weights (f64) per kept band, channel-minor; else null.
     pub band_weights: *const f64,
@@ -49,10 +65,10 @@ fn axis(a: &Axis) -> PbrdfAxis {
         values: a.values().as_ptr(),
         len: a.len(),
         spacing: match a.spacing() {
-            Spacing::Uniform => 0,
-            Spacing::Square => 1,
-            Spacing::Irregular => 2,
-        },
+            Spacing::Uniform => PbrdfSpacing::Uniform,
+            Spacing::Square => PbrdfSpacing::Square,
+            Spacing::Irregular => PbrdfSpacing::Irregular,
+        } as u32,
         inv_step: a.inv_step(),
     }
 }
