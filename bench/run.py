@@ -26,7 +26,6 @@ import numpy as np
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 DATA = ROOT / "bench" / "data"
 LOWRES = ROOT / "scenes" / "data" / "spectralon_lowres.pbsdf"
-sys.path.insert(0, str(ROOT / "python_tests"))
 
 
 def run_json(args, timeout=3600):
@@ -36,8 +35,9 @@ def run_json(args, timeout=3600):
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def python_json(code, *args, timeout=3600):
-    return run_json([sys.executable, "-c", code, *map(str, args)], timeout)
+def probe(name, *args, timeout=3600):
+    """Runs bench/probes/NAME.py in a fresh process and returns its JSON."""
+    return run_json([sys.executable, str(ROOT / "bench" / "probes" / f"{name}.py"), *map(str, args)], timeout)
 
 
 # --- Tables -------------------------------------------------------------------
@@ -93,22 +93,6 @@ NAMES = {"low-res": "Spectralon low-res (22×9×9×5)", "full": "Spectralon full
 
 # --- 1. Load -------------------------------------------------------------------
 
-LOAD_PROBE = r"""
-import json, sys, time
-def rss():
-    f = dict(l.split(':', 1) for l in open('/proc/self/status'))
-    return int(f['VmRSS'].split()[0]) * 1024, int(f['VmHWM'].split()[0]) * 1024
-import mitsuba as mi
-mi.set_variant(sys.argv[1])
-import pbrdf_mitsuba
-params = json.loads(sys.argv[4])
-r0, _ = rss()
-t = time.perf_counter()
-b = mi.load_dict({'type': sys.argv[2], 'filename': sys.argv[3], **params})
-dt = time.perf_counter() - t
-r1, peak = rss()
-print(json.dumps({'seconds': dt, 'rss_after': r1 - r0, 'peak': peak - r0}))
-"""
 
 
 def load_section(t, lines):
@@ -128,11 +112,11 @@ def load_section(t, lines):
         size = t[name].stat().st_size
         refs = {}
         for variant, mode, params in modes:
-            ours = python_json(LOAD_PROBE, variant, "pbrdf", t[name], json.dumps(params))
+            ours = probe("load", variant, "pbrdf", t[name], json.dumps(params))
             if variant not in refs:
                 # The built-in needs a fixed wavelength outside spectral variants.
                 ref_params = {} if "spectral" in variant else {"wavelength": 550.0}
-                refs[variant] = python_json(LOAD_PROBE, variant, "measured_polarized", t[name], json.dumps(ref_params))
+                refs[variant] = probe("load", variant, "measured_polarized", t[name], json.dumps(ref_params))
             ref = refs[variant]
             lines.append(f"| {NAMES[name]} | {variant} | {mode} | {ours['seconds']:.3f} | {ref['seconds']:.3f} | "
                          f"{ref['seconds'] / ours['seconds']:.1f}× | {ours['rss_after'] / 2**20:.1f} MiB "
@@ -173,34 +157,6 @@ def scalar_section(t, lines, n):
 
 # --- 3. LLVM throughput --------------------------------------------------------------
 
-THROUGHPUT_PROBE = r"""
-import json, sys, time
-import numpy as np
-import mitsuba as mi, drjit as dr
-mi.set_variant('llvm_ad_spectral_polarized')
-import pbrdf_mitsuba
-plugin, table, n, params = sys.argv[1], sys.argv[2], int(sys.argv[3]), json.loads(sys.argv[4])
-b = mi.load_dict({'type': plugin, 'filename': table, **params})
-symbolic = params.get('jit_path') != 'batch'
-rng = np.random.default_rng(0)
-def hemi():
-    v = rng.normal(size=(3, n)); v[2] = np.abs(v[2]); return v / np.linalg.norm(v, axis=0)
-si = dr.zeros(mi.SurfaceInteraction3f, n)
-si.wi = mi.Vector3f(hemi())
-si.wavelengths = mi.UnpolarizedSpectrum(*[mi.Float(rng.uniform(400, 700, n)) for _ in range(4)])
-wo = mi.Vector3f(hemi()); s1 = mi.Float(rng.uniform(size=n)); s2 = mi.Point2f(rng.uniform(size=(2, n)))
-dr.eval(si, wo, s1, s2)
-ctx = mi.BSDFContext()
-res = {}
-with dr.scoped_set_flag(dr.JitFlag.SymbolicCalls, symbolic), dr.scoped_set_flag(dr.JitFlag.SymbolicLoops, symbolic):
-    for name, f in [('eval', lambda: b.eval(ctx, si, wo)), ('sample', lambda: b.sample(ctx, si, s1, s2))]:
-        t = time.perf_counter(); dr.eval(f()); dr.sync_thread(); first = time.perf_counter() - t
-        best = 1e9
-        for _ in range(3):
-            t = time.perf_counter(); dr.eval(f()); dr.sync_thread(); best = min(best, time.perf_counter() - t)
-        res[name] = {'first_call_s': first, 'per_second': n / best}
-print(json.dumps(res))
-"""
 
 
 def llvm_section(t, lines, n):
@@ -211,9 +167,9 @@ def llvm_section(t, lines, n):
     for name in ("low-res", "full"):
         if name not in t:
             continue
-        sym = python_json(THROUGHPUT_PROBE, "pbrdf", t[name], n, "{}")
-        bat = python_json(THROUGHPUT_PROBE, "pbrdf", t[name], n, json.dumps({"jit_path": "batch"}))
-        ref = python_json(THROUGHPUT_PROBE, "measured_polarized", t[name], n, "{}")
+        sym = probe("throughput", "pbrdf", t[name], n, "{}")
+        bat = probe("throughput", "pbrdf", t[name], n, json.dumps({"jit_path": "batch"}))
+        ref = probe("throughput", "measured_polarized", t[name], n, "{}")
         for op in ("eval", "sample"):
             s, b, r = (x[op]["per_second"] for x in (sym, bat, ref))
             lines.append(f"| {NAMES[name]} | {op} | {s / 1e6:.2f} | {b / 1e6:.2f} | {r / 1e6:.2f} | {s / r:.2f}× | "
@@ -226,7 +182,7 @@ def llvm_section(t, lines, n):
 # --- 4. Storage modes: error against the full f32 table vs memory ---------------------
 
 def storage_section(t, lines, n=1 << 20):
-    from conftest import random_queries
+    from pbrdf_mitsuba.reference import random_queries
     from pbrdf_mitsuba.core import Bsdf
 
     lines += ["## 4. Storage modes: accuracy against the f32 table vs memory", "",
@@ -272,12 +228,12 @@ def storage_section(t, lines, n=1 << 20):
 # --- 5. f32 lookup against the float64 reference ------------------------------------
 
 def accuracy_section(t, lines, n=200_000):
-    from conftest import random_queries
+    from pbrdf_mitsuba.reference import random_queries
     from pbrdf_mitsuba.core import Bsdf
-    from reference import Table, normalize
+    from pbrdf_mitsuba.reference import Table, normalize
 
     lines += ["## 5. f32 lookup vs a float64 reference lookup", "",
-              f"{n} random pairs (python_tests/reference.py, float64 numpy); relative to the matrix's largest "
+              f"{n} random pairs (pbrdf_mitsuba/reference.py, float64 numpy); relative to the matrix's largest "
               "entry. The stress suite (python_tests/test_stress.py) asserts ≤ 1e-5 of the largest node of the cells "
               "reached; relative to the matrix's own largest entry the error is larger where a sharp lobe's value lies "
               "far below its cell's peak node.", "",
@@ -297,29 +253,6 @@ def accuracy_section(t, lines, n=200_000):
 
 # --- 6. Run time against error ---------------------------------------------------------
 
-CONVERGENCE_PROBE = r"""
-import json, sys, time
-import numpy as np
-import mitsuba as mi
-mi.set_variant('scalar_spectral_polarized')
-import pbrdf_mitsuba
-scene_file, bsdf, table, alpha, res, spps, repeats, out = sys.argv[1:9]
-mi.file_resolver().append(str(__import__('pathlib').Path(scene_file).parent))
-xml = open(scene_file).read()
-if alpha == 'auto':
-    xml = xml.replace('<float name="alpha_sample" value="$alpha"/>', '<string name="alpha_sample" value="auto"/>')
-times, imgs = [], []
-for spp in map(int, spps.split(',')):
-    kw = {} if alpha == 'auto' else {'alpha': alpha}
-    scene = mi.load_string(xml, bsdf=bsdf, table=table, res=int(res), spp=spp, **kw)
-    for r in range(int(repeats)):
-        t = time.perf_counter()
-        img = np.array(mi.render(scene, seed=1000 * r + spp))
-        times.append(time.perf_counter() - t)
-        imgs.append(img[..., 3:15])
-np.save(out, np.stack(imgs))
-print(json.dumps({'times': times}))
-"""
 
 
 def convergence_section(t, lines, quick, plots):
@@ -337,14 +270,14 @@ def convergence_section(t, lines, quick, plots):
     for name in ("low-res", "rough", "sharp"):
         out = DATA / f"ref_{name}_{res}_{ref_spp}.npy"
         if not out.exists():
-            python_json(CONVERGENCE_PROBE, scene, "pbrdf", t[name], "auto", res, ref_spp, 1, out)
+            probe("convergence", scene, "pbrdf", t[name], "auto", res, ref_spp, 1, out)
         ref = np.load(out)[0]
         curves[name] = {}
         for label, bsdf, alpha in [("built-in, alpha_sample 0.1", "measured_polarized", "0.1"),
                                    ("pbrdf, alpha_sample 0.1", "pbrdf", "0.1"),
                                    ("pbrdf, alpha_sample auto", "pbrdf", "auto")]:
             tmp = DATA / "conv.npy"
-            r = python_json(CONVERGENCE_PROBE, scene, bsdf, t[name], alpha, res, ",".join(map(str, spps)), repeats, tmp)
+            r = probe("convergence", scene, bsdf, t[name], alpha, res, ",".join(map(str, spps)), repeats, tmp)
             imgs = np.load(tmp).reshape((len(spps), repeats) + ref.shape)
             times = np.array(r["times"]).reshape(len(spps), repeats).mean(1)
             s0 = [float(np.sqrt(np.mean((i[..., :3] - ref[..., :3]) ** 2))) for i in imgs]
@@ -392,40 +325,6 @@ def convergence_section(t, lines, quick, plots):
 
 # --- 7. Whole render time against a diffuse sphere ---------------------------------------
 
-RENDER_PROBE = r"""
-import json, sys, time
-import numpy as np
-import mitsuba as mi, drjit as dr
-mi.set_variant(sys.argv[1])
-import pbrdf_mitsuba
-bsdf, res, spp = json.loads(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
-def scene(b):
-    return mi.load_dict({
-        'type': 'scene',
-        'integrator': {'type': 'stokes', 'nested': {'type': 'path', 'max_depth': 4}},
-        'sensor': {'type': 'perspective', 'fov': 30,
-                   'to_world': mi.ScalarTransform4f().look_at(origin=[0, 1.2, 4.5], target=[0, 0.1, 0], up=[0, 1, 0]),
-                   'sampler': {'type': 'independent', 'sample_count': spp},
-                   'film': {'type': 'hdrfilm', 'width': res, 'height': res, 'rfilter': {'type': 'box'}}},
-        'sphere': {'type': 'sphere', 'center': [0, 0.5, 0], 'radius': 0.5, 'bsdf': b},
-        'ground': {'type': 'rectangle', 'to_world': mi.ScalarTransform4f().rotate([1, 0, 0], -90).scale(3),
-                   'bsdf': {'type': 'diffuse', 'reflectance': {'type': 'rgb', 'value': 0.4}}},
-        'light': {'type': 'point', 'position': [2, 3, 2], 'intensity': {'type': 'spectrum', 'value': 30}},
-        'env': {'type': 'constant', 'radiance': {'type': 'spectrum', 'value': 0.3}}})
-s = scene(bsdf)
-times = []
-for k in range(3):
-    t = time.perf_counter(); img = mi.render(s, seed=k); dr.eval(img); dr.sync_thread(); times.append(time.perf_counter() - t)
-out = {'first': times[0], 'warm': min(times[1:])}
-if 'alpha_sample' in bsdf and sys.argv[1].startswith('llvm'):
-    p = mi.traverse(s)
-    key = [k for k in p.keys() if k.endswith('alpha_sample')]
-    if key:
-        p[key[0]] = 0.35; p.update()
-        t = time.perf_counter(); img = mi.render(s, seed=9); dr.eval(img); dr.sync_thread()
-        out['after_alpha_change'] = time.perf_counter() - t
-print(json.dumps(out))
-"""
 
 
 def render_section(t, lines, quick):
@@ -441,7 +340,7 @@ def render_section(t, lines, quick):
     for variant in ("scalar_spectral_polarized", "llvm_ad_spectral_polarized"):
         diffuse = None
         for label, b in bsdfs:
-            r = python_json(RENDER_PROBE, variant, json.dumps(b), res, spp)
+            r = probe("render", variant, json.dumps(b), res, spp)
             diffuse = diffuse or r["warm"]
             after = f"{r['after_alpha_change']:.2f}" if "after_alpha_change" in r else "–"
             lines.append(f"| {variant} | {label} | {r['first']:.2f} | {r['warm']:.2f} | {r['warm'] / diffuse:.2f}× | "

@@ -5,12 +5,12 @@ from __future__ import annotations
 import os
 import pathlib
 
-import numpy as np
 import pytest
 
 import mitsuba as mi
 import pbrdf_mitsuba  # noqa: F401  (registers the plugin, points Dr.Jit at libLLVM 19)
 from pbrdf_mitsuba import synthetic, tensor_file
+from pbrdf_mitsuba.reference import random_queries  # noqa: F401  (shared by the tests)
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 SPECTRALON = ROOT / "scenes" / "data" / "spectralon_lowres.pbsdf"
@@ -58,26 +58,6 @@ def tables(tmp_path_factory) -> dict[str, pathlib.Path]:
     synthetic.specular_table(d / "sharp.pbsdf", alpha=0.02, shape=(24, 16, 48))
     return {"spectralon": d / "spectralon.pbsdf", "specular": d / "specular.pbsdf", "sharp": d / "sharp.pbsdf",
             "spectralon_gridless": SPECTRALON}
-
-
-def random_queries(n: int, seed: int):
-    """Random direction pairs over the upper hemisphere (a fifth of them near
-    the mirror direction, where specular tables peak) and random wavelengths
-    covering the bands and beyond (clamping)."""
-    rng = np.random.default_rng(seed)
-
-    def hemi(k):
-        v = rng.normal(size=(3, k))
-        v[2] = np.abs(v[2]) + 1e-3
-        return v / np.linalg.norm(v, axis=0)
-
-    wi, wo = hemi(n), hemi(n)
-    k = n // 5
-    mirror = np.stack([-wi[0, :k], -wi[1, :k], wi[2, :k]]) + 0.05 * rng.normal(size=(3, k))
-    mirror[2] = np.abs(mirror[2]) + 1e-3
-    wo[:, :k] = mirror / np.linalg.norm(mirror, axis=0)
-    wl = rng.uniform(400, 700, size=(4, n))
-    return wi, wo, wl, rng.uniform(size=n), rng.uniform(size=(2, n))
 
 
 def jit_interaction(wi, wl):

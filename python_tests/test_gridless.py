@@ -9,7 +9,7 @@ import numpy as np
 
 import mitsuba as mi
 from conftest import SPECTRALON, jit_interaction, random_queries, require_variant
-from reference import Table as Reference
+from pbrdf_mitsuba.reference import Table as Reference
 
 
 def sph(theta_deg, phi_deg=0.0):

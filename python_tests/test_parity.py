@@ -20,8 +20,8 @@ import pytest
 
 import mitsuba as mi
 from conftest import jit_interaction, random_queries, require_variant
-from reference import Table as Reference
-from reference import proxy_pdf
+from pbrdf_mitsuba.reference import Table as Reference
+from pbrdf_mitsuba.reference import proxy_pdf
 
 N = 100_000
 

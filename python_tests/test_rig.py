@@ -13,7 +13,7 @@ import pytest
 from conftest import require_variant
 from pbrdf_mitsuba import polarimetry as pm
 from pbrdf_mitsuba import rig as R
-from reference import Table as Reference
+from pbrdf_mitsuba.reference import Table as Reference
 
 ALPHA = 60.0
 RES, SPP = 24, 128

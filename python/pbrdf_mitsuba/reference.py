@@ -1,7 +1,8 @@
-"""An independent float64 numpy implementation of the lookup (docs/ARCHITECTURE.md),
-written from the spec (not from the Rust core): the ground truth that the
-tests hold both plugins to where they disagree, and the reference for
-grid-less files."""
+"""An independent float64 numpy implementation of the lookup
+(docs/ARCHITECTURE.md), written from the conventions, not from the Rust
+core: the ground truth that the tests hold both plugins (and the built-in)
+to where they disagree, the reference for grid-less files, and the
+benchmarks' accuracy yardstick. Also the random queries they share."""
 
 from __future__ import annotations
 
@@ -132,3 +133,23 @@ def proxy_pdf(wi, wo, alpha, normalize_inputs=True):
     g1 = 2 / (1 + np.sqrt(1 + a2 * (wi[0] ** 2 + wi[1] ** 2) / wi[2] ** 2))
     ggx = d * g1 * np.abs(dot(wi, h)) / wi[2] / (4 * dot(wo, h))
     return np.where((wi[2] > 0) & (wo[2] > 0), 0.1 * wo[2] / np.pi + 0.9 * ggx, 0.0)
+
+
+def random_queries(n: int, seed: int):
+    """Random direction pairs over the upper hemisphere (a fifth of them near
+    the mirror direction, where specular tables peak) and random wavelengths
+    covering the bands and beyond (clamping)."""
+    rng = np.random.default_rng(seed)
+
+    def hemi(k):
+        v = rng.normal(size=(3, k))
+        v[2] = np.abs(v[2]) + 1e-3
+        return v / np.linalg.norm(v, axis=0)
+
+    wi, wo = hemi(n), hemi(n)
+    k = n // 5
+    mirror = np.stack([-wi[0, :k], -wi[1, :k], wi[2, :k]]) + 0.05 * rng.normal(size=(3, k))
+    mirror[2] = np.abs(mirror[2]) + 1e-3
+    wo[:, :k] = mirror / np.linalg.norm(mirror, axis=0)
+    wl = rng.uniform(400, 700, size=(4, n))
+    return wi, wo, wl, rng.uniform(size=n), rng.uniform(size=(2, n))
