@@ -93,6 +93,13 @@ def test_rig_cli_runs_all_bands(tmp_path):
             "--res", "16", "--spp", "4", "--out", str(tmp_path))
     assert r.returncode == 0, r.stderr[-2000:]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["450nm", "500nm", "550nm", "600nm", "650nm"]
+    import mitsuba as mi
+
+    # Figures are upscaled and labelled: a strip of white text above the image.
+    for fig in ("mueller", "dop", "cop", "rendered_vs_recorded"):
+        png = np.array(mi.Bitmap(str(tmp_path / "550nm" / f"alpha060.0_550nm_{fig}.png")))
+        assert png.shape[1] >= 96 * 3 if fig == "rendered_vs_recorded" else png.shape[1] >= 256, (fig, png.shape)
+        assert (png[:12] == 255).any(), fig
 
 
 @pytest.mark.parametrize("variant", ["scalar_rgb", "scalar_spectral", "llvm_ad_mono_polarized", "llvm_ad_rgb"])
@@ -119,3 +126,26 @@ def test_a_cuda_variant_without_a_gpu_says_so(tmp_path):
         pytest.skip("this machine has a GPU: scripts/device_check.sh covers the CUDA variants")
     r = run("pbrdf_mitsuba", "render", SCENE, "--variant", "cuda_ad_rgb", "--out", str(tmp_path / "x"))
     assert_user_error(r, "no CUDA device or driver was found")
+
+
+def test_the_preview_reads_channels_by_name():
+    """The mono polarized layout (Y, then S0.R …) and the spectral one (R, G,
+    B, then S0.R …) give the same panels: s0 white, s1/s0 = +0.25 full red."""
+    from pbrdf_mitsuba.__main__ import preview
+
+    stokes = [f"S{k}.{c}" for k in range(4) for c in "RGB"]
+    s = np.zeros((4, 4, 12), np.float32)
+    s[..., 0:3], s[..., 3:6] = 1.0, 0.25
+    for lead in (["Y"], ["R", "G", "B"]):
+        img = np.concatenate([np.full((4, 4, len(lead)), 0.5, np.float32), s], -1)
+        png = preview(img, lead + stokes)
+        assert png.shape[1] == 4 * 256
+        body = png[-256:]
+        assert (body[:, :256] > 250).all(), lead  # s0: white
+        assert (body[:, 256:512, 0] > 250).all() and (body[:, 256:512, 2] == 0).all(), lead  # s1/s0: red
+        assert (body[:, 512:] < 5).all(), lead  # s2, s3: zero
+
+
+def test_the_render_command_shows_progress(tmp_path):
+    r = run("pbrdf_mitsuba", "render", SCENE, "--out", str(tmp_path / "x"), "--res", "8", "--spp", "600")
+    assert r.returncode == 0 and "pass 1/3" in r.stdout and "pass 3/3" in r.stdout, r.stdout + r.stderr

@@ -168,3 +168,16 @@ def test_infinite_entries_are_found_when_first_reached(variant, tmp_path):
     mi.load_dict({"type": "pbrdf", "filename": str(tmp_path / "m01.pbsdf")})
     with pytest.raises(RuntimeError, match=r"m00\.pbsdf: field 'M' holds an infinite value at index \[3, 2, 1, 0, 0, 0\]"):
         mi.load_dict({"type": "pbrdf", "filename": str(tmp_path / "m00.pbsdf")})
+
+
+def test_the_fitted_proxy_is_visible_in_traverse():
+    """With alpha_sample="auto", mi.traverse shows the fitted roughness and
+    the read-only cosine-lobe weight: the values the core fitted."""
+    require_variant("scalar_spectral_polarized")
+    bsdf = mi.load_dict({"type": "pbrdf", "filename": str(SPECTRALON), "alpha_sample": "auto"})
+    p = mi.traverse(bsdf)
+    info = pbrdf_mitsuba.core.Bsdf(SPECTRALON, alpha_sample="auto").info
+    assert p["alpha_sample"] == pytest.approx(info["alpha_sample"]) and p["alpha_sample"] != pytest.approx(0.1)
+    assert p["cosine_weight"] == pytest.approx(info["cosine_weight"])
+    with pytest.raises(Exception):
+        p["cosine_weight"] = 0.5  # read-only

@@ -153,42 +153,26 @@ def channel_names(scene) -> list[str]:
     return [b.struct_()[i].name for i in range(b.channel_count())]
 
 
-def _uses_batch_path(scene) -> bool:
-    """Whether a pbrdf BSDF of the scene runs the JIT variants' batch path."""
-    return any("jit_path = batch" in str(shape.bsdf()) for shape in scene.shapes() if shape.bsdf() is not None)
-
-
-_BATCH_REFUSAL = "pbrdf: the JIT variants evaluate the table on the host"
-
-
 def render(scene, *args, **kwargs):
     """``mitsuba.render`` that works for every configuration: JIT variants
-    render symbolically (megakernels), except when a pbrdf BSDF uses
-    ``jit_path="batch"``, which needs symbolic loops and calls off. Dr.Jit
-    traces every BSDF alive in the process, so a batch-path BSDF of another
-    scene counts too: a symbolic render it refuses is re-run evaluated."""
+    render symbolically (megakernels), except where a pbrdf BSDF uses
+    ``jit_path="batch"``, which evaluates on the host and refuses to be
+    traced. Dr.Jit traces every BSDF alive in the process, so a batch-path
+    BSDF of another scene counts too. A symbolic render that fails is
+    therefore re-run with symbolic loops and calls off; if that fails too,
+    its error is raised (it is the informative one: the batch path's
+    refusal only says that it cannot be traced)."""
     import drjit as dr
     import mitsuba as mi
 
-    def evaluated():
+    if not mi.variant().startswith(("llvm", "cuda")):
+        return mi.render(scene, *args, **kwargs)
+    try:
+        return mi.render(scene, *args, **kwargs)
+    except RuntimeError:
         with dr.scoped_set_flag(dr.JitFlag.SymbolicLoops, False), \
                 dr.scoped_set_flag(dr.JitFlag.SymbolicCalls, False):
             return mi.render(scene, *args, **kwargs)
-
-    if not mi.variant().startswith(("llvm", "cuda")):
-        return mi.render(scene, *args, **kwargs)
-    if _uses_batch_path(scene):
-        return evaluated()
-    try:
-        return mi.render(scene, *args, **kwargs)
-    except RuntimeError as e:
-        chain = []
-        while e is not None:
-            chain.append(str(e))
-            e = e.__cause__ or e.__context__
-        if any(_BATCH_REFUSAL in m for m in chain):
-            return evaluated()
-        raise
 
 
 register()
