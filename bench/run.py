@@ -183,7 +183,7 @@ def llvm_section(t, lines, n):
 
 def storage_section(t, lines, n=1 << 20):
     from pbrdf_mitsuba.reference import random_queries
-    from pbrdf_mitsuba.core import Bsdf
+    from pbrdf_mitsuba.core import Bsdf, CoreError
 
     lines += ["## 4. Storage modes: accuracy against the f32 table vs memory", "",
               f"Rust core (C ABI), {n} random pairs and wavelengths. Error: max and RMS over all queries and "
@@ -204,8 +204,8 @@ def storage_section(t, lines, n=1 << 20):
                          ("bands around 550 nm (fixed wavelength)", {"wavelength": 550.0})]:
             try:
                 b = Bsdf(t[name], **kw)
-            except ValueError as e:  # e.g. half precision cannot hold a sharp peak
-                lines.append(f"| {NAMES[name]} | {mode} | – | – | refused: {str(e).split(': ', 1)[1]} | |")
+            except CoreError as e:  # e.g. half precision cannot hold a sharp peak
+                lines.append(f"| {NAMES[name]} | {mode} | – | – | refused: {str(e).split(': ', 1)[1].split(' (in ')[0]} | |")
                 print(lines[-1], flush=True)
                 continue
             held = b.info["table_bytes"] if not b.info["read_on_demand"] else size

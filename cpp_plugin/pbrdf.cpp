@@ -112,8 +112,12 @@ public:
             if (!(opts.alpha_sample > 0.f))
                 Throw("pbrdf: alpha_sample must be positive or \"auto\", got %f", opts.alpha_sample);
         }
-        if (props.has_property("wavelength")) // otherwise 0: all wavelengths
+        if (props.has_property("wavelength")) { // otherwise 0: all wavelengths
             opts.wavelength = props.get<ScalarFloat>("wavelength");
+            if (!(opts.wavelength > 0.f)) // the core checks the range; 0 would mean "all"
+                Throw("pbrdf: %s: wavelength must be in Mitsuba's spectral range 360-830 nm, got %f",
+                      m_filename, opts.wavelength);
+        }
         std::string_view precision = props.get<std::string_view>("precision", "single");
         if (precision != "single" && precision != "half")
             Throw("pbrdf: precision must be \"single\" or \"half\", got \"%s\"", precision);

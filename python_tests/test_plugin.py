@@ -181,3 +181,23 @@ def test_the_fitted_proxy_is_visible_in_traverse():
     assert p["cosine_weight"] == pytest.approx(info["cosine_weight"])
     with pytest.raises(Exception):
         p["cosine_weight"] = 0.5  # read-only
+
+
+@pytest.mark.parametrize("bad", [0.0, -5.0, 2000.0, 100.0])
+def test_a_wavelength_outside_the_spectral_range_is_an_error(bad):
+    """It used to be reinterpreted: 0 and -5 rendered all bands, 2000 the 650 nm band."""
+    require_variant("scalar_spectral_polarized")
+    with pytest.raises(RuntimeError, match=r"spectralon_lowres\.pbsdf: wavelength must be in Mitsuba's spectral range 360.830 nm"):
+        mi.load_dict({"type": "pbrdf", "filename": str(SPECTRALON), "wavelength": bad})
+
+
+def test_a_wavelength_outside_the_bands_says_what_is_used():
+    code = f"""
+import mitsuba as mi
+mi.set_variant('scalar_spectral_polarized')
+import pbrdf_mitsuba
+mi.load_dict({{'type': 'pbrdf', 'filename': {str(SPECTRALON)!r}, 'wavelength': 700.0}})
+"""
+    r = run_python(code)
+    assert r.returncode == 0 and "wavelength 700 nm lies outside the table's bands" in r.stdout + r.stderr, r.stderr
+    assert "the 650 nm band is used" in r.stdout + r.stderr
