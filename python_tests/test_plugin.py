@@ -179,15 +179,16 @@ def test_the_fitted_proxy_is_visible_in_traverse():
     info = pbrdf_mitsuba.core.Bsdf(SPECTRALON, alpha_sample="auto").info
     assert p["alpha_sample"] == pytest.approx(info["alpha_sample"]) and p["alpha_sample"] != pytest.approx(0.1)
     assert p["cosine_weight"] == pytest.approx(info["cosine_weight"])
-    with pytest.raises(Exception):
-        p["cosine_weight"] = 0.5  # read-only
+    with pytest.raises(Exception, match="Read-Only"):  # Mitsuba raises a bare Exception
+        p["cosine_weight"] = 0.5
 
 
 @pytest.mark.parametrize("bad", [0.0, -5.0, 2000.0, 100.0])
 def test_a_wavelength_outside_the_spectral_range_is_an_error(bad):
     """It used to be reinterpreted: 0 and -5 rendered all bands, 2000 the 650 nm band."""
     require_variant("scalar_spectral_polarized")
-    with pytest.raises(RuntimeError, match=r"spectralon_lowres\.pbsdf: wavelength must be in Mitsuba's spectral range 360.830 nm"):
+    msg = r"spectralon_lowres\.pbsdf: wavelength must be in Mitsuba's spectral range 360.830 nm"
+    with pytest.raises(RuntimeError, match=msg):
         mi.load_dict({"type": "pbrdf", "filename": str(SPECTRALON), "wavelength": bad})
 
 
