@@ -92,12 +92,14 @@ def test_rig_cli_runs_all_bands(tmp_path):
     r = run("pbrdf_mitsuba.rig", "--material", str(SPECTRALON), "--angles", "60", "--band", "all",
             "--res", "16", "--spp", "4", "--out", str(tmp_path))
     assert r.returncode == 0, r.stderr[-2000:]
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["450nm", "500nm", "550nm", "600nm", "650nm"]
+    bands = tmp_path / "spectralon_lowres"
+    assert sorted(p.name for p in bands.iterdir()) == ["450nm", "500nm", "550nm", "600nm", "650nm"]
+    assert (tmp_path / "report.md").exists() and (tmp_path / "errors.svg").exists()
     import mitsuba as mi
 
     # Figures are upscaled and labelled: a strip of white text above the image.
     for fig in ("mueller", "dop", "cop", "rendered_vs_recorded"):
-        png = np.array(mi.Bitmap(str(tmp_path / "550nm" / f"alpha060.0_550nm_{fig}.png")))
+        png = np.array(mi.Bitmap(str(bands / "550nm" / "direct" / "alpha060.0" / f"alpha_{fig}.png")))
         assert png.shape[1] >= 96 * 3 if fig == "rendered_vs_recorded" else png.shape[1] >= 256, (fig, png.shape)
         assert (png[:12] == 255).any(), fig
 

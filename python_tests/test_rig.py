@@ -130,8 +130,8 @@ def test_command_writes_figures_and_report(tables, tmp_path):
     require_variant("llvm_ad_mono_polarized")
     assert R.main(["--material", str(tables["specular"]), "--angles", "60,173", "--band", "550",
                    "--mode", "direct", "--out", str(tmp_path), "--res", "16", "--spp", "32"]) == 0
-    d = tmp_path / "550nm"
+    d = tmp_path / "specular" / "550nm" / "direct" / "alpha060.0"
     for suffix in ("stack.exr", "mueller.png", "dop.png", "aolp.png", "cop.png", "top.png", "rendered_vs_recorded.png"):
-        assert (d / f"alpha060.0_550nm_{suffix}").stat().st_size > 0
-    report = (d / "report.md").read_text()
-    assert "| 60 |" in report and "%" in report and "| 173 |" in report
+        assert (d / f"alpha_{suffix}").stat().st_size > 0
+    report = (tmp_path / "report.md").read_text()
+    assert "| specular | 550 | direct | 60 |" in report and "%" in report and "| 173 |" in report

@@ -21,6 +21,7 @@ calculus, without Mitsuba's light transport.
 from __future__ import annotations
 
 import dataclasses
+import sys
 
 import numpy as np
 
@@ -296,21 +297,78 @@ def _write_exr(path, stack):
     mi.Bitmap(np.ascontiguousarray(stack, dtype=np.float32)).write(str(path))
 
 
+def use_rig_variant() -> None:
+    """Sets llvm_ad_mono_polarized, the rig's variant (with a clear error
+    where libLLVM is missing)."""
+    from . import set_variant
+
+    set_variant("llvm_ad_mono_polarized")
+
+
+def acquire_angle(rig: Rig, alpha: float, mode: str, thetas=None, spp: int = 256, seed: int = 0):
+    """One light angle: renders (direct or physical mode), reconstructs, and
+    compares with the recording. Returns the report row and the arrays the
+    figures are made of."""
+    rec = record(rig, alpha, thetas if mode == "physical" else None)
+    inner = rec["interior"]
+    if mode == "direct":
+        m, outs = acquire_direct(rig, alpha, spp, seed)
+        stack = outs.reshape(rig.res, rig.res, 16)
+        rendered = np.moveaxis(outs[..., 0, :], -1, 0)
+        recorded = np.moveaxis((rec["mueller"] @ direct_light_states())[..., 0, :], -1, 0)
+    else:
+        m, f, _ = acquire_physical(rig, alpha, thetas, spp, seed)
+        stack = f
+        rendered, recorded = np.moveaxis(f, -1, 0)[:6], np.moveaxis(rec["intensities"], -1, 0)[:6]
+    arrays = {"m": m, "inner": inner, "stack": stack, "rendered": rendered, "recorded": recorded,
+              "recorded_mueller": rec["mueller"]}
+    return compare(arrays, alpha, rig.band, mode), arrays
+
+
+def compare(arrays, alpha: float, band: float, mode: str) -> dict:
+    """The report row of one light angle: rendered vs recorded images and
+    reconstructed vs recorded Mueller matrices, over fully lit pixels."""
+    inner, m, rec = arrays["inner"], arrays["m"], arrays["recorded_mueller"]
+    rendered, recorded = arrays["rendered"], arrays["recorded"]
+    row = {"alpha": float(alpha), "band": float(band), "mode": mode, "pixels": int(inner.sum()),
+           "image_rel_rmse": None, "mueller_rmse_over_m00": None, "worst_entry": None}
+    if inner.any():  # errors over pixels whose whole footprint is lit
+        scale = float(np.abs(rec[inner][:, 0, 0]).mean())
+        row["image_rel_rmse"] = float(np.sqrt(np.mean((rendered - recorded)[:, inner] ** 2))
+                                      / np.abs(recorded[:, inner]).mean())
+        entry = np.sqrt(np.mean((m - rec)[inner] ** 2, axis=0)) / scale
+        row["mueller_rmse_over_m00"] = float(entry.mean())
+        row["worst_entry"] = [int(v) for v in np.unravel_index(np.argmax(entry), (4, 4))]
+    return row
+
+
+def write_figures(prefix: str, arrays) -> list[str]:
+    """Writes the image stack and the labelled figures of one light angle
+    (file names ``prefix`` + suffix); returns the paths."""
+    from . import visualize
+
+    m, inner = arrays["m"], arrays["inner"]
+    files = {"_stack.exr": None, "_mueller.png": visualize.mueller_grid(m, inner),
+             "_rendered_vs_recorded.png": visualize.side_by_side(arrays["rendered"], arrays["recorded"])}
+    files.update({f"_{k}.png": v for k, v in visualize.stokes_maps(m[..., :, 0], inner).items()})
+    out = []
+    for suffix, img in files.items():
+        path = prefix + suffix
+        _write_exr(path, arrays["stack"]) if img is None else _write_png(path, img)
+        out.append(path)
+    return out
+
+
 def run(material, angles, band=550.0, mode="direct", out="out/rig", res=64, spp=256, k=36, plugin="pbrdf",
         retardance=90.0, log=print):
-    """Acquires, reconstructs and writes the figures for each light angle;
-    returns the report rows."""
+    """Acquires, reconstructs and writes the figures for each light angle
+    into ``out`` (one process, in order); returns the report rows. The
+    command line runs the same per-angle work as a resumable job
+    (``pbrdf_mitsuba.replica``)."""
     import os
     import time
 
-    import mitsuba as mi
-
-    from . import visualize
-
-    if "llvm_ad_mono_polarized" not in mi.variants() or not os.environ.get("DRJIT_LIBLLVM_PATH"):
-        raise RuntimeError("the rig renders in llvm_ad_mono_polarized, which needs libLLVM 19 "
-                           "(apt-get install libllvm19)")
-    mi.set_variant("llvm_ad_mono_polarized")
+    use_rig_variant()
     os.makedirs(out, exist_ok=True)
     rig = Rig(str(material), plugin=plugin, res=res, band=band, retardance_light=retardance,
               retardance_camera=retardance)
@@ -318,48 +376,13 @@ def run(material, angles, band=550.0, mode="direct", out="out/rig", res=64, spp=
     report = []
     for n, alpha in enumerate(angles):
         t0 = time.time()
-        rec = record(rig, alpha, thetas if mode == "physical" else None)
-        inner = rec["interior"]
-        if mode == "direct":
-            m, outs = acquire_direct(rig, alpha, spp)
-            stack = outs.reshape(res, res, 16)
-            rendered = np.moveaxis(outs[..., 0, :], -1, 0)
-            recorded = np.moveaxis((rec["mueller"] @ direct_light_states())[..., 0, :], -1, 0)
-        else:
-            m, f, design = acquire_physical(rig, alpha, thetas, spp)
-            stack = f
-            rendered, recorded = np.moveaxis(f, -1, 0)[:6], np.moveaxis(rec["intensities"], -1, 0)[:6]
-        tag = f"{out}/alpha{alpha:05.1f}_{band:.0f}nm"
-        _write_exr(tag + "_stack.exr", stack)
-        _write_png(tag + "_mueller.png", visualize.mueller_grid(m, inner))
-        for name, img in visualize.stokes_maps(m[..., :, 0], inner).items():
-            _write_png(f"{tag}_{name}.png", img)
-        _write_png(tag + "_rendered_vs_recorded.png", visualize.side_by_side(rendered, recorded))
-        row = {"alpha": alpha, "band": band, "mode": mode, "pixels": int(inner.sum()), "image_rel_rmse": np.nan,
-               "mueller_rmse_over_m00": np.nan, "worst_entry": None}
-        if inner.any():  # errors over pixels whose whole footprint is lit
-            scale = float(np.abs(rec["mueller"][inner][:, 0, 0]).mean())
-            row["image_rel_rmse"] = float(np.sqrt(np.mean((rendered - recorded)[:, inner] ** 2))
-                                          / np.abs(recorded[:, inner]).mean())
-            entry = np.sqrt(np.mean((m - rec["mueller"])[inner] ** 2, axis=0)) / scale
-            row["mueller_rmse_over_m00"] = float(entry.mean())
-            row["worst_entry"] = [int(v) for v in np.unravel_index(np.argmax(entry), (4, 4))]
+        row, arrays = acquire_angle(rig, alpha, mode, thetas, spp)
+        write_figures(f"{out}/alpha{alpha:05.1f}_{band:.0f}nm", arrays)
         row["seconds"] = time.time() - t0
         report.append(row)
         log(f"[{n + 1}/{len(angles)}] α = {alpha:g}°: {row['pixels']} fully lit pixels, images rel. RMSE "
-            f"{row['image_rel_rmse']:.3%}, Mueller RMSE/M00 {row['mueller_rmse_over_m00']:.4f} ({row['seconds']:.1f} s)",
-            flush=True)
-    with open(f"{out}/report.md", "w") as fh:
-        fh.write(f"# Rig re-render of {material}\n\nmode {mode}, band {band:g} nm, {res}² px, {spp} spp"
-                 + (f", K = {k}" if mode == "physical" else "") + "\n\n"
-                 "| α (°) | pixels | rendered vs recorded images, rel. RMSE | Mueller RMSE / mean M00 | worst entry |\n"
-                 "|---|---|---|---|---|\n")
-        for r in report:
-            if r["worst_entry"] is None:
-                fh.write(f"| {r['alpha']:g} | 0 | no fully lit pixel at this resolution | | |\n")
-            else:
-                fh.write(f"| {r['alpha']:g} | {r['pixels']} | {r['image_rel_rmse']:.3%} | "
-                         f"{r['mueller_rmse_over_m00']:.4f} | M{r['worst_entry'][0]}{r['worst_entry'][1]} |\n")
+            f"{row['image_rel_rmse'] or float('nan'):.3%}, Mueller RMSE/M00 "
+            f"{row['mueller_rmse_over_m00'] or float('nan'):.4f} ({row['seconds']:.1f} s)", flush=True)
     return report
 
 
@@ -370,23 +393,50 @@ def table_bands(material) -> list[float]:
     return Bsdf(material).band_centres  # reads the header and grids only
 
 
+def _shard(s: str) -> tuple[int, int]:
+    import argparse
+
+    try:
+        i, n = (int(v) for v in s.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected i/n (e.g. 0/8), got {s!r}") from None
+    if not (n >= 1 and 0 <= i < n):
+        raise argparse.ArgumentTypeError(f"shard {s}: needs 0 ≤ i < n")
+    return i, n
+
+
 def main(argv=None):
+    """``python -m pbrdf_mitsuba.rig [report OUT | options]``: the replica job, or its report."""
     import os
 
+    from . import replica
     from ._cli import Parser, float_list, positive_int
     from ._cli import run as run_cli
 
-    ap = Parser(prog="python -m pbrdf_mitsuba.rig", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--material", required=True, help="a .pbsdf table")
-    ap.add_argument("--angles", type=float_list(0, 180, "--angles"), default=list(PAPER_ANGLES),
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["report"]:
+        rp = Parser(prog="python -m pbrdf_mitsuba.rig report",
+                    description="Rebuilds report.md and errors.svg of a replica's output folder from its manifests.")
+        rp.add_argument("out", help="the replica's output folder")
+        a = rp.parse_args(argv[1:])
+        if not os.path.isdir(a.out):
+            rp.error(f"{a.out}: no such folder")
+        return run_cli(rp.prog, lambda: print(replica.report(a.out)) or 0)
+
+    ap = Parser(prog="python -m pbrdf_mitsuba.rig", description=__doc__.split("\n\n")[0] + " Runs the "
+                "acquisition as a resumable job of one task per (material, band, light angle, mode); "
+                "'report OUT' rebuilds the report from the manifests.")
+    ap.add_argument("--material", required=True, nargs="+", help="one or more .pbsdf tables")
+    ap.add_argument("--angles", default="paper",
                     help="light arm longitudes in degrees, comma-separated, each strictly between 0 (the camera) "
-                         "and 180 (default: the paper's 147 positions, 9 to 173)")
-    ap.add_argument("--band", default="550",
+                         "and 180; 'paper': the paper's 147 positions, 9 to 173")
+    ap.add_argument("--band", "--bands", dest="band", default="550",
                     help="band centre(s) in nm, comma-separated, each one of the table's bands; or 'all'")
     ap.add_argument("--mode", choices=["direct", "physical"], default="direct",
                     help="direct: 4 illumination states and the stokes integrator; physical: K retarder "
                          "settings and least squares (paper Eq. 4)")
-    ap.add_argument("--out", default="out/rig", help="output folder (one subfolder per band)")
+    ap.add_argument("--out", default="out/rig", help="output folder: <material>/<band>nm/<mode>/alphaXXX.X/ per task, "
+                    "report.md and errors.svg")
     ap.add_argument("--res", type=positive_int, default=64, help="image width and height in pixels")
     ap.add_argument("--spp", type=positive_int, default=256, help="samples per pixel")
     ap.add_argument("--k", type=positive_int, default=36,
@@ -395,37 +445,54 @@ def main(argv=None):
                     help="the BSDF plugin rendering the material")
     ap.add_argument("--retardance", type=float_list(0, 180, "--retardance"), default=[90.0],
                     help="QWP retardance in degrees, one value or one per band (achromatic plates deviate)")
+    ap.add_argument("--workers", type=positive_int, default=1, help="local worker processes (1: in this process)")
+    ap.add_argument("--scheduler", default=None, help="a Dask scheduler's address (e.g. tcp://host:8786): run there")
+    ap.add_argument("--shard", type=_shard, default=(0, 1), metavar="I/N",
+                    help="run only tasks I, I+N, I+2N, … (a job array's element I of N; no engine needed)")
     a = ap.parse_args(argv)
-    if not os.path.isfile(a.material):
-        ap.error(f"{a.material}: no such file")
+    for mat in a.material:
+        if not os.path.isfile(mat):
+            ap.error(f"{mat}: no such file")
     if a.mode == "physical" and a.k < 16:
         ap.error(f"--k {a.k}: physical mode needs at least 16 retarder settings to determine the 16 Mueller entries")
+    if a.angles.strip() == "paper":
+        angles = [float(x) for x in PAPER_ANGLES]
+    else:
+        try:
+            angles = float_list(0, 180, "--angles")(a.angles)
+        except Exception as e:  # noqa: BLE001 (argparse's type error, reported as one line)
+            ap.error(str(e))
 
     def body():
-        have = table_bands(a.material)
-        if a.band.strip() == "all":
-            bands = have
-        else:
+        bands = {}
+        for mat in a.material:
+            have = table_bands(mat)
+            if a.band.strip() == "all":
+                bands[mat] = have
+                continue
             try:
-                bands = [float(b) for b in a.band.split(",")]
+                want = [float(b) for b in a.band.split(",")]
             except ValueError:
                 ap.error(f"--band {a.band}: expected numbers in nm or 'all'")
-            missing = [b for b in bands if not any(abs(b - h) < 1e-3 for h in have)]
+            missing = [b for b in want if not any(abs(b - h) < 1e-3 for h in have)]
             if missing:
                 ap.error(f"--band {missing[0]:g}: not one of the table's bands ({', '.join(f'{h:g}' for h in have)} nm); "
                          "the rig renders the table's bands, it does not extrapolate")
+            bands[mat] = want
+        all_bands = sorted({b for bs in bands.values() for b in bs})
         ret = a.retardance
-        if len(ret) not in (1, len(bands)):
+        if len(ret) not in (1, len(all_bands)):
             ap.error("--retardance needs one value or one per band")
-        for band, r in zip(bands, ret * len(bands) if len(ret) == 1 else ret):
-            run(a.material, a.angles, band, a.mode, os.path.join(a.out, f"{band:.0f}nm"), a.res, a.spp, a.k,
-                a.plugin, r)
+        retardance = dict(zip(all_bands, ret * len(all_bands) if len(ret) == 1 else ret))
+        settings = replica.Settings(out=a.out, res=a.res, spp=a.spp, k=a.k, plugin=a.plugin, retardance=retardance)
+        todo = replica.tasks(a.material, bands.get, angles, a.mode)
+        replica.run_job(todo, settings, workers=a.workers, scheduler=a.scheduler, shard=a.shard)
+        print(f"{replica.report(a.out)}: {len(todo)} tasks"
+              + (f" (shard {a.shard[0]}/{a.shard[1]})" if a.shard != (0, 1) else ""), flush=True)
         return 0
 
     return run_cli(ap.prog, body)
 
 
 if __name__ == "__main__":
-    import sys
-
     sys.exit(main())

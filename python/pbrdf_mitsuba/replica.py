@@ -1,0 +1,343 @@
+"""The acquisition replica as a job: one task per (material, band, light
+angle, mode), run serially, on a local process pool, on a Dask cluster, or
+as one shard of a plain job array, resumable and safe against faults.
+
+- A task writes its outputs (image stack, figures) into a temporary folder
+  next to its final one, then its ``manifest.json`` (parameters, seed,
+  versions, SHA-256 of every output, timings, errors), then renames the
+  folder into place: a task folder exists only when complete. A run skips
+  tasks whose folder holds a manifest whose hashes match, and redoes the
+  others (a killed worker, a full disk or Ctrl-C leave at most a temporary
+  folder, which is removed when the task runs again).
+- Seeds derive from the task alone, so results do not depend on the backend,
+  the number of workers or the order: equal to a serial run's up to the
+  order of Dr.Jit's parallel float32 accumulation into the film (relative
+  differences ~1e-6; tested at 1e-4).
+- Workers set the Mitsuba variant once and keep their compiled kernels for
+  all their tasks (a process pool's and a Dask worker's processes live for
+  the whole run). Each renders with Dr.Jit's default thread count: fewer
+  threads per worker (``dr.set_thread_count(1)``) deadlocked the rig's
+  renders in drjit 1.5.
+- ``report(out)`` rebuilds the aggregated report from the manifests alone.
+
+Dask distributed is the engine for many machines: it is pure Python (pip
+installs it wherever Mitsuba runs), its scheduler needs no daemon beyond
+``dask scheduler``/``dask worker`` on each host, and dask-jobqueue starts
+those workers as Slurm/PBS/SGE/LSF jobs (``SLURMCluster(...).scale(64)``,
+then pass its ``scheduler_address``). Ray would serve too, but brings a
+cluster runtime (object store, raylet) that this embarrassingly parallel,
+file-in/file-out job does not need.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import pathlib
+import shutil
+import sys
+import time
+import uuid
+
+import numpy as np
+
+MANIFEST = "manifest.json"
+MANIFEST_VERSION = 1
+
+
+@dataclasses.dataclass(frozen=True)
+class Task:
+    material: str
+    band: float
+    angle: float
+    mode: str
+
+    @property
+    def key(self) -> str:
+        """The task's folder, relative to the output folder."""
+        return f"{pathlib.Path(self.material).stem}/{self.band:.0f}nm/{self.mode}/alpha{self.angle:05.1f}"
+
+    @property
+    def seed(self) -> int:
+        """A seed that depends on the task only (not on order or backend)."""
+        return int.from_bytes(hashlib.sha256(self.key.encode()).digest()[:4], "little") & 0x7FFFFFFF
+
+
+@dataclasses.dataclass(frozen=True)
+class Settings:
+    out: str
+    res: int = 64
+    spp: int = 256
+    k: int = 36
+    plugin: str = "pbrdf"
+    retardance: dict = dataclasses.field(default_factory=dict)  # band → degrees (default 90)
+
+
+def tasks(materials, bands_of, angles, mode) -> list[Task]:
+    """Every (material, band, angle) task, in a fixed order."""
+    return [Task(str(m), float(b), float(a), mode) for m in materials for b in bands_of(m) for a in angles]
+
+
+def _sha256(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def complete(folder) -> dict | None:
+    """The manifest of a complete task folder (every output present with its
+    recorded hash), or None."""
+    folder = pathlib.Path(folder)
+    try:
+        man = json.loads((folder / MANIFEST).read_text())
+        ok = man.get("version") == MANIFEST_VERSION and all(
+            _sha256(folder / name) == digest for name, digest in man["outputs"].items())
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return man if ok else None
+
+
+_WORKER = {}
+
+
+def _worker_setup() -> None:
+    """Once per worker process: the rig's variant (kernels compiled by a
+    worker's first task are reused by its later ones)."""
+    if _WORKER.get("ready"):
+        return
+    from .rig import use_rig_variant
+
+    use_rig_variant()
+    _WORKER["ready"] = True
+
+
+def run_task(task: Task, settings: Settings) -> dict:
+    """Runs one task unless it is complete; returns its manifest."""
+    final = pathlib.Path(settings.out) / task.key
+    done = complete(final)
+    if done:
+        return done
+    from . import __version__, rig as R
+    from . import polarimetry as pm
+
+    _worker_setup()
+    import drjit as dr
+    import mitsuba as mi
+
+    t0 = time.time()
+    final.parent.mkdir(parents=True, exist_ok=True)
+    for stale in final.parent.glob(f".tmp-{final.name}-*"):
+        shutil.rmtree(stale, ignore_errors=True)  # left by a killed worker or a full disk
+    tmp = final.parent / f".tmp-{final.name}-{uuid.uuid4().hex[:8]}"
+    tmp.mkdir()
+    try:
+        retardance = float(settings.retardance.get(task.band, 90.0))
+        rig = R.Rig(task.material, plugin=settings.plugin, res=settings.res, band=task.band,
+                    retardance_light=retardance, retardance_camera=retardance)
+        thetas = np.degrees(pm.retarder_angles(settings.k))
+        # Two independent halves of the samples (seeds 2s, 2s + 1): their mean
+        # is the result, their difference measures its noise floor.
+        half = max(1, settings.spp // 2)
+        _, a = R.acquire_angle(rig, task.angle, task.mode, thetas, half, 2 * task.seed)
+        _, b = R.acquire_angle(rig, task.angle, task.mode, thetas, half, 2 * task.seed + 1)
+        arrays = {**a, **{k: (a[k] + b[k]) / 2 for k in ("m", "stack", "rendered")}}
+        row = R.compare(arrays, task.angle, task.band, task.mode)
+        inner = arrays["inner"]
+        if inner.any():
+            scale = float(np.abs(arrays["recorded_mueller"][inner][:, 0, 0]).mean())
+            # The mean of two halves has a quarter of the variance of their difference.
+            diff = (a["m"] - b["m"])[inner]
+            row["mueller_noise_floor"] = float(np.mean(np.sqrt(np.mean(diff ** 2, axis=0)) / 2) / max(scale, 1e-30))
+        files = R.write_figures(str(tmp / "alpha"), arrays)
+        manifest = {
+            "version": MANIFEST_VERSION, "task": dataclasses.asdict(task), "key": task.key, "seed": task.seed,
+            "settings": {k: v for k, v in dataclasses.asdict(settings).items() if k != "out"},
+            "versions": {"pbrdf_mitsuba": __version__, "mitsuba": mi.__version__, "drjit": dr.__version__},
+            "outputs": {os.path.basename(f): _sha256(f) for f in files},
+            "result": row, "seconds": time.time() - t0, "host": os.uname().nodename, "pid": os.getpid(),
+        }
+        (tmp / MANIFEST).write_text(json.dumps(manifest, indent=1))
+        if final.exists():  # partial or stale outputs from an older run
+            shutil.rmtree(final)
+        os.rename(tmp, final)
+        return manifest
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+class Progress:
+    """One line on stderr: tasks done, elapsed, ETA."""
+
+    def __init__(self, total: int, skipped: int):
+        self.total, self.done, self.t0 = total, skipped, time.time()
+        self.first = skipped
+        self.show()
+
+    def step(self):
+        self.done += 1
+        self.show()
+
+    def show(self):
+        el = time.time() - self.t0
+        ran = self.done - self.first
+        eta = el / ran * (self.total - self.done) if ran else float("nan")
+        bar = "#" * int(30 * self.done / max(self.total, 1))
+        end = "\n" if self.done >= self.total else ""
+        print(f"\r[{bar:<30}] {self.done}/{self.total} tasks, {el:.0f} s, ETA {eta:.0f} s  ", end=end,
+              file=sys.stderr, flush=True)
+
+
+def run_job(all_tasks, settings: Settings, workers: int = 1, scheduler: str | None = None,
+            shard: tuple[int, int] = (0, 1), retries: int = 2, progress: bool = True) -> list[dict]:
+    """Runs this shard's tasks (``all_tasks[i::n]``) that are not complete,
+    serially (``workers`` 1), on a local process pool, or on the Dask
+    scheduler at ``scheduler``; a task whose worker dies is retried. Returns
+    the manifests of this shard's tasks; raises RuntimeError naming the
+    tasks that failed."""
+    i, n = shard
+    mine = all_tasks[i::n]
+    for t in mine:  # temporary folders of this shard's tasks are stale: no one else runs them
+        final = pathlib.Path(settings.out) / t.key
+        for stale in final.parent.glob(f".tmp-{final.name}-*"):
+            shutil.rmtree(stale, ignore_errors=True)
+    todo = [t for t in mine if not complete(pathlib.Path(settings.out) / t.key)]
+    bar = Progress(len(mine), len(mine) - len(todo)) if progress else None
+    failed = {}
+    if scheduler:
+        _run_dask(todo, settings, scheduler, retries, bar, failed)
+    elif workers <= 1:
+        for t in todo:
+            try:
+                run_task(t, settings)
+            except (RuntimeError, ValueError, OSError) as e:
+                failed[t.key] = e
+            if bar:
+                bar.step()
+    else:
+        _run_pool(todo, settings, workers, retries, bar, failed)
+    if failed:
+        raise RuntimeError(f"{len(failed)} of {len(mine)} tasks failed (run again to retry them): "
+                           + "; ".join(f"{k}: {e}" for k, e in list(failed.items())[:5]))
+    return [complete(pathlib.Path(settings.out) / t.key) for t in mine]
+
+
+def _run_pool(todo, settings, workers, retries, bar, failed):
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    attempts = {t.key: 0 for t in todo}
+    pending = list(todo)
+    while pending:
+        # A fresh pool per round: a worker killed mid-task breaks the pool;
+        # its unfinished tasks go into the next round (up to `retries` times).
+        with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+            futures = {pool.submit(run_task, t, settings): t for t in pending}
+            pending = []
+            for fut in cf.as_completed(futures):
+                t = futures[fut]
+                try:
+                    fut.result()
+                except cf.process.BrokenProcessPool as e:
+                    attempts[t.key] += 1
+                    if attempts[t.key] <= retries:
+                        pending.append(t)
+                        continue
+                    failed[t.key] = RuntimeError(f"its worker died {attempts[t.key]} times ({e})")
+                except Exception as e:  # noqa: BLE001 (reported with the task)
+                    failed[t.key] = e
+                if bar:
+                    bar.step()
+
+
+def _run_dask(todo, settings, scheduler, retries, bar, failed):
+    from distributed import Client, as_completed
+
+    with Client(scheduler) as client:
+        futures = {client.submit(run_task, t, settings, key=f"pbrdf-{t.key}-{uuid.uuid4().hex[:6]}",
+                                 retries=retries, pure=False): t for t in todo}
+        for fut in as_completed(futures):
+            t = futures[fut]
+            try:
+                fut.result()
+            except Exception as e:  # noqa: BLE001 (reported with the task)
+                failed[t.key] = e
+            if bar:
+                bar.step()
+
+
+def report(out) -> pathlib.Path:
+    """Rebuilds ``out/report.md`` and ``out/errors.svg`` from the complete
+    tasks' manifests under ``out`` (partial tasks never count)."""
+    out = pathlib.Path(out)
+    mans = [m for m in (complete(p.parent) for p in sorted(out.glob(f"**/{MANIFEST}"))) if m]
+    lines = [f"# Rig replica: {len(mans)} complete tasks", ""]
+    if mans:
+        s = mans[0]["settings"]
+        lines += [f"{s['res']}² px, {s['spp']} spp, K = {s['k']} (physical mode), plugin {s['plugin']}; "
+                  f"versions {mans[0]['versions']}. Each task renders two independent halves of its samples; the "
+                  "result is their mean, and its noise floor the RMSE of their difference / 2 (relative to the "
+                  "recording's mean M00).", "",
+                  "| material | band (nm) | mode | α (°) | pixels | images rel. RMSE | Mueller RMSE / M00 | "
+                  "noise floor | worst entry | s |", "|---|---|---|---|---|---|---|---|---|---|"]
+    fmt = lambda v, f: "–" if v is None else format(v, f)  # noqa: E731
+    for m in sorted(mans, key=lambda m: (m["task"]["material"], m["task"]["band"], m["task"]["mode"],
+                                         m["task"]["angle"])):
+        r, t = m["result"], m["task"]
+        worst = "–" if r["worst_entry"] is None else f"M{r['worst_entry'][0]}{r['worst_entry'][1]}"
+        lines.append(f"| {pathlib.Path(t['material']).stem} | {t['band']:g} | {t['mode']} | {t['angle']:g} | "
+                     f"{r['pixels']} | {fmt(r['image_rel_rmse'], '.3%')} | {fmt(r['mueller_rmse_over_m00'], '.4f')} | "
+                     f"{fmt(r.get('mueller_noise_floor'), '.4f')} | {worst} | {m['seconds']:.1f} |")
+    ranked = sorted((m for m in mans if m["result"]["mueller_rmse_over_m00"] is not None),
+                    key=lambda m: -m["result"]["mueller_rmse_over_m00"] / max(m["result"].get("mueller_noise_floor")
+                                                                               or 1e-30, 1e-30))
+    if ranked:
+        lines += ["", "Worst tasks (Mueller error over noise floor):", ""]
+        for m in ranked[:5]:
+            r = m["result"]
+            lines.append(f"- `{m['key']}`: {r['mueller_rmse_over_m00']:.4f} "
+                         f"({r['mueller_rmse_over_m00'] / max(r.get('mueller_noise_floor') or 1e-30, 1e-30):.1f}× "
+                         "the noise floor)")
+    (out / "report.md").write_text("\n".join(lines) + "\n")
+    _error_plot(mans, out / "errors.svg")
+    return out / "report.md"
+
+
+def _error_plot(mans, path) -> None:
+    """Mueller error and noise floor against light angle, one colour per band (SVG)."""
+    w, h, pad = 640, 360, 48
+    series = {}
+    for m in mans:
+        r = m["result"]
+        if r["mueller_rmse_over_m00"] is not None:
+            key = (pathlib.Path(m["task"]["material"]).stem, m["task"]["band"], m["task"]["mode"])
+            series.setdefault(key, []).append((m["task"]["angle"], r["mueller_rmse_over_m00"],
+                                               r.get("mueller_noise_floor") or 0.0))
+    top = max([v for s in series.values() for _, a, b in s for v in (a, b)] + [1e-6])
+    x = lambda a: pad + (w - 2 * pad) * a / 180  # noqa: E731
+    y = lambda v: h - pad - (h - 2 * pad) * v / top  # noqa: E731
+    colours = ["#1f77b4", "#2ca02c", "#d4a000", "#d62728", "#9467bd", "#8c564b", "#17becf"]
+    svg = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" font-family="sans-serif" font-size="11">',
+           f'<rect width="{w}" height="{h}" fill="white"/>',
+           f'<line x1="{pad}" y1="{h - pad}" x2="{w - pad}" y2="{h - pad}" stroke="black"/>',
+           f'<line x1="{pad}" y1="{pad}" x2="{pad}" y2="{h - pad}" stroke="black"/>',
+           f'<text x="{w / 2}" y="{h - 12}" text-anchor="middle">light angle α (°)</text>',
+           f'<text x="12" y="{h / 2}" transform="rotate(-90 12 {h / 2})" text-anchor="middle">'
+           'Mueller RMSE / M00 (solid), noise floor (dashed)</text>']
+    for a in range(0, 181, 30):
+        svg.append(f'<text x="{x(a)}" y="{h - pad + 14}" text-anchor="middle">{a}</text>')
+    for f in (0, 0.5, 1):
+        svg.append(f'<text x="{pad - 4}" y="{y(f * top) + 4}" text-anchor="end">{f * top:.3g}</text>')
+    for c, (key, pts) in enumerate(sorted(series.items())):
+        pts.sort()
+        col = colours[c % len(colours)]
+        for k, dash in ((1, ""), (2, ' stroke-dasharray="4 3"')):
+            d = " ".join(f"{x(p[0]):.1f},{y(p[k]):.1f}" for p in pts)
+            svg.append(f'<polyline points="{d}" fill="none" stroke="{col}"{dash}/>')
+        svg.append(f'<text x="{w - pad}" y="{pad + 14 * c}" text-anchor="end" fill="{col}">'
+                   f'{key[0]} {key[1]:g} nm {key[2]}</text>')
+    path.write_text("\n".join(svg + ["</svg>"]) + "\n")
