@@ -9,7 +9,8 @@ reference, the whole family at one false-positive rate (Šidák-corrected
 over all tests), as Mitsuba's own render tests do per pixel
 (``src/render/tests/test_renders.py``). The block means see small global
 shifts that per-pixel tests cannot (a 2 % change of a light or an albedo);
-``docs/RENDER_CHECKS.md`` has the measured false-positive rate and power.
+the README and ``bench/render_checks.md`` have the measured false-positive
+rate and power.
 
 Channels: scenes with the ``stokes`` integrator give s0..s3 per colour
 (``S0.R`` … ``S3.B``); others, and every unpolarized variant (which renders
