@@ -116,7 +116,7 @@ def test_a_full_disk_leaves_no_output_and_the_next_run_completes(serial, tmp_pat
 
 def _command(out, *extra):
     return [sys.executable, "-m", "pbrdf_mitsuba.rig", "--material", str(SPECTRALON), "--angles",
-            ",".join(f"{a:g}" for a in ANGLES), "--band", "550", "--res", "32", "--spp", "64", "--out", str(out), *extra]
+            ",".join(f"{a:g}" for a in ANGLES), "--band", "550", "--res", "48", "--spp", "256", "--out", str(out), *extra]
 
 
 def _when_a_task_is_running(out, proc, timeout=120):
