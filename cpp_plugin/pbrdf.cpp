@@ -112,11 +112,9 @@ public:
             if (!(opts.alpha_sample > 0.f))
                 Throw("pbrdf: alpha_sample must be positive or \"auto\", got %f", opts.alpha_sample);
         }
-        if (props.has_property("wavelength")) { // otherwise 0: all wavelengths
+        if (props.has_property("wavelength")) { // the core checks the range
             opts.wavelength = props.get<ScalarFloat>("wavelength");
-            if (!(opts.wavelength > 0.f)) // the core checks the range; 0 would mean "all"
-                Throw("pbrdf: %s: wavelength must be in Mitsuba's spectral range 360-830 nm, got %f",
-                      m_filename, opts.wavelength);
+            opts.fixed_wavelength = true;
         }
         std::string_view precision = props.get<std::string_view>("precision", "single");
         if (precision != "single" && precision != "half")
@@ -150,7 +148,8 @@ public:
             if (jit_path == "symbolic") {
                 PbrdfTableView view;
                 check(pbrdf_bsdf_table(m_handle, &view), "table");
-                m_jit = std::make_unique<Jit>(view, m_info.alpha_sample, m_info.cosine_weight, opts.wavelength);
+                m_jit = std::make_unique<Jit>(view, m_info.alpha_sample, m_info.cosine_weight,
+                                              opts.fixed_wavelength ? opts.wavelength : -1.f);
                 check(pbrdf_bsdf_release_table(m_handle), "release_table"); // the JIT backend holds a copy
             }
         }

@@ -211,11 +211,15 @@ typedef struct {
    */
   float alpha_sample;
   /**
-   * 0: render all wavelengths. Otherwise render only this wavelength (nm,
-   * within 360–830; outside the table's bands the nearest band is used,
-   * with a warning); anything else is refused.
+   * With `fixed_wavelength`: render only this wavelength (nm, within
+   * 360–830; outside the table's bands the nearest band is used, with a
+   * warning); anything else is refused. Ignored otherwise.
    */
   float wavelength;
+  /**
+   * Render one wavelength (`wavelength`) rather than all.
+   */
+  bool fixed_wavelength;
   /**
    * Return 4×4 Mueller matrices (true) or intensities only.
    */

@@ -13,7 +13,8 @@ RADIANCE, IMPORTANCE = 0, 1
 
 
 class _Options(ctypes.Structure):
-    _fields_ = [("alpha_sample", ctypes.c_float), ("wavelength", ctypes.c_float), ("polarized", ctypes.c_bool),
+    _fields_ = [("alpha_sample", ctypes.c_float), ("wavelength", ctypes.c_float), ("fixed_wavelength", ctypes.c_bool),
+                ("polarized", ctypes.c_bool),
                 ("color", ctypes.c_uint32), ("precision", ctypes.c_uint32)]
 
 
@@ -93,10 +94,8 @@ class Bsdf:
                  alpha_sample: float | str = 0.1, precision: str = "single"):
         lib = library()
         o = lib.pbrdf_options_default()
-        if wavelength is not None:
-            o.wavelength = float(wavelength)
-            if o.wavelength == 0.0:  # the C ABI's "all wavelengths"
-                raise ValueError(f"{filename}: wavelength must be in 360–830 nm, got 0")
+        if wavelength is not None:  # the core checks the range
+            o.wavelength, o.fixed_wavelength = float(wavelength), True
         o.polarized = polarized
         if alpha_sample != "auto":
             o.alpha_sample = float(alpha_sample)

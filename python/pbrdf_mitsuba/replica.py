@@ -142,8 +142,9 @@ def run_task(task: Task, settings: Settings) -> dict:
         # Two independent halves of the samples (seeds 2s, 2s + 1): their mean
         # is the result, their difference measures its noise floor.
         half = max(1, settings.spp // 2)
-        _, a = R.acquire_angle(rig, task.angle, task.mode, thetas, half, 2 * task.seed)
-        _, b = R.acquire_angle(rig, task.angle, task.mode, thetas, half, 2 * task.seed + 1)
+        rec = R.record(rig, task.angle, thetas if task.mode == "physical" else None)
+        _, a = R.acquire_angle(rig, task.angle, task.mode, thetas, half, 2 * task.seed, rec)
+        _, b = R.acquire_angle(rig, task.angle, task.mode, thetas, half, 2 * task.seed + 1, rec)
         arrays = {**a, **{k: (a[k] + b[k]) / 2 for k in ("m", "stack", "rendered")}}
         row = R.compare(arrays, task.angle, task.band, task.mode)
         inner = arrays["inner"]

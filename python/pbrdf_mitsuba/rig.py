@@ -305,11 +305,11 @@ def use_rig_variant() -> None:
     set_variant("llvm_ad_mono_polarized")
 
 
-def acquire_angle(rig: Rig, alpha: float, mode: str, thetas=None, spp: int = 256, seed: int = 0):
+def acquire_angle(rig: Rig, alpha: float, mode: str, thetas=None, spp: int = 256, seed: int = 0, rec=None):
     """One light angle: renders (direct or physical mode), reconstructs, and
-    compares with the recording. Returns the report row and the arrays the
-    figures are made of."""
-    rec = record(rig, alpha, thetas if mode == "physical" else None)
+    compares with the recording (``rec`` from ``record``, made here if not
+    given). Returns the report row and the arrays the figures are made of."""
+    rec = rec or record(rig, alpha, thetas if mode == "physical" else None)
     inner = rec["interior"]
     if mode == "direct":
         m, outs = acquire_direct(rig, alpha, spp, seed)

@@ -205,21 +205,17 @@ impl Storage {
         }
     }
 
-    /// Row `r` (`row_len` elements) as f32: in place, or read into `buf`.
+    /// Row `r` (`row_len` elements) of a full-layout source: in place, or
+    /// read into `buf`. (Half tables are converted ones, never a source.)
     fn row<'a>(&'a self, r: usize, row_len: usize, buf: &'a mut Vec<f32>) -> Result<&'a [f32], Fault> {
-        let range = r * row_len..(r + 1) * row_len;
-        Ok(match self {
+        match self {
             Storage::Cached(c) => {
                 buf.resize(row_len, 0.0);
                 c.read_rows(r, buf)?;
-                buf
+                Ok(buf)
             }
-            Storage::Single(v) => &v[range],
-            Storage::Half(v) => {
-                buf.clear();
-                buf.extend(v[range].iter().map(|x| x.to_f32()));
-                buf
-            }
-        })
+            Storage::Single(v) => Ok(&v[r * row_len..(r + 1) * row_len]),
+            Storage::Half(_) => unreachable!("a converted table is not converted again"),
+        }
     }
 }

@@ -9,7 +9,7 @@ use crate::error::{Error, ErrorKind, Result};
 use crate::grid::{Axis, Cell, TableAxis};
 use crate::row_cache::RowCache;
 use crate::rusinkiewicz::HalfDiff;
-use crate::storage::{Elem, Entries, Fault, Layout, Storage};
+use crate::storage::{first_infinite, Elem, Entries, Fault, Layout, Storage};
 use crate::tensor_file::{Dtype, Identity, TensorFile};
 use half::f16;
 use std::path::{Path, PathBuf};
@@ -97,16 +97,14 @@ impl Table {
         let data = if m.dtype == Dtype::F32 {
             Storage::Cached(RowCache::new(tf.source(), m.offset, m.len, row_len)?)
         } else {
-            let v = tf.convert_f32(m)?;
-            if let Some(i) = v.iter().position(|x| x.is_infinite()) {
-                let layout = Layout::full(axes[3].len());
-                return Err(Table::from_parts(path, axes, Storage::Single(vec![]), layout, vec![]).infinite_entry(i));
-            }
-            Storage::Single(v)
+            Storage::Single(tf.convert_f32(m)?)
         };
         let layout = Layout::full(axes[3].len());
         let mut table = Table::from_parts(path, axes, data, layout, warnings);
         table.identity = Some(tf.source().identity());
+        if let Some(Entries::Single(v)) = table.data.entries() {
+            first_infinite(v, 0).map_err(|f| table.describe(f))?;
+        }
         Ok(table)
     }
 
@@ -312,7 +310,8 @@ impl Table {
         let mut readable = true;
         for c in [0, 2, 4, 6] {
             if let Err(f) = self.data.ensure(offsets[c]) {
-                self.record(f);
+                // The first fault is kept; later ones (Failed) add nothing.
+                self.error.get_or_init(|| self.describe(f));
                 readable = false;
             }
         }

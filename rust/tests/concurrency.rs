@@ -13,7 +13,7 @@ fn options(k: usize) -> PbrdfOptions {
         0 => d,
         1 => PbrdfOptions { polarized: false, ..d },
         2 => PbrdfOptions { precision: PbrdfPrecision::Half as u32, ..d },
-        _ => PbrdfOptions { wavelength: 530.0, ..d },
+        _ => PbrdfOptions { wavelength: 530.0, fixed_wavelength: true, ..d },
     }
 }
 

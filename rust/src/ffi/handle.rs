@@ -1,7 +1,7 @@
 //! Opening a table as a BSDF handle: options, facts, warnings, the table's
 //! sticky error, and the sampling parameters.
 
-use super::result::{code_of, free_handle, guard, write_message, Fail, PbrdfResult};
+use super::result::{boundary, code_of, free_handle, guard, write_message, Fail, PbrdfResult};
 use super::PBRDF_ABI_VERSION;
 use crate::bsdf::{Color, Options, Pbrdf};
 use crate::sampling::Proxy;
@@ -39,10 +39,12 @@ pub struct PbrdfOptions {
     /// GGX roughness of the sampling proxy (> 0), or 0 to fit the proxy's
     /// roughness and lobe weight to the table.
     pub alpha_sample: f32,
-    /// 0: render all wavelengths. Otherwise render only this wavelength (nm,
-    /// within 360–830; outside the table's bands the nearest band is used,
-    /// with a warning); anything else is refused.
+    /// With `fixed_wavelength`: render only this wavelength (nm, within
+    /// 360–830; outside the table's bands the nearest band is used, with a
+    /// warning); anything else is refused. Ignored otherwise.
     pub wavelength: f32,
+    /// Render one wavelength (`wavelength`) rather than all.
+    pub fixed_wavelength: bool,
     /// Return 4×4 Mueller matrices (true) or intensities only.
     pub polarized: bool,
     /// A `PbrdfColor` value.
@@ -109,6 +111,7 @@ pub extern "C" fn pbrdf_options_default() -> PbrdfOptions {
     PbrdfOptions {
         alpha_sample: 0.1,
         wavelength: 0.0,
+        fixed_wavelength: false,
         polarized: true,
         color: PbrdfColor::Spectral as u32,
         precision: PbrdfPrecision::Single as u32,
@@ -129,7 +132,7 @@ fn to_options(o: &PbrdfOptions) -> Result<Options, Fail> {
     };
     Ok(Options {
         alpha_sample: (o.alpha_sample != 0.0).then_some(o.alpha_sample),
-        wavelength: (o.wavelength != 0.0).then_some(o.wavelength),
+        wavelength: o.fixed_wavelength.then_some(o.wavelength),
         polarized: o.polarized,
         color,
         precision,
@@ -224,19 +227,12 @@ pub unsafe extern "C" fn pbrdf_bsdf_bands(bsdf: *const PbrdfBsdf, values: *mut *
 /// `bsdf` must be a valid handle; `message` must hold `message_len` bytes (or be null).
 #[no_mangle]
 pub unsafe extern "C" fn pbrdf_bsdf_error(bsdf: *const PbrdfBsdf, message: *mut c_char, message_len: usize) -> PbrdfResult {
-    let mut found = PbrdfResult::Ok;
-    let r = guard("pbrdf_bsdf_error", || {
-        let Some(b) = bsdf.as_ref() else { return Err(Fail::null("pbrdf_bsdf_error")) };
+    boundary("pbrdf_bsdf_error", PbrdfResult::Panic, || {
+        let Some(b) = bsdf.as_ref() else { return PbrdfResult::NullArgument };
         let e = b.bsdf.table().error();
         write_message(&e.map(|e| e.to_string()).unwrap_or_default(), message, message_len);
-        found = e.map_or(PbrdfResult::Ok, |e| code_of(&e.kind));
-        Ok(())
-    });
-    if r == PbrdfResult::Ok {
-        found
-    } else {
-        r
-    }
+        e.map_or(PbrdfResult::Ok, |e| code_of(&e.kind))
+    })
 }
 
 /// Sets the sampling proxy: GGX roughness `alpha_sample` (> 0) and the
@@ -267,7 +263,7 @@ pub unsafe extern "C" fn pbrdf_bsdf_set_sampling(bsdf: *mut PbrdfBsdf, alpha_sam
 /// `bsdf` must be a valid handle or null.
 #[no_mangle]
 pub unsafe extern "C" fn pbrdf_bsdf_warning_count(bsdf: *const PbrdfBsdf) -> usize {
-    super::result::boundary("pbrdf_bsdf_warning_count", 0, || bsdf.as_ref().map_or(0, |b| b.warnings.len()))
+    boundary("pbrdf_bsdf_warning_count", 0, || bsdf.as_ref().map_or(0, |b| b.warnings.len()))
 }
 
 /// Warning `index` as a NUL-terminated string owned by the handle, or null.
@@ -276,7 +272,7 @@ pub unsafe extern "C" fn pbrdf_bsdf_warning_count(bsdf: *const PbrdfBsdf) -> usi
 /// `bsdf` must be a valid handle or null.
 #[no_mangle]
 pub unsafe extern "C" fn pbrdf_bsdf_warning(bsdf: *const PbrdfBsdf, index: usize) -> *const c_char {
-    super::result::boundary("pbrdf_bsdf_warning", std::ptr::null(), || {
+    boundary("pbrdf_bsdf_warning", std::ptr::null(), || {
         bsdf.as_ref().and_then(|b| b.warnings.get(index)).map_or(std::ptr::null(), |w| w.as_ptr())
     })
 }
@@ -322,13 +318,13 @@ mod tests {
 
     #[test]
     fn wavelengths_are_validated_not_reinterpreted() {
-        for bad in [-5.0f32, 2000.0, 100.0, f32::NAN, f32::INFINITY] {
-            let (r, h, m) = open(SPECTRALON, PbrdfOptions { wavelength: bad, ..pbrdf_options_default() });
+        for bad in [0.0f32, -5.0, 2000.0, 100.0, f32::NAN, f32::INFINITY] {
+            let (r, h, m) = open(SPECTRALON, PbrdfOptions { wavelength: bad, fixed_wavelength: true, ..pbrdf_options_default() });
             assert!(r == PbrdfResult::InvalidArgument && h.is_null(), "{bad}: {r:?}");
             assert!(m.contains("wavelength") && m.contains("360") && m.contains("spectralon_lowres"), "{m}");
         }
         // In Mitsuba's range but outside the bands: the edge band, with a warning saying so.
-        let (r, h, m) = open(SPECTRALON, PbrdfOptions { wavelength: 700.0, ..pbrdf_options_default() });
+        let (r, h, m) = open(SPECTRALON, PbrdfOptions { wavelength: 700.0, fixed_wavelength: true, ..pbrdf_options_default() });
         assert_eq!(r, PbrdfResult::Ok, "{m}");
         unsafe {
             let w = CStr::from_ptr(pbrdf_bsdf_warning(h, 1)).to_str().unwrap();
@@ -346,6 +342,7 @@ mod tests {
             alpha_sample: 0.0,
             polarized: false,
             wavelength: 520.0,
+            fixed_wavelength: true,
             precision: PbrdfPrecision::Half as u32,
             ..pbrdf_options_default()
         };
