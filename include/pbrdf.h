@@ -378,6 +378,60 @@ typedef struct {
   size_t degenerate_samples;
 } PbrdfTableView;
 
+/**
+ * The geometry of a table for `pbrdf_table_fill`.
+ */
+typedef struct {
+  /**
+   * Node counts of φd, θd, θh and bands (values φd-major, entries innermost).
+   */
+  size_t nodes[4];
+  /**
+   * Matrix entries per node (16, or 1).
+   */
+  size_t entries;
+  /**
+   * Whether the φd grid spans the full circle with both ends included
+   * (its first and last nodes are then the same angle and it wraps).
+   */
+  bool periodic_phi;
+} PbrdfFillShape;
+
+/**
+ * What `pbrdf_table_fill` did.
+ */
+typedef struct {
+  /**
+   * Missing bins (any entry NaN), counted per band.
+   */
+  size_t missing;
+  /**
+   * Missing bins filled.
+   */
+  size_t filled;
+  /**
+   * Missing bins with no measured bin connected to them (left NaN).
+   */
+  size_t unreachable;
+  /**
+   * Gauss–Seidel sweeps of the slowest band.
+   */
+  size_t iterations;
+  /**
+   * Whether every band converged within `max_sweeps`.
+   */
+  bool converged;
+  /**
+   * Largest update of the last sweep, relative to the band's largest |M00|.
+   */
+  double last_update;
+  /**
+   * Largest residual of the discrete Laplace equation in the holes at the
+   * end, relative to the band's largest |M00|.
+   */
+  double residual;
+} PbrdfFillReport;
+
 
 
 #ifdef __cplusplus
@@ -643,6 +697,57 @@ PbrdfResult pbrdf_bsdf_table(const PbrdfBsdf *bsdf, PbrdfTableView *view);
  * `bsdf` must be a valid handle.
  */
 PbrdfResult pbrdf_bsdf_release_table(const PbrdfBsdf *bsdf);
+
+/**
+ * The Givens–Kostinski test of `count` row-major Mueller matrices
+ * (16 floats each), in parallel: per matrix a `PbrdfValidity` in
+ * `verdict` and, in `margin`, how far it is from failing (≥ −tol when
+ * valid; the smallest of −|Im σ|/‖M‖², Sᵀ·G·S and (M·S)₀ with M scaled to
+ * M00 = 1 and S the unit leading eigenvector). `tol` is relative (e.g. 1e-6).
+ *
+ * # Safety
+ * `m` must hold `16 * count` floats, `verdict` and `margin` `count` each.
+ */
+PbrdfResult pbrdf_mueller_validate(const float *m,
+                                   size_t count,
+                                   double tol,
+                                   uint8_t *verdict,
+                                   float *margin);
+
+/**
+ * Repairs `count` row-major Mueller matrices into `out`: each that fails
+ * the Givens–Kostinski test at `tol` but is finite is replaced by Cloude's
+ * filtering of it (the coherency matrix's negative eigenvalues set to
+ * zero: the Frobenius-nearest non-negative sum of pure Mueller matrices);
+ * valid and non-finite ones are copied unchanged. `changed[i]` is 1 where
+ * matrix i was replaced. `m` and `out` may be the same array.
+ *
+ * # Safety
+ * `m` and `out` must hold `16 * count` floats, `changed` `count` bytes.
+ */
+PbrdfResult pbrdf_mueller_repair(const float *m,
+                                 size_t count,
+                                 double tol,
+                                 float *out,
+                                 uint8_t *changed);
+
+/**
+ * Fills the missing (NaN) bins of a table in place with the smoothest
+ * interpolant: Laplace's equation over the angular dimensions (in grid
+ * index space), the measured bins as boundary values, solved by
+ * Gauss–Seidel sweeps per band and Mueller entry (never mixing them)
+ * until the largest update is below `tol` (relative to the band's largest
+ * |M00|) or `max_sweeps` sweeps have run. Bands run in parallel.
+ *
+ * # Safety
+ * `values` must hold the product of `shape.nodes` times `shape.entries`
+ * floats; `shape` and `report` must be valid.
+ */
+PbrdfResult pbrdf_table_fill(float *values,
+                             const PbrdfFillShape *shape,
+                             double tol,
+                             size_t max_sweeps,
+                             PbrdfFillReport *report);
 
 #ifdef __cplusplus
 }  // extern "C"

@@ -13,7 +13,7 @@
 //! `handle` (opening a table, its options and facts), `query` (single
 //! queries), `batch` (structure-of-arrays queries), `table_view` (the table
 //! handed to another implementation of the lookup), `rig` (the capture rig's
-//! Mueller solvers).
+//! Mueller solvers), `workbench` (validity, repair and hole filling of tables).
 
 pub mod batch;
 pub mod handle;
@@ -21,6 +21,7 @@ pub mod query;
 pub mod result;
 pub mod rig;
 pub mod table_view;
+pub mod workbench;
 
 /// Version of this C ABI; bumped on every incompatible change.
 pub const PBRDF_ABI_VERSION: u32 = 3;
