@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import time
 
 
 class Parser(argparse.ArgumentParser):
@@ -61,3 +62,32 @@ def run(prog: str, body) -> int:
             raise
         print(f"{prog}: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
+
+
+class Progress:
+    """A one-line progress bar on stderr (done/total, elapsed, ETA), shown
+    once the work has run for a second (from the start with ``always``)."""
+
+    def __init__(self, total: int, unit: str, done: int = 0, label: str = "", always: bool = False):
+        self.total, self.unit, self.label = total, unit, label
+        self.done, self.first, self.t0 = done, done, time.time()
+        self.shown = False
+        self.always = always
+        self.show()
+
+    def step(self, n: int = 1):
+        self.done += n
+        self.show()
+
+    def show(self):
+        el = time.time() - self.t0
+        if not (self.always or self.shown or el > 1.0):
+            return
+        self.shown = True
+        ran = self.done - self.first
+        eta = el / ran * (self.total - self.done) if ran else float("nan")
+        bar = "#" * int(30 * self.done / max(self.total, 1))
+        end = "\n" if self.done >= self.total else ""
+        label = f"{self.label}: " if self.label else ""
+        print(f"\r{label}[{bar:<30}] {self.done}/{self.total} {self.unit}, {el:.0f} s, ETA {eta:.0f} s  ", end=end,
+              file=sys.stderr, flush=True)

@@ -34,6 +34,18 @@ class _Batch(ctypes.Structure):
                 ("sample1", _FP), ("sample2", _FP * 2), ("active", ctypes.POINTER(ctypes.c_uint8))]
 
 
+class _Axis(ctypes.Structure):
+    _fields_ = [("values", ctypes.POINTER(ctypes.c_double)), ("len", ctypes.c_size_t), ("spacing", ctypes.c_uint32),
+                ("inv_step", ctypes.c_double)]
+
+
+class _TableView(ctypes.Structure):
+    _fields_ = [("axes", _Axis * 4), ("entries", ctypes.c_size_t), ("strides", ctypes.c_size_t * 4),
+                ("data", ctypes.c_void_p), ("len", ctypes.c_size_t), ("precision", ctypes.c_uint32),
+                ("band_weights", ctypes.POINTER(ctypes.c_double)), ("degenerate_samples", ctypes.c_size_t)]
+
+
+SPACINGS = ("uniform", "square", "irregular")
 ABI_VERSION = 3
 _lib = None
 
@@ -68,6 +80,8 @@ def library():
         lib.pbrdf_bsdf_warning.argtypes = [ctypes.c_void_p, ctypes.c_size_t]
         lib.pbrdf_bsdf_warning.restype = ctypes.c_char_p
         lib.pbrdf_bsdf_bands.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.POINTER(ctypes.c_double))]
+        lib.pbrdf_bsdf_table.argtypes = [ctypes.c_void_p, ctypes.POINTER(_TableView)]
+        lib.pbrdf_bsdf_release_table.argtypes = [ctypes.c_void_p]
         lib.pbrdf_eval_batch.argtypes = [ctypes.c_void_p, ctypes.POINTER(_Batch), ctypes.c_uint32, _FP]
         _lib = lib
     return _lib
@@ -128,6 +142,23 @@ class Bsdf:
     def __del__(self):
         if getattr(self, "_h", None):
             library().pbrdf_bsdf_free(self._h)
+
+    def table(self):
+        """The table as the core loaded and checked it: the grids (φd, θd, θh
+        in radians, band centres in nm) with their spacings, and the matrices
+        as a float32 array (φd, θd, θh, bands, 4, 4), copied out of the core."""
+        lib = library()
+        v = _TableView()
+        check(lib.pbrdf_bsdf_table(self._h, ctypes.byref(v)), "pbrdf_bsdf_table")
+        try:
+            if v.precision != 0 or v.entries != 16:
+                raise ValueError("Bsdf.table: needs a polarized single-precision handle")
+            grids = [np.ctypeslib.as_array(a.values, (a.len,)).copy() for a in v.axes]
+            data = np.ctypeslib.as_array(ctypes.cast(v.data, ctypes.POINTER(ctypes.c_float)), (v.len,))
+            m = data.reshape(tuple(len(g) for g in grids) + (4, 4)).copy()
+        finally:
+            check(lib.pbrdf_bsdf_release_table(self._h), "pbrdf_bsdf_release_table")
+        return grids, [SPACINGS[a.spacing] for a in v.axes], m
 
     def eval(self, wi, wo, wavelengths=None, mode: int = RADIANCE) -> np.ndarray:
         """BSDF·cosθo for local directions wi, wo (3, n) at ``wavelengths``

@@ -37,11 +37,12 @@ import json
 import os
 import pathlib
 import shutil
-import sys
 import time
 import uuid
 
 import numpy as np
+
+from ._cli import Progress
 
 MANIFEST = "manifest.json"
 MANIFEST_VERSION = 1
@@ -171,28 +172,6 @@ def run_task(task: Task, settings: Settings) -> dict:
             shutil.rmtree(tmp, ignore_errors=True)
 
 
-class Progress:
-    """One line on stderr: tasks done, elapsed, ETA."""
-
-    def __init__(self, total: int, skipped: int):
-        self.total, self.done, self.t0 = total, skipped, time.time()
-        self.first = skipped
-        self.show()
-
-    def step(self):
-        self.done += 1
-        self.show()
-
-    def show(self):
-        el = time.time() - self.t0
-        ran = self.done - self.first
-        eta = el / ran * (self.total - self.done) if ran else float("nan")
-        bar = "#" * int(30 * self.done / max(self.total, 1))
-        end = "\n" if self.done >= self.total else ""
-        print(f"\r[{bar:<30}] {self.done}/{self.total} tasks, {el:.0f} s, ETA {eta:.0f} s  ", end=end,
-              file=sys.stderr, flush=True)
-
-
 def run_job(all_tasks, settings: Settings, workers: int = 1, scheduler: str | None = None,
             shard: tuple[int, int] = (0, 1), retries: int = 2, progress: bool = True) -> list[dict]:
     """Runs this shard's tasks (``all_tasks[i::n]``) that are not complete,
@@ -207,7 +186,7 @@ def run_job(all_tasks, settings: Settings, workers: int = 1, scheduler: str | No
         for stale in final.parent.glob(f".tmp-{final.name}-*"):
             shutil.rmtree(stale, ignore_errors=True)
     todo = [t for t in mine if not complete(pathlib.Path(settings.out) / t.key)]
-    bar = Progress(len(mine), len(mine) - len(todo)) if progress else None
+    bar = Progress(len(mine), "tasks", done=len(mine) - len(todo), always=True) if progress else None
     failed = {}
     if scheduler:
         _run_dask(todo, settings, scheduler, retries, bar, failed)

@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import json
+import os
 import struct
 
 import numpy as np
@@ -13,53 +15,108 @@ _DTYPES = {1: np.uint8, 2: np.int8, 3: np.uint16, 4: np.int16, 5: np.uint32, 6: 
 _CODES = {np.dtype(v): k for k, v in _DTYPES.items()}
 
 
-def read(path) -> dict[str, np.ndarray]:
-    """All fields of a TensorFile as arrays (fields with zero elements are empty arrays)."""
-    data = open(path, "rb").read()
-    if not data.startswith(_MAGIC):
-        raise ValueError(f"{path}: not a TensorFile")
+def header(path) -> list[dict]:
+    """The fields of a TensorFile without their data: name, dtype, shape,
+    offset (bytes from the file start)."""
+    size = 1 << 16
+    with open(path, "rb") as f:
+        while True:
+            f.seek(0)
+            head = f.read(size)
+            if not head.startswith(_MAGIC):
+                raise ValueError(f"{path}: not a TensorFile")
+            try:
+                return _fields(path, head)
+            except struct.error:
+                if len(head) < size or size >= 1 << 24:
+                    raise ValueError(f"{path}: the header is truncated") from None
+                size *= 4
+
+
+def _fields(path, head: bytes) -> list[dict]:
     pos = len(_MAGIC) + 2
-    (count,) = struct.unpack_from("<I", data, pos)
+    (count,) = struct.unpack_from("<I", head, pos)
     pos += 4
-    fields = {}
+    fields = []
     for _ in range(count):
-        (nlen,) = struct.unpack_from("<H", data, pos)
+        (nlen,) = struct.unpack_from("<H", head, pos)
         pos += 2
-        name = data[pos:pos + nlen].decode()
+        name = head[pos:pos + nlen].decode()
         pos += nlen
-        ndim, code, offset = struct.unpack_from("<HBQ", data, pos)
+        ndim, code, offset = struct.unpack_from("<HBQ", head, pos)
         pos += 11
-        shape = struct.unpack_from(f"<{ndim}Q", data, pos)
+        shape = struct.unpack_from(f"<{ndim}Q", head, pos)
         pos += 8 * ndim
-        dt = np.dtype(_DTYPES[code]).newbyteorder("<")
-        n = int(np.prod(shape))
-        if n and offset + n * dt.itemsize > len(data):
-            raise ValueError(f"{path}: field '{name}' runs past the end of the file")
-        arr = np.frombuffer(data, dt, n, offset) if n else np.zeros(0, dt)
-        fields[name] = arr.reshape(shape)
+        if code not in _DTYPES:
+            raise ValueError(f"{path}: field '{name}' has unknown dtype code {code}")
+        fields.append({"name": name, "dtype": np.dtype(_DTYPES[code]).newbyteorder("<"), "shape": tuple(shape),
+                       "offset": offset})
     return fields
 
 
+def read(path, mmap: bool = False) -> dict[str, np.ndarray]:
+    """All fields of a TensorFile as arrays (fields with zero elements are
+    empty arrays); with ``mmap``, read-only views of the file."""
+    size = os.path.getsize(path)
+    out = {}
+    for fld in header(path):
+        dt, shape = fld["dtype"], fld["shape"]
+        n = int(np.prod(shape))
+        if n and fld["offset"] + n * dt.itemsize > size:
+            raise ValueError(f"{path}: field '{fld['name']}' runs past the end of the file")
+        if not n:
+            out[fld["name"]] = np.zeros(0, dt)
+        elif mmap:
+            out[fld["name"]] = np.memmap(path, dt, "r", fld["offset"], shape)
+        else:
+            with open(path, "rb") as f:
+                f.seek(fld["offset"])
+                out[fld["name"]] = np.fromfile(f, dt, n).reshape(shape)
+    return out
+
+
 def write(path, fields: dict[str, np.ndarray]) -> None:
-    """Writes arrays as a TensorFile, each field 8-byte aligned."""
+    """Writes arrays as a TensorFile, each field 8-byte aligned, atomically
+    (a temporary file in the same folder, renamed over ``path`` when complete)."""
     items = [(k, np.ascontiguousarray(v)) for k, v in fields.items()]
     header = bytearray(_MAGIC + bytes([1, 0]) + struct.pack("<I", len(items)))
     size = len(header) + sum(2 + len(k.encode()) + 11 + 8 * v.ndim for k, v in items)
     offset = (size + 7) // 8 * 8
-    blobs = []
+    offsets = []
     for k, v in items:
         name = k.encode()
         header += struct.pack("<H", len(name)) + name
         header += struct.pack("<HBQ", v.ndim, _CODES[v.dtype.newbyteorder("=")], offset)
         header += struct.pack(f"<{v.ndim}Q", *v.shape)
-        blob = v.astype(v.dtype.newbyteorder("<")).tobytes()
-        blobs.append((offset, blob))
-        offset = (offset + len(blob) + 7) // 8 * 8
-    out = bytearray(header)
-    for off, blob in blobs:
-        out += bytes(off - len(out)) + blob
-    with open(path, "wb") as f:
-        f.write(out)
+        offsets.append(offset)
+        offset = (offset + v.nbytes + 7) // 8 * 8
+    path = os.fspath(path)
+    tmp = f"{path}.tmp-{os.getpid()}"
+    try:
+        with open(tmp, "wb") as f:
+            f.write(header)
+            for (_, v), off in zip(items, offsets):
+                f.write(bytes(off - f.tell()))
+                f.write(memoryview(v.astype(v.dtype.newbyteorder("<"), copy=False)).cast("B"))
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def history(fields: dict[str, np.ndarray]) -> list[dict]:
+    """The processing history recorded in a table's ``history`` field (one
+    JSON object per line), oldest first."""
+    h = fields.get("history")
+    if h is None or not h.size:
+        return []
+    return [json.loads(line) for line in bytes(np.asarray(h, np.uint8)).decode().splitlines() if line.strip()]
+
+
+def with_history(fields: dict[str, np.ndarray], entry: dict) -> dict[str, np.ndarray]:
+    """``fields`` with ``entry`` appended to their ``history`` field."""
+    text = "".join(json.dumps(e, sort_keys=True) + "\n" for e in history(fields) + [entry])
+    return {**fields, "history": np.frombuffer(text.encode(), np.uint8).copy()}
 
 
 def kaist_grids(n_phi: int, n_theta_d: int, n_theta_h: int):

@@ -86,7 +86,7 @@ pub unsafe extern "C" fn pbrdf_mueller_repair(m: *const f32, count: usize, tol: 
             return Err(Fail::null("pbrdf_mueller_repair"));
         }
         check_tol("pbrdf_mueller_repair", tol)?;
-        if m != out as *const f32 {
+        if !std::ptr::eq(m, out) {
             std::ptr::copy(m, out, 16 * count);
         }
         let out = std::slice::from_raw_parts_mut(out, 16 * count);
@@ -205,11 +205,11 @@ mod tests {
 
     #[test]
     fn repair_changes_only_invalid_finite_matrices() {
-        let mut m = vec![0f32; 48];
+        let mut m = [0f32; 48];
         m[0] = 1.0; // valid: an ideal depolarizer
         (m[16], m[21]) = (1.0, 1.5); // invalid: polarization gain
         m[32] = f32::NAN; // missing
-        let mut out = vec![0f32; 48];
+        let mut out = [0f32; 48];
         let mut changed = [9u8; 3];
         let mut verdict = [9u8; 3];
         let mut margin = [0f32; 3];
