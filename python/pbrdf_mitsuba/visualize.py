@@ -46,7 +46,7 @@ def labelled(img: np.ndarray, lines, min_width: int = 256) -> np.ndarray:
     scale = max(1, x.shape[1] // 200)
     strips = []
     for line in [lines] if isinstance(lines, str) else lines:
-        t = text_image(line, scale)[:, : x.shape[1]]
+        t = text_image(line, scale)[:, : max(x.shape[1] - scale, 0)]
         strips.append(np.pad(t, ((scale, 0), (scale, x.shape[1] - t.shape[1] - scale), (0, 0)))[:, : x.shape[1]])
     return to_uint8(np.concatenate(strips + [x]))
 
@@ -150,3 +150,35 @@ def side_by_side(rendered, recorded, gap=2, min_tile=96):
     img = np.concatenate(rows[:-1])
     return labelled(img, ["RENDERED | RECORDED | (RENDERED - RECORDED) X 4",
                           f"ONE ROW PER IMAGE; WHITE = {scale:.3g}; DIFFERENCE RED +, BLUE -"], min_width=img.shape[1])
+
+
+def write_png(path, img) -> None:
+    """Writes an RGB image (uint8, or floats in [0, 1]) as a PNG, with no
+    imaging library (zlib only)."""
+    import struct
+    import zlib
+
+    a = np.asarray(img)
+    a = to_uint8(a) if a.dtype != np.uint8 else a
+    if a.ndim == 2:
+        a = np.repeat(a[..., None], 3, -1)
+    h, w = a.shape[:2]
+    raw = b"".join(b"\0" + a[y, :, :3].tobytes() for y in range(h))
+
+    def chunk(kind, data):
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    png = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
+    png += chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b"")
+    with open(path, "wb") as f:
+        f.write(png)
+
+
+def heat(v):
+    """A sequential colour scale for values in [0, 1]: black, red, yellow, white."""
+    v = np.clip(np.asarray(v, float), 0, 1)[..., None]
+    stops = np.array([[0, 0, 0], [0.8, 0, 0], [1, 0.85, 0], [1, 1, 1]], float)
+    x = v * 3
+    i = np.clip(np.floor(x).astype(int), 0, 2)
+    f = x - i
+    return stops[i[..., 0]] * (1 - f) + stops[i[..., 0] + 1] * f

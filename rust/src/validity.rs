@@ -320,18 +320,19 @@ fn householder_q(mut r: M4, n: usize) -> M4 {
 }
 
 /// A unit vector in the null space of `N − σ·I`, by inverse iteration from a
-/// generic start (so that a multiple eigenvalue still yields a member of its
-/// eigenspace); `size` is N's scale (‖M‖², M00 = 1), below which differences
-/// of eigenvalues are rounding.
+/// generic start with the shift 1e-6·‖M‖² above σ: eigenvalues closer to σ
+/// than that (a multiple eigenvalue split by rounding, as in a pure M, whose
+/// N is c·I) are amplified alike, so the result is the start's projection on
+/// their joint eigenspace, not a direction picked by rounding.
 fn null_vector(n: &M4, sigma: f64, size: f64) -> [f64; 4] {
-    let shift = sigma + 1e-9 * size;
+    let shift = sigma + 1e-6 * size;
     let mut a = *n;
     for i in 0..4 {
         a[i][i] -= shift;
     }
     let lu = Lu::new(a, 1e-300f64.max(f64::EPSILON * size * 1e-6));
     let mut v = [1.0, 0.5, 0.25, 0.125];
-    for _ in 0..3 {
+    for _ in 0..4 {
         v = lu.solve(v);
         let len = v.iter().map(|x| x * x).sum::<f64>().sqrt();
         if !(len > 0.0 && len.is_finite()) {

@@ -1,0 +1,448 @@
+"""The material workbench: inspect, validate, repair, fill, tabulate, fit and
+look at pBRDF tables (``python -m pbrdf_mitsuba.table --help``).
+
+Tables are read through the Rust core (the same checks as rendering) and
+the heavy numerics run there (validity, repair, hole filling). Every
+function that writes a table writes a new file, atomically, and appends
+what it did to the output's ``history`` field (shown by ``info``)."""
+
+from __future__ import annotations
+
+import ctypes
+import dataclasses
+import datetime
+import os
+import pathlib
+
+import numpy as np
+
+from .. import tensor_file
+from .._cli import Progress
+from ..core import Bsdf, check, library
+
+FAILURES = ("valid", "not finite", "complex eigenvalues", "space-like eigenvector", "negative intensity")
+GRID_FIELDS = ("phi_d", "theta_d", "theta_h")
+
+
+@dataclasses.dataclass
+class Table:
+    """A table as the core loads it: grids (radians; bands in nm), their
+    spacings, whether each grid field was empty (the implicit KAIST grid),
+    the matrices (φd, θd, θh, bands, 4, 4) float32, the file's fields and
+    its recorded history."""
+
+    path: pathlib.Path
+    grids: list
+    spacings: list
+    implicit: list
+    m: np.ndarray
+    fields: list
+    history: list
+
+    @property
+    def bands(self) -> np.ndarray:
+        return self.grids[3]
+
+    @property
+    def periodic_phi(self) -> bool:
+        p = self.grids[0]
+        return len(p) > 2 and abs(p[0] + np.pi) < 1e-4 and abs(p[-1] - np.pi) < 1e-4
+
+
+def load(path) -> Table:
+    """Loads ``path`` through the core; a bad file raises CoreError naming it."""
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such table")
+    grids, spacings, m = Bsdf(path).table()
+    fields = tensor_file.header(path)
+    empty = {f["name"] for f in fields if not int(np.prod(f["shape"]))}
+    hist = tensor_file.history({"history": tensor_file.read(path, mmap=True).get("history", np.zeros(0, np.uint8))})
+    return Table(path, grids, spacings, [g in empty for g in GRID_FIELDS], m, fields, hist)
+
+
+# ------------------------------------------------------------------ writing
+
+def check_output(inp, out, force: bool = False) -> pathlib.Path:
+    """``out`` as a path that may be written: never the input, and not an
+    existing file unless ``force``."""
+    out = pathlib.Path(out)
+    if inp is not None and out.exists() and os.path.samefile(inp, out):
+        raise ValueError(f"{out}: is the input table; the workbench never writes in place")
+    if out.exists() and not force:
+        raise ValueError(f"{out}: exists; choose another name or pass --force")
+    if not out.parent.is_dir():
+        raise ValueError(f"{out.parent}: no such folder")
+    return out
+
+
+def history_entry(command: str, inp, parameters: dict, result: dict) -> dict:
+    from .. import __version__
+
+    return {"command": command, "tool": f"pbrdf_mitsuba.table {__version__}",
+            "time": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            "input": str(pathlib.Path(inp).resolve()) if inp else None, "parameters": parameters, "result": result}
+
+
+def write_table(out, t: Table | None, m: np.ndarray, entry: dict, grids=None, bands=None, explicit: bool = False):
+    """Writes matrices ``m`` with ``t``'s grid fields (or ``grids``/``bands``;
+    ``explicit`` writes implicit grids into their fields), the input's history
+    and ``entry``."""
+    if t is not None:
+        src = tensor_file.read(t.path, mmap=True)
+        fields = {k: np.asarray(v) for k, v in src.items() if k not in ("M", "history")}
+        fields = {**fields, "history": src.get("history", np.zeros(0, np.uint8))}
+        if explicit:
+            for name, g in zip(GRID_FIELDS, t.grids):
+                fields[name] = g.astype(np.float32)[None]
+    else:
+        fields = {name: np.asarray(g, np.float32)[None] for name, g in zip(GRID_FIELDS, grids)}
+        fields["wvls"] = np.asarray(bands).astype(np.uint16)
+    fields["M"] = np.ascontiguousarray(m, np.float32)
+    tensor_file.write(out, tensor_file.with_history(fields, entry))
+
+
+# --------------------------------------------------------------------- info
+
+def info(path) -> dict:
+    t = load(path)
+    shape = t.m.shape[:4]
+    bins = int(np.prod(shape[:3]))
+    m = t.m.reshape(bins, shape[3], 16)
+    nan = np.isnan(m).any(-1)
+    zero = (m == 0).all(-1)
+    neg = m[..., 0] < 0
+    entries = m.size
+    grids = []
+    for name, g, sp, imp in zip(("phi_d", "theta_d", "theta_h", "wvls"), t.grids, t.spacings, t.implicit + [False]):
+        unit = (lambda x: float(x)) if name == "wvls" else (lambda x: float(np.degrees(x)))
+        grids.append({"field": name, "nodes": len(g), "min": unit(g[0]), "max": unit(g[-1]),
+                      "spacing": sp, "implicit": bool(imp)})
+    per_band = [{"band": float(b), "nan_bins": int(nan[:, k].sum()), "zero_bins": int(zero[:, k].sum()),
+                 "negative_m00_bins": int(neg[:, k].sum()), "bins": bins} for k, b in enumerate(t.bands)]
+    layouts = {"single": entries * 4, "half": entries * 2, "m00_single": entries // 16 * 4, "m00_half": entries // 16 * 2}
+    if shape[3] > 1:  # a fixed wavelength keeps the two bands around it
+        layouts["two_bands_single"] = entries // shape[3] * 2 * 4
+    return {"file": str(t.path), "size_on_disk": t.path.stat().st_size, "shape": list(shape),
+            "fields": [{"name": f["name"], "dtype": str(f["dtype"].newbyteorder("=")), "shape": list(f["shape"])}
+                       for f in t.fields],
+            "grids": grids, "bands": [float(b) for b in t.bands], "bytes_in_memory": layouts,
+            "per_band": per_band, "history": t.history}
+
+
+# ----------------------------------------------------------------- validity
+
+def _ptr(a, kind=ctypes.c_float):
+    return a.ctypes.data_as(ctypes.POINTER(kind))
+
+
+def _bind():
+    lib = library()
+    if not getattr(lib, "_pbrdf_workbench_bound", False):
+        F, U8, D, S = ctypes.POINTER(ctypes.c_float), ctypes.POINTER(ctypes.c_uint8), ctypes.c_double, ctypes.c_size_t
+        lib.pbrdf_mueller_validate.argtypes = [F, S, D, U8, F]
+        lib.pbrdf_mueller_repair.argtypes = [F, S, D, F, U8]
+        lib.pbrdf_table_fill.argtypes = [F, ctypes.POINTER(_FillShape), D, S, ctypes.POINTER(_FillReport)]
+        lib._pbrdf_workbench_bound = True
+    return lib
+
+
+def givens_kostinski(m, tol: float = 1e-6, progress: str = ""):
+    """Per matrix of ``m`` (..., 4, 4): the failure code (0 = valid; see
+    FAILURES) and the margin (≥ −tol when valid), from the core."""
+    lib = _bind()
+    flat = np.ascontiguousarray(m, np.float32).reshape(-1, 16)
+    n = len(flat)
+    verdict = np.empty(n, np.uint8)
+    margin = np.empty(n, np.float32)
+    chunk = 1 << 18
+    bar = Progress(-(-n // chunk), "chunks", label=progress) if progress else None
+    for a in range(0, n, chunk):
+        b = min(n, a + chunk)
+        check(lib.pbrdf_mueller_validate(_ptr(flat[a:b]), b - a, tol, _ptr(verdict[a:b], ctypes.c_uint8),
+                                         _ptr(margin[a:b])), "pbrdf_mueller_validate")
+        if bar:
+            bar.step()
+    shape = np.shape(m)[:-2]
+    return verdict.reshape(shape), margin.reshape(shape)
+
+
+def cloude_repair(m, tol: float = 1e-6, progress: str = ""):
+    """``m`` (..., 4, 4) with each invalid finite matrix replaced by its
+    Cloude filtering, and a mask of those replaced."""
+    lib = _bind()
+    flat = np.ascontiguousarray(m, np.float32).reshape(-1, 16)
+    out = np.empty_like(flat)
+    changed = np.empty(len(flat), np.uint8)
+    chunk = 1 << 17
+    bar = Progress(-(-len(flat) // chunk), "chunks", label=progress) if progress else None
+    for a in range(0, len(flat), chunk):
+        b = min(len(flat), a + chunk)
+        check(lib.pbrdf_mueller_repair(_ptr(flat[a:b]), b - a, tol, _ptr(out[a:b]), _ptr(changed[a:b], ctypes.c_uint8)),
+              "pbrdf_mueller_repair")
+        if bar:
+            bar.step()
+    return out.reshape(np.shape(m)), changed.reshape(np.shape(m)[:-2]).astype(bool)
+
+
+def _measured(m):
+    """Bins that hold a measurement: finite and not all zero (below the horizon)."""
+    return np.isfinite(m).all((-1, -2)) & ~(m == 0).all((-1, -2))
+
+
+def validate(path, tol: float = 1e-6, worst: int = 10, png=None, progress: bool = True) -> dict:
+    """Validity by the Givens–Kostinski criterion per band and overall (over
+    all bins, as the paper counts, and over measured bins only), the worst
+    offenders, the Helmholtz reciprocity of M00 and the directional albedo
+    per band; optionally a PNG map of invalid bins over (θh, θd) per band."""
+    t = load(path)
+    verdict, margin = givens_kostinski(t.m, tol, "validate" if progress else "")
+    ok = verdict == 0
+    measured = _measured(t.m)
+    missing = verdict == 1
+    bands = []
+    for k, b in enumerate(t.bands):
+        v, ms = ok[..., k], measured[..., k]
+        counts = {FAILURES[c]: int((verdict[..., k] == c).sum()) for c in range(1, 5)}
+        bands.append({"band": float(b), "valid_all_bins": float(v[~missing[..., k]].mean()) if (~missing[..., k]).any() else None,
+                      "valid_measured_bins": float(v[ms].mean()) if ms.any() else None, "failures": counts})
+    order = np.argsort(np.where(ok, np.inf, margin), axis=None)[:worst]
+    offenders = []
+    for flat in order:
+        idx = np.unravel_index(flat, ok.shape)
+        if ok[idx]:
+            break
+        p, d, h, k = idx
+        offenders.append({"phi_d": float(np.degrees(t.grids[0][p])), "theta_d": float(np.degrees(t.grids[1][d])),
+                          "theta_h": float(np.degrees(t.grids[2][h])), "band": float(t.bands[k]),
+                          "failure": FAILURES[verdict[idx]], "margin": float(margin[idx]),
+                          "index": [int(p), int(d), int(h), int(k)]})
+    out = {"file": str(t.path), "tolerance": tol,
+           "valid_all_bins": float(ok[~missing].mean()) if (~missing).any() else None,
+           "valid_measured_bins": float(ok[measured].mean()) if measured.any() else None,
+           "bins": int(ok.size), "measured_bins": int(measured.sum()), "missing_bins": int(missing.sum()),
+           "per_band": bands, "worst": offenders, "reciprocity": reciprocity(t), "albedo": albedo(t)}
+    if png:
+        from .figures import invalid_map
+
+        invalid_map(png, t, ok, measured)
+        out["png"] = str(png)
+    return out
+
+
+def reciprocity(t: Table) -> dict:
+    """Helmholtz reciprocity of M00: swapping the two directions maps
+    (φd, θd, θh) to (φd + π, θd, θh), so M00 there should be equal. Compared
+    on bins measured at both ends (φd + π interpolated linearly, wrapping)."""
+    if not t.periodic_phi:
+        return {"note": "the φd grid does not span the full circle"}
+    phi = t.grids[0]
+    m00 = t.m[..., 0, 0].astype(np.float64)
+    target = np.mod(phi + np.pi + np.pi, 2 * np.pi) - np.pi
+    i = np.clip(np.searchsorted(phi, target) - 1, 0, len(phi) - 2)
+    w = ((target - phi[i]) / (phi[i + 1] - phi[i]))[:, None, None, None]
+    swapped = m00[i] * (1 - w) + m00[i + 1] * w
+    both = np.isfinite(m00) & np.isfinite(swapped) & (m00 > 0) & (swapped > 0)
+    per_band = []
+    for k, b in enumerate(t.bands):
+        a, s = m00[..., k][both[..., k]], swapped[..., k][both[..., k]]
+        rel = np.abs(a - s) / np.maximum(a, s)
+        per_band.append({"band": float(b), "relative_l2": float(np.linalg.norm(a - s) / np.linalg.norm(a)) if a.size else None,
+                         "median": float(np.median(rel)) if a.size else None,
+                         "p95": float(np.percentile(rel, 95)) if a.size else None})
+    on_nodes = bool(np.all(np.abs(w) < 1e-6) or np.all(np.abs(w - 1) < 1e-6))
+    return {"per_band": per_band, "pairs": int(both.sum()), "interpolated": not on_nodes}
+
+
+def albedo(t: Table, thetas_deg=tuple(range(0, 90, 5)), n_theta: int = 90, n_phi: int = 180) -> dict:
+    """Directional albedo ρ(θi) = ∫ M00 cosθo dωo per band (midpoint rule in
+    cosθo and φo, through the core's lookup); ≤ 1 for a passive material."""
+    b = Bsdf(t.path, polarized=False)
+    mu = (np.arange(n_theta) + 0.5) / n_theta
+    ph = (np.arange(n_phi) + 0.5) / n_phi * 2 * np.pi
+    MU, PH = np.meshgrid(mu, ph, indexing="ij")
+    s = np.sqrt(1 - MU ** 2)
+    wo = np.stack([s * np.cos(PH), s * np.sin(PH), MU]).reshape(3, -1)
+    dw = 2 * np.pi / (n_theta * n_phi)
+    bands = list(t.bands)
+    rho = np.zeros((len(thetas_deg), len(bands)))
+    for a, th in enumerate(thetas_deg):
+        r = np.radians(th)
+        wi = np.repeat(np.array([[np.sin(r)], [0.0], [np.cos(r)]]), wo.shape[1], 1)
+        for c in range(0, len(bands), 4):
+            chunk = bands[c:c + 4]
+            wl = np.array(chunk + [chunk[-1]] * (4 - len(chunk)))[:, None]
+            v = b.eval(wi, wo, wl)  # (n, 4 wavelengths)
+            rho[a, c:c + len(chunk)] = v[:, :len(chunk)].sum(0) * dw
+    return {"theta_i": list(thetas_deg), "per_band": [
+        {"band": float(bd), "max": float(rho[:, k].max()), "at_theta_i": float(thetas_deg[int(rho[:, k].argmax())]),
+         "values": [float(x) for x in rho[:, k]]} for k, bd in enumerate(bands)],
+        "passive": bool((rho <= 1.0).all()), "quadrature": f"{n_theta} × {n_phi} midpoints in (cos θo, φo)"}
+
+
+# ------------------------------------------------------------------- repair
+
+def repair(path, out, tol: float = 1e-6, force: bool = False, progress: bool = True) -> dict:
+    """Writes ``out``: ``path`` with every invalid (finite) matrix replaced by
+    its Cloude filtering; reports how many changed and by how much."""
+    out = check_output(path, out, force)
+    t = load(path)
+    fixed, changed = cloude_repair(t.m, tol, "repair" if progress else "")
+    d = (fixed - t.m)[changed].reshape(-1, 16).astype(np.float64)
+    ref = t.m[changed].reshape(-1, 16).astype(np.float64)
+    scale = np.where(ref[:, 0] > 0, ref[:, 0], np.abs(ref).max(1))
+    rel = np.linalg.norm(d, axis=1) / np.maximum(scale, 1e-30)
+    finite = np.isfinite(t.m).all((-1, -2))
+    result = {"changed": int(changed.sum()), "finite_bins": int(finite.sum()),
+              "changed_fraction": float(changed.sum() / max(finite.sum(), 1)),
+              "relative_change": {"mean": float(rel.mean()) if rel.size else 0.0,
+                                  "median": float(np.median(rel)) if rel.size else 0.0,
+                                  "max": float(rel.max()) if rel.size else 0.0},
+              "per_band": [{"band": float(b), "changed": int(changed[..., k].sum())} for k, b in enumerate(t.bands)]}
+    write_table(out, t, fixed, history_entry("repair", path, {"method": "cloude", "tolerance": tol}, result))
+    return {"file": str(path), "out": str(out), **result}
+
+
+# --------------------------------------------------------------------- fill
+
+class _FillShape(ctypes.Structure):
+    _fields_ = [("nodes", ctypes.c_size_t * 4), ("entries", ctypes.c_size_t), ("periodic_phi", ctypes.c_bool)]
+
+
+class _FillReport(ctypes.Structure):
+    _fields_ = [("missing", ctypes.c_size_t), ("filled", ctypes.c_size_t), ("unreachable", ctypes.c_size_t),
+                ("iterations", ctypes.c_size_t), ("converged", ctypes.c_bool), ("last_update", ctypes.c_double),
+                ("residual", ctypes.c_double)]
+
+
+def poisson_fill(m: np.ndarray, periodic_phi: bool, tol: float = 1e-7, max_sweeps: int = 20000) -> dict:
+    """Fills the NaN bins of ``m`` (φd, θd, θh, bands, 4, 4), in place, in the
+    core; returns its report."""
+    lib = _bind()
+    if not (m.flags.c_contiguous and m.dtype == np.float32):
+        raise ValueError("poisson_fill: needs a C-contiguous float32 array")
+    s = _FillShape()
+    s.nodes[:] = m.shape[:4]
+    s.entries, s.periodic_phi = 16, periodic_phi
+    r = _FillReport()
+    check(lib.pbrdf_table_fill(_ptr(m), ctypes.byref(s), tol, max_sweeps, ctypes.byref(r)), "pbrdf_table_fill")
+    return {name: getattr(r, name) for name, _ in _FillReport._fields_}
+
+
+def fill(path, out, tol: float = 1e-7, max_sweeps: int = 20000, remove_theta_d: float | None = None,
+         force: bool = False) -> dict:
+    """Writes ``out``: ``path`` with its missing (NaN) bins filled by the
+    Poisson problem. ``remove_theta_d`` (degrees) first marks every bin with
+    θd ≤ it as missing (to fill measured data's retro-reflection holes, or to
+    test the fill against what was measured)."""
+    out = check_output(path, out, force)
+    t = load(path)
+    m = np.ascontiguousarray(t.m, np.float32).copy()
+    if remove_theta_d is not None:
+        m[:, t.grids[1] <= np.radians(remove_theta_d) + 1e-9] = np.nan
+    r = poisson_fill(m, t.periodic_phi, tol, max_sweeps)
+    if not r["converged"]:
+        raise RuntimeError(f"{path}: the fill did not converge in {max_sweeps} sweeps (last update {r['last_update']:.2g}); "
+                           "raise --max-sweeps or --tol")
+    params = {"method": "poisson-gauss-seidel", "tolerance": tol, "max_sweeps": max_sweeps, "remove_theta_d": remove_theta_d}
+    write_table(out, t, m, history_entry("fill", path, params, r))
+    return {"file": str(path), "out": str(out), **r}
+
+
+def explicit_grids(path, out, force: bool = False) -> dict:
+    """Writes ``out``: ``path`` with its grids (implicit ones included) in its
+    grid fields, for readers that do not know the implicit KAIST grid."""
+    out = check_output(path, out, force)
+    t = load(path)
+    written = [g for g, imp in zip(GRID_FIELDS, t.implicit) if imp]
+    write_table(out, t, t.m, history_entry("explicit-grids", path, {}, {"grids_written": written}), explicit=True)
+    return {"file": str(path), "out": str(out), "grids_written": written}
+
+
+# ---------------------------------------------------------------- tabulate
+
+MITSUBA_MODELS = ("roughconductor", "roughdielectric", "pplastic", "conductor", "plastic", "diffuse")
+BANDS = (450.0, 500.0, 550.0, 600.0, 650.0)
+
+
+def tabulate(model: str, out, shape=(91, 46, 46), bands=BANDS, params: dict | None = None, force: bool = False,
+             progress: bool = True) -> dict:
+    """Writes ``out``: ``model`` on the KAIST grids of ``shape`` (explicit
+    grid fields) at ``bands``. ``model`` is one of the analytic models
+    (``hyde2009``, ``baek2018``; ``params`` for all bands) or a Mitsuba BSDF
+    plugin evaluated through its ``eval`` in llvm_ad_spectral_polarized
+    (``params`` are its plugin parameters; reflection only)."""
+    from .. import tensor_file
+    from . import models
+
+    out = check_output(None, out, force)
+    params = dict(params or {})
+    grids = list(tensor_file.kaist_grids(*shape)) + [np.asarray(bands, float)]
+    g64 = [g.astype(np.float64) for g in grids]
+    if model in models.MODELS:
+        names = models.MODELS[model][1]
+        unknown = sorted(set(params) - set(names))
+        if unknown:
+            raise ValueError(f"{model}: unknown parameter(s) {', '.join(unknown)}; it has {', '.join(names)}")
+        p = {**models.DEFAULTS[model], **{k: float(v) for k, v in params.items()}}
+        m = models.tabulate_analytic(model, g64, [p] * len(bands))
+        params = p
+    else:
+        from .. import set_variant
+
+        set_variant("llvm_ad_spectral_polarized")
+        bar = Progress(len(bands), "bands", label="tabulate") if progress else None
+        m = models.tabulate_mitsuba({"type": model, **params}, g64, bands, bar)
+    entry = history_entry("tabulate", None, {"model": model, "shape": list(shape), "bands": list(bands), **params},
+                          {"max_m00": float(np.nanmax(m[..., 0, 0]))})
+    write_table(out, None, m, entry, grids=grids[:3], bands=bands)
+    return {"out": str(out), "model": model, "shape": list(shape), "bands": list(bands), "parameters": params}
+
+
+# --------------------------------------------------------------------- fit
+
+def fit(path, model: str, bands=None, png=None, light: float = 118.0, res: int = 96, fixed: dict | None = None,
+        conductor: bool = False, progress: bool = True) -> dict:
+    """Fits ``model`` to each band of ``path`` (or ``bands``); with ``png``,
+    writes measured against fitted Mueller images on a sphere at ``light``
+    degrees for the first fitted band (paper Fig. 13)."""
+    import tempfile
+
+    from . import fitting
+    from . import models
+
+    if model not in models.MODELS:
+        raise ValueError(f"{model}: not a model that can be fitted; choose {', '.join(models.MODELS)}")
+    t = load(path)
+    want = list(t.bands) if bands is None else list(bands)
+    idx = []
+    for b in want:
+        hits = np.flatnonzero(np.abs(t.bands - b) < 0.5)
+        if not hits.size:
+            raise ValueError(f"{path}: no band at {b:g} nm; it has {', '.join(f'{x:g}' for x in t.bands)}")
+        idx.append(int(hits[0]))
+    bar = Progress(len(idx), "bands", label="fit") if progress else None
+    rows = []
+    for k in idx:
+        rows.append(fitting.fit_band(model, t, k, fixed, conductor))
+        if bar:
+            bar.step()
+    result = {"file": str(path), "model": model, "per_band": rows}
+    if png:
+        from .figures import fit_figure
+        from .look import sphere_mueller
+
+        k = idx[0]
+        with tempfile.TemporaryDirectory() as tmp:
+            # The fitted model on the measured table's grid, read back by the
+            # same lookup: the figure compares tables, not interpolations.
+            p = rows[0]["parameters"]
+            m = models.tabulate_analytic(model, [g.astype(np.float64) for g in t.grids[:3]] + [t.bands[k:k + 1]], [p])
+            fitted_path = pathlib.Path(tmp) / "fitted.pbsdf"
+            write_table(fitted_path, None, m, {}, grids=t.grids[:3], bands=t.bands[k:k + 1])
+            measured, g = sphere_mueller(path, res, light, float(t.bands[k]))
+            fitted, _ = sphere_mueller(fitted_path, res, light, float(t.bands[k]))
+        fit_figure(png, measured, fitted, g["lit"],
+                   f"{model.upper()} FIT, {t.bands[k]:g} NM, LIGHT AT {light:g} DEG, REL. RMSE {rows[0]['relative_rmse']:.3f}")
+        result["png"] = str(png)
+    return result

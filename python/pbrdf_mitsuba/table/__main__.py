@@ -1,0 +1,240 @@
+"""``python -m pbrdf_mitsuba.table SUBCOMMAND``: the material workbench.
+
+    info FILE                       fields, grids, bands, sizes, NaN/zero/negative counts, history
+    validate FILE [--png MAP]       Givens–Kostinski validity, reciprocity, albedo
+    repair FILE OUT                 Cloude filtering of the invalid matrices
+    fill FILE OUT                   Poisson hole filling of missing (NaN) bins
+    tabulate MODEL OUT --shape ...  an analytic or Mitsuba pBRDF written as a table
+    fit FILE MODEL [--png FIG]      analytic model parameters fitted per band
+    explicit-grids FILE OUT         implicit KAIST grids written into the grid fields
+    look FILE --light 118 --band 550 --out FIG [--filters]
+
+Every subcommand prints a summary (``--json``: one JSON object on stdout)
+and answers bad input with one line and exit status 2. Commands that write
+a table never write in place, refuse to overwrite without ``--force``, and
+record what they did in the output's history (``info`` shows it)."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+from .._cli import Parser, positive_int, run
+
+
+def _number(s: str) -> float:
+    try:
+        return float(s)
+    except ValueError:
+        import argparse
+
+        raise argparse.ArgumentTypeError(f"expected a number, got {s!r}") from None
+
+
+def _shape(s: str):
+    import argparse
+
+    try:
+        v = tuple(int(x) for x in s.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected NPHI,NTHETAD,NTHETAH, got {s!r}") from None
+    if len(v) != 3 or min(v) < 2:
+        raise argparse.ArgumentTypeError(f"expected three node counts ≥ 2 (φd, θd, θh), got {s!r}")
+    return v
+
+
+def _bands(s: str):
+    import argparse
+
+    try:
+        v = [float(x) for x in s.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated wavelengths in nm, got {s!r}") from None
+    if not all(360 <= x <= 830 for x in v) or sorted(v) != v or len(set(v)) != len(v):
+        raise argparse.ArgumentTypeError(f"wavelengths must increase within 360–830 nm, got {s!r}")
+    return v
+
+
+def _param(s: str):
+    import argparse
+
+    if "=" not in s:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {s!r}")
+    k, v = s.split("=", 1)
+    try:
+        return k.strip(), float(v)
+    except ValueError:
+        return k.strip(), v.strip()
+
+
+def _pct(x):
+    return "n/a" if x is None else f"{100 * x:.2f} %"
+
+
+def _print_info(r):
+    print(f"{r['file']}: {r['size_on_disk']:,} bytes, φd × θd × θh × bands = {' × '.join(map(str, r['shape']))}")
+    print("fields: " + ", ".join(f"{f['name']} {f['dtype']} {tuple(f['shape'])}" for f in r["fields"]))
+    for g in r["grids"]:
+        unit = "nm" if g["field"] == "wvls" else "°"
+        kind = "implicit KAIST grid (empty field)" if g["implicit"] else "explicit"
+        print(f"  {g['field']:8s} {g['nodes']:4d} nodes, {g['min']:.4g}–{g['max']:.4g} {unit}, {g['spacing']}, {kind}")
+    print("bytes in memory per layout: " + ", ".join(f"{k} {v:,}" for k, v in r["bytes_in_memory"].items()))
+    for b in r["per_band"]:
+        print(f"  {b['band']:.0f} nm: {b['nan_bins']} NaN, {b['zero_bins']} all-zero, {b['negative_m00_bins']} "
+              f"negative-M00 bins of {b['bins']}")
+    for h in r["history"]:
+        print(f"history: {h.get('time')} {h.get('command')} {json.dumps(h.get('parameters'))} -> {json.dumps(h.get('result'))}")
+
+
+def _print_validate(r):
+    print(f"{r['file']}: {_pct(r['valid_all_bins'])} of bins physically valid (Givens–Kostinski, tolerance "
+          f"{r['tolerance']:g}); {_pct(r['valid_measured_bins'])} of the {r['measured_bins']} measured bins; "
+          f"{r['missing_bins']} missing")
+    for b in r["per_band"]:
+        fails = ", ".join(f"{v} {k}" for k, v in b["failures"].items() if v)
+        print(f"  {b['band']:.0f} nm: {_pct(b['valid_all_bins'])} (measured {_pct(b['valid_measured_bins'])}); {fails}")
+    for w in r["worst"]:
+        print(f"  worst: φd {w['phi_d']:.1f}°, θd {w['theta_d']:.1f}°, θh {w['theta_h']:.1f}°, {w['band']:.0f} nm: "
+              f"{w['failure']} (margin {w['margin']:.3g})")
+    rec = r["reciprocity"]
+    how = " (φd + π between nodes: includes interpolation error)" if rec.get("interpolated") else ""
+    for b in rec.get("per_band", []):
+        print(f"  reciprocity of M00 at {b['band']:.0f} nm: relative L2 {b['relative_l2']:.3g}, median "
+              f"{b['median']:.3g}, 95th percentile {b['p95']:.3g}{how}")
+    alb = r["albedo"]
+    for b in alb["per_band"]:
+        print(f"  directional albedo at {b['band']:.0f} nm: max {b['max']:.4f} (θi {b['at_theta_i']:g}°)")
+    print(f"  passive (albedo ≤ 1 everywhere): {'yes' if alb['passive'] else 'NO'}")
+    if "png" in r:
+        print(f"  map of invalid bins: {r['png']}")
+
+
+def main(argv=None) -> int:
+    ap = Parser(prog="python -m pbrdf_mitsuba.table", description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="command", required=True, parser_class=Parser)
+
+    def add(name, help_):
+        p = sub.add_parser(name, help=help_, description=help_)
+        p.add_argument("--json", action="store_true", help="print one JSON object instead of a summary")
+        return p
+
+    p = add("info", "fields, grids, bands, sizes and counts of a table")
+    p.add_argument("file")
+    p = add("validate", "physical validity (Givens–Kostinski), reciprocity and albedo")
+    p.add_argument("file")
+    p.add_argument("--tol", type=_number, default=1e-6, help="tolerance, relative to M00")
+    p.add_argument("--worst", type=positive_int, default=10, help="how many of the worst offenders to list")
+    p.add_argument("--png", help="write a map of invalid bins over (θh, θd) per band")
+    p = add("repair", "replace invalid matrices by their Cloude filtering")
+    p.add_argument("file")
+    p.add_argument("out")
+    p.add_argument("--tol", type=_number, default=1e-6, help="validity tolerance, relative to M00")
+    p.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
+    p = add("fill", "fill missing (NaN) bins by the Poisson problem (Gauss–Seidel)")
+    p.add_argument("file")
+    p.add_argument("out")
+    p.add_argument("--tol", type=_number, default=1e-7, help="stop when the largest update, relative to M00, is below")
+    p.add_argument("--max-sweeps", type=positive_int, default=20000)
+    p.add_argument("--remove-theta-d", type=_number, metavar="DEG",
+                   help="first mark every bin with θd ≤ DEG as missing (the retro-reflection holes)")
+    p.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
+    p = add("tabulate", "write an analytic or Mitsuba pBRDF as a table")
+    p.add_argument("model", help="hyde2009, baek2018, or a Mitsuba BSDF plugin (roughconductor, roughdielectric, pplastic, ...)")
+    p.add_argument("out")
+    p.add_argument("--shape", type=_shape, default=(91, 46, 46), help="φd,θd,θh node counts of the KAIST grids")
+    p.add_argument("--bands", type=_bands, default=[450.0, 500.0, 550.0, 600.0, 650.0], help="band centres, nm")
+    p.add_argument("--param", type=_param, action="append", default=[], metavar="NAME=VALUE",
+                   help="a model or plugin parameter (repeatable), e.g. alpha=0.2, material=Au")
+    p.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
+    p = add("fit", "fit an analytic model's parameters per band (paper Fig. 13)")
+    p.add_argument("file")
+    p.add_argument("model", help="hyde2009 or baek2018")
+    p.add_argument("--bands", type=_bands, help="the bands to fit (default: all)")
+    p.add_argument("--fix", type=_param, action="append", default=[], metavar="NAME=VALUE",
+                   help="hold a parameter fixed (repeatable), e.g. n=1.5")
+    p.add_argument("--conductor", action="store_true",
+                   help="hyde2009: fit the extinction coefficient k too (default: a dielectric, k = 0)")
+    p.add_argument("--png", help="write measured against fitted Mueller images on a sphere")
+    p.add_argument("--light", type=_number, default=118.0, help="the figure's light angle, degrees")
+    p = add("explicit-grids", "write the implicit KAIST grids into the grid fields")
+    p.add_argument("file")
+    p.add_argument("out")
+    p.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
+    p = add("look", "the table on a sphere under unpolarized light: intensity, AoLP, DoP, CoP, ToP")
+    p.add_argument("file")
+    p.add_argument("--out", required=True, help="the PNG to write")
+    p.add_argument("--light", type=_number, default=118.0, help="light longitude, degrees from the camera")
+    p.add_argument("--band", type=_number, default=550.0, help="wavelength, nm")
+    p.add_argument("--res", type=positive_int, default=160)
+    p.add_argument("--filters", action="store_true",
+                   help="add the paper's Fig. 8: horizontal, vertical and right circular polarizers minus ND")
+    a = ap.parse_args(argv)
+
+    def body():
+        from . import explicit_grids, fill, fit, info, repair, tabulate, validate
+        from .look import look
+
+        c = a.command
+        if c == "info":
+            r = info(a.file)
+        elif c == "validate":
+            r = validate(a.file, a.tol, a.worst, a.png)
+        elif c == "repair":
+            r = repair(a.file, a.out, a.tol, a.force)
+        elif c == "fill":
+            r = fill(a.file, a.out, a.tol, a.max_sweeps, a.remove_theta_d, a.force)
+        elif c == "tabulate":
+            r = tabulate(a.model, a.out, a.shape, a.bands, dict(a.param), a.force)
+        elif c == "fit":
+            r = fit(a.file, a.model, a.bands, a.png, a.light, fixed=dict(a.fix), conductor=a.conductor)
+        elif c == "explicit-grids":
+            r = explicit_grids(a.file, a.out, a.force)
+        else:
+            if not 0 <= a.light <= 180:
+                raise ValueError(f"--light must be within 0–180 degrees, got {a.light:g}")
+            r = look(a.file, a.out, a.light, a.band, a.res, a.filters)
+        if a.json:
+            print(json.dumps(r))
+        elif c == "info":
+            _print_info(r)
+        elif c == "validate":
+            _print_validate(r)
+        else:
+            _print_summary(c, r)
+        return 0
+
+    return run(ap.prog, body)
+
+
+def _print_summary(c, r):
+    if c == "repair":
+        rc = r["relative_change"]
+        print(f"repair: wrote {r['out']}: {r['changed']} of {r['finite_bins']} matrices replaced "
+              f"({_pct(r['changed_fraction'])}); change ‖ΔM‖/M00 mean {rc['mean']:.3g}, median {rc['median']:.3g}, "
+              f"max {rc['max']:.3g}")
+    elif c == "fill":
+        print(f"fill: wrote {r['out']}: {r['filled']} of {r['missing']} missing bins filled ({r['unreachable']} with no "
+              f"measured neighbour left missing) in {r['iterations']} Gauss–Seidel sweeps; last update "
+              f"{r['last_update']:.2g}, residual {r['residual']:.2g} (relative to M00)")
+    elif c == "tabulate":
+        print(f"tabulate: wrote {r['out']}: {r['model']} {json.dumps(r['parameters'])} on {' × '.join(map(str, r['shape']))} "
+              f"nodes at {', '.join(f'{b:g}' for b in r['bands'])} nm")
+    elif c == "fit":
+        for b in r["per_band"]:
+            ps = ", ".join(f"{k} {v:.4g}" for k, v in b["parameters"].items())
+            print(f"fit {r['model']} at {b['band']:.0f} nm: {ps}; relative RMSE {b['relative_rmse']:.4f} over "
+                  f"{b['bins']} bins")
+            print("  per entry: " + " | ".join(" ".join(f"{x:.3f}" for x in row) for row in b["relative_rmse_per_entry"]))
+        if "png" in r:
+            print(f"  figure: {r['png']}")
+    elif c == "explicit-grids":
+        print(f"explicit-grids: wrote {r['out']} (grids written: {', '.join(r['grids_written']) or 'none, all were explicit'})")
+    else:
+        print(f"look: wrote {r['png']}: {r['lit_pixels']} lit pixels, s0 up to {r['s0_max']:.4g}, DoP mean "
+              f"{r['dop_mean']:.3f}, max {r['dop_max']:.3f}")
+        for k, v in r.get("filters", {}).items():
+            print(f"  {k}: mean transmission {v['transmission']:.3f}, mean |difference| {v['mean_abs_difference']:.3g}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
