@@ -254,7 +254,10 @@ def reciprocity(t: Table) -> dict:
     return {"per_band": per_band, "pairs": int(both.sum()), "interpolated": not on_nodes}
 
 
-def albedo(t: Table, thetas_deg=tuple(range(0, 90, 5)), n_theta: int = 90, n_phi: int = 180) -> dict:
+ALBEDO_THETAS = tuple(range(0, 90, 5))
+
+
+def albedo(t: Table, thetas_deg=ALBEDO_THETAS, n_theta: int = 90, n_phi: int = 180) -> dict:
     """Directional albedo ρ(θi) = ∫ M00 cosθo dωo per band (midpoint rule in
     cosθo and φo, through the core's lookup); ≤ 1 for a passive material."""
     b = Bsdf(t.path, polarized=False)
