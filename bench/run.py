@@ -72,13 +72,14 @@ def full_resolution_table(path: pathlib.Path) -> pathlib.Path:
 
 
 def tables(quick: bool) -> dict[str, pathlib.Path]:
-    from pbrdf_mitsuba import synthetic, tensor_file
+    from pbrdf_mitsuba import synthetic
+    from pbrdf_mitsuba.table import explicit_grids
 
     DATA.mkdir(parents=True, exist_ok=True)
     t = {"low-res": DATA / "spectralon_lowres_grids.pbsdf", "rough": DATA / "specular_rough.pbsdf",
          "sharp": DATA / "specular_sharp.pbsdf"}
     if not t["low-res"].exists():
-        tensor_file.with_explicit_grids(LOWRES, t["low-res"])
+        explicit_grids(LOWRES, t["low-res"])
     if not t["rough"].exists():
         synthetic.specular_table(t["rough"], alpha=0.15)
     if not t["sharp"].exists():

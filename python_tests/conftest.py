@@ -9,7 +9,8 @@ import pytest
 
 import mitsuba as mi
 import pbrdf_mitsuba  # noqa: F401  (registers the plugin, points Dr.Jit at libLLVM 19)
-from pbrdf_mitsuba import synthetic, tensor_file
+from pbrdf_mitsuba import synthetic
+from pbrdf_mitsuba.table import explicit_grids
 from pbrdf_mitsuba.reference import random_queries  # noqa: F401  (shared by the tests)
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -53,7 +54,7 @@ def tables(tmp_path_factory) -> dict[str, pathlib.Path]:
     strong diattenuation and retardance (α = 0.15); 'sharp': the same with
     α = 0.02; 'spectralon_gridless': the shipped file."""
     d = tmp_path_factory.mktemp("tables")
-    tensor_file.with_explicit_grids(SPECTRALON, d / "spectralon.pbsdf")
+    explicit_grids(SPECTRALON, d / "spectralon.pbsdf")
     synthetic.specular_table(d / "specular.pbsdf")
     synthetic.specular_table(d / "sharp.pbsdf", alpha=0.02, shape=(24, 16, 48))
     return {"spectralon": d / "spectralon.pbsdf", "specular": d / "specular.pbsdf", "sharp": d / "sharp.pbsdf",

@@ -125,13 +125,3 @@ def kaist_grids(n_phi: int, n_theta_d: int, n_theta_h: int):
     theta_d = np.linspace(0, np.pi / 2, n_theta_d)
     theta_h = np.linspace(0, 1, n_theta_h) ** 2 * (np.pi / 2)
     return tuple(g.astype(np.float32) for g in (phi_d, theta_d, theta_h))
-
-
-def with_explicit_grids(src, dst) -> None:
-    """Copies a table, writing the implicit KAIST grids into its grid fields
-    (the form that Mitsuba's built-in measured_polarized reads correctly)."""
-    f = read(src)
-    m = f["M"]
-    grids = kaist_grids(*m.shape[:3])
-    write(dst, {"phi_d": grids[0][None], "theta_d": grids[1][None], "theta_h": grids[2][None],
-                "wvls": f["wvls"].astype(np.uint16), "M": m.astype(np.float32)})

@@ -206,11 +206,12 @@ def validate(path, tol: float = 1e-6, worst: int = 10, png=None, progress: bool 
         counts = {FAILURES[c]: int((verdict[..., k] == c).sum()) for c in range(1, 5)}
         bands.append({"band": float(b), "valid_all_bins": float(v[~missing[..., k]].mean()) if (~missing[..., k]).any() else None,
                       "valid_measured_bins": float(v[ms].mean()) if ms.any() else None, "failures": counts})
-    order = np.argsort(np.where(ok, np.inf, margin), axis=None)[:worst]
+    # Missing bins are counted, not ranked: the worst measured offenders.
+    order = np.argsort(np.where(ok | missing, np.inf, margin), axis=None)[:worst]
     offenders = []
     for flat in order:
         idx = np.unravel_index(flat, ok.shape)
-        if ok[idx]:
+        if ok[idx] or missing[idx]:
             break
         p, d, h, k = idx
         offenders.append({"phi_d": float(np.degrees(t.grids[0][p])), "theta_d": float(np.degrees(t.grids[1][d])),
@@ -250,7 +251,7 @@ def reciprocity(t: Table) -> dict:
         per_band.append({"band": float(b), "relative_l2": float(np.linalg.norm(a - s) / np.linalg.norm(a)) if a.size else None,
                          "median": float(np.median(rel)) if a.size else None,
                          "p95": float(np.percentile(rel, 95)) if a.size else None})
-    on_nodes = bool(np.all(np.abs(w) < 1e-6) or np.all(np.abs(w - 1) < 1e-6))
+    on_nodes = bool(np.all(np.minimum(np.abs(w), np.abs(w - 1)) < 1e-4))
     return {"per_band": per_band, "pairs": int(both.sum()), "interpolated": not on_nodes}
 
 
