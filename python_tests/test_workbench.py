@@ -139,7 +139,7 @@ def test_cloude_filtering_is_the_nearest_realizable_matrix():
     ours = np.linalg.norm((fixed - m).reshape(12, -1), axis=1)
     for i in range(12):
         best = np.inf
-        for start in range(6):
+        for _ in range(6):
             b = 0.3 * (rng.normal(size=(4, 4)) + 1j * rng.normal(size=(4, 4)))
             lr = 0.01
             for _ in range(1500):
@@ -262,18 +262,23 @@ def _mitsuba_bases(m, a, b):
     return r_out @ m @ np.transpose(r_in, (0, 2, 1)) * a[2][:, None, None]
 
 
-def test_a_tabulated_roughconductor_agrees_with_mitsubas_own(tmp_path):
+@pytest.mark.parametrize("plugin,params,polarized", [
+    ("roughconductor", {"material": "Au", "alpha": 0.3}, True),
+    # Mitsuba 3.9's roughdielectric is not polarized: its eval is M00 only.
+    ("roughdielectric", {"alpha": 0.3, "int_ior": 1.5}, False),
+    ("pplastic", {"alpha": 0.3, "diffuse_reflectance": 0.4}, True),
+])
+def test_a_tabulated_mitsuba_bsdf_agrees_with_mitsubas_own(tmp_path, plugin, params, polarized):
     """All 16 entries on Mitsuba's Stokes bases, both transport modes, at
-    random direction pairs: the tabulated gold roughconductor (α = 0.3,
-    91 × 46 × 91 nodes) read through pbrdf against Mitsuba's roughconductor.
-    Interpolation error: median 1e-4, 99th percentile < 3 % of M00."""
+    random direction pairs: the tabulated BSDF (91 × 46 × 91 nodes) read
+    through pbrdf against Mitsuba's own. Interpolation error: median below
+    1e-3 of M00, 99th percentile below 3 % (roughconductor: 1.2e-4 and 2.4 %)."""
     require_variant("llvm_ad_spectral_polarized")
     from pbrdf_mitsuba.core import IMPORTANCE, RADIANCE, Bsdf
 
-    d = {"type": "roughconductor", "material": "Au", "alpha": 0.3}
-    p = tmp_path / "rc.pbsdf"
-    T.tabulate("roughconductor", p, shape=(91, 46, 91), bands=[550.0], params={"material": "Au", "alpha": 0.3},
-               progress=False)
+    d = {"type": plugin, **params}
+    p = tmp_path / "t.pbsdf"
+    T.tabulate(plugin, p, shape=(91, 46, 91), bands=[550.0], params=params, progress=False)
     wi, wo, _, _, _ = random_queries(4000, 3)
     keep = (wi[2] > 0.2) & (wo[2] > 0.2)
     wi, wo = wi[:, keep], wo[:, keep]
@@ -283,7 +288,8 @@ def test_a_tabulated_roughconductor_agrees_with_mitsubas_own(tmp_path):
         ref = models.mitsuba_eval(d, wi, wo, 550.0, importance=mode == IMPORTANCE)
         err = np.abs(ours - ref) / np.maximum(np.abs(ref[:, :1, :1]), 1e-3 * np.abs(ref[:, 0, 0]).max())
         assert np.median(err) < 1e-3 and np.percentile(err, 99) < 0.03, (mode, np.median(err), np.percentile(err, 99))
-        assert np.abs(ref[:, 2:, 2:]).max() > 0.1  # retardance present: the test sees the bases
+        # Polarized ones have entries that change with the bases: the test sees them.
+        assert (np.abs(ref[:, 1:, 1:]).max() > 0.01 * np.abs(ref[:, 0, 0]).max()) == polarized
 
 
 def test_a_sphere_renders_alike_with_the_tabulated_and_the_analytic_conductor(tmp_path):

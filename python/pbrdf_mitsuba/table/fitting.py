@@ -1,7 +1,10 @@
 """Fitting the analytic pBRDF models to a measured table (the paper's
 Fig. 13): per band, Levenberg–Marquardt on all 16 entries of every measured
-bin, weighted by cosθi·cosθo (what a render sees), from a few starting
-roughnesses; parameters are kept in range by smooth transforms."""
+bin, weighted by the solid angle it stands for and cosθi·cosθo (what a
+render sees), from a few starting
+roughnesses; parameters are kept in range by smooth transforms. The errors
+reported are root-mean-square per entry with the same weights, relative to
+the weighted RMS of the measured M00."""
 
 from __future__ import annotations
 
@@ -46,10 +49,12 @@ def _lm(residual, p0, iterations: int = 60):
     return p, cost
 
 
-def fit_band(model: str, t, band_index: int, fixed: dict | None = None, conductor: bool = False) -> dict:
+def fit_band(model: str, t, band_index: int, fixed: dict | None = None, conductor: bool = False,
+             max_bins: int = 50_000) -> dict:
     """Fits ``model`` to band ``band_index`` of table ``t``, holding
     ``fixed`` parameters; ``hyde2009`` is a dielectric (k = 0) unless
-    ``conductor``."""
+    ``conductor``. Tables with more measured bins than ``max_bins`` are fitted
+    on a fixed random subset of that many (the error is reported on all)."""
     fn, names = models.MODELS[model]
     fixed = {k: float(v) for k, v in (fixed or {}).items()}
     unknown = sorted(set(fixed) - set(names))
@@ -58,12 +63,24 @@ def fit_band(model: str, t, band_index: int, fixed: dict | None = None, conducto
     if model == "hyde2009" and not conductor:
         fixed.setdefault("k", 0.0)
     free = [n for n in names if n not in fixed]
-    a, b = models.node_directions(*models.grid_nodes(t.grids))
+    phi_d, theta_d, theta_h = models.grid_nodes(t.grids)
+    a, b = models.node_directions(phi_d, theta_d, theta_h)
     meas = t.m[..., band_index, :, :].reshape(-1, 4, 4).astype(np.float64)
+    # Each bin weighs the solid angle of direction pairs it stands for
+    # (dωi·dωo ∝ sinθh·sinθd·cosθd·dθh·dθd·dφd, with the node's cell widths),
+    # so the fit does not depend on the grid's resolution or its θh mapping,
+    # times cosθi·cosθo (what a render sees).
+    widths = np.meshgrid(*[np.gradient(np.asarray(g, np.float64)) for g in t.grids[:3]], indexing="ij")
+    measure = np.prod([w.ravel() for w in widths], axis=0) * np.sin(theta_h) * np.sin(theta_d) * np.cos(theta_d)
     ok = np.isfinite(meas).all((1, 2)) & ~(meas == 0).all((1, 2)) & (a[2] > 0) & (b[2] > 0)
-    a, b, meas = a[:, ok], b[:, ok], meas[ok]
-    w = np.sqrt(a[2] * b[2])[:, None, None]
-    scale = np.sqrt(np.mean(meas[:, 0, 0] ** 2))
+    ok &= measure > 0
+    a_all, b_all, meas_all = a[:, ok], b[:, ok], meas[ok]
+    pick = np.sort(np.random.default_rng(0).choice(ok.sum(), max_bins, replace=False)) if ok.sum() > max_bins else slice(None)
+    a, b, meas = a_all[:, pick], b_all[:, pick], meas_all[pick]
+    w_all = a_all[2] * b_all[2] * measure[ok]  # squared weights
+    w_all = w_all / w_all.mean()
+    w = np.sqrt(w_all[pick])[:, None, None]
+    scale = np.sqrt(np.sum(w_all * meas_all[:, 0, 0] ** 2) / w_all.sum())
 
     def params(p):
         q = dict(fixed)
@@ -83,9 +100,14 @@ def fit_band(model: str, t, band_index: int, fixed: dict | None = None, conducto
         if best is None or cost < best[1]:
             best = (p, cost)
     q = params(best[0])
-    fitted = fn(a, b, **q)
-    rmse = np.sqrt(np.mean((fitted - meas) ** 2, axis=0)) / scale
+    sq = np.zeros((4, 4))
+    step = 1 << 18
+    for c in range(0, meas_all.shape[0], step):  # the error on every measured bin, weighted as fitted
+        e = fn(a_all[:, c:c + step], b_all[:, c:c + step], **q) - meas_all[c:c + step]
+        sq += (w_all[c:c + step, None, None] * e ** 2).sum(0)
+    sq /= w_all.sum()
+    rmse = np.sqrt(sq) / scale
     return {"band": float(t.bands[band_index]), "parameters": {k: float(v) for k, v in q.items()},
-            "fixed": sorted(fixed), "bins": int(ok.sum()),
+            "fixed": sorted(fixed), "bins": int(ok.sum()), "bins_fitted": int(a.shape[1]),
             "relative_rmse_per_entry": rmse.round(6).tolist(),
-            "relative_rmse": float(np.sqrt(np.mean((fitted - meas) ** 2)) / scale)}
+            "relative_rmse": float(np.sqrt(sq.mean()) / scale)}
