@@ -91,3 +91,35 @@ class Progress:
         label = f"{self.label}: " if self.label else ""
         print(f"\r{label}[{bar:<30}] {self.done}/{self.total} {self.unit}, {el:.0f} s, ETA {eta:.0f} s  ", end=end,
               file=sys.stderr, flush=True)
+
+
+class busy:
+    """``with busy("fill"):`` — for one long call with no steps to count
+    (into the core): after a second, a line on stderr with the elapsed time,
+    updated each second until the call returns."""
+
+    def __init__(self, label: str):
+        self.label = label
+
+    def __enter__(self):
+        import threading
+
+        self.stop = threading.Event()
+        self.t0 = time.time()
+
+        def tick():
+            shown = False
+            while not self.stop.wait(1.0):
+                shown = True
+                print(f"\r{self.label}: running, {time.time() - self.t0:.0f} s  ", end="", file=sys.stderr, flush=True)
+            if shown:
+                print(f"\r{self.label}: done in {time.time() - self.t0:.1f} s  ", file=sys.stderr, flush=True)
+
+        self.thread = threading.Thread(target=tick, daemon=True)
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.stop.set()
+        self.thread.join()
+        return False

@@ -17,7 +17,7 @@ import pathlib
 import numpy as np
 
 from .. import tensor_file
-from .._cli import Progress
+from .._cli import Progress, busy
 from ..core import Bsdf, check, library
 
 FAILURES = ("valid", "not finite", "complex eigenvalues", "space-like eigenvector", "negative intensity")
@@ -54,7 +54,8 @@ def load(path) -> Table:
     path = pathlib.Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such table")
-    grids, spacings, m = Bsdf(path).table()
+    with busy(f"loading {path.name}"):
+        grids, spacings, m = Bsdf(path).table()
     fields = tensor_file.header(path)
     empty = {f["name"] for f in fields if not int(np.prod(f["shape"]))}
     hist = tensor_file.history({"history": tensor_file.read(path, mmap=True).get("history", np.zeros(0, np.uint8))})
@@ -222,7 +223,9 @@ def validate(path, tol: float = 1e-6, worst: int = 10, png=None, progress: bool 
            "valid_all_bins": float(ok[~missing].mean()) if (~missing).any() else None,
            "valid_measured_bins": float(ok[measured].mean()) if measured.any() else None,
            "bins": int(ok.size), "measured_bins": int(measured.sum()), "missing_bins": int(missing.sum()),
-           "per_band": bands, "worst": offenders, "reciprocity": reciprocity(t), "albedo": albedo(t)}
+           "per_band": bands, "worst": offenders, "reciprocity": reciprocity(t)}
+    with busy("albedo"):
+        out["albedo"] = albedo(t)
     if png:
         from .figures import invalid_map
 
@@ -344,7 +347,8 @@ def fill(path, out, tol: float = 1e-7, max_sweeps: int = 20000, remove_theta_d: 
     m = np.ascontiguousarray(t.m, np.float32).copy()
     if remove_theta_d is not None:
         m[:, t.grids[1] <= np.radians(remove_theta_d) + 1e-9] = np.nan
-    r = poisson_fill(m, t.periodic_phi, tol, max_sweeps)
+    with busy("fill"):
+        r = poisson_fill(m, t.periodic_phi, tol, max_sweeps)
     if not r["converged"]:
         raise RuntimeError(f"{path}: the fill did not converge in {max_sweeps} sweeps (last update {r['last_update']:.2g}); "
                            "raise --max-sweeps or --tol")
