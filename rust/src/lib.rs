@@ -17,6 +17,7 @@ pub mod error;
 pub mod ffi;
 pub mod fill;
 pub mod grid;
+mod linalg;
 pub mod mueller;
 pub mod polarimetry;
 mod row_cache;

@@ -6,6 +6,7 @@
 //! The per-pixel least-squares solution uses the pseudo-inverse of the
 //! K × 16 design matrix, computed once (Jacobi eigen-decomposition of DᵀD).
 
+use crate::linalg::symmetric_eigen;
 use crate::mueller::{mul, Mueller};
 
 /// Ideal linear polarizer with its transmission axis at `angle` (radians).
@@ -91,7 +92,7 @@ impl Design {
                 }
             }
         }
-        let (eig, vecs) = jacobi_eigen(ata);
+        let (eig, vecs) = symmetric_eigen(ata);
         let mut order: Vec<usize> = (0..16).collect();
         order.sort_by(|&x, &y| eig[y].partial_cmp(&eig[x]).unwrap());
         let sv: [f64; 16] = std::array::from_fn(|i| eig[order[i]].max(0.0).sqrt());
@@ -209,50 +210,6 @@ fn fourier_weights(theta: f64, k: usize) -> [f64; 2 * AZZAM_HARMONICS + 1] {
         w[2 * n] = 2.0 * s / k as f64;
     }
     w
-}
-
-/// Eigen-decomposition of a symmetric matrix by cyclic Jacobi rotations:
-/// eigenvalues and eigenvectors (as columns).
-fn jacobi_eigen(mut a: [[f64; 16]; 16]) -> ([f64; 16], [[f64; 16]; 16]) {
-    let mut v = [[0.0f64; 16]; 16];
-    for (i, row) in v.iter_mut().enumerate() {
-        row[i] = 1.0;
-    }
-    for _sweep in 0..100 {
-        let off: f64 = (0..16).flat_map(|i| (0..16).filter(move |&j| j != i).map(move |j| (i, j))).map(|(i, j)| a[i][j] * a[i][j]).sum();
-        let diag: f64 = (0..16).map(|i| a[i][i] * a[i][i]).sum();
-        if off <= 1e-30 * diag.max(1e-300) {
-            break;
-        }
-        for p in 0..16 {
-            for q in p + 1..16 {
-                if a[p][q].abs() < 1e-300 {
-                    continue;
-                }
-                let theta = (a[q][q] - a[p][p]) / (2.0 * a[p][q]);
-                let t = theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt());
-                let t = if theta == 0.0 { 1.0 } else { t };
-                let c = 1.0 / (t * t + 1.0).sqrt();
-                let s = t * c;
-                for k in 0..16 {
-                    let (akp, akq) = (a[k][p], a[k][q]);
-                    a[k][p] = c * akp - s * akq;
-                    a[k][q] = s * akp + c * akq;
-                }
-                for k in 0..16 {
-                    let (apk, aqk) = (a[p][k], a[q][k]);
-                    a[p][k] = c * apk - s * aqk;
-                    a[q][k] = s * apk + c * aqk;
-                }
-                for row in v.iter_mut() {
-                    let (vkp, vkq) = (row[p], row[q]);
-                    row[p] = c * vkp - s * vkq;
-                    row[q] = s * vkp + c * vkq;
-                }
-            }
-        }
-    }
-    (std::array::from_fn(|i| a[i][i]), v)
 }
 
 /// K retarder angles uniformly on [0, π).

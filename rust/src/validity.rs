@@ -12,6 +12,8 @@
 //!   M to its coherency matrix is an isometry, so the clip is the exact
 //!   Frobenius projection onto that convex set.
 
+use crate::linalg::symmetric_eigen;
+
 /// Row-major 4×4 matrix.
 type M4 = [[f64; 4]; 4];
 
@@ -460,53 +462,9 @@ pub fn from_coherency(h: &[[C; 4]; 4]) -> [f64; 16] {
     m
 }
 
-/// Eigen-decomposition of a real symmetric 8×8 matrix by cyclic Jacobi
-/// rotations: (eigenvalues, eigenvectors as columns).
-fn jacobi8(mut a: [[f64; 8]; 8]) -> ([f64; 8], [[f64; 8]; 8]) {
-    let mut v = [[0.0; 8]; 8];
-    for i in 0..8 {
-        v[i][i] = 1.0;
-    }
-    let total: f64 = a.iter().flatten().map(|x| x * x).sum();
-    for _sweep in 0..50 {
-        let off: f64 = (0..8).flat_map(|i| (0..8).filter(move |&j| j != i).map(move |j| (i, j))).map(|(i, j)| a[i][j] * a[i][j]).sum();
-        if off <= 1e-30 * total || off == 0.0 {
-            break;
-        }
-        for p in 0..8 {
-            for q in p + 1..8 {
-                if a[p][q] == 0.0 {
-                    continue;
-                }
-                let theta = (a[q][q] - a[p][p]) / (2.0 * a[p][q]);
-                let t = theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt());
-                let t = if theta == 0.0 { 1.0 } else { t };
-                let c = 1.0 / (t * t + 1.0).sqrt();
-                let s = t * c;
-                for k in 0..8 {
-                    let (akp, akq) = (a[k][p], a[k][q]);
-                    a[k][p] = c * akp - s * akq;
-                    a[k][q] = s * akp + c * akq;
-                }
-                for k in 0..8 {
-                    let (apk, aqk) = (a[p][k], a[q][k]);
-                    a[p][k] = c * apk - s * aqk;
-                    a[q][k] = s * apk + c * aqk;
-                }
-                for k in 0..8 {
-                    let (vkp, vkq) = (v[k][p], v[k][q]);
-                    v[k][p] = c * vkp - s * vkq;
-                    v[k][q] = s * vkp + c * vkq;
-                }
-            }
-        }
-    }
-    (std::array::from_fn(|i| a[i][i]), v)
-}
-
 /// The eigenvalues of the coherency matrix of M, ascending (each once).
 pub fn coherency_eigenvalues(m: &[f64; 16]) -> [f64; 4] {
-    let (mut w, _) = jacobi8(embed(&coherency(m)));
+    let (mut w, _) = symmetric_eigen(embed(&coherency(m)));
     w.sort_by(f64::total_cmp);
     // The real embedding doubles each eigenvalue.
     [w[0], w[2], w[4], w[6]]
@@ -532,7 +490,7 @@ fn embed(h: &[[C; 4]; 4]) -> [[f64; 8]; 8] {
 /// Cloude's filter: M with its coherency matrix's negative eigenvalues set
 /// to zero, the Frobenius-nearest non-negative sum of pure Mueller matrices.
 pub fn cloude_filter(m: &[f64; 16]) -> [f64; 16] {
-    let (w, v) = jacobi8(embed(&coherency(m)));
+    let (w, v) = symmetric_eigen(embed(&coherency(m)));
     let mut s = [[0.0; 8]; 8];
     for k in 0..8 {
         let l = w[k].max(0.0);
@@ -564,18 +522,11 @@ mod tests {
     }
 
     fn polarizer(angle: f64) -> [f64; 16] {
-        let (c, s) = ((2.0 * angle).cos(), (2.0 * angle).sin());
-        to16([[0.5, 0.5 * c, 0.5 * s, 0.0], [0.5 * c, 0.5 * c * c, 0.5 * c * s, 0.0], [0.5 * s, 0.5 * c * s, 0.5 * s * s, 0.0], [0.0; 4]])
+        to16(crate::polarimetry::linear_polarizer(angle))
     }
 
     fn retarder(angle: f64, delta: f64) -> [f64; 16] {
-        let (c, s, cd, sd) = ((2.0 * angle).cos(), (2.0 * angle).sin(), delta.cos(), delta.sin());
-        to16([
-            [1.0, 0.0, 0.0, 0.0],
-            [0.0, c * c + s * s * cd, c * s * (1.0 - cd), -s * sd],
-            [0.0, c * s * (1.0 - cd), s * s + c * c * cd, c * sd],
-            [0.0, s * sd, -c * sd, cd],
-        ])
+        to16(crate::polarimetry::retarder(angle, delta))
     }
 
     fn matmul(a: &[f64; 16], b: &[f64; 16]) -> [f64; 16] {
