@@ -311,17 +311,18 @@ def test_a_sphere_renders_alike_with_the_tabulated_and_the_analytic_conductor(tm
                        @ mi.ScalarTransform4f().scale([1.05, 1.05, 1]),
                        "film": {"type": "hdrfilm", "width": 32, "height": 32, "rfilter": {"type": "box"}},
                        "sampler": {"type": "independent", "sample_count": 4}},
-            "light": {"type": "point", "position": [3, 1, 4], "intensity": {"type": "uniform", "value": 30.0}},
+            "light": {"type": "point", "position": [4, 1, 1.5], "intensity": {"type": "uniform", "value": 30.0}},
             "s": {"type": "sphere", "bsdf": bsdf}})
         return np.array(mi.render(scene, seed=1))
 
     ours = render({"type": "pbrdf", "filename": str(p)})
     ref = render({"type": "roughconductor", **params})
-    s0 = ref[..., 0]
-    assert s0.max() > 0.1
-    for k in range(4):
-        err = np.abs(ours[..., k] - ref[..., k]).mean() / s0.mean()
-        assert err < 0.01, (k, err)
+    assert ours.shape[-1] == 15  # R, G, B, then S0..S3 as RGB triplets
+    s0 = ref[..., 3:6].mean()
+    assert ref[..., 3].max() > 0.1 and np.abs(ref[..., 6:12]).max() > 0.03 * ref[..., 3].max()  # linear polarization
+    for k in range(3, 15):  # measured: ≤ 1.3e-3 for S0, ≤ 1.3e-4 for S1..S3
+        err = np.abs(ours[..., k] - ref[..., k]).mean() / s0
+        assert err < (5e-3 if k < 6 else 1e-3), (k, err)
 
 
 def test_hyde_specular_term_matches_mitsubas_beckmann_conductor():
