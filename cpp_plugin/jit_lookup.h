@@ -52,6 +52,9 @@ public:
             m_single = dr::load<Float>((const float *) v.data, v.len);
         if (v.band_weights)
             m_band_weights = dr::load<Float64>(v.band_weights, 3 * v.axes[3].len);
+        // RGB and mono without a fixed wavelength: a view without band
+        // weights holds the bands integrated into the channels (pbrdf.h).
+        m_integrated = !is_spectral_v<Spectrum> && !v.band_weights && !(wavelength > 0.f);
         m_degenerate_samples = (uint32_t) v.degenerate_samples;
         m_wavelength = wavelength > 0.f ? dr::opaque<Float64>(wavelength) : Float64(-1.0);
         m_fixed_wavelength = wavelength > 0.f;
@@ -263,6 +266,10 @@ private:
         } else if constexpr (is_spectral_v<Spectrum>) {
             for (size_t ch = 0; ch < Channels; ++ch)
                 mats[ch] = lookup(c, Float64(wl[ch]), active);
+        } else if (m_integrated) {
+            // Channels pre-integrated at load: one slice per channel.
+            for (size_t ch = 0; ch < Channels; ++ch)
+                mats[ch] = band_raw(c, UInt32((uint32_t) ch), active);
         } else {
             // RGB and mono: the bands weighted by the colour matching functions.
             dr::Array<dr::Array<Float64, 16>, Channels> acc(0.0);
@@ -418,6 +425,7 @@ private:
     Float64 m_band_weights, m_wavelength, m_alpha;
     Float m_cosine_weight;
     bool m_fixed_wavelength = false;
+    bool m_integrated = false;
 };
 
 NAMESPACE_END(mitsuba)

@@ -258,6 +258,28 @@ public:
         }
     }
 
+    /// Both at once: what MIS asks for. On the batch path one transfer of the
+    /// inputs to the host serves both core calls.
+    std::pair<Spectrum, Float> eval_pdf(const BSDFContext &ctx, const SurfaceInteraction3f &si,
+                                        const Vector3f &wo, Mask active) const override {
+        MI_MASKED_FUNCTION(ProfilerPhase::BSDFEvaluate, active);
+        if (!ctx.is_enabled(BSDFFlags::GlossyReflection))
+            return { 0.f, 0.f };
+        if constexpr (!dr::is_jit_v<Float>) {
+            return { eval(ctx, si, wo, active), pdf(ctx, si, wo, active) };
+        } else if (m_jit) {
+            return { from_mats(m_jit->eval(si.wi, wo, jit_wavelengths(si), ctx.mode == TransportMode::Radiance, active)),
+                     m_jit->pdf(si.wi, wo, active) };
+        } else {
+            Batch b(si.wi, wo, si, active);
+            PbrdfBatch q = b.query();
+            std::vector<float> out(m_info.values_per_query * b.n), p(b.n);
+            check(pbrdf_eval_batch(m_handle, &q, mode(ctx), out.data()), "eval_batch");
+            check(pbrdf_pdf_batch(m_handle, &q, p.data()), "pdf_batch");
+            return { unpack([&](size_t k) { return load(out, k, b.n); }), load(p, 0, b.n) };
+        }
+    }
+
     std::string to_string() const override {
         std::ostringstream oss;
         oss << "Pbrdf[" << std::endl

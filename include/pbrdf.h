@@ -21,7 +21,7 @@
 /**
  * Version of this C ABI; bumped on every incompatible change.
  */
-#define PBRDF_ABI_VERSION 3
+#define PBRDF_ABI_VERSION 4
 
 /**
  * Below this squared length a cross product or difference is treated as
@@ -367,7 +367,9 @@ typedef struct {
    */
   uint32_t precision;
   /**
-   * Rgb and Mono handles: 3 weights (f64) per kept band, channel-minor; else null.
+   * Rgb and Mono handles: 3 weights (f64) per kept band, channel-minor;
+   * else null. Null for an Rgb or Mono handle means the view is
+   * pre-integrated (see `pbrdf_bsdf_table`).
    */
   const double *band_weights;
   /**
@@ -683,6 +685,15 @@ PbrdfResult pbrdf_azzam_solve(const double *thetas,
  * handle (free it with `pbrdf_bsdf_release_table` once copied elsewhere);
  * a converted table is handed out in place. Fails with the file's problem
  * (an infinite entry, a file changed on disk).
+ *
+ * Rgb and Mono handles without a fixed wavelength, in single precision, get
+ * the bands pre-integrated into their colour channels when that is exact
+ * (every entry finite, every M00 ≥ 0): axis 3 then counts the channels
+ * (values 0, 1, 2; 3 for Rgb, 1 for Mono), entries are
+ * `Σ_b w[b][c]·M_b` (a lookup interpolates a channel like a band and applies
+ * no NaN or M00 rule), and `band_weights` is null. A query then reads 3 or
+ * 1 slices instead of one per band, and agrees with `pbrdf_eval` up to f32
+ * rounding of the sums.
  *
  * # Safety
  * `bsdf` and `view` must be valid pointers.

@@ -1,6 +1,7 @@
 """The JIT variants' symbolic path (cpp_plugin/jit_lookup.h, Dr.Jit
 operations fused into Mitsuba's kernels) is held to the Rust core (the batch
-path, which calls it on the host) to 1e-6 on the same queries: random,
+path, which calls it on the host) to 1e-6 of each matrix's scale (max of 1
+and |M00|) on the same queries: random,
 degenerate and adversarial ones, every layout and colour mode. Parameters are
 kernel inputs: changing them does not recompile."""
 
@@ -44,7 +45,11 @@ def _evaluate(bsdf, wi, wo, wl, s1, s2, symbolic):
         pdf = bsdf.pdf(ctx, si, mi.Vector3f(wo))
         bs, weight = bsdf.sample(ctx, si, mi.Float(s1), mi.Point2f(s2))
         importance = bsdf.eval(mi.BSDFContext(mi.TransportMode.Importance), si, mi.Vector3f(wo))
-        return [np.array(x) for x in (value, pdf, bs.wo, bs.pdf, weight, importance)]
+        both = bsdf.eval_pdf(ctx, si, mi.Vector3f(wo))
+        out = [np.array(x) for x in (value, pdf, bs.wo, bs.pdf, weight, importance)]
+        # eval_pdf is eval and pdf in one call, exactly.
+        assert np.array_equal(np.array(both[0]), out[0]) and np.array_equal(np.array(both[1]), out[1])
+        return out
 
 
 @pytest.mark.parametrize("variant", ["llvm_ad_spectral_polarized", "llvm_ad_rgb", "llvm_ad_mono_polarized",
@@ -69,7 +74,11 @@ def test_symbolic_path_equals_the_core(variant, config, tables):
 
     def close(a, b, name, where=None, tol=1e-6):
         assert a.shape == b.shape and np.isfinite(a).all(), name
-        err = np.abs(a - b) / np.maximum(1.0, np.abs(b))
+        # Relative to the matrix's scale (its M00, per channel and query):
+        # RGB and mono tables integrate the bands at load, in f32, and round
+        # once where the core rounds per band.
+        scale = np.abs(b[0, 0]) if b.ndim == 4 else np.abs(b)
+        err = np.abs(a - b) / np.maximum(1.0, np.maximum(np.abs(b), scale))
         if where is not None:
             err = np.where(where, err, 0.0)
         assert err.max() <= tol, (name, float(err.max()), np.unravel_index(err.argmax(), err.shape))

@@ -46,7 +46,7 @@ class _TableView(ctypes.Structure):
 
 
 SPACINGS = ("uniform", "square", "irregular")
-ABI_VERSION = 3
+ABI_VERSION = 4
 _lib = None
 
 

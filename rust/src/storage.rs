@@ -219,3 +219,31 @@ impl Storage {
         }
     }
 }
+
+/// The bands of a table integrated into colour channels, node by node:
+/// `out[node][c][e] = Σ_b weights[b][c]·values[node][b][e]` (f64 sums
+/// rounded once), for `values` laid out node-major, then band, then
+/// `entries`. Returns None unless every entry is finite and every M00 ≥ 0:
+/// only then does a per-band lookup (which zeroes NaN matrices and clamps
+/// M00 at 0 before weighting) equal the integrated one, interpolation being
+/// linear.
+pub fn integrate_colour(values: &[f32], entries: usize, weights: &[[f64; 3]], channels: usize) -> Option<Vec<f32>> {
+    let bands = weights.len();
+    let node = bands * entries;
+    if bands == 0 || values.len() % node != 0 {
+        return None;
+    }
+    let exact = values.par_chunks(entries).all(|m| m.iter().all(|x| x.is_finite()) && m[0] >= 0.0);
+    if !exact {
+        return None;
+    }
+    let mut out = vec![0f32; values.len() / node * channels * entries];
+    out.par_chunks_mut(channels * entries).zip(values.par_chunks(node)).for_each(|(o, v)| {
+        for c in 0..channels {
+            for e in 0..entries {
+                o[c * entries + e] = (0..bands).map(|b| weights[b][c] * v[b * entries + e] as f64).sum::<f64>() as f32;
+            }
+        }
+    });
+    Some(out)
+}

@@ -4,7 +4,7 @@
 use super::handle::{PbrdfBsdf, PbrdfPrecision};
 use super::result::{guard, Fail, PbrdfResult};
 use crate::grid::{Axis, Spacing};
-use crate::storage::Entries;
+use crate::storage::{integrate_colour, Entries};
 
 /// How an axis's cell is found (`PbrdfAxis::spacing`).
 #[repr(C)]
@@ -52,12 +52,21 @@ pub struct PbrdfTableView {
     pub len: usize,
     /// A `PbrdfPrecision`: the element type of `data`.
     pub precision: u32,
-    /// Rgb and Mono handles: 3 weights (f64) per kept band, channel-minor; else null.
+    /// Rgb and Mono handles: 3 weights (f64) per kept band, channel-minor;
+    /// else null. Null for an Rgb or Mono handle means the view is
+    /// pre-integrated (see `pbrdf_bsdf_table`).
     pub band_weights: *const f64,
     /// Approach directions averaged over where the frame is degenerate
     /// (h = n or a = b), at ψ = 2πj/k: `b` = (−sin ψ, cos ψ, 0) when h = n,
     /// `d` = t·cos ψ + b·sin ψ when a = b.
     pub degenerate_samples: usize,
+}
+
+/// Channel indices 0, 1, 2 as the axis of a pre-integrated view.
+static CHANNELS: [f64; 3] = [0.0, 1.0, 2.0];
+
+fn channel_axis(channels: usize) -> PbrdfAxis {
+    PbrdfAxis { values: CHANNELS.as_ptr(), len: channels, spacing: PbrdfSpacing::Uniform as u32, inv_step: 1.0 }
 }
 
 fn axis(a: &Axis) -> PbrdfAxis {
@@ -79,6 +88,15 @@ fn axis(a: &Axis) -> PbrdfAxis {
 /// a converted table is handed out in place. Fails with the file's problem
 /// (an infinite entry, a file changed on disk).
 ///
+/// Rgb and Mono handles without a fixed wavelength, in single precision, get
+/// the bands pre-integrated into their colour channels when that is exact
+/// (every entry finite, every M00 ≥ 0): axis 3 then counts the channels
+/// (values 0, 1, 2; 3 for Rgb, 1 for Mono), entries are
+/// `Σ_b w[b][c]·M_b` (a lookup interpolates a channel like a band and applies
+/// no NaN or M00 rule), and `band_weights` is null. A query then reads 3 or
+/// 1 slices instead of one per band, and agrees with `pbrdf_eval` up to f32
+/// rounding of the sums.
+///
 /// # Safety
 /// `bsdf` and `view` must be valid pointers.
 #[no_mangle]
@@ -90,12 +108,36 @@ pub unsafe extern "C" fn pbrdf_bsdf_table(bsdf: *const PbrdfBsdf, view: *mut Pbr
         if copy.is_none() {
             *copy = t.read_all()?;
         }
+        let w = b.bsdf.band_weights();
+        let colour = !w.is_empty() && b.bsdf.options().wavelength.is_none();
+        if colour {
+            let values = match (copy.as_deref(), t.entries_in_memory()) {
+                (Some(v), _) | (None, Some(Entries::Single(v))) => Some(v),
+                _ => None,
+            };
+            let channels = b.bsdf.channels();
+            if let Some(integrated) = values.and_then(|v| integrate_colour(v, t.entries(), w, channels)) {
+                let e = t.entries();
+                let [_, nd, nh, _] = t.shape();
+                *view = PbrdfTableView {
+                    axes: [axis(&t.phi_d), axis(&t.theta_d), axis(&t.theta_h), channel_axis(channels)],
+                    entries: e,
+                    strides: [nd * nh * channels * e, nh * channels * e, channels * e, e],
+                    data: integrated.as_ptr() as *const core::ffi::c_void,
+                    len: integrated.len(),
+                    precision: PbrdfPrecision::Single as u32,
+                    band_weights: std::ptr::null(),
+                    degenerate_samples: b.bsdf.degenerate_samples(),
+                };
+                *copy = Some(integrated);
+                return Ok(());
+            }
+        }
         let (data, precision) = match (copy.as_deref(), t.entries_in_memory()) {
             (Some(v), _) | (None, Some(Entries::Single(v))) => (v.as_ptr() as *const core::ffi::c_void, PbrdfPrecision::Single),
             (None, Some(Entries::Half(v))) => (v.as_ptr() as *const core::ffi::c_void, PbrdfPrecision::Half),
             (None, None) => return Err(Fail::argument("pbrdf_bsdf_table: the table is not in memory")),
         };
-        let w = b.bsdf.band_weights();
         *view = PbrdfTableView {
             axes: [axis(&t.phi_d), axis(&t.theta_d), axis(&t.theta_h), axis(&t.bands)],
             entries: t.entries(),
@@ -153,6 +195,50 @@ mod tests {
             assert_eq!(pbrdf_bsdf_table(h, view.as_mut_ptr()), PbrdfResult::FileChanged);
             let e = last_error();
             assert!(e.contains("t.pbsdf") && e.contains("changed on disk"), "{e}");
+            pbrdf_bsdf_free(h);
+        }
+    }
+
+    #[test]
+    fn colour_handles_get_their_bands_integrated_where_that_is_exact() {
+        use crate::ffi::handle::PbrdfColor;
+        let mut o = pbrdf_options_default();
+        o.color = PbrdfColor::Rgb as u32;
+        let (r, h, m) = open(SPECTRALON, o);
+        assert_eq!(r, PbrdfResult::Ok, "{m}");
+        let mut view = std::mem::MaybeUninit::<PbrdfTableView>::uninit();
+        unsafe {
+            assert_eq!(pbrdf_bsdf_table(h, view.as_mut_ptr()), PbrdfResult::Ok);
+            let v = view.assume_init();
+            assert!(v.band_weights.is_null() && v.axes[3].len == 3 && v.len == 22 * 9 * 9 * 3 * 16);
+            let data = std::slice::from_raw_parts(v.data as *const f32, v.len);
+            // Node (3, 4, 5), channel c, entry e against the per-band values and weights.
+            let b = &(*h).bsdf;
+            let t = b.table();
+            let raw = t.read_all().unwrap().unwrap();
+            let node = (3 * 9 + 4) * 9 + 5;
+            for c in 0..3 {
+                for e in [0, 5, 11] {
+                    let expect: f64 = (0..5).map(|k| b.band_weights()[k][c] * raw[(node * 5 + k) * 16 + e] as f64).sum();
+                    let got = data[node * v.strides[2] + c * v.strides[3] + e] as f64;
+                    assert!((got - expect).abs() <= 1e-7 * expect.abs().max(1e-3), "{c} {e}: {got} vs {expect}");
+                }
+            }
+            pbrdf_bsdf_free(h);
+        }
+        // A negative M00 somewhere: per-band clamping would differ, so the view keeps the bands.
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("neg.pbsdf");
+        let mut bytes = std::fs::read(SPECTRALON).unwrap();
+        let at = bytes.len() - 4 * 22 * 9 * 9 * 5 * 16 + 4 * 16 * 100;
+        bytes[at..at + 4].copy_from_slice(&(-0.5f32).to_le_bytes());
+        std::fs::write(&p, bytes).unwrap();
+        let (r, h, m) = open(p.to_str().unwrap(), o);
+        assert_eq!(r, PbrdfResult::Ok, "{m}");
+        unsafe {
+            assert_eq!(pbrdf_bsdf_table(h, view.as_mut_ptr()), PbrdfResult::Ok);
+            let v = view.assume_init();
+            assert!(!v.band_weights.is_null() && v.axes[3].len == 5);
             pbrdf_bsdf_free(h);
         }
     }
