@@ -32,7 +32,8 @@ def run_json(args, timeout=3600):
     out = subprocess.run(args, capture_output=True, text=True, timeout=timeout)
     if out.returncode != 0:
         raise RuntimeError(f"{args[:3]}: {out.stderr[-3000:]}")
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    last = out.stdout.strip().splitlines()[-1]
+    return json.loads(last[last.index("{"):])  # Mitsuba's log may leave colour codes before it
 
 
 def probe(name, *args, timeout=3600):

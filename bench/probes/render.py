@@ -1,4 +1,5 @@
-"""Whole-render times of one configuration (prints JSON).
+"""Whole-render times of one configuration (prints JSON); stokes(path) in
+polarized variants, path otherwise.
     python render.py VARIANT BSDF_JSON RES SPP
 """
 
@@ -11,7 +12,8 @@ bsdf, res, spp = json.loads(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
 def scene(b):
     return mi.load_dict({
         'type': 'scene',
-        'integrator': {'type': 'stokes', 'nested': {'type': 'path', 'max_depth': 4}},
+        'integrator': ({'type': 'stokes', 'nested': {'type': 'path', 'max_depth': 4}} if mi.is_polarized
+                       else {'type': 'path', 'max_depth': 4}),
         'sensor': {'type': 'perspective', 'fov': 30,
                    'to_world': mi.ScalarTransform4f().look_at(origin=[0, 1.2, 4.5], target=[0, 0.1, 0], up=[0, 1, 0]),
                    'sampler': {'type': 'independent', 'sample_count': spp},
