@@ -30,7 +30,10 @@ def require_variant(variant: str) -> None:
     if variant.startswith("llvm") and not has_llvm():
         pytest.skip("LLVM variants need libLLVM 19 (apt-get install libllvm19); DRJIT_LIBLLVM_PATH is unset")
     if variant.startswith("cuda"):
-        pytest.skip("CUDA variants need a GPU (scripts/device_check.sh runs them on one)")
+        import drjit as dr
+
+        if not dr.has_backend(dr.JitBackend.CUDA):
+            pytest.skip("CUDA variants need a GPU (scripts/device_check.sh runs them on one)")
     mi.set_variant(variant)
 
 

@@ -5,6 +5,8 @@ and |M00|) on the same queries: random,
 degenerate and adversarial ones, every layout and colour mode. Parameters are
 kernel inputs: changing them does not recompile."""
 
+import os
+
 import numpy as np
 import pytest
 
@@ -52,8 +54,12 @@ def _evaluate(bsdf, wi, wo, wl, s1, s2, symbolic):
         return out
 
 
-@pytest.mark.parametrize("variant", ["llvm_ad_spectral_polarized", "llvm_ad_rgb", "llvm_ad_mono_polarized",
-                                     "llvm_ad_spectral"])
+# PBRDF_JIT_VARIANTS overrides the list (scripts/device_check.sh runs the CUDA variants on a GPU).
+JIT_VARIANTS = os.environ.get("PBRDF_JIT_VARIANTS", "llvm_ad_spectral_polarized,llvm_ad_rgb,llvm_ad_mono_polarized,"
+                              "llvm_ad_spectral").split(",")
+
+
+@pytest.mark.parametrize("variant", JIT_VARIANTS)
 @pytest.mark.parametrize("config", list(CONFIGS))
 def test_symbolic_path_equals_the_core(variant, config, tables):
     """eval and pdf agree to 1e-6 everywhere (seams, degenerate and invalid
