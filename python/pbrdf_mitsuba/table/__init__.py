@@ -57,9 +57,10 @@ def load(path) -> Table:
     with busy(f"loading {path.name}"):
         grids, spacings, m = Bsdf(path).table()
     fields = tensor_file.header(path)
-    empty = {f["name"] for f in fields if not int(np.prod(f["shape"]))}
-    hist = tensor_file.history({"history": tensor_file.read(path, mmap=True).get("history", np.zeros(0, np.uint8))})
-    return Table(path, grids, spacings, [g in empty for g in GRID_FIELDS], m, fields, hist)
+    # A grid field that is missing or empty means the implicit KAIST grid.
+    given = {f["name"] for f in fields if int(np.prod(f["shape"]))}
+    hist = tensor_file.history(tensor_file.read(path, mmap=True))
+    return Table(path, grids, spacings, [g not in given for g in GRID_FIELDS], m, fields, hist)
 
 
 # ------------------------------------------------------------------ writing
