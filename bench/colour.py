@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
-import re
 import sys
 import tempfile
 
@@ -23,7 +22,7 @@ import numpy as np
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "bench"))
-from run import full_resolution_table, probe  # noqa: E402
+from run import full_resolution_table, probe, replace_section  # noqa: E402
 
 LOWRES = ROOT / "scenes" / "data" / "spectralon_lowres.pbsdf"
 
@@ -75,14 +74,8 @@ def main():
                 lines.append(row)
                 print(row, flush=True)
     lines.append("")
-    res_path = ROOT / "bench" / "results.md"
-    res = res_path.read_text()
     section = "\n".join(lines)
-    if "## 3b. RGB and mono variants" in res:
-        res = re.sub(r"## 3b\. RGB and mono variants.*?(?=\n## |\Z)", section.rstrip() + "\n", res, flags=re.S)
-    else:
-        res = res.replace("\n## 4. Storage modes", "\n" + section + "\n## 4. Storage modes", 1)
-    res_path.write_text(res)
+    replace_section("## 3b. RGB and mono variants", section, before="## 4. Storage modes")
     print(section)
 
 

@@ -13,12 +13,14 @@ from __future__ import annotations
 
 import argparse
 import pathlib
-import re
 import shutil
+import sys
 import tempfile
 import time
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "bench"))
+from run import replace_section  # noqa: E402
 TABLE = ROOT / "scenes" / "data" / "spectralon_lowres.pbsdf"
 
 
@@ -77,13 +79,8 @@ def main():
               + ", ".join(f"{w} workers {full * per_task * 2 / w / 60 + full * overhead / w / 60:.1f} min" for w in (16, 64, 256))
               + f" (serial on this machine: {full * per_task / 60:.0f} min). Physical mode costs about 9× more per task "
               "(36 renders instead of 4).", ""]
-    res = (ROOT / "bench" / "results.md").read_text()
     section = "\n".join(lines)
-    if "## 8. Rig replica job" in res:
-        res = re.sub(r"## 8\. Rig replica job.*?(?=\n## |\Z)", section.rstrip() + "\n", res, flags=re.S)
-    else:
-        res = res.rstrip() + "\n\n" + section
-    (ROOT / "bench" / "results.md").write_text(res)
+    replace_section("## 8. Rig replica job", section)
     print(section)
 
 

@@ -17,6 +17,7 @@ import argparse
 import json
 import os
 import pathlib
+import re
 import subprocess
 import sys
 import time
@@ -34,6 +35,21 @@ def run_json(args, timeout=3600):
         raise RuntimeError(f"{args[:3]}: {out.stderr[-3000:]}")
     last = out.stdout.strip().splitlines()[-1]
     return json.loads(last[last.index("{"):])  # Mitsuba's log may leave colour codes before it
+
+
+def replace_section(heading: str, section: str, before: str | None = None) -> None:
+    """Puts ``section`` (markdown starting with ``heading``) into
+    bench/results.md: in place of the section with that heading, or before
+    the heading ``before``, or at the end."""
+    path = ROOT / "bench" / "results.md"
+    res = path.read_text()
+    if heading in res:
+        res = re.sub(re.escape(heading) + r".*?(?=\n## |\Z)", lambda _: section.rstrip() + "\n", res, flags=re.S)
+    elif before and before in res:
+        res = res.replace(before, section.rstrip() + "\n\n" + before, 1)
+    else:
+        res = res.rstrip() + "\n\n" + section
+    path.write_text(res)
 
 
 def probe(name, *args, timeout=3600):

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import pathlib
-import re
 import subprocess
 import sys
 import tempfile
@@ -43,7 +42,7 @@ def run(*args):
 
 def main():
     sys.path.insert(0, str(ROOT / "bench"))
-    from run import full_resolution_table
+    from run import full_resolution_table, replace_section
 
     full_resolution_table(FULL)
     lines = ["## 9. Material workbench (`python -m pbrdf_mitsuba.table`, 2 cores)", "",
@@ -80,14 +79,8 @@ def main():
                       "--param", "alpha=0.3")
         lines.append(f"| tabulate roughconductor 91 × 46 × 91 × 5 | — | {w:.1f} | {m:.0f} | |")
     lines.append("")
-    res_path = ROOT / "bench" / "results.md"
-    res = res_path.read_text()
     section = "\n".join(lines)
-    if "## 9. Material workbench" in res:
-        res = re.sub(r"## 9\. Material workbench.*?(?=\n## |\Z)", section.rstrip() + "\n", res, flags=re.S)
-    else:
-        res = res.rstrip() + "\n\n" + section
-    res_path.write_text(res)
+    replace_section("## 9. Material workbench", section)
     print(section)
 
 
