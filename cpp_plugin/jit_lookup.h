@@ -264,8 +264,31 @@ private:
             for (size_t ch = 0; ch < Channels; ++ch)
                 mats[ch] = m;
         } else if constexpr (is_spectral_v<Spectrum>) {
-            for (size_t ch = 0; ch < Channels; ++ch)
-                mats[ch] = lookup(c, Float64(wl[ch]), active);
+            uint32_t nb = m_axes[3].n;
+            if (nb > 1 && nb <= 2 * Channels) {
+                // Each band interpolated once (the wavelengths' band pairs are
+                // among them): fewer gathers than a pair per wavelength, and
+                // the same values as `lookup`, selected per lane.
+                std::vector<Matrix16> bands;
+                for (uint32_t k = 0; k < nb; ++k)
+                    bands.push_back(band_raw(c, UInt32(k), active));
+                for (size_t ch = 0; ch < Channels; ++ch) {
+                    auto [band, t] = m_axes[3].locate(Float64(wl[ch]));
+                    Matrix16 lo = bands[0], hi = bands[1];
+                    for (uint32_t k = 1; k + 1 < nb; ++k) {
+                        Mask here = band == k;
+                        lo = dr::select(here, bands[k], lo);
+                        hi = dr::select(here, bands[k + 1], hi);
+                    }
+                    Matrix16 m;
+                    for (size_t e = 0; e < 16; ++e)
+                        m[e] = (1.f - t) * lo[e] + t * hi[e];
+                    mats[ch] = validate(m);
+                }
+            } else {
+                for (size_t ch = 0; ch < Channels; ++ch)
+                    mats[ch] = lookup(c, Float64(wl[ch]), active);
+            }
         } else if (m_integrated) {
             // Channels pre-integrated at load: one slice per channel.
             for (size_t ch = 0; ch < Channels; ++ch)
