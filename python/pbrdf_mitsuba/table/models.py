@@ -167,14 +167,11 @@ def mitsuba_eval(bsdf_dict: dict, wi, wo, wavelength: float, importance: bool = 
     si.wi = mi.Vector3f(*[np.ascontiguousarray(x, np.float32) for x in wi])
     si.sh_frame = mi.Frame3f(mi.Vector3f(0, 0, 1))
     si.n = mi.Vector3f(0, 0, 1)
-    si.wavelengths = mi.Spectrum(wavelength) if not hasattr(mi, "UnpolarizedSpectrum") else mi.UnpolarizedSpectrum(wavelength)
+    si.wavelengths = mi.UnpolarizedSpectrum(wavelength)
     ctx = mi.BSDFContext(mi.TransportMode.Importance if importance else mi.TransportMode.Radiance)
     v = bsdf.eval(ctx, si, mi.Vector3f(*[np.ascontiguousarray(x, np.float32) for x in wo]))
-    out = np.empty((n, 4, 4))
-    for i in range(4):
-        for j in range(4):
-            out[:, i, j] = np.array(v[i][j])[0] if np.ndim(np.array(v[i][j])) == 2 else np.array(v[i][j])
-    return out
+    # (4, 4, 4 wavelengths, n): all four wavelengths are the same one.
+    return np.moveaxis(np.array(v)[:, :, 0], -1, 0).astype(np.float64)
 
 
 def tabulate_mitsuba(bsdf_dict: dict, grids, bands, progress=None) -> np.ndarray:
