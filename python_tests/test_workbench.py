@@ -422,5 +422,8 @@ def test_look_shows_diffuse_polarization_parallel_to_the_exit_plane(tmp_path):
     r = json.loads(cli("look", SPECTRALON, "--light", 118, "--band", 550, "--out", tmp_path / "s.png", "--filters",
                        "--json").stdout)
     assert r["lit_pixels"] > 1000 and 0 < r["dop_mean"] < 0.5 and set(r["filters"]) == set(look.FILTERS)
+    # A band outside the table's is clamped, and the summary says so.
+    out = cli("look", SPECTRALON, "--band", 700, "--out", tmp_path / "t.png").stdout
+    assert "warning" in out and "650 nm band is used" in out
     png = (tmp_path / "s.png").read_bytes()
     assert png.startswith(b"\x89PNG")

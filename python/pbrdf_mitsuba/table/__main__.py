@@ -234,6 +234,8 @@ def _print_summary(c, r):
               f"{r['dop_mean']:.3f}, max {r['dop_max']:.3f}")
         for k, v in r.get("filters", {}).items():
             print(f"  {k}: mean transmission {v['transmission']:.3f}, mean |difference| {v['mean_abs_difference']:.3g}")
+        for w in r["warnings"]:
+            print(f"  warning: {w}")
 
 
 if __name__ == "__main__":

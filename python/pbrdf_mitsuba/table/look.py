@@ -31,12 +31,14 @@ def sphere_geometry(res: int, light_deg: float) -> dict:
 
 def sphere_mueller(path, res: int, light_deg: float, band: float) -> tuple[np.ndarray, dict]:
     """The sphere's Mueller image (res, res, 4, 4) from the light's Stokes
-    frame to the camera's (BSDF·cosθ, unit irradiance), and its geometry."""
+    frame to the camera's (BSDF·cosθ, unit irradiance), and its geometry
+    (with the core's warnings, e.g. a band outside the table's)."""
     g = sphere_geometry(res, light_deg)
     rig = Rig(material=str(path), light_intensity=1.0)
     geom = {**g, "lit": g["lit"].ravel()}
-    m = rig.camera_mueller(geom, Bsdf(path, wavelength=band))
-    return m.reshape(res, res, 4, 4), g
+    bsdf = Bsdf(path, wavelength=band)
+    m = rig.camera_mueller(geom, bsdf)
+    return m.reshape(res, res, 4, 4), {**g, "warnings": bsdf.warnings}
 
 
 # First rows of the filters of Fig. 8 (the rig's frames: s1 > 0 horizontal,
@@ -70,7 +72,8 @@ def look(path, out_png, light_deg: float = 118.0, band: float = 550.0, res: int 
     dop = np.sqrt((s[..., 1:] ** 2).sum(-1))[mask] / np.maximum(s0, 1e-30)
     stats = {"file": str(path), "png": str(out_png), "light": light_deg, "band": band, "res": res,
              "lit_pixels": int(mask.sum()), "s0_max": float(s0.max()) if s0.size else 0.0, "intensity_scale": scale,
-             "dop_mean": float(dop.mean()) if dop.size else 0.0, "dop_max": float(dop.max()) if dop.size else 0.0}
+             "dop_mean": float(dop.mean()) if dop.size else 0.0, "dop_max": float(dop.max()) if dop.size else 0.0,
+             "warnings": g["warnings"]}
     if diffs:
         stats["filters"] = {k: {"transmission": t, "mean_abs_difference": float(d[mask].mean())} for k, (d, t) in diffs.items()}
     return stats
