@@ -57,6 +57,9 @@ def run(prog: str, body) -> int:
     exit status 2."""
     try:
         return body()
+    except BrokenPipeError:  # the reader went away (``| head``): not an error of the input
+        sys.stderr.close()
+        return 0
     except (RuntimeError, ValueError, OSError) as e:
         if os.environ.get("PBRDF_DEBUG"):
             raise

@@ -4,6 +4,7 @@ Weidlich 2010; paper Fig. 5), as uint8 RGB arrays."""
 from __future__ import annotations
 
 import colorsys
+import os
 
 import numpy as np
 
@@ -170,6 +171,7 @@ def write_png(path, img) -> None:
 
     png = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
     png += chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b"")
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     with open(path, "wb") as f:
         f.write(png)
 

@@ -66,15 +66,14 @@ def load(path) -> Table:
 # ------------------------------------------------------------------ writing
 
 def check_output(inp, out, force: bool = False) -> pathlib.Path:
-    """``out`` as a path that may be written: never the input, and not an
-    existing file unless ``force``."""
+    """``out`` as a path that may be written (its folder made if missing):
+    never the input, and not an existing file unless ``force``."""
     out = pathlib.Path(out)
     if inp is not None and out.exists() and os.path.samefile(inp, out):
         raise ValueError(f"{out}: is the input table; the workbench never writes in place")
     if out.exists() and not force:
         raise ValueError(f"{out}: exists; choose another name or pass --force")
-    if not out.parent.is_dir():
-        raise ValueError(f"{out.parent}: no such folder")
+    out.parent.mkdir(parents=True, exist_ok=True)
     return out
 
 
