@@ -24,15 +24,18 @@ def scene(b):
         'light': {'type': 'point', 'position': [2, 3, 2], 'intensity': {'type': 'spectrum', 'value': 30}},
         'env': {'type': 'constant', 'radiance': {'type': 'spectrum', 'value': 0.3}}})
 s = scene(bsdf)
-times = []
-for k in range(3):
-    t = time.perf_counter(); img = mi.render(s, seed=k); dr.eval(img); dr.sync_thread(); times.append(time.perf_counter() - t)
+# The batch path evaluates on the host: loops and calls are evaluated, not traced.
+evaluated = bsdf.get('jit_path') == 'batch'
+def timed(seed):
+    with dr.scoped_set_flag(dr.JitFlag.SymbolicLoops, not evaluated), dr.scoped_set_flag(dr.JitFlag.SymbolicCalls, not evaluated):
+        t = time.perf_counter(); img = mi.render(s, seed=seed); dr.eval(img); dr.sync_thread()
+        return time.perf_counter() - t
+times = [timed(k) for k in range(3)]
 out = {'first': times[0], 'warm': min(times[1:])}
 if 'alpha_sample' in bsdf and sys.argv[1].startswith('llvm'):
     p = mi.traverse(s)
     key = [k for k in p.keys() if k.endswith('alpha_sample')]
     if key:
         p[key[0]] = 0.35; p.update()
-        t = time.perf_counter(); img = mi.render(s, seed=9); dr.eval(img); dr.sync_thread()
-        out['after_alpha_change'] = time.perf_counter() - t
+        out['after_alpha_change'] = timed(9)
 print(json.dumps(out))
