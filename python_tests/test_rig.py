@@ -14,6 +14,7 @@ from conftest import require_variant
 from pbrdf_mitsuba import polarimetry as pm
 from pbrdf_mitsuba import rig as R
 from pbrdf_mitsuba.reference import Table as Reference
+from pbrdf_mitsuba.reference import normalize
 
 ALPHA = 60.0
 RES, SPP = 24, 128
@@ -97,12 +98,12 @@ def test_recording_converts_to_the_raw_table(setup, tables, table):
     mt = (np.transpose(c_out, (0, 2, 1)) @ m @ np.transpose(c_in, (0, 2, 1)))[lit]
     a, b, n = g["to_light"][:, lit], g["to_camera"][:, lit], g["n"][:, lit]
     # Rusinkiewicz angles about the normal, from the spec's formulas.
-    h = R._normalize(a + b)
+    h = normalize(a + b)
     theta_h = np.arccos(np.clip((h * n).sum(0), -1, 1))
     theta_d = np.arccos(np.clip((h * a).sum(0), -1, 1))
-    bb = R._normalize(np.cross(n, h, axis=0))
-    tt = R._normalize(np.cross(bb, h, axis=0))
-    ip = R._normalize(a - (a * h).sum(0) * h)
+    bb = normalize(np.cross(n, h, axis=0))
+    tt = normalize(np.cross(bb, h, axis=0))
+    ip = normalize(a - (a * h).sum(0) * h)
     phi_d = np.arctan2((bb * ip).sum(0), (tt * ip).sum(0))
     raw = Reference(tables[table]).interpolate([phi_d, theta_d, theta_h, np.full(phi_d.shape, rig.band)])
     expect = raw * (rig.light_intensity / g["dist2"][lit] * (a * n).sum(0))[:, None, None]

@@ -27,38 +27,16 @@ import numpy as np
 
 from . import polarimetry as pm
 from .core import Bsdf
+from .reference import normalize, rotator, stokes_basis
 
 UP = np.array([0.0, 1.0, 0.0])
 # The paper's 147 arm positions.
 PAPER_ANGLES = np.linspace(9.0, 173.0, 147)
 
 
-def _normalize(v):
-    return v / np.linalg.norm(v, axis=0)
-
-
 def _frame_x(d):
     """x axis of the rig's Stokes frame for propagation directions d (3, n)."""
-    return _normalize(np.cross(UP[:, None], d, axis=0))
-
-
-def _rotator(fwd, cur, tgt):
-    """Mueller rotations (n, 4, 4) taking Stokes basis `cur` to `tgt` about `fwd`."""
-    theta = np.arctan2(np.einsum("in,in->n", fwd, np.cross(cur, tgt, axis=0)), np.einsum("in,in->n", cur, tgt))
-    c, s = np.cos(2 * theta), np.sin(2 * theta)
-    r = np.zeros(theta.shape + (4, 4))
-    r[:, 0, 0] = r[:, 3, 3] = 1
-    r[:, 1, 1] = r[:, 2, 2] = c
-    r[:, 1, 2], r[:, 2, 1] = s, -s
-    return r
-
-
-def _stokes_basis(w):
-    """Mitsuba's implicit Stokes basis of direction(s) w (3, n)."""
-    sign = np.where(w[2] >= 0, 1.0, -1.0)
-    a = -1.0 / (sign + w[2])
-    b = w[0] * w[1] * a
-    return np.stack([1 + sign * w[0] ** 2 * a, sign * b, -sign * w[0]])
+    return normalize(np.cross(UP[:, None], d, axis=0))
 
 
 @dataclasses.dataclass
@@ -160,13 +138,13 @@ class Rig:
             d = np.stack([np.array(sensor.sample_ray(0, 0.5, p, [0.5, 0.5])[0].d) for p in pos.T], axis=1)
         o = np.array([0.0, 0.0, self.camera_distance])[:, None]
         # Closest approach first: |o| ≫ r makes the textbook quadratic cancel.
-        d = _normalize(d.astype(np.float64))
+        d = normalize(d.astype(np.float64))
         t_c = -(o * d).sum(0)
         p = o + t_c * d
         h2 = self.radius ** 2 - (p * p).sum(0)
         hit = h2 > 0
         x = o + (t_c - np.sqrt(np.maximum(h2, 0))) * d
-        n = _normalize(x)
+        n = normalize(x)
         L = self.light_position(alpha_deg)[:, None]
         to_light = L - x
         dist2 = np.einsum("in,in->n", to_light, to_light)
@@ -182,7 +160,7 @@ class Rig:
         n, wo_w, wi_w = geom["n"], geom["to_camera"], geom["to_light"]
         # Any tangent frame: the result is expressed on world bases below.
         helper = np.where(np.abs(n[0:1]) < 0.9, np.array([[1.0], [0], [0]]), np.array([[0.0], [1], [0]]))
-        s = _normalize(np.cross(helper, n, axis=0))
+        s = normalize(np.cross(helper, n, axis=0))
         t = np.cross(n, s, axis=0)
         to_local = lambda v: np.stack([np.einsum("in,in->n", s, v), np.einsum("in,in->n", t, v),
                                        np.einsum("in,in->n", n, v)])
@@ -191,9 +169,9 @@ class Rig:
         m = bsdf.eval(wi_l, wo_l)[..., 0].astype(np.float64)  # radiance mode
         m = np.nan_to_num(m)
         d_in, d_out = -wi_w, wo_w
-        b_in, b_out = to_world(_stokes_basis(-wo_l)), to_world(_stokes_basis(wi_l))
-        r_in = _rotator(d_in, _frame_x(d_in), b_in)  # light frame → BSDF input basis
-        r_out = _rotator(d_out, b_out, _frame_x(d_out))  # BSDF output basis → camera frame
+        b_in, b_out = to_world(stokes_basis(-wo_l)), to_world(stokes_basis(wi_l))
+        r_in = rotator(d_in, _frame_x(d_in), b_in)  # light frame → BSDF input basis
+        r_out = rotator(d_out, b_out, _frame_x(d_out))  # BSDF output basis → camera frame
         m = r_out @ m @ r_in
         falloff = self.light_intensity / geom["dist2"]
         return m * (falloff * geom["lit"])[:, None, None]
@@ -202,11 +180,11 @@ class Rig:
         """Eq. 6: rotations C_in (light frame → the table's incident frame)
         and C_out (table's outgoing frame → camera frame), per sample."""
         a, b = geom["to_light"], geom["to_camera"]
-        diff = _normalize(a - b)
-        x1 = _normalize(np.cross(diff, a, axis=0))
-        x2 = _normalize(np.cross(diff, b, axis=0))
+        diff = normalize(a - b)
+        x1 = normalize(np.cross(diff, a, axis=0))
+        x2 = normalize(np.cross(diff, b, axis=0))
         d_in, d_out = -a, b
-        return _rotator(d_in, _frame_x(d_in), x1), _rotator(d_out, x2, _frame_x(d_out))
+        return rotator(d_in, _frame_x(d_in), x1), rotator(d_out, x2, _frame_x(d_out))
 
 
 def average_pixels(values, shape):
@@ -388,8 +366,6 @@ def run(material, angles, band=550.0, mode="direct", out="out/rig", res=64, spp=
 
 def table_bands(material) -> list[float]:
     """The band centres (nm) of a table, as the core reads them."""
-    from .core import Bsdf
-
     return Bsdf(material).band_centres  # reads the header and grids only
 
 

@@ -14,16 +14,20 @@ BANDS = np.array([450, 500, 550, 600, 650], dtype=np.uint16)
 GOLD_IOR = np.array([1.50 + 1.88j, 0.97 + 1.87j, 0.43 + 2.45j, 0.25 + 2.97j, 0.17 + 3.50j])
 
 
+def fresnel_amplitudes(cos_i, eta: complex):
+    """s and p amplitude reflection coefficients (rs, rp) at incidence
+    cosine ``cos_i``, from air into a medium of complex index ``eta``."""
+    c = np.asarray(cos_i, complex)
+    ct = np.sqrt(1 - (1 - c * c) / eta**2)
+    return (c - eta * ct) / (c + eta * ct), (eta * c - ct) / (eta * c + ct)
+
+
 def fresnel_mueller(theta: np.ndarray, eta: complex) -> np.ndarray:
     """Mueller matrix of Fresnel reflection at incidence angle ``theta`` in the
     s/p basis of the plane of incidence (x = s), with Mitsuba's handedness
     (its ``specular_reflection``; the retardance terms' sign checked against
     Mitsuba's ``roughconductor`` by the workbench's tests): (..., 4, 4)."""
-    c = np.cos(theta).astype(complex)
-    s2 = 1 - c * c
-    ct = np.sqrt(1 - s2 / eta**2)
-    rs = (c - eta * ct) / (c + eta * ct)
-    rp = (eta * c - ct) / (eta * c + ct)
+    rs, rp = fresnel_amplitudes(np.cos(theta), eta)
     a, b = 0.5 * (abs(rs) ** 2 + abs(rp) ** 2), 0.5 * (abs(rs) ** 2 - abs(rp) ** 2)
     x = np.conj(rs) * rp
     m = np.zeros(theta.shape + (4, 4))

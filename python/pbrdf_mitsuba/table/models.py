@@ -27,7 +27,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..reference import cross, dot, normalize, rotator, stokes_basis
-from ..synthetic import fresnel_mueller
+from ..synthetic import fresnel_amplitudes, fresnel_mueller
 
 N = np.array([0.0, 0.0, 1.0])[:, None]
 
@@ -64,20 +64,11 @@ def grid_nodes(grids):
 
 # ------------------------------------------------------------------ Fresnel
 
-def _fresnel_power(cos_i, eta):
-    """s and p power reflectances at incidence cos_i from air into index eta."""
-    c = np.asarray(cos_i, complex)
-    ct = np.sqrt(1 - (1 - c * c) / eta ** 2)
-    rs = (c - eta * ct) / (c + eta * ct)
-    rp = (eta * c - ct) / (eta * c + ct)
-    return np.abs(rs) ** 2, np.abs(rp) ** 2
-
-
 def _transmission_row(cos_t, eta):
     """First row (= first column) of the Fresnel transmission Mueller matrix,
     (T00, T01), on the s/p basis: the light that enters (or leaves) the surface."""
-    rs, rp = _fresnel_power(np.clip(cos_t, 0, 1), eta)
-    ts, tp = 1 - rs, 1 - rp
+    rs, rp = fresnel_amplitudes(np.clip(cos_t, 0, 1), eta)
+    ts, tp = 1 - np.abs(rs) ** 2, 1 - np.abs(rp) ** 2
     return 0.5 * (ts + tp), 0.5 * (ts - tp)
 
 
