@@ -1,5 +1,5 @@
 // The symbolic path of the `pbrdf` plugin's JIT variants: the Rust core's
-// eval / pdf / sample (rust/src/bsdf.rs, sampling.rs, table.rs,
+// eval / pdf / sample (rust/src/bsdf.rs, sampling.rs, tabulated.rs, table.rs,
 // rusinkiewicz.rs, mueller.rs) written in Dr.Jit operations, so that it
 // fuses into Mitsuba's kernels. Dr.Jit code cannot call host code inside a
 // kernel, so this is the one place the math exists twice: it mirrors the
@@ -61,6 +61,19 @@ public:
         set_sampling(alpha, cosine_weight);
     }
 
+    /// Samples with the core's tabulated distributions (copied) instead of the proxy.
+    void set_tabulated(const PbrdfTabulatedView &v) {
+        m_tab.ni = (uint32_t) v.n_theta_i;
+        m_tab.nh = (uint32_t) v.n_theta_h;
+        m_tab.nphi = (uint32_t) v.n_phi;
+        m_tab.cos_edges = dr::load<Float64>(v.cos_edges, v.n_theta_h + 1);
+        m_tab.marginal = dr::load<Float>(v.marginal, v.n_theta_i * (v.n_theta_h + 1));
+        m_tab.conditional = dr::load<Float>(v.conditional, v.n_theta_i * v.n_theta_h * (v.n_phi + 1));
+        m_tab.density = dr::load<Float>(v.density, v.n_theta_i * v.n_theta_h * v.n_phi);
+        m_tab.cosine_weight = dr::opaque<Float>(v.cosine_weight);
+        m_tabulated = true;
+    }
+
     void set_sampling(float alpha, float cosine_weight) {
         m_alpha = dr::opaque<Float64>((double) alpha);
         m_cosine_weight = dr::opaque<Float>(cosine_weight);
@@ -79,7 +92,7 @@ public:
     Float pdf(const Vector3f &wi_, const Vector3f &wo_, Mask active) const {
         auto [wi, ok_i] = unit(wi_);
         auto [wo, ok_o] = unit(wo_);
-        return dr::select(active && Mask(ok_i && ok_o), Float(proxy_pdf(wi, wo)), 0.f);
+        return dr::select(active && Mask(ok_i && ok_o), Float(sampling_pdf(wi, wo)), 0.f);
     }
 
     struct Sample { Vector3f wo; Float pdf; Mats weight; };
@@ -91,10 +104,15 @@ public:
                   dr::isfinite(s2.y());
         Float64 u0 = Float64(s2.x()), u1 = Float64(s2.y());
         Vector3d cosine = square_to_cosine_hemisphere(u0, u1);
-        Vector3d m = sample_visible(wi, u0, u1);
-        Vector3d wo = dr::select(Mask64(s1 < m_cosine_weight), cosine, m * (2.0 * dot3(wi, m)) - wi);
+        Vector3d wo;
+        if (m_tabulated) {
+            wo = dr::select(Mask64(s1 < m_tab.cosine_weight), cosine, tab_sample(wi, s1, s2, go));
+        } else {
+            Vector3d m = sample_visible(wi, u0, u1);
+            wo = dr::select(Mask64(s1 < m_cosine_weight), cosine, m * (2.0 * dot3(wi, m)) - wi);
+        }
         go &= Mask(dr::all(dr::isfinite(wo)));
-        Float64 pdf64 = proxy_pdf(wi, wo);
+        Float64 pdf64 = sampling_pdf(wi, wo);
         Mask positive = go && Mask(pdf64 > 0.0);
         Sample s;
         s.wo = dr::select(go, Vector3f(wo), 0.f);
@@ -404,6 +422,94 @@ private:
         return dr::select(wi.z() <= 0.0 || wo.z() <= 0.0, 0.0, w * cosine + (1.0 - w) * ggx);
     }
 
+    Float64 sampling_pdf(const Vector3d &wi, const Vector3d &wo) const {
+        return m_tabulated ? tab_pdf(wi, wo) : proxy_pdf(wi, wo);
+    }
+
+    // --- Tabulated sampling (tabulated.rs), in float64; the CDFs are
+    // searched with the float32 random numbers, as in the core.
+
+    struct Tabulated {
+        Float64 cos_edges;
+        Float marginal, conditional, density, cosine_weight;
+        uint32_t ni = 1, nh = 1, nphi = 1;
+    };
+
+    static Float64 theta_of(const Vector3d &v) {
+        return dr::atan2(dr::sqrt(v.x() * v.x() + v.y() * v.y()), v.z());
+    }
+
+    /// (cos, sin) of wi's azimuth, (1, 0) at the normal.
+    static std::pair<Float64, Float64> azimuth(const Vector3d &wi) {
+        Float64 r = dr::sqrt(wi.x() * wi.x() + wi.y() * wi.y());
+        Mask64 on = r > 0.0;
+        return { dr::select(on, wi.x() / r, 1.0), dr::select(on, wi.y() / r, 0.0) };
+    }
+
+    /// The lower slice around wi's θi and the upper one's weight.
+    std::pair<UInt32, Float64> tab_slices(const Vector3d &wi) const {
+        double n = (double) m_tab.ni;
+        Float64 t = dr::clip(theta_of(wi) * (n / (0.5 * dr::Pi<double>)) - 0.5, 0.0, n - 1.0);
+        Float64 lo = dr::minimum(dr::floor(t), n - 2.0);
+        return { UInt32(lo), t - lo };
+    }
+
+    Float64 tab_pdf(const Vector3d &wi, const Vector3d &wo) const {
+        const Tabulated &T = m_tab;
+        Vector3d h = normalize_exact(wi + wo);
+        Float64 g = dr::sqrt(theta_of(h) * (1.0 / (0.5 * dr::Pi<double>))) * (double) T.nh;
+        UInt32 k = UInt32(dr::minimum(dr::floor(g), (double) (T.nh - 1)));
+        auto [c, s] = azimuth(wi);
+        Float64 phi = dr::atan2(h.y() * c - h.x() * s, h.x() * c + h.y() * s);
+        Float64 gj = (phi + dr::Pi<double>) * ((double) T.nphi / (2.0 * dr::Pi<double>));
+        UInt32 j = UInt32(dr::minimum(dr::floor(gj), (double) (T.nphi - 1)));
+        auto [lo, f] = tab_slices(wi);
+        UInt32 at = (lo * T.nh + k) * T.nphi + j;
+        Mask valid = Mask(wi.z() > 0.0 && wo.z() > 0.0);
+        Float64 d = (1.0 - f) * Float64(dr::gather<Float>(T.density, at, valid)) +
+                    f * Float64(dr::gather<Float>(T.density, at + T.nh * T.nphi, valid));
+        Float64 w = Float64(T.cosine_weight);
+        return dr::select(valid, w * wo.z() * dr::InvPi<double> + (1.0 - w) * d / (4.0 * dot3(wo, h)), 0.0);
+    }
+
+    /// tabulated.rs `search`: the largest k < n with cdf[offset + k] ≤ u.
+    static UInt32 tab_search(const Float &cdf, const UInt32 &offset, uint32_t n, const Float &u, Mask active) {
+        UInt32 base(0);
+        for (uint32_t len = n; len > 1; len -= len / 2) {
+            UInt32 mid = base + len / 2;
+            base = dr::select(dr::gather<Float>(cdf, offset + mid, active) <= u, mid, base);
+        }
+        return base;
+    }
+
+    /// tabulated.rs `remainder`.
+    static Float64 tab_remainder(const Float &cdf, const UInt32 &at, const Float &u, Mask active) {
+        Float64 lo = Float64(dr::gather<Float>(cdf, at, active)), hi = Float64(dr::gather<Float>(cdf, at + 1u, active));
+        return dr::select(hi > lo, dr::clip((Float64(u) - lo) / (hi - lo), 0.0, 1.0), 0.0);
+    }
+
+    /// tabulated.rs `sample`, past the cosine lobe's choice.
+    Vector3d tab_sample(const Vector3d &wi, const Float &s1, const Point2f &s2, Mask active) const {
+        const Tabulated &T = m_tab;
+        auto [lo, f] = tab_slices(wi);
+        Float64 w = Float64(T.cosine_weight);
+        UInt32 s = dr::select(Mask((Float64(s1) - w) / (1.0 - w) < f), lo + 1u, lo);
+        UInt32 m_off = s * (T.nh + 1);
+        UInt32 k = tab_search(T.marginal, m_off, T.nh, s2.x(), active);
+        UInt32 c_off = (s * T.nh + k) * (T.nphi + 1);
+        UInt32 j = tab_search(T.conditional, c_off, T.nphi, s2.y(), active);
+        Float64 c0 = dr::gather<Float64>(T.cos_edges, k, active), c1 = dr::gather<Float64>(T.cos_edges, k + 1u, active);
+        Float64 cos_t = c0 + tab_remainder(T.marginal, m_off + k, s2.x(), active) * (c1 - c0);
+        Float64 sin_t = dr::sqrt(dr::maximum(1.0 - cos_t * cos_t, 0.0));
+        Float64 phi = -dr::Pi<double> + (Float64(j) + tab_remainder(T.conditional, c_off + j, s2.y(), active)) *
+                                            (2.0 * dr::Pi<double> / (double) T.nphi);
+        auto [sp, cp] = dr::sincos(phi);
+        auto [c, sn] = azimuth(wi);
+        Float64 x = sin_t * cp, y = sin_t * sp;
+        Vector3d h(x * c - y * sn, x * sn + y * c, cos_t);
+        return h * (2.0 * dot3(wi, h)) - wi;
+    }
+
     static std::pair<Float64, Float64> square_to_disk_concentric(const Float64 &u0, const Float64 &u1) {
         Float64 x = 2.0 * u0 - 1.0, y = 2.0 * u1 - 1.0;
         Mask64 swap = dr::abs(x) < dr::abs(y);
@@ -447,6 +553,8 @@ private:
     Half m_half;
     Float64 m_band_weights, m_wavelength, m_alpha;
     Float m_cosine_weight;
+    Tabulated m_tab;
+    bool m_tabulated = false;
     bool m_fixed_wavelength = false;
     bool m_integrated = false;
 };

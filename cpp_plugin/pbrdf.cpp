@@ -26,11 +26,18 @@ Measured polarimetric BRDF (:monosp:`pbrdf`)
  * - filename
    - |string|
    - A pBRDF table in the KAIST dataset's format (Mitsuba TensorFile ``.pbsdf``).
+ * - sampling
+   - |string|
+   - ``"proxy"``: importance-sample the Lambert + GGX proxy of the built-in
+     (``alpha_sample``); ``"tabulated"``: sample distributions tabulated from
+     the table itself, conditioned on the incident angle, built on first use
+     and shared by the BSDFs on one file (Default: ``"proxy"``).
  * - alpha_sample
    - |float| or |string|
    - GGX roughness of the importance-sampling proxy, or ``"auto"`` to fit the
      proxy's roughness and lobe weight to the table's intensity at load time
-     (logged) (Default: 0.1, the built-in's proxy).
+     (logged) (Default: 0.1, the built-in's proxy). Only with
+     ``sampling="proxy"``.
  * - wavelength
    - |float|
    - Render only this wavelength in nm (360-830) in every channel; outside
@@ -72,9 +79,15 @@ file only marshals data in and out of it.
   loaded values, and a file replaced by renaming keeps being read as loaded. Unpolarized variants keep only M00
   (16x less memory); conversions run once, in parallel, and are logged. BSDFs
   sharing a file and a layout share one table.
-- Sampling: with probability 0.1 a cosine-weighted direction, otherwise a GGX
-  visible-normal reflection with roughness ``alpha_sample``; with ``"auto"``
-  the roughness and the cosine lobe's probability are fitted to the table.
+- Sampling (proxy): with probability 0.1 a cosine-weighted direction,
+  otherwise a GGX visible-normal reflection with roughness ``alpha_sample``;
+  with ``"auto"`` the roughness and the cosine lobe's probability are fitted
+  to the table.
+- Sampling (tabulated): with probability 0.05 a cosine-weighted direction,
+  otherwise a half vector drawn from a piecewise-constant distribution over
+  (θh, φh) tabulated from the table's M00 and polarized energy at 32
+  incident angles (about 1 MiB per table; built in one parallel pass over
+  the table, logged on the symbolic path).
 - JIT variants run the symbolic path by default, held to the Rust core in
   the tests. With ``jit_path="batch"`` they evaluate on the host and require
   evaluated loops and calls: render with ``pbrdf_mitsuba.render()`` or switch
@@ -102,6 +115,12 @@ public:
 
         m_filename = file_resolver()->resolve(props.get<std::string_view>("filename")).string();
         PbrdfOptions opts = pbrdf_options_default();
+        std::string_view sampling = props.get<std::string_view>("sampling", "proxy");
+        if (sampling != "proxy" && sampling != "tabulated")
+            Throw("pbrdf: sampling must be \"proxy\" or \"tabulated\", got \"%s\"", sampling);
+        opts.sampling = sampling == "tabulated" ? PBRDF_SAMPLING_TABULATED : PBRDF_SAMPLING_PROXY;
+        if (opts.sampling == PBRDF_SAMPLING_TABULATED && props.has_property("alpha_sample"))
+            Throw("pbrdf: alpha_sample sets the proxy's roughness and has no effect with sampling=\"tabulated\"");
         if (props.has_property("alpha_sample") &&
             props.type("alpha_sample") == Properties::Type::String) {
             if (props.get<std::string_view>("alpha_sample") != "auto")
@@ -151,6 +170,14 @@ public:
                 m_jit = std::make_unique<Jit>(view, m_info.alpha_sample, m_info.cosine_weight,
                                               opts.fixed_wavelength ? opts.wavelength : -1.f);
                 check(pbrdf_bsdf_release_table(m_handle), "release_table"); // the JIT backend holds a copy
+                if (opts.sampling == PBRDF_SAMPLING_TABULATED) {
+                    PbrdfTabulatedView tab;
+                    check(pbrdf_bsdf_tabulated(m_handle, &tab), "tabulated");
+                    m_jit->set_tabulated(tab);
+                    check(pbrdf_bsdf_info(m_handle, &m_info), "info");
+                    Log(Info, "%s: tabulated sampling distributions: %.2f MiB, built in %.2f s", m_filename,
+                        m_info.tabulated_bytes / 1048576.0, m_info.tabulated_seconds);
+                }
             }
         }
     }
@@ -288,6 +315,7 @@ public:
             << ", " << m_info.shape[3] << "]," << std::endl
             << "  alpha_sample = " << m_info.alpha_sample << "," << std::endl
             << "  cosine_weight = " << m_info.cosine_weight << "," << std::endl
+            << "  sampling = " << (m_info.sampling == PBRDF_SAMPLING_TABULATED ? "tabulated" : "proxy") << "," << std::endl
             << "  jit_path = " << (dr::is_jit_v<Float> ? (m_jit ? "symbolic" : "batch") : "none (scalar)") << std::endl
             << "]";
         return oss.str();

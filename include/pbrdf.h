@@ -21,7 +21,7 @@
 /**
  * Version of this C ABI; bumped on every incompatible change.
  */
-#define PBRDF_ABI_VERSION 4
+#define PBRDF_ABI_VERSION 5
 
 /**
  * Below this squared length a cross product or difference is treated as
@@ -133,6 +133,21 @@ typedef enum {
 } PbrdfPrecision;
 
 /**
+ * How a handle importance-samples directions.
+ */
+typedef enum {
+  /**
+   * The Lambert + GGX proxy (`alpha_sample`).
+   */
+  PBRDF_SAMPLING_PROXY = 0,
+  /**
+   * Distributions tabulated from the table, conditioned on θi, built on
+   * first use and shared by the handles on the same table.
+   */
+  PBRDF_SAMPLING_TABULATED = 1,
+} PbrdfSampling;
+
+/**
  * How an axis's cell is found (`PbrdfAxis::spacing`).
  */
 typedef enum {
@@ -211,6 +226,11 @@ typedef struct {
    */
   float alpha_sample;
   /**
+   * A `PbrdfSampling` value (with `Tabulated`, `alpha_sample` is kept
+   * for `pbrdf_bsdf_set_sampling` but not used).
+   */
+  uint32_t sampling;
+  /**
    * With `fixed_wavelength`: render only this wavelength (nm, within
    * 360–830; outside the table's bands the nearest band is used, with a
    * warning); anything else is refused. Ignored otherwise.
@@ -287,6 +307,18 @@ typedef struct {
    * The probability of the cosine lobe (the rest is GGX).
    */
   float cosine_weight;
+  /**
+   * The `PbrdfSampling` in use.
+   */
+  uint32_t sampling;
+  /**
+   * Bytes of the tabulated distributions (0 until built).
+   */
+  size_t tabulated_bytes;
+  /**
+   * Seconds their build took (negative until built).
+   */
+  double tabulated_seconds;
 } PbrdfInfo;
 
 /**
@@ -379,6 +411,51 @@ typedef struct {
    */
   size_t degenerate_samples;
 } PbrdfTableView;
+
+/**
+ * The tabulated sampling distributions of a handle (`PbrdfSampling::Tabulated`),
+ * for another implementation of `pbrdf_sample` / `pbrdf_pdf`. Pointers stay
+ * valid while the handle lives. Layout and rules (rust/src/tabulated.rs):
+ * slice s of `n_theta_i` holds θi = (s + ½)/n_theta_i·π/2; a query's θi
+ * gives t = clamp(θi·n_theta_i/(π/2) − ½, 0, n_theta_i − 1), lower slice
+ * min(⌊t⌋, n_theta_i − 2) and upper weight t − lower. θh bin
+ * k = min(⌊n_theta_h·√(θh/(π/2))⌋, n_theta_h − 1), φh bin (φh in [−π, π)
+ * from wi's azimuth) j = min(⌊(φh + π)·n_phi/(2π)⌋, n_phi − 1).
+ */
+typedef struct {
+  /**
+   * Slices in θi.
+   */
+  size_t n_theta_i;
+  /**
+   * θh bins.
+   */
+  size_t n_theta_h;
+  /**
+   * φh bins.
+   */
+  size_t n_phi;
+  /**
+   * cos θh at the `n_theta_h + 1` bin edges.
+   */
+  const double *cos_edges;
+  /**
+   * Per slice, the marginal CDF over θh bins (`n_theta_h + 1` values from 0 to 1).
+   */
+  const float *marginal;
+  /**
+   * Per slice and θh bin, the conditional CDF over φh bins (`n_phi + 1` values).
+   */
+  const float *conditional;
+  /**
+   * Per slice, θh bin and φh bin, the density over the half vector's solid angle.
+   */
+  const float *density;
+  /**
+   * Probability of the cosine-weighted lobe.
+   */
+  float cosine_weight;
+} PbrdfTabulatedView;
 
 /**
  * The geometry of a table for `pbrdf_table_fill`.
@@ -708,6 +785,17 @@ PbrdfResult pbrdf_bsdf_table(const PbrdfBsdf *bsdf, PbrdfTableView *view);
  * `bsdf` must be a valid handle.
  */
 PbrdfResult pbrdf_bsdf_release_table(const PbrdfBsdf *bsdf);
+
+/**
+ * Fills `view` with the handle's tabulated sampling distributions, building
+ * them now if no handle on the same table has (one parallel pass over the
+ * table). Fails with the table's problem (an infinite entry, a file
+ * changed on disk) or if the handle samples with the proxy.
+ *
+ * # Safety
+ * `bsdf` and `view` must be valid pointers.
+ */
+PbrdfResult pbrdf_bsdf_tabulated(const PbrdfBsdf *bsdf, PbrdfTabulatedView *view);
 
 /**
  * The Givens–Kostinski test of `count` row-major Mueller matrices

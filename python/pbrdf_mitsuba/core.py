@@ -13,7 +13,8 @@ RADIANCE, IMPORTANCE = 0, 1
 
 
 class _Options(ctypes.Structure):
-    _fields_ = [("alpha_sample", ctypes.c_float), ("wavelength", ctypes.c_float), ("fixed_wavelength", ctypes.c_bool),
+    _fields_ = [("alpha_sample", ctypes.c_float), ("sampling", ctypes.c_uint32), ("wavelength", ctypes.c_float),
+                ("fixed_wavelength", ctypes.c_bool),
                 ("polarized", ctypes.c_bool),
                 ("color", ctypes.c_uint32), ("precision", ctypes.c_uint32)]
 
@@ -23,7 +24,8 @@ class _Info(ctypes.Structure):
                 ("values_per_query", ctypes.c_size_t), ("read_on_demand", ctypes.c_bool), ("entries_held", ctypes.c_size_t),
                 ("bands_held", ctypes.c_size_t), ("precision", ctypes.c_uint32), ("table_bytes", ctypes.c_size_t),
                 ("convert_seconds", ctypes.c_double), ("alpha_sample", ctypes.c_float),
-                ("cosine_weight", ctypes.c_float)]
+                ("cosine_weight", ctypes.c_float), ("sampling", ctypes.c_uint32), ("tabulated_bytes", ctypes.c_size_t),
+                ("tabulated_seconds", ctypes.c_double)]
 
 
 _FP = ctypes.POINTER(ctypes.c_float)
@@ -45,8 +47,15 @@ class _TableView(ctypes.Structure):
                 ("band_weights", ctypes.POINTER(ctypes.c_double)), ("degenerate_samples", ctypes.c_size_t)]
 
 
+class _TabulatedView(ctypes.Structure):
+    _fields_ = [("n_theta_i", ctypes.c_size_t), ("n_theta_h", ctypes.c_size_t), ("n_phi", ctypes.c_size_t),
+                ("cos_edges", ctypes.POINTER(ctypes.c_double)), ("marginal", _FP), ("conditional", _FP),
+                ("density", _FP), ("cosine_weight", ctypes.c_float)]
+
+
 SPACINGS = ("uniform", "square", "irregular")
-ABI_VERSION = 4
+SAMPLINGS = ("proxy", "tabulated")
+ABI_VERSION = 5
 _lib = None
 
 
@@ -82,6 +91,7 @@ def library():
         lib.pbrdf_bsdf_bands.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.POINTER(ctypes.c_double))]
         lib.pbrdf_bsdf_table.argtypes = [ctypes.c_void_p, ctypes.POINTER(_TableView)]
         lib.pbrdf_bsdf_release_table.argtypes = [ctypes.c_void_p]
+        lib.pbrdf_bsdf_tabulated.argtypes = [ctypes.c_void_p, ctypes.POINTER(_TabulatedView)]
         lib.pbrdf_eval_batch.argtypes = [ctypes.c_void_p, ctypes.POINTER(_Batch), ctypes.c_uint32, _FP]
         _lib = lib
     return _lib
@@ -100,14 +110,17 @@ def check(code: int, what: str) -> None:
 
 class Bsdf:
     """An opened table, polarized, spectral (4 wavelengths per query) unless
-    ``wavelength`` fixes one band. ``alpha_sample`` is a roughness or "auto";
-    ``precision`` is "single" or "half". ``info`` holds the layout in memory
-    and the sampling proxy."""
+    ``wavelength`` fixes one band. ``sampling`` is "proxy" (``alpha_sample``
+    a roughness or "auto") or "tabulated"; ``precision`` is "single" or
+    "half". ``info`` holds the layout in memory and the sampling proxy."""
 
     def __init__(self, filename, wavelength: float | None = None, polarized: bool = True,
-                 alpha_sample: float | str = 0.1, precision: str = "single"):
+                 alpha_sample: float | str = 0.1, precision: str = "single", sampling: str = "proxy"):
         lib = library()
         o = lib.pbrdf_options_default()
+        if sampling not in SAMPLINGS:
+            raise ValueError(f"{filename}: sampling must be 'proxy' or 'tabulated', got {sampling!r}")
+        o.sampling = SAMPLINGS.index(sampling)
         if wavelength is not None:  # the core checks the range
             o.wavelength, o.fixed_wavelength = float(wavelength), True
         o.polarized = polarized
@@ -159,6 +172,26 @@ class Bsdf:
         finally:
             check(lib.pbrdf_bsdf_release_table(self._h), "pbrdf_bsdf_release_table")
         return grids, [SPACINGS[a.spacing] for a in v.axes], m
+
+    def tabulated(self) -> dict:
+        """The tabulated sampling distributions (built now if they are not
+        yet), copied out of the core: ``cos_edges`` (θh bin edges),
+        ``marginal`` (slice, θh bin + 1), ``conditional`` and ``density``
+        (slice, θh bin, φh bin [+ 1]), ``cosine_weight``; ``info`` is
+        refreshed (``tabulated_bytes``, ``tabulated_seconds``)."""
+        lib = library()
+        v = _TabulatedView()
+        check(lib.pbrdf_bsdf_tabulated(self._h, ctypes.byref(v)), "pbrdf_bsdf_tabulated")
+        ni, nh, nphi = v.n_theta_i, v.n_theta_h, v.n_phi
+        out = {"cos_edges": np.ctypeslib.as_array(v.cos_edges, (nh + 1,)).copy(),
+               "marginal": np.ctypeslib.as_array(v.marginal, (ni, nh + 1)).copy(),
+               "conditional": np.ctypeslib.as_array(v.conditional, (ni, nh, nphi + 1)).copy(),
+               "density": np.ctypeslib.as_array(v.density, (ni, nh, nphi)).copy(),
+               "cosine_weight": v.cosine_weight}
+        info = _Info()
+        check(lib.pbrdf_bsdf_info(self._h, ctypes.byref(info)), "pbrdf_bsdf_info")
+        self.info.update(tabulated_bytes=info.tabulated_bytes, tabulated_seconds=info.tabulated_seconds)
+        return out
 
     def eval(self, wi, wo, wavelengths=None, mode: int = RADIANCE) -> np.ndarray:
         """BSDF·cosθo for local directions wi, wo (3, n) at ``wavelengths``

@@ -127,7 +127,7 @@ pub fn sample(b: &Pbrdf, inp: &Inputs, mode: Mode, wo_out: &mut [f32], pdf_out: 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::bsdf::{Color, Options};
+    use crate::bsdf::{Color, Options, Sampling};
     use crate::storage::Precision;
     use crate::table::Table;
     use std::sync::Arc;
@@ -135,9 +135,20 @@ mod tests {
     #[test]
     fn batch_equals_single_queries() {
         let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/data/spectralon_lowres.pbsdf");
-        let options =
-            Options { alpha_sample: Some(0.2), wavelength: None, polarized: true, color: Color::Spectral, precision: Precision::Single };
-        let b = Pbrdf::new(Arc::new(Table::open(&p).unwrap()), options).unwrap();
+        for sampling in [Sampling::Proxy, Sampling::Tabulated] {
+            let options = Options {
+                alpha_sample: Some(0.2),
+                sampling,
+                wavelength: None,
+                polarized: true,
+                color: Color::Spectral,
+                precision: Precision::Single,
+            };
+            batch_equals_single_queries_with(Pbrdf::new(Arc::new(Table::open(&p).unwrap()), options).unwrap());
+        }
+    }
+
+    fn batch_equals_single_queries_with(b: Pbrdf) {
         let n = 5000;
         let r = |k: usize, i: usize| (((i * 7919 + k * 104729) % 10007) as f32 / 10007.0) * 2.0 - 1.0;
         let cols: Vec<Vec<f32>> = (0..6).map(|k| (0..n).map(|i| r(k, i) + if k % 3 == 2 { 1.0 } else { 0.0 }).collect()).collect();

@@ -8,11 +8,12 @@ use crate::mueller::{rotate_basis, stokes_basis, Rotator};
 use crate::rusinkiewicz;
 use crate::sampling::Proxy;
 use crate::shared;
+use crate::tabulated::Tabulated;
 use crate::spectral::{band_luminance_weights, band_srgb_weights};
 use crate::storage::{Layout, Precision};
 use crate::table::{validate, Table};
 use glam::DVec3;
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 
 /// What a render's colour channels are.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -34,11 +35,22 @@ pub enum Mode {
     Importance,
 }
 
+/// How directions are importance-sampled.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Sampling {
+    /// The Lambert + GGX proxy (`sampling`).
+    Proxy,
+    /// Distributions tabulated from the table (`tabulated`), built on first use.
+    Tabulated,
+}
+
 /// How a BSDF is opened.
 #[derive(Debug, Clone, Copy)]
 pub struct Options {
     /// GGX roughness of the sampling proxy; `None` fits the proxy to the table.
     pub alpha_sample: Option<f32>,
+    /// How directions are sampled.
+    pub sampling: Sampling,
     /// Render this one wavelength (nm) in every channel.
     pub wavelength: Option<f32>,
     /// Return 4×4 Mueller matrices (true) or intensities only.
@@ -54,6 +66,8 @@ pub struct Pbrdf {
     table: Arc<Table>,
     options: Options,
     proxy: Proxy,
+    /// The tabulated distributions (`Sampling::Tabulated`), built on first use.
+    tabulated: OnceLock<Arc<Tabulated>>,
     /// Per band, the weights of each colour channel (Rgb/Mono).
     band_weights: Vec<[f64; 3]>,
     warnings: Vec<String>,
@@ -130,12 +144,13 @@ impl Pbrdf {
             Color::Rgb => band_srgb_weights(&table.bands),
             Color::Mono => band_luminance_weights(&table.bands).into_iter().map(|y| [y; 3]).collect(),
         };
-        let proxy = match options.alpha_sample {
-            Some(a) => Proxy::new(a as f64),
-            None => Proxy::fit(&table)?,
+        let proxy = match (options.alpha_sample, options.sampling) {
+            (Some(a), _) => Proxy::new(a as f64),
+            (None, Sampling::Proxy) => Proxy::fit(&table)?,
+            (None, Sampling::Tabulated) => Proxy::new(0.1),
         };
         let warnings = table.warnings.clone();
-        Ok(Pbrdf { proxy, table, options, band_weights, warnings })
+        Ok(Pbrdf { proxy, tabulated: OnceLock::new(), table, options, band_weights, warnings })
     }
 
     /// What the user should know about this BSDF (implicit grids, clamped wavelength).
@@ -146,6 +161,23 @@ impl Pbrdf {
     /// The sampling proxy in use.
     pub fn proxy(&self) -> &Proxy {
         &self.proxy
+    }
+
+    /// The tabulated sampling distributions, built now if they are not yet
+    /// (shared by the BSDFs on this table). A table that cannot be read
+    /// records its error (reported by every query) and samples uniformly.
+    pub fn tabulated(&self) -> &Tabulated {
+        self.tabulated.get_or_init(|| {
+            shared::tabulated(&self.table).unwrap_or_else(|e| {
+                self.table.fail(e);
+                Arc::new(Tabulated::uniform())
+            })
+        })
+    }
+
+    /// The tabulated distributions if they have been built.
+    pub fn tabulated_if_built(&self) -> Option<&Tabulated> {
+        self.tabulated.get().map(|t| &**t)
     }
 
     /// Changes the sampling proxy (a scene parameter update; not while queries run).
@@ -292,8 +324,15 @@ impl Pbrdf {
     /// Density (solid angle) of `sample` choosing `wo` given `wi`.
     pub fn pdf(&self, wi: [f32; 3], wo: [f32; 3]) -> f32 {
         match (unit(wi), unit(wo)) {
-            (Some(wi), Some(wo)) => self.proxy.pdf(wi, wo) as f32,
+            (Some(wi), Some(wo)) => self.pdf_unit(wi, wo) as f32,
             _ => 0.0,
+        }
+    }
+
+    fn pdf_unit(&self, wi: DVec3, wo: DVec3) -> f64 {
+        match self.options.sampling {
+            Sampling::Proxy => self.proxy.pdf(wi, wo),
+            Sampling::Tabulated => self.tabulated().pdf(wi, wo),
         }
     }
 
@@ -305,11 +344,14 @@ impl Pbrdf {
         if wi.z <= 0.0 || !(s1.is_finite() && s2[0].is_finite() && s2[1].is_finite()) {
             return ([0.0; 3], 0.0);
         }
-        let wo = self.proxy.sample(wi, s1, s2);
+        let wo = match self.options.sampling {
+            Sampling::Proxy => self.proxy.sample(wi, s1, s2),
+            Sampling::Tabulated => self.tabulated().sample(wi, s1, s2),
+        };
         if !wo.is_finite() {
             return ([0.0; 3], 0.0);
         }
-        let pdf = self.proxy.pdf(wi, wo);
+        let pdf = self.pdf_unit(wi, wo);
         let wo32 = [wo.x as f32, wo.y as f32, wo.z as f32];
         if !(pdf > 0.0) {
             return (wo32, 0.0);
@@ -329,7 +371,7 @@ mod tests {
 
     fn spectralon(polarized: bool, color: Color) -> Pbrdf {
         let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/data/spectralon_lowres.pbsdf");
-        let options = Options { alpha_sample: Some(0.1), wavelength: None, polarized, color, precision: Precision::Single };
+        let options = Options { alpha_sample: Some(0.1), sampling: Sampling::Proxy, wavelength: None, polarized, color, precision: Precision::Single };
         Pbrdf::open(&p, options).unwrap()
     }
 

@@ -27,5 +27,6 @@ pub mod shared;
 pub mod spectral;
 pub mod storage;
 pub mod table;
+pub mod tabulated;
 pub mod tensor_file;
 pub mod validity;

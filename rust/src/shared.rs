@@ -7,6 +7,7 @@
 use crate::error::{Error, Result};
 use crate::storage::Layout;
 use crate::table::Table;
+use crate::tabulated::Tabulated;
 use crate::tensor_file::Identity;
 use std::path::Path;
 use std::sync::{Arc, Mutex, Weak};
@@ -60,6 +61,22 @@ pub fn in_layout(raw: &Arc<Table>, layout: Layout) -> Result<Arc<Table>> {
     Ok(t)
 }
 
+/// Tabulated sampling distributions, one per shared table.
+static TABULATED: Mutex<Vec<(Weak<Table>, Weak<Tabulated>)>> = Mutex::new(Vec::new());
+
+/// The sampling distributions of `table`, built once and shared by every
+/// BSDF on it (held weakly, like the tables).
+pub fn tabulated(table: &Arc<Table>) -> Result<Arc<Tabulated>> {
+    let mut built = TABULATED.lock().unwrap_or_else(|e| e.into_inner());
+    built.retain(|(t, d)| t.strong_count() > 0 && d.strong_count() > 0);
+    if let Some(d) = built.iter().find(|(t, _)| std::ptr::eq(t.as_ptr(), Arc::as_ptr(table))).and_then(|(_, d)| d.upgrade()) {
+        return Ok(d);
+    }
+    let d = Arc::new(Tabulated::build(table)?);
+    built.push((Arc::downgrade(table), Arc::downgrade(&d)));
+    Ok(d)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -80,6 +97,8 @@ mod tests {
         let d = in_layout(&b, m00).unwrap();
         assert!(Arc::ptr_eq(&c, &d) && !Arc::ptr_eq(&a, &c) && c.entries() == 1);
         assert!(Arc::ptr_eq(&in_layout(&a, a.layout()).unwrap(), &a));
+        let (s, t) = (tabulated(&a).unwrap(), tabulated(&b).unwrap());
+        assert!(Arc::ptr_eq(&s, &t) && !Arc::ptr_eq(&s, &tabulated(&c).unwrap()));
     }
 
     #[test]

@@ -205,6 +205,42 @@ impl Storage {
         }
     }
 
+    /// `f` applied to every node (its `node_len` consecutive elements, as
+    /// f32), in one parallel pass over the rows of `row_len` elements; the
+    /// row cache is read around, not filled. Fails on an infinite entry.
+    pub(crate) fn reduce_nodes(&self, row_len: usize, node_len: usize, f: impl Fn(&[f32]) -> f32 + Sync) -> Result<Vec<f32>, Fault> {
+        let per_row = row_len / node_len;
+        let mut out = vec![0f32; self.len() / node_len];
+        let failed = out
+            .par_chunks_mut(per_row.max(1))
+            .enumerate()
+            .map_init(Vec::new, |buf: &mut Vec<f32>, (r, o)| {
+                let row: &[f32] = match self {
+                    Storage::Cached(c) => {
+                        buf.resize(row_len, 0.0);
+                        c.read_rows(r, buf)?;
+                        buf
+                    }
+                    Storage::Single(v) => &v[r * row_len..(r + 1) * row_len],
+                    Storage::Half(v) => {
+                        buf.clear();
+                        buf.extend(v[r * row_len..(r + 1) * row_len].iter().map(|x| x.to_f32()));
+                        buf
+                    }
+                };
+                first_infinite(row, r * row_len)?;
+                for (n, o) in o.iter_mut().enumerate() {
+                    *o = f(&row[n * node_len..(n + 1) * node_len]);
+                }
+                Ok(())
+            })
+            .find_first(Result::is_err);
+        match failed {
+            Some(Err(f)) => Err(f),
+            _ => Ok(out),
+        }
+    }
+
     /// Row `r` (`row_len` elements) of a full-layout source: in place, or
     /// read into `buf`. (Half tables are converted ones, never a source.)
     fn row<'a>(&'a self, r: usize, row_len: usize, buf: &'a mut Vec<f32>) -> Result<&'a [f32], Fault> {

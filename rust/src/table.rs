@@ -217,6 +217,31 @@ impl Table {
         Ok(sum / n as f32)
     }
 
+    /// Per node (in (φd, θd, θh) order), `f` of its matrices, one per kept
+    /// band (entries not kept are 0), with the validity rules applied
+    /// (`validate`). One parallel pass over the table; a table read on
+    /// demand is read around its cache, which stays as it is.
+    pub fn reduce_nodes(&self, f: impl Fn(&mut dyn Iterator<Item = [f32; 16]>) -> f32 + Sync) -> Result<Vec<f32>> {
+        if let Some(e) = self.error() {
+            return Err(e.clone());
+        }
+        let e = self.layout.entries;
+        self.data
+            .reduce_nodes(self.strides[1], self.strides[2], |node| {
+                f(&mut node.chunks_exact(e).map(|v| {
+                    let mut m = [0f32; 16];
+                    m[..e].copy_from_slice(v);
+                    validate(m)
+                }))
+            })
+            .map_err(|f| self.describe(f))
+    }
+
+    /// Records `e` as the table's error, unless one is recorded already.
+    pub(crate) fn fail(&self, e: Error) -> Error {
+        self.error.get_or_init(|| e).clone()
+    }
+
     /// The entries as one array in memory, checked, for a copy elsewhere
     /// (e.g. a JIT backend's lookup): `Ok(None)` when they are in memory
     /// already (`entries`); otherwise read from the file now, in parallel.

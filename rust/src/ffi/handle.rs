@@ -3,7 +3,7 @@
 
 use super::result::{boundary, code_of, free_handle, guard, write_message, Fail, PbrdfResult};
 use super::PBRDF_ABI_VERSION;
-use crate::bsdf::{Color, Options, Pbrdf};
+use crate::bsdf::{Color, Options, Pbrdf, Sampling};
 use crate::sampling::Proxy;
 use crate::storage::Precision;
 use std::ffi::{c_char, CStr, CString};
@@ -32,6 +32,17 @@ pub enum PbrdfPrecision {
     Half = 1,
 }
 
+/// How a handle importance-samples directions.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PbrdfSampling {
+    /// The Lambert + GGX proxy (`alpha_sample`).
+    Proxy = 0,
+    /// Distributions tabulated from the table, conditioned on θi, built on
+    /// first use and shared by the handles on the same table.
+    Tabulated = 1,
+}
+
 /// Options of `pbrdf_bsdf_new`; start from `pbrdf_options_default()`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy)]
@@ -39,6 +50,9 @@ pub struct PbrdfOptions {
     /// GGX roughness of the sampling proxy (> 0), or 0 to fit the proxy's
     /// roughness and lobe weight to the table.
     pub alpha_sample: f32,
+    /// A `PbrdfSampling` value (with `Tabulated`, `alpha_sample` is kept
+    /// for `pbrdf_bsdf_set_sampling` but not used).
+    pub sampling: u32,
     /// With `fixed_wavelength`: render only this wavelength (nm, within
     /// 360–830; outside the table's bands the nearest band is used, with a
     /// warning); anything else is refused. Ignored otherwise.
@@ -82,6 +96,12 @@ pub struct PbrdfInfo {
     pub alpha_sample: f32,
     /// The probability of the cosine lobe (the rest is GGX).
     pub cosine_weight: f32,
+    /// The `PbrdfSampling` in use.
+    pub sampling: u32,
+    /// Bytes of the tabulated distributions (0 until built).
+    pub tabulated_bytes: usize,
+    /// Seconds their build took (negative until built).
+    pub tabulated_seconds: f64,
 }
 
 /// An opened table with its evaluation options.
@@ -110,6 +130,7 @@ pub extern "C" fn pbrdf_abi_version() -> u32 {
 pub extern "C" fn pbrdf_options_default() -> PbrdfOptions {
     PbrdfOptions {
         alpha_sample: 0.1,
+        sampling: PbrdfSampling::Proxy as u32,
         wavelength: 0.0,
         fixed_wavelength: false,
         polarized: true,
@@ -130,8 +151,14 @@ fn to_options(o: &PbrdfOptions) -> Result<Options, Fail> {
         x if x == PbrdfPrecision::Half as u32 => Precision::Half,
         p => return Err(Fail::argument(format!("unknown precision {p}"))),
     };
+    let sampling = match o.sampling {
+        x if x == PbrdfSampling::Proxy as u32 => Sampling::Proxy,
+        x if x == PbrdfSampling::Tabulated as u32 => Sampling::Tabulated,
+        s => return Err(Fail::argument(format!("unknown sampling {s}"))),
+    };
     Ok(Options {
         alpha_sample: (o.alpha_sample != 0.0).then_some(o.alpha_sample),
+        sampling,
         wavelength: o.fixed_wavelength.then_some(o.wavelength),
         polarized: o.polarized,
         color,
@@ -197,6 +224,12 @@ pub unsafe extern "C" fn pbrdf_bsdf_info(bsdf: *const PbrdfBsdf, info: *mut Pbrd
             convert_seconds: t.converted_in.unwrap_or(-1.0),
             alpha_sample: b.proxy().ggx.alpha as f32,
             cosine_weight: b.proxy().cosine_weight,
+            sampling: match b.options().sampling {
+                Sampling::Proxy => PbrdfSampling::Proxy,
+                Sampling::Tabulated => PbrdfSampling::Tabulated,
+            } as u32,
+            tabulated_bytes: b.tabulated_if_built().map_or(0, |t| t.bytes()),
+            tabulated_seconds: b.tabulated_if_built().map_or(-1.0, |t| t.build_seconds),
         };
         Ok(())
     })

@@ -24,7 +24,7 @@ pub mod table_view;
 pub mod workbench;
 
 /// Version of this C ABI; bumped on every incompatible change.
-pub const PBRDF_ABI_VERSION: u32 = 4;
+pub const PBRDF_ABI_VERSION: u32 = 5;
 
 #[cfg(test)]
 pub(crate) mod test_util {

@@ -4,7 +4,9 @@
 use super::handle::{PbrdfBsdf, PbrdfPrecision};
 use super::result::{guard, Fail, PbrdfResult};
 use crate::grid::{Axis, Spacing};
+use crate::bsdf::Sampling;
 use crate::storage::{integrate_colour, Entries};
+use crate::tabulated;
 
 /// How an axis's cell is found (`PbrdfAxis::spacing`).
 #[repr(C)]
@@ -162,6 +164,68 @@ pub unsafe extern "C" fn pbrdf_bsdf_release_table(bsdf: *const PbrdfBsdf) -> Pbr
     guard("pbrdf_bsdf_release_table", || {
         let Some(b) = bsdf.as_ref() else { return Err(Fail::null("pbrdf_bsdf_release_table")) };
         *b.copy.lock().unwrap_or_else(|e| e.into_inner()) = None;
+        Ok(())
+    })
+}
+
+/// The tabulated sampling distributions of a handle (`PbrdfSampling::Tabulated`),
+/// for another implementation of `pbrdf_sample` / `pbrdf_pdf`. Pointers stay
+/// valid while the handle lives. Layout and rules (rust/src/tabulated.rs):
+/// slice s of `n_theta_i` holds θi = (s + ½)/n_theta_i·π/2; a query's θi
+/// gives t = clamp(θi·n_theta_i/(π/2) − ½, 0, n_theta_i − 1), lower slice
+/// min(⌊t⌋, n_theta_i − 2) and upper weight t − lower. θh bin
+/// k = min(⌊n_theta_h·√(θh/(π/2))⌋, n_theta_h − 1), φh bin (φh in [−π, π)
+/// from wi's azimuth) j = min(⌊(φh + π)·n_phi/(2π)⌋, n_phi − 1).
+#[repr(C)]
+#[derive(Debug, Clone, Copy)]
+pub struct PbrdfTabulatedView {
+    /// Slices in θi.
+    pub n_theta_i: usize,
+    /// θh bins.
+    pub n_theta_h: usize,
+    /// φh bins.
+    pub n_phi: usize,
+    /// cos θh at the `n_theta_h + 1` bin edges.
+    pub cos_edges: *const f64,
+    /// Per slice, the marginal CDF over θh bins (`n_theta_h + 1` values from 0 to 1).
+    pub marginal: *const f32,
+    /// Per slice and θh bin, the conditional CDF over φh bins (`n_phi + 1` values).
+    pub conditional: *const f32,
+    /// Per slice, θh bin and φh bin, the density over the half vector's solid angle.
+    pub density: *const f32,
+    /// Probability of the cosine-weighted lobe.
+    pub cosine_weight: f32,
+}
+
+/// Fills `view` with the handle's tabulated sampling distributions, building
+/// them now if no handle on the same table has (one parallel pass over the
+/// table). Fails with the table's problem (an infinite entry, a file
+/// changed on disk) or if the handle samples with the proxy.
+///
+/// # Safety
+/// `bsdf` and `view` must be valid pointers.
+#[no_mangle]
+pub unsafe extern "C" fn pbrdf_bsdf_tabulated(bsdf: *const PbrdfBsdf, view: *mut PbrdfTabulatedView) -> PbrdfResult {
+    guard("pbrdf_bsdf_tabulated", || {
+        let (Some(b), Some(view)) = (bsdf.as_ref(), view.as_mut()) else { return Err(Fail::null("pbrdf_bsdf_tabulated")) };
+        if b.bsdf.options().sampling != Sampling::Tabulated {
+            return Err(Fail::argument("pbrdf_bsdf_tabulated: the handle samples with the proxy"));
+        }
+        let d = b.bsdf.tabulated();
+        if let Some(e) = b.bsdf.table().error() {
+            return Err(e.clone().into());
+        }
+        let v = d.view();
+        *view = PbrdfTabulatedView {
+            n_theta_i: tabulated::N_THETA_I,
+            n_theta_h: tabulated::N_THETA_H,
+            n_phi: tabulated::N_PHI,
+            cos_edges: v.cos_edges.as_ptr(),
+            marginal: v.marginal.as_ptr(),
+            conditional: v.conditional.as_ptr(),
+            density: v.density.as_ptr(),
+            cosine_weight: tabulated::COSINE_WEIGHT,
+        };
         Ok(())
     })
 }

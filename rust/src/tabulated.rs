@@ -1,0 +1,504 @@
+//! Data-driven importance sampling: distributions tabulated from the table
+//! itself, conditioned on the incident elevation θi, instead of a proxy.
+//!
+//! The domain is the half vector h, as (θh, φh) with φh measured from wi's
+//! azimuth: a reflection lobe of any width, height or shape sits at small
+//! θh whatever θi is, and retro-reflection at h ≈ wi, so one fixed grid
+//! resolves both. The θh bins are quadratic (edges (k/Nh)²·π/2, the KAIST
+//! grid's own spacing), so a lobe of roughness 0.02 spans several of them;
+//! φh bins are uniform. Within a cell the density is constant over h's
+//! solid angle.
+//!
+//! Each of `N_THETA_I` slices (θi at the slice centres) holds a piecewise-
+//! constant 2D distribution: a marginal over θh bins and a conditional over
+//! φh bins. A cell's mass is the target times the Jacobian,
+//! g(wi, wo)·cosθo·4(wi·h) (dωo/dωh = 1/(4 wi·h)), averaged over 3×3
+//! stratified points of the cell, with g the node's M00 plus its polarized
+//! energy (‖M without M00‖/√3, equal to M00 for a pure reflector) averaged
+//! over the bands, interpolated like the table. A query's θi lies between
+//! two slice centres; `sample1` picks one with the linear weights, so the
+//! pdf is that mixture. With probability `COSINE_WEIGHT` a cosine-weighted
+//! direction keeps every direction above the horizon sampled.
+//!
+//! Sampling compares the f32 CDFs with the f32 random numbers, and the
+//! densities are those of the f32 CDFs: pdf and sampling agree exactly, and
+//! so do the core and the JIT mirror (`cpp_plugin/jit_lookup.h`, held to
+//! this code by `python_tests/test_jit_path.py`: change both).
+
+use crate::error::Result;
+use crate::grid::Axis;
+use crate::rusinkiewicz::{angles, frame};
+use crate::sampling::square_to_cosine_hemisphere;
+use crate::table::Table;
+use glam::DVec3;
+use rayon::prelude::*;
+use std::f64::consts::{FRAC_1_PI, FRAC_PI_2, PI};
+
+/// θi slices (centres at (s + ½)/N·π/2).
+pub const N_THETA_I: usize = 32;
+/// θh bins (edges (k/N)²·π/2).
+pub const N_THETA_H: usize = 64;
+/// φh bins (uniform on [−π, π), relative to wi's azimuth).
+pub const N_PHI: usize = 64;
+/// Probability of the cosine-weighted lobe.
+pub const COSINE_WEIGHT: f32 = 0.05;
+/// Points per cell and axis where the target is averaged.
+const SUB: usize = 3;
+
+/// Tabulated sampling distributions of one table (`build`).
+pub struct Tabulated {
+    /// cos θh at the bin edges (N_THETA_H + 1, decreasing from 1).
+    cos_edges: Vec<f64>,
+    /// Per slice, the marginal CDF over θh bins (N_THETA_H + 1 each, 0 … 1).
+    marginal: Vec<f32>,
+    /// Per slice and θh bin, the conditional CDF over φh bins (N_PHI + 1 each).
+    conditional: Vec<f32>,
+    /// Per slice, θh bin and φh bin: the density over h's solid angle.
+    density: Vec<f32>,
+    /// Seconds the build took.
+    pub build_seconds: f64,
+}
+
+/// The arrays of a `Tabulated`, for another implementation of its
+/// sampling (the JIT mirror).
+pub struct View<'a> {
+    /// cos θh at the bin edges.
+    pub cos_edges: &'a [f64],
+    /// Marginal CDFs, slice-major.
+    pub marginal: &'a [f32],
+    /// Conditional CDFs, slice- then θh-bin-major.
+    pub conditional: &'a [f32],
+    /// Densities over h's solid angle, slice-, θh-, then φh-bin-major.
+    pub density: &'a [f32],
+}
+
+/// θh of a unit half vector (its well-conditioned form, as `rusinkiewicz`).
+#[inline]
+fn theta_of(h: DVec3) -> f64 {
+    h.truncate().length().atan2(h.z)
+}
+
+/// (cos, sin) of wi's azimuth ((1, 0) at the normal).
+#[inline]
+fn azimuth(wi: DVec3) -> (f64, f64) {
+    let r = wi.truncate().length();
+    if r > 0.0 {
+        (wi.x / r, wi.y / r)
+    } else {
+        (1.0, 0.0)
+    }
+}
+
+/// The largest k in [0, n) with cdf[k] ≤ u (cdf[0] = 0), n = cdf.len() − 1:
+/// a fixed number of steps, as in the JIT mirror.
+#[inline]
+fn search(cdf: &[f32], u: f32) -> usize {
+    let (mut base, mut len) = (0, cdf.len() - 1);
+    while len > 1 {
+        let half = len / 2;
+        if cdf[base + half] <= u {
+            base += half;
+        }
+        len -= half;
+    }
+    base
+}
+
+/// Where `u` falls in the bin `k` of `cdf`, in [0, 1].
+#[inline]
+fn remainder(cdf: &[f32], k: usize, u: f32) -> f64 {
+    let (lo, hi) = (cdf[k] as f64, cdf[k + 1] as f64);
+    // hi = lo only for u ≥ 1 past trailing empty bins (outside [0, 1)).
+    if hi > lo {
+        ((u as f64 - lo) / (hi - lo)).clamp(0.0, 1.0)
+    } else {
+        0.0
+    }
+}
+
+/// A CDF (n + 1 values, 0 … 1, rounded to f32) of non-negative masses; uniform when they sum to 0.
+fn cdf(masses: &[f64]) -> Vec<f32> {
+    let total: f64 = masses.iter().sum();
+    let n = masses.len();
+    let mut out = Vec::with_capacity(n + 1);
+    let mut acc = 0.0;
+    out.push(0.0);
+    for (k, m) in masses.iter().enumerate() {
+        acc += m;
+        out.push(if k + 1 == n { 1.0 } else if total > 0.0 { (acc / total) as f32 } else { ((k + 1) as f64 / n as f64) as f32 });
+    }
+    out
+}
+
+/// cos θh at the bin edges (k/N)²·π/2.
+fn cos_edges() -> Vec<f64> {
+    (0..=N_THETA_H).map(|k| (FRAC_PI_2 * (k as f64 / N_THETA_H as f64).powi(2)).cos()).collect()
+}
+
+/// Cell masses of the uniform distribution over h's hemisphere.
+fn uniform_masses(cos_edges: &[f64]) -> Vec<f64> {
+    let dphi = 2.0 * PI / N_PHI as f64;
+    (0..N_THETA_H * N_PHI).map(|i| (cos_edges[i / N_PHI] - cos_edges[i / N_PHI + 1]) * dphi).collect()
+}
+
+/// One slice's marginal CDF, conditional CDFs and densities from its cell masses.
+fn distributions(cos_edges: &[f64], masses: &[f64]) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let dphi = 2.0 * PI / N_PHI as f64;
+    let rows: Vec<f64> = masses.chunks(N_PHI).map(|r| r.iter().sum()).collect();
+    let marginal = cdf(&rows);
+    let mut conditional = Vec::with_capacity(N_THETA_H * (N_PHI + 1));
+    let mut density = Vec::with_capacity(N_THETA_H * N_PHI);
+    for k in 0..N_THETA_H {
+        let c = cdf(&masses[k * N_PHI..(k + 1) * N_PHI]);
+        // The probabilities the f32 CDFs give, so that pdf and sampling agree.
+        let p_row = marginal[k + 1] as f64 - marginal[k] as f64;
+        let solid_angle = (cos_edges[k] - cos_edges[k + 1]) * dphi;
+        for j in 0..N_PHI {
+            density.push((p_row * (c[j + 1] as f64 - c[j] as f64) / solid_angle) as f32);
+        }
+        conditional.extend(c);
+    }
+    (marginal, conditional, density)
+}
+
+/// Trilinear interpolation of per-node values `g` on the table's grids
+/// (the lookup's rule, `Table::corners`).
+struct NodeGrid<'a> {
+    axes: [&'a Axis; 3],
+    g: Vec<f32>,
+}
+
+impl NodeGrid<'_> {
+    fn at(&self, x: [f64; 3]) -> f64 {
+        let cells: [_; 3] = std::array::from_fn(|k| self.axes[k].locate(x[k]));
+        let n: [usize; 3] = std::array::from_fn(|k| self.axes[k].len());
+        let mut v = 0.0;
+        for c in 0..8 {
+            let mut idx = 0;
+            let mut w = 1.0;
+            for k in 0..3 {
+                let upper = (c >> (2 - k)) & 1 == 1;
+                let i = cells[k].index + (upper && n[k] > 1) as usize;
+                idx = idx * n[k] + i;
+                w *= if upper { cells[k].t } else { 1.0 - cells[k].t };
+            }
+            v += w * self.g[idx] as f64;
+        }
+        v
+    }
+}
+
+impl Tabulated {
+    /// Tabulates the distributions of `table` (in whichever layout it is
+    /// held): one parallel pass over its nodes, then the slices in parallel.
+    pub fn build(table: &Table) -> Result<Tabulated> {
+        let start = std::time::Instant::now();
+        let g = table.reduce_nodes(|mats| {
+            let (mut sum, mut n) = (0.0f64, 0usize);
+            for m in mats {
+                let rest: f64 = m[1..].iter().map(|&x| (x as f64) * (x as f64)).sum();
+                sum += 0.5 * (m[0] as f64 + (rest / 3.0).sqrt());
+                n += 1;
+            }
+            (sum / n.max(1) as f64) as f32
+        })?;
+        let grid = NodeGrid { axes: [&table.phi_d, &table.theta_d, &table.theta_h], g };
+        let cos_edges = cos_edges();
+        let slices: Vec<(Vec<f32>, Vec<f32>, Vec<f32>)> =
+            (0..N_THETA_I).into_par_iter().map(|s| Self::slice(&grid, &cos_edges, s)).collect();
+        let mut t = Tabulated {
+            cos_edges,
+            marginal: Vec::with_capacity(N_THETA_I * (N_THETA_H + 1)),
+            conditional: Vec::with_capacity(N_THETA_I * N_THETA_H * (N_PHI + 1)),
+            density: Vec::with_capacity(N_THETA_I * N_THETA_H * N_PHI),
+            build_seconds: 0.0,
+        };
+        for (m, c, d) in slices {
+            t.marginal.extend(m);
+            t.conditional.extend(c);
+            t.density.extend(d);
+        }
+        t.build_seconds = start.elapsed().as_secs_f64();
+        Ok(t)
+    }
+
+    /// The CDFs and densities of slice `s`.
+    fn slice(grid: &NodeGrid, cos_edges: &[f64], s: usize) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let theta_i = (s as f64 + 0.5) / N_THETA_I as f64 * FRAC_PI_2;
+        let wi = DVec3::new(theta_i.sin(), 0.0, theta_i.cos());
+        let dphi = 2.0 * PI / N_PHI as f64;
+        let mut masses = vec![0.0f64; N_THETA_H * N_PHI];
+        for k in 0..N_THETA_H {
+            let (c0, c1) = (cos_edges[k], cos_edges[k + 1]);
+            let solid_angle = (c0 - c1) * dphi;
+            for j in 0..N_PHI {
+                let mut sum = 0.0;
+                for a in 0..SUB {
+                    let cos_t = c0 + (a as f64 + 0.5) / SUB as f64 * (c1 - c0);
+                    let sin_t = (1.0 - cos_t * cos_t).max(0.0).sqrt();
+                    for b in 0..SUB {
+                        let phi = -PI + (j as f64 + (b as f64 + 0.5) / SUB as f64) * dphi;
+                        let h = DVec3::new(sin_t * phi.cos(), sin_t * phi.sin(), cos_t);
+                        let wo = h * (2.0 * wi.dot(h)) - wi;
+                        if wo.z > 0.0 {
+                            // Camera paths' convention: light arrives along −wo.
+                            let a = angles(wo, wi, &frame(wo, wi, 0.0));
+                            let value = grid.at([a.phi_d, a.theta_d, a.theta_h]).max(0.0);
+                            sum += value * wo.z * 4.0 * wi.dot(h);
+                        }
+                    }
+                }
+                masses[k * N_PHI + j] = sum / (SUB * SUB) as f64 * solid_angle;
+            }
+        }
+        if masses.iter().all(|&m| !(m > 0.0)) {
+            // Nothing reflected at this θi: uniform over h's hemisphere.
+            masses = uniform_masses(cos_edges);
+        }
+        distributions(cos_edges, &masses)
+    }
+
+    /// A uniform distribution over h's hemisphere in every slice (what a
+    /// table that cannot be read samples while its error is reported).
+    pub fn uniform() -> Tabulated {
+        let cos_edges = cos_edges();
+        let (m, c, d) = distributions(&cos_edges, &uniform_masses(&cos_edges));
+        Tabulated { marginal: m.repeat(N_THETA_I), conditional: c.repeat(N_THETA_I), density: d.repeat(N_THETA_I), cos_edges, build_seconds: 0.0 }
+    }
+
+    /// Bytes the distributions occupy.
+    pub fn bytes(&self) -> usize {
+        8 * self.cos_edges.len() + 4 * (self.marginal.len() + self.conditional.len() + self.density.len())
+    }
+
+    /// The arrays, for the JIT mirror.
+    pub fn view(&self) -> View<'_> {
+        View { cos_edges: &self.cos_edges, marginal: &self.marginal, conditional: &self.conditional, density: &self.density }
+    }
+
+    /// The two slices around wi's θi and the weight of the upper one.
+    #[inline]
+    fn slices(wi: DVec3) -> (usize, f64) {
+        let t = (theta_of(wi) * (N_THETA_I as f64 / FRAC_PI_2) - 0.5).clamp(0.0, (N_THETA_I - 1) as f64);
+        let lo = (t.floor() as usize).min(N_THETA_I - 2);
+        (lo, t - lo as f64)
+    }
+
+    /// The density over h's solid angle in slice `s` at h.
+    #[inline]
+    fn density_at(&self, s: usize, k: usize, j: usize) -> f64 {
+        self.density[(s * N_THETA_H + k) * N_PHI + j] as f64
+    }
+
+    /// The (θh, φh) bin of the unit half vector `h` for `wi`.
+    #[inline]
+    fn bin(wi: DVec3, h: DVec3) -> (usize, usize) {
+        let k = ((theta_of(h) * (1.0 / FRAC_PI_2)).sqrt() * N_THETA_H as f64).floor() as usize;
+        let (c, s) = azimuth(wi);
+        let phi = (h.y * c - h.x * s).atan2(h.x * c + h.y * s);
+        let j = ((phi + PI) * (N_PHI as f64 / (2.0 * PI))).floor() as usize;
+        (k.min(N_THETA_H - 1), j.min(N_PHI - 1))
+    }
+
+    /// Density (solid angle) of `sample` choosing `wo` given unit `wi`
+    /// (0 below the horizon).
+    pub fn pdf(&self, wi: DVec3, wo: DVec3) -> f64 {
+        if wi.z <= 0.0 || wo.z <= 0.0 {
+            return 0.0;
+        }
+        let h = (wi + wo).normalize();
+        let (k, j) = Self::bin(wi, h);
+        let (s, f) = Self::slices(wi);
+        let d = (1.0 - f) * self.density_at(s, k, j) + f * self.density_at(s + 1, k, j);
+        let w = COSINE_WEIGHT as f64;
+        w * wo.z * FRAC_1_PI + (1.0 - w) * d / (4.0 * wo.dot(h))
+    }
+
+    /// A direction for unit `wi` (above the horizon); may lie below the
+    /// horizon (then its pdf is 0).
+    pub fn sample(&self, wi: DVec3, s1: f32, s2: [f32; 2]) -> DVec3 {
+        if s1 < COSINE_WEIGHT {
+            return square_to_cosine_hemisphere([s2[0] as f64, s2[1] as f64]);
+        }
+        let (lo, f) = Self::slices(wi);
+        let w = COSINE_WEIGHT as f64;
+        let s = if (s1 as f64 - w) / (1.0 - w) < f { lo + 1 } else { lo };
+        let marginal = &self.marginal[s * (N_THETA_H + 1)..(s + 1) * (N_THETA_H + 1)];
+        let k = search(marginal, s2[0]);
+        let conditional = &self.conditional[(s * N_THETA_H + k) * (N_PHI + 1)..(s * N_THETA_H + k + 1) * (N_PHI + 1)];
+        let j = search(conditional, s2[1]);
+        let (c0, c1) = (self.cos_edges[k], self.cos_edges[k + 1]);
+        let cos_t = c0 + remainder(marginal, k, s2[0]) * (c1 - c0);
+        let sin_t = (1.0 - cos_t * cos_t).max(0.0).sqrt();
+        let phi = -PI + (j as f64 + remainder(conditional, j, s2[1])) * (2.0 * PI / N_PHI as f64);
+        let (sp, cp) = phi.sin_cos();
+        let (c, s) = azimuth(wi);
+        let (x, y) = (sin_t * cp, sin_t * sp);
+        let h = DVec3::new(x * c - y * s, x * s + y * c, cos_t);
+        h * (2.0 * wi.dot(h)) - wi
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::grid::TableAxis;
+    use crate::sampling::Ggx;
+    use proptest::prelude::*;
+
+    /// A table c + s·D_α(θh) (+ a retro-reflective lobe r·exp(−θd²/w²) when r > 0) on KAIST grids.
+    fn lobe_table(alpha: f64, c: f32, s: f32, r: f32) -> Table {
+        let (phi, td, th) =
+            (TableAxis::PhiD.implicit(16).unwrap(), TableAxis::ThetaD.implicit(24).unwrap(), TableAxis::ThetaH.implicit(48).unwrap());
+        let bands = Axis::new(vec![500.0, 600.0]).unwrap();
+        let mut v = Vec::new();
+        for _ in phi.values() {
+            for &d in td.values() {
+                for &h in th.values() {
+                    let spec = Ggx { alpha }.d(DVec3::new(h.sin(), 0.0, h.cos()));
+                    let retro = (-(d * d) / (0.15f64 * 0.15)).exp();
+                    for _ in 0..2 {
+                        v.push(c + s * spec as f32 + r * retro as f32);
+                        v.extend([0.0; 15]);
+                    }
+                }
+            }
+        }
+        Table::from_vec(phi, td, th, bands, v).unwrap()
+    }
+
+    fn rng(seed: u64) -> impl FnMut() -> f32 {
+        let mut state = seed;
+        move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 40) as f32 / (1u64 << 24) as f32
+        }
+    }
+
+    /// ∫ pdf dωo over the upper hemisphere, by Monte Carlo with the
+    /// sampler's own samples is circular; integrate on a fine midpoint grid
+    /// in (t, φ) with cosθ = 1 − t² instead (resolves lobes at the normal).
+    fn integrate(f: impl Fn(DVec3) -> f64) -> f64 {
+        let n = 1000;
+        let mut sum = 0.0;
+        for i in 0..n {
+            let t = (i as f64 + 0.5) / n as f64;
+            let z = 1.0 - t * t;
+            let r = (1.0 - z * z).sqrt();
+            for j in 0..n {
+                let p = 2.0 * PI * (j as f64 + 0.5) / n as f64;
+                sum += 2.0 * t * f(DVec3::new(r * p.cos(), r * p.sin(), z));
+            }
+        }
+        sum * 2.0 * PI / (n * n) as f64
+    }
+
+    #[test]
+    fn pdf_integrates_to_what_sampling_keeps() {
+        for table in [lobe_table(0.05, 0.05, 0.25, 0.0), lobe_table(0.3, 0.2, 0.0, 1.0)] {
+            let t = Tabulated::build(&table).unwrap();
+            for wi in [DVec3::new(0.1, 0.0, 1.0).normalize(), DVec3::new(0.6, 0.3, 0.6).normalize(), DVec3::new(-0.95, 0.0, 0.2).normalize()] {
+                let total = integrate(|wo| t.pdf(wi, wo));
+                let (n, mut u, mut lost) = (400_000, rng(7), 0usize);
+                for _ in 0..n {
+                    lost += (t.sample(wi, u(), [u(), u()]).z <= 0.0) as usize;
+                }
+                let kept = 1.0 - lost as f64 / n as f64;
+                assert!((total - kept).abs() < 5e-3, "wi {wi}: pdf integrates to {total}, sampling keeps {kept}");
+            }
+        }
+    }
+
+    /// Sample histograms against the pdf integrated over the same cells.
+    #[test]
+    fn samples_follow_the_pdf() {
+        let t = Tabulated::build(&lobe_table(0.1, 0.05, 0.25, 0.5)).unwrap();
+        let wi = DVec3::new(0.5, -0.2, 0.8).normalize();
+        // Cells in (cosθo, φo): 24 × 48.
+        let (nz, np) = (24, 48);
+        let cell = |w: DVec3| {
+            let z = ((w.z * nz as f64) as usize).min(nz - 1);
+            let p = (((w.y.atan2(w.x) + PI) / (2.0 * PI) * np as f64) as usize).min(np - 1);
+            z * np + p
+        };
+        let n = 2_000_000;
+        let mut hist = vec![0.0f64; nz * np];
+        let mut u = rng(11);
+        for _ in 0..n {
+            let wo = t.sample(wi, u(), [u(), u()]);
+            if wo.z > 0.0 {
+                hist[cell(wo)] += 1.0 / n as f64;
+            }
+        }
+        let mut expect = vec![0.0f64; nz * np];
+        let m = 16;
+        for iz in 0..nz * m {
+            let z = (iz as f64 + 0.5) / (nz * m) as f64;
+            let r = (1.0 - z * z).sqrt();
+            for ip in 0..np * m {
+                let p = -PI + 2.0 * PI * (ip as f64 + 0.5) / (np * m) as f64;
+                let w = DVec3::new(r * p.cos(), r * p.sin(), z);
+                expect[cell(w)] += t.pdf(wi, w) * (2.0 * PI / (nz * np * m * m) as f64);
+            }
+        }
+        for (k, (h, e)) in hist.iter().zip(&expect).enumerate() {
+            // Binomial noise (4σ) plus the quadrature's error.
+            let sigma = (e / n as f64).sqrt();
+            assert!((h - e).abs() <= 4.0 * sigma + 0.02 * e + 1e-6, "cell {k}: sampled {h}, pdf {e}");
+        }
+    }
+
+    #[test]
+    fn the_lobe_is_where_the_table_reflects() {
+        // A sharp GGX lobe: most samples land within a few α of the mirror direction.
+        let t = Tabulated::build(&lobe_table(0.02, 0.001, 0.25, 0.0)).unwrap();
+        let mut u = rng(3);
+        for theta_i in [0.2f64, 0.7, 1.2] {
+            let wi = DVec3::new(theta_i.sin(), 0.0, theta_i.cos());
+            let mirror = DVec3::new(-wi.x, 0.0, wi.z);
+            let near = (0..10_000).filter(|_| t.sample(wi, u(), [u(), u()]).dot(mirror) > (0.1f64).cos()).count();
+            assert!(near > 8_000, "θi {theta_i}: {near} of 10000 samples within 0.1 rad of the mirror");
+        }
+        // Retro-reflection: samples gather around wi (a cosine lobe would put
+        // about 9 % there; the lobe holds about 60 % of the reflected energy).
+        let t = Tabulated::build(&lobe_table(0.3, 0.01, 0.0, 1.0)).unwrap();
+        let wi = DVec3::new(0.7f64.sin(), 0.0, 0.7f64.cos());
+        let near = (0..10_000).filter(|_| t.sample(wi, u(), [u(), u()]).dot(wi) > (0.3f64).cos()).count();
+        assert!(near > 4_500, "retro: {near} of 10000 samples within 0.3 rad of wi");
+    }
+
+    #[test]
+    fn zero_tables_sample_uniformly_and_cdfs_end_at_one() {
+        let t = Tabulated::build(&lobe_table(0.1, 0.0, 0.0, 0.0)).unwrap();
+        let u = Tabulated::uniform();
+        assert_eq!(t.density, u.density);
+        for c in t.marginal.chunks(N_THETA_H + 1).chain(t.conditional.chunks(N_PHI + 1)) {
+            assert!(c[0] == 0.0 && c[c.len() - 1] == 1.0 && c.windows(2).all(|w| w[0] <= w[1]));
+        }
+        assert_eq!(t.bytes(), 8 * 65 + 4 * (32 * 65 + 32 * 64 * 65 + 32 * 64 * 64));
+    }
+
+    #[test]
+    fn search_finds_the_bin() {
+        let c = [0.0f32, 0.25, 0.25, 0.5, 1.0];
+        assert_eq!([0.0f32, 0.1, 0.25, 0.3, 0.5, 0.99].map(|u| search(&c, u)), [0, 0, 2, 2, 3, 3]);
+    }
+
+    proptest! {
+        /// Every sample above the horizon has a positive pdf, and the pdf
+        /// at the sampled direction is the sampled bin's.
+        #[test]
+        fn samples_have_positive_pdf(s1 in 0.0f32..1.0, u in 0.0f32..1.0, v in 0.0f32..1.0, x in -0.95f64..0.95, y in -0.3f64..0.3) {
+            thread_local! { static T: Tabulated = Tabulated::build(&lobe_table(0.05, 0.05, 0.25, 0.2)).unwrap(); }
+            let wi = DVec3::new(x, y, 1.0 - x * x).normalize();
+            T.with(|t| {
+                let wo = t.sample(wi, s1, [u, v]);
+                prop_assert!((wo.length() - 1.0).abs() < 1e-9);
+                if wo.z > 1e-9 { prop_assert!(t.pdf(wi, wo) > 0.0); }
+                Ok(())
+            })?;
+        }
+    }
+}
