@@ -460,7 +460,9 @@ private:
         Float64 g = dr::sqrt(theta_of(h) * (1.0 / (0.5 * dr::Pi<double>))) * (double) T.nh;
         UInt32 k = UInt32(dr::minimum(dr::floor(g), (double) (T.nh - 1)));
         auto [c, s] = azimuth(wi);
-        Float64 phi = dr::atan2(h.y() * c - h.x() * s, h.x() * c + h.y() * s);
+        // Signed zeros made +0, as in the core (atan2 then agrees).
+        Float64 py = h.y() * c - h.x() * s, px = h.x() * c + h.y() * s;
+        Float64 phi = dr::atan2(dr::select(py == 0.0, 0.0, py), dr::select(px == 0.0, 0.0, px));
         Float64 gj = (phi + dr::Pi<double>) * ((double) T.nphi / (2.0 * dr::Pi<double>));
         UInt32 j = UInt32(dr::minimum(dr::floor(gj), (double) (T.nphi - 1)));
         auto [lo, f] = tab_slices(wi);

@@ -55,13 +55,15 @@ def tables(tmp_path_factory) -> dict[str, pathlib.Path]:
     """'spectralon': the real table with its implicit grids written in
     (readable by the built-in); 'specular': a synthetic gold-like table with
     strong diattenuation and retardance (α = 0.15); 'sharp': the same with
-    α = 0.02; 'spectralon_gridless': the shipped file."""
+    α = 0.02; 'layered': two GGX lobes and a retro-reflective one
+    (`synthetic.layered_table`); 'spectralon_gridless': the shipped file."""
     d = tmp_path_factory.mktemp("tables")
     explicit_grids(SPECTRALON, d / "spectralon.pbsdf")
     synthetic.specular_table(d / "specular.pbsdf")
     synthetic.specular_table(d / "sharp.pbsdf", alpha=0.02, shape=(24, 16, 48))
+    synthetic.layered_table(d / "layered.pbsdf")
     return {"spectralon": d / "spectralon.pbsdf", "specular": d / "specular.pbsdf", "sharp": d / "sharp.pbsdf",
-            "spectralon_gridless": SPECTRALON}
+            "layered": d / "layered.pbsdf", "spectralon_gridless": SPECTRALON}
 
 
 def jit_interaction(wi, wl):

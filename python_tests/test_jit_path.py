@@ -19,6 +19,7 @@ CONFIGS = {
     "spectralon": ("spectralon", {"alpha_sample": 0.3}),
     "specular auto": ("specular", {"alpha_sample": "auto"}),
     "specular half 532nm": ("specular", {"alpha_sample": 0.05, "precision": "half", "wavelength": 532.0}),
+    "sharp tabulated": ("sharp", {"sampling": "tabulated"}),
 }
 
 

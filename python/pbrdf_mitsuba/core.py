@@ -93,6 +93,8 @@ def library():
         lib.pbrdf_bsdf_release_table.argtypes = [ctypes.c_void_p]
         lib.pbrdf_bsdf_tabulated.argtypes = [ctypes.c_void_p, ctypes.POINTER(_TabulatedView)]
         lib.pbrdf_eval_batch.argtypes = [ctypes.c_void_p, ctypes.POINTER(_Batch), ctypes.c_uint32, _FP]
+        lib.pbrdf_pdf_batch.argtypes = [ctypes.c_void_p, ctypes.POINTER(_Batch), _FP]
+        lib.pbrdf_sample_batch.argtypes = [ctypes.c_void_p, ctypes.POINTER(_Batch), ctypes.c_uint32, _FP, _FP, _FP]
         _lib = lib
     return _lib
 
@@ -214,3 +216,42 @@ class Bsdf:
         check(library().pbrdf_eval_batch(self._h, ctypes.byref(q), mode, out.ctypes.data_as(_FP)), "pbrdf_eval_batch")
         ch = self.values_per_query // (16 if self.polarized else 1)
         return out.T.reshape((n, 4, 4, ch) if self.polarized else (n, ch))
+
+    def pdf(self, wi, wo) -> np.ndarray:
+        """Density (solid angle) of ``sample`` choosing wo given wi, (3, n) each: (n,)."""
+        wi = np.ascontiguousarray(wi, np.float32)
+        wo = np.ascontiguousarray(wo, np.float32)
+        q = _Batch()
+        q.n = wi.shape[1]
+        wl = np.full(q.n, 550.0, np.float32)  # not read, but spectral batches carry them
+        for k in range(3):
+            q.wi[k] = wi[k].ctypes.data_as(_FP)
+            q.wo[k] = wo[k].ctypes.data_as(_FP)
+        for k in range(4):
+            q.wavelengths[k] = wl.ctypes.data_as(_FP)
+        out = np.empty(q.n, np.float32)
+        check(library().pbrdf_pdf_batch(self._h, ctypes.byref(q), out.ctypes.data_as(_FP)), "pbrdf_pdf_batch")
+        return out
+
+    def sample(self, wi, sample1, sample2, wavelengths=None, mode: int = RADIANCE):
+        """Sampled directions for wi (3, n) from random numbers sample1 (n,)
+        and sample2 (2, n): (wo (3, n), pdf (n,), weight as ``eval``'s values)."""
+        wi = np.ascontiguousarray(wi, np.float32)
+        s1 = np.ascontiguousarray(sample1, np.float32)
+        s2 = np.ascontiguousarray(sample2, np.float32)
+        n = wi.shape[1]
+        wl = np.ascontiguousarray(np.broadcast_to(550.0 if wavelengths is None else wavelengths, (4, n)), np.float32)
+        q = _Batch()
+        q.n = n
+        for k in range(3):
+            q.wi[k] = wi[k].ctypes.data_as(_FP)
+        for k in range(4):
+            q.wavelengths[k] = wl[k].ctypes.data_as(_FP)
+        q.sample1 = s1.ctypes.data_as(_FP)
+        q.sample2[0], q.sample2[1] = s2[0].ctypes.data_as(_FP), s2[1].ctypes.data_as(_FP)
+        wo, pdf = np.empty((3, n), np.float32), np.empty(n, np.float32)
+        out = np.empty((self.values_per_query, n), np.float32)
+        check(library().pbrdf_sample_batch(self._h, ctypes.byref(q), mode, wo.ctypes.data_as(_FP),
+                                           pdf.ctypes.data_as(_FP), out.ctypes.data_as(_FP)), "pbrdf_sample_batch")
+        ch = self.values_per_query // (16 if self.polarized else 1)
+        return wo, pdf, out.T.reshape((n, 4, 4, ch) if self.polarized else (n, ch))

@@ -39,20 +39,33 @@ def fresnel_mueller(theta: np.ndarray, eta: complex) -> np.ndarray:
     return m
 
 
-def specular_table(path, alpha: float = 0.15, kd: float = 0.05, shape=(24, 16, 32), ior=GOLD_IOR) -> None:
+def specular_table(path, alpha: float = 0.15, kd: float = 0.05, shape=(24, 16, 32), ior=GOLD_IOR,
+                   lobes=None, retro: float = 0.0, retro_width: float = 0.1) -> None:
     """Writes a table on the KAIST grids (explicit grid fields): GGX lobe of
     roughness ``alpha`` times the Fresnel matrix at θd, plus a diffuse term
     ``kd/π`` (depolarizing), with a weak φd-dependent polarizance so that the
-    table is not bilaterally symmetric."""
+    table is not bilaterally symmetric. ``lobes``, pairs (roughness, weight),
+    replaces the one lobe by a weighted sum of GGX lobes; ``retro`` adds a
+    depolarizing retro-reflective lobe ``retro·exp(−(θd/retro_width)²)``
+    (peaked at wo = wi): shapes that no single GGX lobe follows."""
     phi_d, theta_d, theta_h = tensor_file.kaist_grids(*shape)
     P, TD, TH = np.meshgrid(phi_d.astype(float), theta_d.astype(float), theta_h.astype(float), indexing="ij")
-    a2 = alpha * alpha
-    d = a2 / (np.pi * (np.cos(TH) ** 2 * (a2 - 1) + 1) ** 2)
+    d = 0.0
+    for a, w in lobes or [(alpha, 1.0)]:
+        a2 = a * a
+        d = d + w * a2 / (np.pi * (np.cos(TH) ** 2 * (a2 - 1) + 1) ** 2)
     spec = d / (4 * np.maximum(np.cos(TD), 0.05) ** 2)
     m = np.zeros(shape + (len(ior), 4, 4))
     for k, eta in enumerate(ior):
         m[..., k, :, :] = spec[..., None, None] * fresnel_mueller(TD, eta)
-        m[..., k, 0, 0] += kd / np.pi
+        m[..., k, 0, 0] += kd / np.pi + retro * np.exp(-((TD / retro_width) ** 2))
         m[..., k, 0, 1] += 0.2 * kd / np.pi * np.sin(P)
     tensor_file.write(path, {"phi_d": phi_d[None], "theta_d": theta_d[None], "theta_h": theta_h[None],
                              "wvls": BANDS.copy(), "M": m.astype(np.float32)})
+
+
+def layered_table(path, shape=(24, 32, 48)) -> None:
+    """A gold-like conductor whose reflection no GGX lobe follows: a sharp
+    lobe (α 0.03, 60 %) over a broad one (α 0.3, 40 %), plus a
+    retro-reflective lobe (θd width 0.1 rad) and a weak diffuse term."""
+    specular_table(path, kd=0.02, shape=shape, lobes=[(0.03, 0.6), (0.3, 0.4)], retro=0.3)

@@ -295,7 +295,10 @@ impl Tabulated {
     fn bin(wi: DVec3, h: DVec3) -> (usize, usize) {
         let k = ((theta_of(h) * (1.0 / FRAC_PI_2)).sqrt() * N_THETA_H as f64).floor() as usize;
         let (c, s) = azimuth(wi);
-        let phi = (h.y * c - h.x * s).atan2(h.x * c + h.y * s);
+        // Signed zeros made +0: atan2 then agrees on every implementation
+        // (h = n exactly, or wo in wi's plane of incidence).
+        let plus = |x: f64| if x == 0.0 { 0.0 } else { x };
+        let phi = plus(h.y * c - h.x * s).atan2(plus(h.x * c + h.y * s));
         let j = ((phi + PI) * (N_PHI as f64 / (2.0 * PI))).floor() as usize;
         (k.min(N_THETA_H - 1), j.min(N_PHI - 1))
     }
