@@ -208,9 +208,14 @@ impl Storage {
     /// `f` applied to every node (its `node_len` consecutive elements, as
     /// f32), in one parallel pass over the rows of `row_len` elements; the
     /// row cache is read around, not filled. Fails on an infinite entry.
-    pub(crate) fn reduce_nodes(&self, row_len: usize, node_len: usize, f: impl Fn(&[f32]) -> f32 + Sync) -> Result<Vec<f32>, Fault> {
+    pub(crate) fn reduce_nodes<T: Copy + Default + Send>(
+        &self,
+        row_len: usize,
+        node_len: usize,
+        f: impl Fn(&[f32]) -> T + Sync,
+    ) -> Result<Vec<T>, Fault> {
         let per_row = row_len / node_len;
-        let mut out = vec![0f32; self.len() / node_len];
+        let mut out = vec![T::default(); self.len() / node_len];
         let failed = out
             .par_chunks_mut(per_row.max(1))
             .enumerate()

@@ -221,7 +221,7 @@ impl Table {
     /// band (entries not kept are 0), with the validity rules applied
     /// (`validate`). One parallel pass over the table; a table read on
     /// demand is read around its cache, which stays as it is.
-    pub fn reduce_nodes(&self, f: impl Fn(&mut dyn Iterator<Item = [f32; 16]>) -> f32 + Sync) -> Result<Vec<f32>> {
+    pub fn reduce_nodes<T: Copy + Default + Send>(&self, f: impl Fn(&mut dyn Iterator<Item = [f32; 16]>) -> T + Sync) -> Result<Vec<T>> {
         if let Some(e) = self.error() {
             return Err(e.clone());
         }

@@ -5,20 +5,25 @@
 //! azimuth: a reflection lobe of any width, height or shape sits at small
 //! θh whatever θi is, and retro-reflection at h ≈ wi, so one fixed grid
 //! resolves both. The θh bins are quadratic (edges (k/Nh)²·π/2, the KAIST
-//! grid's own spacing), so a lobe of roughness 0.02 spans several of them;
+//! grid's own spacing), so a lobe of roughness 0.02 spans a dozen of them;
 //! φh bins are uniform. Within a cell the density is constant over h's
 //! solid angle.
 //!
 //! Each of `N_THETA_I` slices (θi at the slice centres) holds a piecewise-
 //! constant 2D distribution: a marginal over θh bins and a conditional over
 //! φh bins. A cell's mass is the target times the Jacobian,
-//! g(wi, wo)·cosθo·4(wi·h) (dωo/dωh = 1/(4 wi·h)), averaged over 3×3
-//! stratified points of the cell, with g the node's M00 plus its polarized
-//! energy (‖M without M00‖/√3, equal to M00 for a pure reflector) averaged
-//! over the bands, interpolated like the table. A query's θi lies between
-//! two slice centres; `sample1` picks one with the linear weights, so the
-//! pdf is that mixture. With probability `COSINE_WEIGHT` a cosine-weighted
-//! direction keeps every direction above the horizon sampled.
+//! target(wi, wo)·cosθo·4(wi·h) (dωo/dωh = 1/(4 wi·h)), summed over 3×3
+//! stratified points of the cell. The target gives intensity and
+//! polarization equal effort: M00 and the polarized energy ‖M without
+//! M00‖/√3 (equal to M00 for a pure reflector), band averages interpolated
+//! like the table, each divided by its directional albedo at that θi — so a
+//! weakly polarizing table's s1..s3 are not under-sampled. With probability
+//! `COSINE_WEIGHT` a cosine-weighted direction keeps every direction above
+//! the horizon sampled; the tabulated part samples only what that lobe
+//! leaves (the target less the lobe's share, clamped at 0), so that the
+//! mixture, not the tabulated part alone, follows the target. A query's θi
+//! lies between two slice centres; `sample1` picks one with the linear
+//! weights, so the pdf is that mixture.
 //!
 //! Sampling compares the f32 CDFs with the f32 random numbers, and the
 //! densities are those of the f32 CDFs: pdf and sampling agree exactly, and
@@ -37,7 +42,7 @@ use std::f64::consts::{FRAC_1_PI, FRAC_PI_2, PI};
 /// θi slices (centres at (s + ½)/N·π/2).
 pub const N_THETA_I: usize = 32;
 /// θh bins (edges (k/N)²·π/2).
-pub const N_THETA_H: usize = 64;
+pub const N_THETA_H: usize = 128;
 /// φh bins (uniform on [−π, π), relative to wi's azimuth).
 pub const N_PHI: usize = 64;
 /// Probability of the cosine-weighted lobe.
@@ -165,14 +170,15 @@ fn distributions(cos_edges: &[f64], masses: &[f64]) -> (Vec<f32>, Vec<f32>, Vec<
 /// (the lookup's rule, `Table::corners`).
 struct NodeGrid<'a> {
     axes: [&'a Axis; 3],
-    g: Vec<f32>,
+    /// Per node: M00 and the polarized energy.
+    g: Vec<[f32; 2]>,
 }
 
 impl NodeGrid<'_> {
-    fn at(&self, x: [f64; 3]) -> f64 {
+    fn at(&self, x: [f64; 3]) -> [f64; 2] {
         let cells: [_; 3] = std::array::from_fn(|k| self.axes[k].locate(x[k]));
         let n: [usize; 3] = std::array::from_fn(|k| self.axes[k].len());
-        let mut v = 0.0;
+        let mut v = [0.0; 2];
         for c in 0..8 {
             let mut idx = 0;
             let mut w = 1.0;
@@ -182,7 +188,8 @@ impl NodeGrid<'_> {
                 idx = idx * n[k] + i;
                 w *= if upper { cells[k].t } else { 1.0 - cells[k].t };
             }
-            v += w * self.g[idx] as f64;
+            v[0] += w * self.g[idx][0] as f64;
+            v[1] += w * self.g[idx][1] as f64;
         }
         v
     }
@@ -194,13 +201,14 @@ impl Tabulated {
     pub fn build(table: &Table) -> Result<Tabulated> {
         let start = std::time::Instant::now();
         let g = table.reduce_nodes(|mats| {
-            let (mut sum, mut n) = (0.0f64, 0usize);
+            let (mut sum, mut n) = ([0.0f64; 2], 0usize);
             for m in mats {
                 let rest: f64 = m[1..].iter().map(|&x| (x as f64) * (x as f64)).sum();
-                sum += 0.5 * (m[0] as f64 + (rest / 3.0).sqrt());
+                sum[0] += m[0] as f64;
+                sum[1] += (rest / 3.0).sqrt();
                 n += 1;
             }
-            (sum / n.max(1) as f64) as f32
+            sum.map(|x| (x / n.max(1) as f64) as f32)
         })?;
         let grid = NodeGrid { axes: [&table.phi_d, &table.theta_d, &table.theta_h], g };
         let cos_edges = cos_edges();
@@ -227,12 +235,15 @@ impl Tabulated {
         let theta_i = (s as f64 + 0.5) / N_THETA_I as f64 * FRAC_PI_2;
         let wi = DVec3::new(theta_i.sin(), 0.0, theta_i.cos());
         let dphi = 2.0 * PI / N_PHI as f64;
-        let mut masses = vec![0.0f64; N_THETA_H * N_PHI];
+        // At each point: M00 and the polarized energy, and the Jacobian-
+        // weighted cosine cosθo·4(wi·h) times the point's share of its
+        // cell's solid angle.
+        let per_cell = SUB * SUB;
+        let mut points = Vec::with_capacity(N_THETA_H * N_PHI * per_cell);
         for k in 0..N_THETA_H {
             let (c0, c1) = (cos_edges[k], cos_edges[k + 1]);
-            let solid_angle = (c0 - c1) * dphi;
+            let share = (c0 - c1) * dphi / per_cell as f64;
             for j in 0..N_PHI {
-                let mut sum = 0.0;
                 for a in 0..SUB {
                     let cos_t = c0 + (a as f64 + 0.5) / SUB as f64 * (c1 - c0);
                     let sin_t = (1.0 - cos_t * cos_t).max(0.0).sqrt();
@@ -240,17 +251,37 @@ impl Tabulated {
                         let phi = -PI + (j as f64 + (b as f64 + 0.5) / SUB as f64) * dphi;
                         let h = DVec3::new(sin_t * phi.cos(), sin_t * phi.sin(), cos_t);
                         let wo = h * (2.0 * wi.dot(h)) - wi;
-                        if wo.z > 0.0 {
+                        points.push(if wo.z > 0.0 {
                             // Camera paths' convention: light arrives along −wo.
                             let a = angles(wo, wi, &frame(wo, wi, 0.0));
-                            let value = grid.at([a.phi_d, a.theta_d, a.theta_h]).max(0.0);
-                            sum += value * wo.z * 4.0 * wi.dot(h);
-                        }
+                            let g = grid.at([a.phi_d, a.theta_d, a.theta_h]);
+                            (g.map(|x| x.max(0.0)), wo.z * 4.0 * wi.dot(h) * share)
+                        } else {
+                            ([0.0; 2], 0.0)
+                        });
                     }
                 }
-                masses[k * N_PHI + j] = sum / (SUB * SUB) as f64 * solid_angle;
             }
         }
+        // Equal effort for intensity and polarization: the target is the sum
+        // of the two, each normalized by its directional albedo here (a
+        // weakly polarizing table's polarized part still gets half of the
+        // samples; a pure reflector's two parts have one shape).
+        let albedo = |e: usize| points.iter().map(|(g, j)| g[e] * j).sum::<f64>();
+        let (a0, a1) = (albedo(0), albedo(1));
+        let target = |g: [f64; 2]| {
+            (if a0 > 0.0 { g[0] / a0 } else { 0.0 }) + (if a1 > 1e-6 * a0 { g[1] / a1 } else { 0.0 })
+        };
+        // The cosine lobe already gives each direction w·cosθo/π: the
+        // tabulated part samples what it leaves, target − w·F/π (F = ∫
+        // target·cosθo), so that the mixture follows target·cosθo wherever
+        // the target exceeds that floor.
+        let total: f64 = points.iter().map(|&(g, j)| target(g) * j).sum();
+        let floor = COSINE_WEIGHT as f64 * total * FRAC_1_PI;
+        let mut masses: Vec<f64> = points
+            .chunks(per_cell)
+            .map(|cell| cell.iter().map(|&(g, j)| (target(g) - floor).max(0.0) * j).sum())
+            .collect();
         if masses.iter().all(|&m| !(m > 0.0)) {
             // Nothing reflected at this θi: uniform over h's hemisphere.
             masses = uniform_masses(cos_edges);
@@ -480,7 +511,7 @@ mod tests {
         for c in t.marginal.chunks(N_THETA_H + 1).chain(t.conditional.chunks(N_PHI + 1)) {
             assert!(c[0] == 0.0 && c[c.len() - 1] == 1.0 && c.windows(2).all(|w| w[0] <= w[1]));
         }
-        assert_eq!(t.bytes(), 8 * 65 + 4 * (32 * 65 + 32 * 64 * 65 + 32 * 64 * 64));
+        assert_eq!(t.bytes(), 8 * 129 + 4 * (32 * 129 + 32 * 128 * 65 + 32 * 128 * 64));
     }
 
     #[test]
