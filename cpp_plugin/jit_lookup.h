@@ -66,11 +66,12 @@ public:
         m_tab.ni = (uint32_t) v.n_theta_i;
         m_tab.nh = (uint32_t) v.n_theta_h;
         m_tab.nphi = (uint32_t) v.n_phi;
-        m_tab.cos_edges = dr::load<Float64>(v.cos_edges, v.n_theta_h + 1);
+        m_tab.vers_edges = dr::load<Float64>(v.vers_edges, v.n_theta_h + 1);
         m_tab.marginal = dr::load<Float>(v.marginal, v.n_theta_i * (v.n_theta_h + 1));
         m_tab.conditional = dr::load<Float>(v.conditional, v.n_theta_i * v.n_theta_h * (v.n_phi + 1));
         m_tab.density = dr::load<Float>(v.density, v.n_theta_i * v.n_theta_h * v.n_phi);
         m_tab.cosine_weight = dr::opaque<Float>(v.cosine_weight);
+        m_tab.margin = v.margin;
         m_tabulated = true;
     }
 
@@ -430,8 +431,9 @@ private:
     // searched with the float32 random numbers, as in the core.
 
     struct Tabulated {
-        Float64 cos_edges;
+        Float64 vers_edges;
         Float marginal, conditional, density, cosine_weight;
+        double margin = 0.0;
         uint32_t ni = 1, nh = 1, nphi = 1;
     };
 
@@ -485,9 +487,10 @@ private:
     }
 
     /// tabulated.rs `remainder`.
-    static Float64 tab_remainder(const Float &cdf, const UInt32 &at, const Float &u, Mask active) {
+    Float64 tab_remainder(const Float &cdf, const UInt32 &at, const Float &u, Mask active) const {
         Float64 lo = Float64(dr::gather<Float>(cdf, at, active)), hi = Float64(dr::gather<Float>(cdf, at + 1u, active));
-        return dr::select(hi > lo, dr::clip((Float64(u) - lo) / (hi - lo), 0.0, 1.0), 0.0);
+        double m = m_tab.margin;
+        return dr::select(hi > lo, dr::clip((Float64(u) - lo) / (hi - lo), m, 1.0 - m), m);
     }
 
     /// tabulated.rs `sample`, past the cosine lobe's choice.
@@ -500,9 +503,9 @@ private:
         UInt32 k = tab_search(T.marginal, m_off, T.nh, s2.x(), active);
         UInt32 c_off = (s * T.nh + k) * (T.nphi + 1);
         UInt32 j = tab_search(T.conditional, c_off, T.nphi, s2.y(), active);
-        Float64 c0 = dr::gather<Float64>(T.cos_edges, k, active), c1 = dr::gather<Float64>(T.cos_edges, k + 1u, active);
-        Float64 cos_t = c0 + tab_remainder(T.marginal, m_off + k, s2.x(), active) * (c1 - c0);
-        Float64 sin_t = dr::sqrt(dr::maximum(1.0 - cos_t * cos_t, 0.0));
+        Float64 v0 = dr::gather<Float64>(T.vers_edges, k, active), v1 = dr::gather<Float64>(T.vers_edges, k + 1u, active);
+        Float64 v = v0 + tab_remainder(T.marginal, m_off + k, s2.x(), active) * (v1 - v0);
+        Float64 cos_t = 1.0 - v, sin_t = dr::sqrt(dr::maximum(v * (2.0 - v), 0.0));
         Float64 phi = -dr::Pi<double> + (Float64(j) + tab_remainder(T.conditional, c_off + j, s2.y(), active)) *
                                             (2.0 * dr::Pi<double> / (double) T.nphi);
         auto [sp, cp] = dr::sincos(phi);

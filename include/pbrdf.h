@@ -420,7 +420,8 @@ typedef struct {
  * gives t = clamp(θi·n_theta_i/(π/2) − ½, 0, n_theta_i − 1), lower slice
  * min(⌊t⌋, n_theta_i − 2) and upper weight t − lower. θh bin
  * k = min(⌊n_theta_h·√(θh/(π/2))⌋, n_theta_h − 1), φh bin (φh in [−π, π)
- * from wi's azimuth) j = min(⌊(φh + π)·n_phi/(2π)⌋, n_phi − 1).
+ * from wi's azimuth) j = min(⌊(φh + π)·n_phi/(2π)⌋, n_phi − 1). Samples
+ * keep `margin` (a fraction of the cell) inside their cell.
  */
 typedef struct {
   /**
@@ -436,9 +437,9 @@ typedef struct {
    */
   size_t n_phi;
   /**
-   * cos θh at the `n_theta_h + 1` bin edges.
+   * 1 − cos θh at the `n_theta_h + 1` bin edges.
    */
-  const double *cos_edges;
+  const double *vers_edges;
   /**
    * Per slice, the marginal CDF over θh bins (`n_theta_h + 1` values from 0 to 1).
    */
@@ -455,6 +456,10 @@ typedef struct {
    * Probability of the cosine-weighted lobe.
    */
   float cosine_weight;
+  /**
+   * The fraction of a cell a sample keeps from its edges.
+   */
+  double margin;
 } PbrdfTabulatedView;
 
 /**

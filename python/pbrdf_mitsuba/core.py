@@ -49,8 +49,8 @@ class _TableView(ctypes.Structure):
 
 class _TabulatedView(ctypes.Structure):
     _fields_ = [("n_theta_i", ctypes.c_size_t), ("n_theta_h", ctypes.c_size_t), ("n_phi", ctypes.c_size_t),
-                ("cos_edges", ctypes.POINTER(ctypes.c_double)), ("marginal", _FP), ("conditional", _FP),
-                ("density", _FP), ("cosine_weight", ctypes.c_float)]
+                ("vers_edges", ctypes.POINTER(ctypes.c_double)), ("marginal", _FP), ("conditional", _FP),
+                ("density", _FP), ("cosine_weight", ctypes.c_float), ("margin", ctypes.c_double)]
 
 
 SPACINGS = ("uniform", "square", "irregular")
@@ -177,7 +177,7 @@ class Bsdf:
 
     def tabulated(self) -> dict:
         """The tabulated sampling distributions (built now if they are not
-        yet), copied out of the core: ``cos_edges`` (θh bin edges),
+        yet), copied out of the core: ``vers_edges`` (1 − cos θh at the bin edges),
         ``marginal`` (slice, θh bin + 1), ``conditional`` and ``density``
         (slice, θh bin, φh bin [+ 1]), ``cosine_weight``; ``info`` is
         refreshed (``tabulated_bytes``, ``tabulated_seconds``)."""
@@ -185,11 +185,11 @@ class Bsdf:
         v = _TabulatedView()
         check(lib.pbrdf_bsdf_tabulated(self._h, ctypes.byref(v)), "pbrdf_bsdf_tabulated")
         ni, nh, nphi = v.n_theta_i, v.n_theta_h, v.n_phi
-        out = {"cos_edges": np.ctypeslib.as_array(v.cos_edges, (nh + 1,)).copy(),
+        out = {"vers_edges": np.ctypeslib.as_array(v.vers_edges, (nh + 1,)).copy(),
                "marginal": np.ctypeslib.as_array(v.marginal, (ni, nh + 1)).copy(),
                "conditional": np.ctypeslib.as_array(v.conditional, (ni, nh, nphi + 1)).copy(),
                "density": np.ctypeslib.as_array(v.density, (ni, nh, nphi)).copy(),
-               "cosine_weight": v.cosine_weight}
+               "cosine_weight": v.cosine_weight, "margin": v.margin}
         info = _Info()
         check(lib.pbrdf_bsdf_info(self._h, ctypes.byref(info)), "pbrdf_bsdf_info")
         self.info.update(tabulated_bytes=info.tabulated_bytes, tabulated_seconds=info.tabulated_seconds)

@@ -26,8 +26,8 @@
 //! weights, so the pdf is that mixture.
 //!
 //! Sampling compares the f32 CDFs with the f32 random numbers, and the
-//! densities are those of the f32 CDFs: pdf and sampling agree exactly, and
-//! so do the core and the JIT mirror (`cpp_plugin/jit_lookup.h`, held to
+//! densities are those of the f32 CDFs: pdf and sampling agree (to the
+//! 2·10⁻⁶ of `MARGIN`), and so do the core and the JIT mirror (`cpp_plugin/jit_lookup.h`, held to
 //! this code by `python_tests/test_jit_path.py`: change both).
 
 use crate::error::Result;
@@ -52,8 +52,9 @@ const SUB: usize = 3;
 
 /// Tabulated sampling distributions of one table (`build`).
 pub struct Tabulated {
-    /// cos θh at the bin edges (N_THETA_H + 1, decreasing from 1).
-    cos_edges: Vec<f64>,
+    /// 1 − cos θh at the bin edges (N_THETA_H + 1, increasing from 0;
+    /// exact near the normal, where cos θh rounds to 1).
+    vers_edges: Vec<f64>,
     /// Per slice, the marginal CDF over θh bins (N_THETA_H + 1 each, 0 … 1).
     marginal: Vec<f32>,
     /// Per slice and θh bin, the conditional CDF over φh bins (N_PHI + 1 each).
@@ -67,8 +68,8 @@ pub struct Tabulated {
 /// The arrays of a `Tabulated`, for another implementation of its
 /// sampling (the JIT mirror).
 pub struct View<'a> {
-    /// cos θh at the bin edges.
-    pub cos_edges: &'a [f64],
+    /// 1 − cos θh at the bin edges.
+    pub vers_edges: &'a [f64],
     /// Marginal CDFs, slice-major.
     pub marginal: &'a [f32],
     /// Conditional CDFs, slice- then θh-bin-major.
@@ -109,15 +110,20 @@ fn search(cdf: &[f32], u: f32) -> usize {
     base
 }
 
-/// Where `u` falls in the bin `k` of `cdf`, in [0, 1].
+/// How far inside its cell a sample stays (a fraction of the cell): the
+/// cell of the direction it gives is then the same whatever the rounding of
+/// the implementation (the core's, the JIT mirror's), so the pdf is too.
+pub const MARGIN: f64 = 1e-6;
+
+/// Where `u` falls in the bin `k` of `cdf`, in [MARGIN, 1 − MARGIN].
 #[inline]
 fn remainder(cdf: &[f32], k: usize, u: f32) -> f64 {
     let (lo, hi) = (cdf[k] as f64, cdf[k + 1] as f64);
     // hi = lo only for u ≥ 1 past trailing empty bins (outside [0, 1)).
     if hi > lo {
-        ((u as f64 - lo) / (hi - lo)).clamp(0.0, 1.0)
+        ((u as f64 - lo) / (hi - lo)).clamp(MARGIN, 1.0 - MARGIN)
     } else {
-        0.0
+        MARGIN
     }
 }
 
@@ -135,19 +141,25 @@ fn cdf(masses: &[f64]) -> Vec<f32> {
     out
 }
 
-/// cos θh at the bin edges (k/N)²·π/2.
-fn cos_edges() -> Vec<f64> {
-    (0..=N_THETA_H).map(|k| (FRAC_PI_2 * (k as f64 / N_THETA_H as f64).powi(2)).cos()).collect()
+/// 1 − cos θh = 2 sin²(θh/2) at the bin edges θh = (k/N)²·π/2.
+fn vers_edges() -> Vec<f64> {
+    (0..=N_THETA_H).map(|k| 2.0 * (0.5 * FRAC_PI_2 * (k as f64 / N_THETA_H as f64).powi(2)).sin().powi(2)).collect()
+}
+
+/// (cos θ, sin θ) from v = 1 − cos θ (well conditioned near θ = 0).
+#[inline]
+fn from_vers(v: f64) -> (f64, f64) {
+    (1.0 - v, (v * (2.0 - v)).max(0.0).sqrt())
 }
 
 /// Cell masses of the uniform distribution over h's hemisphere.
-fn uniform_masses(cos_edges: &[f64]) -> Vec<f64> {
+fn uniform_masses(vers_edges: &[f64]) -> Vec<f64> {
     let dphi = 2.0 * PI / N_PHI as f64;
-    (0..N_THETA_H * N_PHI).map(|i| (cos_edges[i / N_PHI] - cos_edges[i / N_PHI + 1]) * dphi).collect()
+    (0..N_THETA_H * N_PHI).map(|i| (vers_edges[i / N_PHI + 1] - vers_edges[i / N_PHI]) * dphi).collect()
 }
 
 /// One slice's marginal CDF, conditional CDFs and densities from its cell masses.
-fn distributions(cos_edges: &[f64], masses: &[f64]) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+fn distributions(vers_edges: &[f64], masses: &[f64]) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     let dphi = 2.0 * PI / N_PHI as f64;
     let rows: Vec<f64> = masses.chunks(N_PHI).map(|r| r.iter().sum()).collect();
     let marginal = cdf(&rows);
@@ -157,7 +169,7 @@ fn distributions(cos_edges: &[f64], masses: &[f64]) -> (Vec<f32>, Vec<f32>, Vec<
         let c = cdf(&masses[k * N_PHI..(k + 1) * N_PHI]);
         // The probabilities the f32 CDFs give, so that pdf and sampling agree.
         let p_row = marginal[k + 1] as f64 - marginal[k] as f64;
-        let solid_angle = (cos_edges[k] - cos_edges[k + 1]) * dphi;
+        let solid_angle = (vers_edges[k + 1] - vers_edges[k]) * dphi;
         for j in 0..N_PHI {
             density.push((p_row * (c[j + 1] as f64 - c[j] as f64) / solid_angle) as f32);
         }
@@ -211,11 +223,11 @@ impl Tabulated {
             sum.map(|x| (x / n.max(1) as f64) as f32)
         })?;
         let grid = NodeGrid { axes: [&table.phi_d, &table.theta_d, &table.theta_h], g };
-        let cos_edges = cos_edges();
+        let vers_edges = vers_edges();
         let slices: Vec<(Vec<f32>, Vec<f32>, Vec<f32>)> =
-            (0..N_THETA_I).into_par_iter().map(|s| Self::slice(&grid, &cos_edges, s)).collect();
+            (0..N_THETA_I).into_par_iter().map(|s| Self::slice(&grid, &vers_edges, s)).collect();
         let mut t = Tabulated {
-            cos_edges,
+            vers_edges,
             marginal: Vec::with_capacity(N_THETA_I * (N_THETA_H + 1)),
             conditional: Vec::with_capacity(N_THETA_I * N_THETA_H * (N_PHI + 1)),
             density: Vec::with_capacity(N_THETA_I * N_THETA_H * N_PHI),
@@ -231,7 +243,7 @@ impl Tabulated {
     }
 
     /// The CDFs and densities of slice `s`.
-    fn slice(grid: &NodeGrid, cos_edges: &[f64], s: usize) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    fn slice(grid: &NodeGrid, vers_edges: &[f64], s: usize) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
         let theta_i = (s as f64 + 0.5) / N_THETA_I as f64 * FRAC_PI_2;
         let wi = DVec3::new(theta_i.sin(), 0.0, theta_i.cos());
         let dphi = 2.0 * PI / N_PHI as f64;
@@ -241,12 +253,11 @@ impl Tabulated {
         let per_cell = SUB * SUB;
         let mut points = Vec::with_capacity(N_THETA_H * N_PHI * per_cell);
         for k in 0..N_THETA_H {
-            let (c0, c1) = (cos_edges[k], cos_edges[k + 1]);
-            let share = (c0 - c1) * dphi / per_cell as f64;
+            let (v0, v1) = (vers_edges[k], vers_edges[k + 1]);
+            let share = (v1 - v0) * dphi / per_cell as f64;
             for j in 0..N_PHI {
                 for a in 0..SUB {
-                    let cos_t = c0 + (a as f64 + 0.5) / SUB as f64 * (c1 - c0);
-                    let sin_t = (1.0 - cos_t * cos_t).max(0.0).sqrt();
+                    let (cos_t, sin_t) = from_vers(v0 + (a as f64 + 0.5) / SUB as f64 * (v1 - v0));
                     for b in 0..SUB {
                         let phi = -PI + (j as f64 + (b as f64 + 0.5) / SUB as f64) * dphi;
                         let h = DVec3::new(sin_t * phi.cos(), sin_t * phi.sin(), cos_t);
@@ -284,27 +295,27 @@ impl Tabulated {
             .collect();
         if masses.iter().all(|&m| !(m > 0.0)) {
             // Nothing reflected at this θi: uniform over h's hemisphere.
-            masses = uniform_masses(cos_edges);
+            masses = uniform_masses(vers_edges);
         }
-        distributions(cos_edges, &masses)
+        distributions(vers_edges, &masses)
     }
 
     /// A uniform distribution over h's hemisphere in every slice (what a
     /// table that cannot be read samples while its error is reported).
     pub fn uniform() -> Tabulated {
-        let cos_edges = cos_edges();
-        let (m, c, d) = distributions(&cos_edges, &uniform_masses(&cos_edges));
-        Tabulated { marginal: m.repeat(N_THETA_I), conditional: c.repeat(N_THETA_I), density: d.repeat(N_THETA_I), cos_edges, build_seconds: 0.0 }
+        let vers_edges = vers_edges();
+        let (m, c, d) = distributions(&vers_edges, &uniform_masses(&vers_edges));
+        Tabulated { marginal: m.repeat(N_THETA_I), conditional: c.repeat(N_THETA_I), density: d.repeat(N_THETA_I), vers_edges, build_seconds: 0.0 }
     }
 
     /// Bytes the distributions occupy.
     pub fn bytes(&self) -> usize {
-        8 * self.cos_edges.len() + 4 * (self.marginal.len() + self.conditional.len() + self.density.len())
+        8 * self.vers_edges.len() + 4 * (self.marginal.len() + self.conditional.len() + self.density.len())
     }
 
     /// The arrays, for the JIT mirror.
     pub fn view(&self) -> View<'_> {
-        View { cos_edges: &self.cos_edges, marginal: &self.marginal, conditional: &self.conditional, density: &self.density }
+        View { vers_edges: &self.vers_edges, marginal: &self.marginal, conditional: &self.conditional, density: &self.density }
     }
 
     /// The two slices around wi's θi and the weight of the upper one.
@@ -361,9 +372,8 @@ impl Tabulated {
         let k = search(marginal, s2[0]);
         let conditional = &self.conditional[(s * N_THETA_H + k) * (N_PHI + 1)..(s * N_THETA_H + k + 1) * (N_PHI + 1)];
         let j = search(conditional, s2[1]);
-        let (c0, c1) = (self.cos_edges[k], self.cos_edges[k + 1]);
-        let cos_t = c0 + remainder(marginal, k, s2[0]) * (c1 - c0);
-        let sin_t = (1.0 - cos_t * cos_t).max(0.0).sqrt();
+        let (v0, v1) = (self.vers_edges[k], self.vers_edges[k + 1]);
+        let (cos_t, sin_t) = from_vers(v0 + remainder(marginal, k, s2[0]) * (v1 - v0));
         let phi = -PI + (j as f64 + remainder(conditional, j, s2[1])) * (2.0 * PI / N_PHI as f64);
         let (sp, cp) = phi.sin_cos();
         let (c, s) = azimuth(wi);

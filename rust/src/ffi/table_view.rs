@@ -175,7 +175,8 @@ pub unsafe extern "C" fn pbrdf_bsdf_release_table(bsdf: *const PbrdfBsdf) -> Pbr
 /// gives t = clamp(θi·n_theta_i/(π/2) − ½, 0, n_theta_i − 1), lower slice
 /// min(⌊t⌋, n_theta_i − 2) and upper weight t − lower. θh bin
 /// k = min(⌊n_theta_h·√(θh/(π/2))⌋, n_theta_h − 1), φh bin (φh in [−π, π)
-/// from wi's azimuth) j = min(⌊(φh + π)·n_phi/(2π)⌋, n_phi − 1).
+/// from wi's azimuth) j = min(⌊(φh + π)·n_phi/(2π)⌋, n_phi − 1). Samples
+/// keep `margin` (a fraction of the cell) inside their cell.
 #[repr(C)]
 #[derive(Debug, Clone, Copy)]
 pub struct PbrdfTabulatedView {
@@ -185,8 +186,8 @@ pub struct PbrdfTabulatedView {
     pub n_theta_h: usize,
     /// φh bins.
     pub n_phi: usize,
-    /// cos θh at the `n_theta_h + 1` bin edges.
-    pub cos_edges: *const f64,
+    /// 1 − cos θh at the `n_theta_h + 1` bin edges.
+    pub vers_edges: *const f64,
     /// Per slice, the marginal CDF over θh bins (`n_theta_h + 1` values from 0 to 1).
     pub marginal: *const f32,
     /// Per slice and θh bin, the conditional CDF over φh bins (`n_phi + 1` values).
@@ -195,6 +196,8 @@ pub struct PbrdfTabulatedView {
     pub density: *const f32,
     /// Probability of the cosine-weighted lobe.
     pub cosine_weight: f32,
+    /// The fraction of a cell a sample keeps from its edges.
+    pub margin: f64,
 }
 
 /// Fills `view` with the handle's tabulated sampling distributions, building
@@ -220,11 +223,12 @@ pub unsafe extern "C" fn pbrdf_bsdf_tabulated(bsdf: *const PbrdfBsdf, view: *mut
             n_theta_i: tabulated::N_THETA_I,
             n_theta_h: tabulated::N_THETA_H,
             n_phi: tabulated::N_PHI,
-            cos_edges: v.cos_edges.as_ptr(),
+            vers_edges: v.vers_edges.as_ptr(),
             marginal: v.marginal.as_ptr(),
             conditional: v.conditional.as_ptr(),
             density: v.density.as_ptr(),
             cosine_weight: tabulated::COSINE_WEIGHT,
+            margin: tabulated::MARGIN,
         };
         Ok(())
     })
