@@ -8,10 +8,10 @@ use crate::mueller::{rotate_basis, stokes_basis, Rotator};
 use crate::rusinkiewicz;
 use crate::sampling::Proxy;
 use crate::shared;
-use crate::tabulated::Tabulated;
 use crate::spectral::{band_luminance_weights, band_srgb_weights};
 use crate::storage::{Layout, Precision};
 use crate::table::{validate, Table};
+use crate::tabulated::Tabulated;
 use glam::DVec3;
 use std::sync::{Arc, OnceLock};
 
@@ -371,7 +371,14 @@ mod tests {
 
     fn spectralon(polarized: bool, color: Color) -> Pbrdf {
         let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/data/spectralon_lowres.pbsdf");
-        let options = Options { alpha_sample: Some(0.1), sampling: Sampling::Proxy, wavelength: None, polarized, color, precision: Precision::Single };
+        let options = Options {
+            alpha_sample: Some(0.1),
+            sampling: Sampling::Proxy,
+            wavelength: None,
+            polarized,
+            color,
+            precision: Precision::Single,
+        };
         Pbrdf::open(&p, options).unwrap()
     }
 

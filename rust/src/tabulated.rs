@@ -136,7 +136,13 @@ fn cdf(masses: &[f64]) -> Vec<f32> {
     out.push(0.0);
     for (k, m) in masses.iter().enumerate() {
         acc += m;
-        out.push(if k + 1 == n { 1.0 } else if total > 0.0 { (acc / total) as f32 } else { ((k + 1) as f64 / n as f64) as f32 });
+        out.push(if k + 1 == n {
+            1.0
+        } else if total > 0.0 {
+            (acc / total) as f32
+        } else {
+            ((k + 1) as f64 / n as f64) as f32
+        });
     }
     out
 }
@@ -280,19 +286,15 @@ impl Tabulated {
         // samples; a pure reflector's two parts have one shape).
         let albedo = |e: usize| points.iter().map(|(g, j)| g[e] * j).sum::<f64>();
         let (a0, a1) = (albedo(0), albedo(1));
-        let target = |g: [f64; 2]| {
-            (if a0 > 0.0 { g[0] / a0 } else { 0.0 }) + (if a1 > 1e-6 * a0 { g[1] / a1 } else { 0.0 })
-        };
+        let target = |g: [f64; 2]| (if a0 > 0.0 { g[0] / a0 } else { 0.0 }) + (if a1 > 1e-6 * a0 { g[1] / a1 } else { 0.0 });
         // The cosine lobe already gives each direction w·cosθo/π: the
         // tabulated part samples what it leaves, target − w·F/π (F = ∫
         // target·cosθo), so that the mixture follows target·cosθo wherever
         // the target exceeds that floor.
         let total: f64 = points.iter().map(|&(g, j)| target(g) * j).sum();
         let floor = COSINE_WEIGHT as f64 * total * FRAC_1_PI;
-        let mut masses: Vec<f64> = points
-            .chunks(per_cell)
-            .map(|cell| cell.iter().map(|&(g, j)| (target(g) - floor).max(0.0) * j).sum())
-            .collect();
+        let mut masses: Vec<f64> =
+            points.chunks(per_cell).map(|cell| cell.iter().map(|&(g, j)| (target(g) - floor).max(0.0) * j).sum()).collect();
         if masses.iter().all(|&m| !(m > 0.0)) {
             // Nothing reflected at this θi: uniform over h's hemisphere.
             masses = uniform_masses(vers_edges);
@@ -305,7 +307,13 @@ impl Tabulated {
     pub fn uniform() -> Tabulated {
         let vers_edges = vers_edges();
         let (m, c, d) = distributions(&vers_edges, &uniform_masses(&vers_edges));
-        Tabulated { marginal: m.repeat(N_THETA_I), conditional: c.repeat(N_THETA_I), density: d.repeat(N_THETA_I), vers_edges, build_seconds: 0.0 }
+        Tabulated {
+            marginal: m.repeat(N_THETA_I),
+            conditional: c.repeat(N_THETA_I),
+            density: d.repeat(N_THETA_I),
+            vers_edges,
+            build_seconds: 0.0,
+        }
     }
 
     /// Bytes the distributions occupy.
@@ -443,7 +451,9 @@ mod tests {
     fn pdf_integrates_to_what_sampling_keeps() {
         for table in [lobe_table(0.05, 0.05, 0.25, 0.0), lobe_table(0.3, 0.2, 0.0, 1.0)] {
             let t = Tabulated::build(&table).unwrap();
-            for wi in [DVec3::new(0.1, 0.0, 1.0).normalize(), DVec3::new(0.6, 0.3, 0.6).normalize(), DVec3::new(-0.95, 0.0, 0.2).normalize()] {
+            for wi in
+                [DVec3::new(0.1, 0.0, 1.0).normalize(), DVec3::new(0.6, 0.3, 0.6).normalize(), DVec3::new(-0.95, 0.0, 0.2).normalize()]
+            {
                 let total = integrate(|wo| t.pdf(wi, wo));
                 let (n, mut u, mut lost) = (400_000, rng(7), 0usize);
                 for _ in 0..n {

@@ -3,8 +3,8 @@
 
 use super::handle::{PbrdfBsdf, PbrdfPrecision};
 use super::result::{guard, Fail, PbrdfResult};
-use crate::grid::{Axis, Spacing};
 use crate::bsdf::Sampling;
+use crate::grid::{Axis, Spacing};
 use crate::storage::{integrate_colour, Entries};
 use crate::tabulated;
 
