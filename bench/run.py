@@ -94,20 +94,23 @@ def tables(quick: bool) -> dict[str, pathlib.Path]:
 
     DATA.mkdir(parents=True, exist_ok=True)
     t = {"low-res": DATA / "spectralon_lowres_grids.pbsdf", "rough": DATA / "specular_rough.pbsdf",
-         "sharp": DATA / "specular_sharp.pbsdf"}
+         "sharp": DATA / "specular_sharp.pbsdf", "layered": DATA / "layered.pbsdf"}
     if not t["low-res"].exists():
         explicit_grids(LOWRES, t["low-res"])
     if not t["rough"].exists():
         synthetic.specular_table(t["rough"], alpha=0.15)
     if not t["sharp"].exists():
         synthetic.specular_table(t["sharp"], alpha=0.02, shape=(24, 16, 48))
+    if not t["layered"].exists():
+        synthetic.layered_table(t["layered"])
     if not quick:
         t["full"] = full_resolution_table(DATA / "spectralon_full.pbsdf")
     return t
 
 
 NAMES = {"low-res": "Spectralon low-res (22×9×9×5)", "full": "Spectralon full (361×91×91×5)",
-         "rough": "rough specular α=0.15 (24×16×32×5)", "sharp": "sharp specular α=0.02 (24×16×48×5)"}
+         "rough": "rough specular α=0.15 (24×16×32×5)", "sharp": "sharp specular α=0.02 (24×16×48×5)",
+         "layered": "layered: α 0.03 + α 0.3 + retro (24×32×48×5)"}
 
 # --- 1. Load -------------------------------------------------------------------
 
@@ -271,6 +274,19 @@ def accuracy_section(t, lines, n=200_000):
 
 # --- 6. Run time against error ---------------------------------------------------------
 
+#: The built-in's alpha_sample sweep ("tuned": the best of it per material and metric); 0.1 is its default.
+SWEEP = (0.02, 0.05, 0.1, 0.2, 0.4)
+#: Scenes: the bench sphere, and the same without its point light, where the
+#: environment and the ground reach the sphere through BSDF sampling only.
+CONV_SCENES = {"sphere": {}, "environment only": {"light": 0}}
+
+
+def at_equal_time(c, ref_c, key):
+    """RMSE ratio c / ref_c at the times both curves cover (log–log interpolation)."""
+    lt, lr = np.log(c["time"]), np.log(c[key])
+    rt, rr = np.log(ref_c["time"]), np.log(ref_c[key])
+    grid = np.linspace(max(lt.min(), rt.min()), min(lt.max(), rt.max()), 5)
+    return np.exp(np.interp(grid, lt, lr) - np.interp(grid, rt, rr))
 
 
 def convergence_section(t, lines, quick, plots):
@@ -278,45 +294,60 @@ def convergence_section(t, lines, quick, plots):
     spps = [1, 4, 16, 64, 256]
     ref_spp = 1024 if quick else 8192
     lines += ["## 6. Run time against error (scalar_spectral_polarized, scenes/sphere.xml)", "",
-              f"Each material on the sphere ({res}², point light and environment, path depth 4), rendered at "
-              f"{spps} spp, {repeats} independent renders each: RMSE over the image of s0 and of s1..s3 (all RGB "
-              f"channels, mean squared error averaged over the renders) against a {ref_spp} spp pbrdf render "
-              "(alpha_sample auto), against the mean wall time. Ratios at equal time are interpolated in log–log "
-              "over the time range both curves cover.", ""]
+              f"Each material on the sphere ({res}², path depth 4), rendered at {spps} spp, {repeats} independent "
+              f"renders each, after one 1-spp render that builds what the BSDF builds on first use: RMSE over the "
+              f"image of s0 and of s1..s3 (all RGB channels, mean squared error averaged over the renders) against a "
+              f"{ref_spp} spp pbrdf render (tabulated sampling), against the mean wall time. Ratios at equal time are "
+              "interpolated in log–log over the time range both curves cover (median, and range over 5 points). "
+              f"Built-in: Mitsuba's measured_polarized with its default alpha_sample 0.1, and tuned: the best of "
+              f"alpha_sample in {list(SWEEP)} for that material and metric (the value in brackets). Two scenes: "
+              "the bench sphere (point light and environment) and the same with the point light off.", ""]
     scene = ROOT / "scenes" / "sphere.xml"
     curves = {}
-    for name in ("low-res", "rough", "sharp"):
-        out = DATA / f"ref_{name}_{res}_{ref_spp}.npy"
-        if not out.exists():
-            probe("convergence", scene, "pbrdf", t[name], "auto", res, ref_spp, 1, out)
-        ref = np.load(out)[0]
-        curves[name] = {}
-        for label, bsdf, alpha in [("built-in, alpha_sample 0.1", "measured_polarized", "0.1"),
-                                   ("pbrdf, alpha_sample 0.1", "pbrdf", "0.1"),
-                                   ("pbrdf, alpha_sample auto", "pbrdf", "auto")]:
-            tmp = DATA / "conv.npy"
-            r = probe("convergence", scene, bsdf, t[name], alpha, res, ",".join(map(str, spps)), repeats, tmp)
-            imgs = np.load(tmp).reshape((len(spps), repeats) + ref.shape)
-            times = np.array(r["times"]).reshape(len(spps), repeats).mean(1)
-            s0 = [float(np.sqrt(np.mean((i[..., :3] - ref[..., :3]) ** 2))) for i in imgs]
-            pol = [float(np.sqrt(np.mean((i[..., 3:] - ref[..., 3:]) ** 2))) for i in imgs]
-            curves[name][label] = {"time": times.tolist(), "s0": s0, "s123": pol}
-            print(name, label, [f"{a:.2f}s:{b:.4f}" for a, b in zip(times, s0)], flush=True)
+    for scene_name, params in CONV_SCENES.items():
+        for name in ("low-res", "rough", "sharp", "layered"):
+            stamp = int(t[name].stat().st_mtime)
+            tag = scene_name.replace(" ", "_")
+            out = DATA / f"ref_{name}_{tag}_{res}_{ref_spp}_{stamp}.npy"
+            if not out.exists():
+                probe("convergence", scene, "pbrdf", t[name], "tabulated", res, ref_spp, 1, out, json.dumps(params))
+            ref = np.load(out)[0]
+            c = curves.setdefault(scene_name, {}).setdefault(name, {})
+            runs = [(f"built-in, alpha_sample {a}", "measured_polarized", str(a)) for a in SWEEP]
+            runs += [("pbrdf, alpha_sample 0.1", "pbrdf", "0.1"), ("pbrdf, alpha_sample auto", "pbrdf", "auto"),
+                     ("pbrdf, tabulated", "pbrdf", "tabulated")]
+            for label, bsdf, sampling in runs:
+                tmp = DATA / "conv.npy"
+                r = probe("convergence", scene, bsdf, t[name], sampling, res, ",".join(map(str, spps)), repeats, tmp,
+                          json.dumps(params))
+                imgs = np.load(tmp).reshape((len(spps), repeats) + ref.shape)
+                times = np.array(r["times"]).reshape(len(spps), repeats).mean(1)
+                mse = ((imgs - ref) ** 2).mean(axis=1)  # over the renders, per pixel
+                c[label] = {"time": times.tolist(), "s0": np.sqrt(mse[..., :3].mean(axis=(1, 2, 3))).tolist(),
+                            "s123": np.sqrt(mse[..., 3:].mean(axis=(1, 2, 3))).tolist(),
+                            "warmup": float(np.mean(r["warmup"]))}
+                print(scene_name, name, label, [f"{a:.2f}s:{b:.4f}" for a, b in zip(times, c[label]["s0"])], flush=True)
 
-    def at_equal_time(c, ref_c, key):
-        """RMSE ratio c / ref_c at the times both curves cover (log–log interpolation)."""
-        lt, lr = np.log(c["time"]), np.log(c[key])
-        rt, rr = np.log(ref_c["time"]), np.log(ref_c[key])
-        grid = np.linspace(max(lt.min(), rt.min()), min(lt.max(), rt.max()), 5)
-        return np.exp(np.interp(grid, lt, lr) - np.interp(grid, rt, rr))
-
-    lines += ["| material | sampling | RMSE ratio vs built-in at equal time, s0 | s1..s3 |", "|---|---|---|---|"]
-    for name, c in curves.items():
-        base = c["built-in, alpha_sample 0.1"]
-        for label in ("pbrdf, alpha_sample 0.1", "pbrdf, alpha_sample auto"):
-            r0, r1 = at_equal_time(c[label], base, "s0"), at_equal_time(c[label], base, "s123")
-            lines.append(f"| {NAMES[name]} | {label} | {np.median(r0):.2f}× (range {r0.min():.2f}–{r0.max():.2f}) | "
-                         f"{np.median(r1):.2f}× (range {r1.min():.2f}–{r1.max():.2f}) |")
+    lines += ["| scene | material | sampling | vs built-in default: s0 | s1..s3 | vs built-in tuned: s0 | s1..s3 |",
+              "|---|---|---|---|---|---|---|"]
+    fmt = lambda r: f"{np.median(r):.2f}× ({r.min():.2f}–{r.max():.2f})"  # noqa: E731
+    summary = {}
+    for scene_name, per in curves.items():
+        for name, c in per.items():
+            base = c["built-in, alpha_sample 0.1"]
+            tuned = {}
+            for key in ("s0", "s123"):
+                best = min(SWEEP, key=lambda a: np.median(at_equal_time(c[f"built-in, alpha_sample {a}"], base, key)))
+                tuned[key] = (best, c[f"built-in, alpha_sample {best}"])
+            for label in ("pbrdf, alpha_sample 0.1", "pbrdf, alpha_sample auto", "pbrdf, tabulated"):
+                r = {key: at_equal_time(c[label], base, key) for key in ("s0", "s123")}
+                q = {key: at_equal_time(c[label], tuned[key][1], key) for key in ("s0", "s123")}
+                summary[(scene_name, name, label)] = {k: float(np.median(v)) for k, v in
+                                                      (("s0", r["s0"]), ("s123", r["s123"]), ("tuned s0", q["s0"]),
+                                                       ("tuned s123", q["s123"]))}
+                lines.append(f"| {scene_name} | {NAMES[name]} | {label.removeprefix('pbrdf, ')} | {fmt(r['s0'])} | "
+                             f"{fmt(r['s123'])} | {fmt(q['s0'])} [{tuned['s0'][0]}] | "
+                             f"{fmt(q['s123'])} [{tuned['s123'][0]}] |")
     lines.append("")
     (ROOT / "bench" / "convergence.json").write_text(json.dumps(curves, indent=1))
     if plots:
@@ -325,20 +356,53 @@ def convergence_section(t, lines, quick, plots):
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        fig, axes = plt.subplots(2, 3, figsize=(13, 7.5))
-        for col, (name, c) in enumerate(curves.items()):
-            for row, key in enumerate(("s0", "s123")):
-                ax = axes[row, col]
-                for label, d in c.items():
-                    ax.loglog(d["time"], d[key], "o-", label=label, markersize=3)
-                ax.set_title(f"{NAMES[name]}: {'s0' if key == 's0' else 's1..s3'}", fontsize=9)
-                ax.set_xlabel("render time (s)")
-                ax.set_ylabel("RMSE")
-                ax.grid(True, which="both", alpha=0.3)
-        axes[0, 0].legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(ROOT / "bench" / "convergence.png", dpi=110)
-        lines += ["![run time against error](convergence.png)", ""]
+        for scene_name, per in curves.items():
+            fig, axes = plt.subplots(2, len(per), figsize=(4.2 * len(per), 7.5), squeeze=False)
+            for col, (name, c) in enumerate(per.items()):
+                for row, key in enumerate(("s0", "s123")):
+                    ax = axes[row, col]
+                    for label, d in c.items():
+                        builtin = label.startswith("built-in")
+                        if builtin and label != "built-in, alpha_sample 0.1":
+                            ax.loglog(d["time"], d[key], ":", color="grey", linewidth=0.8,
+                                      label="built-in, other alpha_sample" if label.endswith(str(SWEEP[0])) else None)
+                        else:
+                            ax.loglog(d["time"], d[key], "o-", label=label, markersize=3)
+                    ax.set_title(f"{NAMES[name]}: {'s0' if key == 's0' else 's1..s3'}", fontsize=9)
+                    ax.set_xlabel("render time (s)")
+                    ax.set_ylabel("RMSE")
+                    ax.grid(True, which="both", alpha=0.3)
+            axes[0, 0].legend(fontsize=7)
+            fig.suptitle(f"scenes/sphere.xml, {scene_name}", fontsize=10)
+            fig.tight_layout()
+            png = f"convergence{'' if scene_name == 'sphere' else '_' + scene_name.split()[0]}.png"
+            fig.savefig(ROOT / "bench" / png, dpi=100)
+            lines += [f"![run time against error, {scene_name}]({png})", ""]
+    return summary
+
+
+def tabulated_section(t, lines):
+    lines += ["## 6b. Tabulated sampling: build, memory, chi-square", "",
+              "`bench/probes/tabulated.py`, a fresh process per table: the distributions' build time on first use "
+              "(one parallel pass over the table, then 32 slices in parallel) in the polarized layout (M00 and "
+              "polarized energy) and the M00-only one (unpolarized variants), their memory, and Mitsuba's chi-square "
+              "test (llvm_ad_spectral, 101² cells, 64² points each) at three incident directions. "
+              "`typical render`: the bench render of section 7 (256², 64 spp) with that table and tabulated sampling, "
+              "scalar_spectral_polarized, warm.", "",
+              "| table | build s (polarized) | build s (M00 only) | memory | typical render s | build / render | "
+              "chi-square p-values (θi 10°, 60°, 78°) |", "|---|---|---|---|---|---|---|"]
+    for name in ("low-res", "rough", "sharp", "layered", "full"):
+        if name not in t:
+            continue
+        r = probe("tabulated", t[name])
+        render = probe("render", "scalar_spectral_polarized",
+                       json.dumps({"type": "pbrdf", "filename": str(t[name]), "sampling": "tabulated"}), 256, 64)
+        p = ", ".join(f"{c['p_value']:.3f}" + ("" if c["passed"] else " (fails)") for c in r["chi2"])
+        b = r["polarized"]["build_seconds"]
+        lines.append(f"| {NAMES[name]} | {b:.3f} | {r['m00']['build_seconds']:.3f} | "
+                     f"{r['polarized']['bytes'] / 2**20:.2f} MiB | {render['warm']:.2f} | {b / render['warm']:.1%} | {p} |")
+        print(lines[-1], flush=True)
+    lines.append("")
 
 
 # --- 7. Whole render time against a diffuse sphere ---------------------------------------
@@ -354,7 +418,8 @@ def render_section(t, lines, quick):
     table = str(t["low-res"])
     bsdfs = [("diffuse", {"type": "diffuse"}), ("pplastic", {"type": "pplastic"}),
              ("measured_polarized (built-in)", {"type": "measured_polarized", "filename": table, "alpha_sample": 0.6}),
-             ("pbrdf", {"type": "pbrdf", "filename": table, "alpha_sample": 0.6})]
+             ("pbrdf", {"type": "pbrdf", "filename": table, "alpha_sample": 0.6}),
+             ("pbrdf, tabulated sampling", {"type": "pbrdf", "filename": table, "sampling": "tabulated"})]
     for variant in ("scalar_spectral_polarized", "llvm_ad_spectral_polarized"):
         diffuse = None
         for label, b in bsdfs:
@@ -367,7 +432,7 @@ def render_section(t, lines, quick):
     lines.append("")
 
 
-SECTIONS = ("load", "scalar", "llvm", "storage", "accuracy", "convergence", "render")
+SECTIONS = ("load", "scalar", "llvm", "storage", "accuracy", "convergence", "tabulated", "render")
 
 
 def main(argv=None):
@@ -392,6 +457,7 @@ def main(argv=None):
                     ("llvm", lambda: llvm_section(t, lines, a.pairs)), ("storage", lambda: storage_section(t, lines)),
                     ("accuracy", lambda: accuracy_section(t, lines)),
                     ("convergence", lambda: convergence_section(t, lines, a.quick, plots)),
+                    ("tabulated", lambda: tabulated_section(t, lines)),
                     ("render", lambda: render_section(t, lines, a.quick))]:
         if name in a.only:
             f()
