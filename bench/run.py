@@ -277,8 +277,9 @@ def accuracy_section(t, lines, n=200_000):
 #: The built-in's alpha_sample sweep ("tuned": the best of it per material and metric); 0.1 is its default.
 SWEEP = (0.02, 0.05, 0.1, 0.2, 0.4)
 #: Scenes: the bench sphere, and the same without its point light, where the
-#: environment and the ground reach the sphere through BSDF sampling only.
-CONV_SCENES = {"sphere": {}, "environment only": {"light": 0}}
+#: environment and the ground reach the sphere through BSDF sampling only
+#: (dimmed to 1e-6: Mitsuba refuses a point light of intensity 0).
+CONV_SCENES = {"sphere": {}, "environment only": {"light": 1e-6}}
 
 
 def at_equal_time(c, ref_c, key):
@@ -301,7 +302,8 @@ def convergence_section(t, lines, quick, plots):
               "interpolated in log–log over the time range both curves cover (median, and range over 5 points). "
               f"Built-in: Mitsuba's measured_polarized with its default alpha_sample 0.1, and tuned: the best of "
               f"alpha_sample in {list(SWEEP)} for that material and metric (the value in brackets). Two scenes: "
-              "the bench sphere (point light and environment) and the same with the point light off.", ""]
+              "the bench sphere (point light and environment) and the same with the point light dimmed to 1e-6 "
+              "(environment only).", ""]
     scene = ROOT / "scenes" / "sphere.xml"
     curves = {}
     for scene_name, params in CONV_SCENES.items():

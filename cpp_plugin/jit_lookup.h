@@ -106,14 +106,19 @@ public:
         Float64 u0 = Float64(s2.x()), u1 = Float64(s2.y());
         Vector3d cosine = square_to_cosine_hemisphere(u0, u1);
         Vector3d wo;
+        Float64 pdf64;
         if (m_tabulated) {
-            wo = dr::select(Mask64(s1 < m_tab.cosine_weight), cosine, tab_sample(wi, s1, s2, go));
+            // A tabulated sample's pdf is its cell's; a cosine sample's the full mixture's.
+            auto [t_wo, t_pdf] = tab_sample(wi, s1, s2, go);
+            Mask64 cosine_lane = Mask64(s1 < m_tab.cosine_weight);
+            wo = dr::select(cosine_lane, cosine, t_wo);
+            pdf64 = dr::select(cosine_lane, tab_pdf(wi, wo), t_pdf);
         } else {
             Vector3d m = sample_visible(wi, u0, u1);
             wo = dr::select(Mask64(s1 < m_cosine_weight), cosine, m * (2.0 * dot3(wi, m)) - wi);
+            pdf64 = proxy_pdf(wi, wo);
         }
         go &= Mask(dr::all(dr::isfinite(wo)));
-        Float64 pdf64 = sampling_pdf(wi, wo);
         Mask positive = go && Mask(pdf64 > 0.0);
         Sample s;
         s.wo = dr::select(go, Vector3f(wo), 0.f);
@@ -437,9 +442,8 @@ private:
         uint32_t ni = 1, nh = 1, nphi = 1;
     };
 
-    static Float64 theta_of(const Vector3d &v) {
-        return dr::atan2(dr::sqrt(v.x() * v.x() + v.y() * v.y()), v.z());
-    }
+    /// 1 − cos θ, exact near the normal: sin²θ / (1 + cos θ).
+    static Float64 vers_of(const Vector3d &v) { return (v.x() * v.x() + v.y() * v.y()) / (1.0 + v.z()); }
 
     /// (cos, sin) of wi's azimuth, (1, 0) at the normal.
     static std::pair<Float64, Float64> azimuth(const Vector3d &wi) {
@@ -451,15 +455,28 @@ private:
     /// The lower slice around wi's θi and the upper one's weight.
     std::pair<UInt32, Float64> tab_slices(const Vector3d &wi) const {
         double n = (double) m_tab.ni;
-        Float64 t = dr::clip(theta_of(wi) * (n / (0.5 * dr::Pi<double>)) - 0.5, 0.0, n - 1.0);
+        Float64 t = dr::clip(dr::sqrt(vers_of(wi)) * n - 0.5, 0.0, n - 1.0);
         Float64 lo = dr::minimum(dr::floor(t), n - 2.0);
         return { UInt32(lo), t - lo };
+    }
+
+    /// tabulated.rs `density_at`: the two slices' mixture in cell (k, j), slices innermost.
+    Float64 tab_density(const UInt32 &lo, const Float64 &f, const UInt32 &k, const UInt32 &j, Mask active) const {
+        UInt32 at = (k * m_tab.nphi + j) * m_tab.ni + lo;
+        return (1.0 - f) * Float64(dr::gather<Float>(m_tab.density, at, active)) +
+               f * Float64(dr::gather<Float>(m_tab.density, at + 1u, active));
+    }
+
+    /// tabulated.rs `mixture`: the pdf over ωo given the density d over h.
+    Float64 tab_mixture(const Vector3d &wo, const Vector3d &h, const Float64 &d) const {
+        Float64 w = Float64(m_tab.cosine_weight);
+        return w * wo.z() * dr::InvPi<double> + (1.0 - w) * d / (4.0 * dot3(wo, h));
     }
 
     Float64 tab_pdf(const Vector3d &wi, const Vector3d &wo) const {
         const Tabulated &T = m_tab;
         Vector3d h = normalize_exact(wi + wo);
-        Float64 g = dr::sqrt(theta_of(h) * (1.0 / (0.5 * dr::Pi<double>))) * (double) T.nh;
+        Float64 g = dr::sqrt(dr::sqrt(vers_of(h))) * (double) T.nh;
         UInt32 k = UInt32(dr::minimum(dr::floor(g), (double) (T.nh - 1)));
         auto [c, s] = azimuth(wi);
         // Signed zeros made +0, as in the core (atan2 then agrees).
@@ -468,12 +485,8 @@ private:
         Float64 gj = (phi + dr::Pi<double>) * ((double) T.nphi / (2.0 * dr::Pi<double>));
         UInt32 j = UInt32(dr::minimum(dr::floor(gj), (double) (T.nphi - 1)));
         auto [lo, f] = tab_slices(wi);
-        UInt32 at = (lo * T.nh + k) * T.nphi + j;
         Mask valid = Mask(wi.z() > 0.0 && wo.z() > 0.0);
-        Float64 d = (1.0 - f) * Float64(dr::gather<Float>(T.density, at, valid)) +
-                    f * Float64(dr::gather<Float>(T.density, at + T.nh * T.nphi, valid));
-        Float64 w = Float64(T.cosine_weight);
-        return dr::select(valid, w * wo.z() * dr::InvPi<double> + (1.0 - w) * d / (4.0 * dot3(wo, h)), 0.0);
+        return dr::select(valid, tab_mixture(wo, h, tab_density(lo, f, k, j, valid)), 0.0);
     }
 
     /// tabulated.rs `search`: the largest k < n with cdf[offset + k] ≤ u.
@@ -493,8 +506,9 @@ private:
         return dr::select(hi > lo, dr::clip((Float64(u) - lo) / (hi - lo), m, 1.0 - m), m);
     }
 
-    /// tabulated.rs `sample`, past the cosine lobe's choice.
-    Vector3d tab_sample(const Vector3d &wi, const Float &s1, const Point2f &s2, Mask active) const {
+    /// tabulated.rs `sample`, past the cosine lobe's choice: the direction
+    /// and its cell's pdf (0 below the horizon).
+    std::pair<Vector3d, Float64> tab_sample(const Vector3d &wi, const Float &s1, const Point2f &s2, Mask active) const {
         const Tabulated &T = m_tab;
         auto [lo, f] = tab_slices(wi);
         Float64 w = Float64(T.cosine_weight);
@@ -512,7 +526,8 @@ private:
         auto [c, sn] = azimuth(wi);
         Float64 x = sin_t * cp, y = sin_t * sp;
         Vector3d h(x * c - y * sn, x * sn + y * c, cos_t);
-        return h * (2.0 * dot3(wi, h)) - wi;
+        Vector3d wo = h * (2.0 * dot3(wi, h)) - wi;
+        return { wo, dr::select(wo.z() > 0.0, tab_mixture(wo, h, tab_density(lo, f, k, j, active)), 0.0) };
     }
 
     static std::pair<Float64, Float64> square_to_disk_concentric(const Float64 &u0, const Float64 &u1) {

@@ -415,13 +415,15 @@ typedef struct {
 /**
  * The tabulated sampling distributions of a handle (`PbrdfSampling::Tabulated`),
  * for another implementation of `pbrdf_sample` / `pbrdf_pdf`. Pointers stay
- * valid while the handle lives. Layout and rules (rust/src/tabulated.rs):
- * slice s of `n_theta_i` holds θi = (s + ½)/n_theta_i·π/2; a query's θi
- * gives t = clamp(θi·n_theta_i/(π/2) − ½, 0, n_theta_i − 1), lower slice
- * min(⌊t⌋, n_theta_i − 2) and upper weight t − lower. θh bin
- * k = min(⌊n_theta_h·√(θh/(π/2))⌋, n_theta_h − 1), φh bin (φh in [−π, π)
- * from wi's azimuth) j = min(⌊(φh + π)·n_phi/(2π)⌋, n_phi − 1). Samples
- * keep `margin` (a fraction of the cell) inside their cell.
+ * valid while the handle lives. Layout and rules (rust/src/tabulated.rs),
+ * with vers(v) = (v.x² + v.y²)/(1 + v.z) = 1 − cos θ: a query's
+ * t = clamp(√vers(wi)·n_theta_i − ½, 0, n_theta_i − 1) gives the lower
+ * slice min(⌊t⌋, n_theta_i − 2) and the upper one's weight t − lower; the
+ * half vector's θh bin is k = min(⌊n_theta_h·vers(h)^¼⌋, n_theta_h − 1)
+ * and its φh bin (φh in [−π, π) from wi's azimuth)
+ * j = min(⌊(φh + π)·n_phi/(2π)⌋, n_phi − 1). Samples keep `margin` (a
+ * fraction of the cell) inside their cell; a tabulated sample's pdf is its
+ * cell's.
  */
 typedef struct {
   /**

@@ -4,7 +4,8 @@ disk in one way, queries again and prints what happened as JSON.
 
     python file_change_worker.py ROUTE TABLE WORKDIR
 
-Routes: scalar, llvm_batch, core (ctypes), half, m00, band, jit_upload.
+Routes: scalar, llvm_batch, core (ctypes), half, m00, band, jit_upload,
+tabulated (the sampling distributions built, on first use, after the change).
 Changes: truncate, rewrite (in place, same size, entries doubled), replace
 (a doubled table renamed over the file)."""
 
@@ -26,6 +27,7 @@ ROUTES = {
     "m00": ("scalar_spectral", {}, False),
     "band": ("scalar_spectral_polarized", {"wavelength": 550.0}, False),
     "jit_upload": ("llvm_ad_spectral_polarized", {}, False),
+    "tabulated": ("scalar_spectral_polarized", {"sampling": "tabulated"}, True),
 }
 CHANGES = ("truncate", "rewrite", "replace")
 
@@ -63,6 +65,13 @@ class Route:
 
             return Bsdf(path)
         return self.mi.load_dict({"type": "pbrdf", "filename": str(path), **self.params})
+
+    def pdf(self, bsdf) -> float:
+        """One pdf query (scalar variants): builds tabulated distributions."""
+        mi = self.mi
+        si = mi.SurfaceInteraction3f()
+        si.wi = mi.Vector3f(0.3, 0.1, 0.9)
+        return float(bsdf.pdf(mi.BSDFContext(), si, mi.Vector3f(-0.3, 0.0, 0.9)))
 
     def eval(self, bsdf, grazing: bool) -> np.ndarray:
         wi, wo = queries(grazing)
@@ -122,6 +131,8 @@ def main(route: str, table: str, work: str) -> dict:
         change(path, how, work)
         after = r.eval(bsdf, False)
         try:
+            if r.params.get("sampling") == "tabulated":
+                r.pdf(bsdf)  # builds the distributions: reads every row
             grazing = r.eval(bsdf, True)  # rows not read before the change
             outcome = {"grazing_equal": bool(np.array_equal(grazing, expect[True])), "error": None}
         except RuntimeError as e:

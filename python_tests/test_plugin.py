@@ -123,7 +123,9 @@ def test_bad_files_give_clear_errors(variant, tmp_path):
         assert str(path) in str(e.value) and message in str(e.value), (name, str(e.value))
     for bad, message in [({"alpha_sample": 0.0}, "alpha_sample must be positive"),
                          ({"alpha_sample": "fit"}, "alpha_sample must be a number or \"auto\""),
-                         ({"precision": "double"}, "precision must be \"single\" or \"half\"")]:
+                         ({"precision": "double"}, "precision must be \"single\" or \"half\""),
+                         ({"sampling": "data"}, "sampling must be \"proxy\" or \"tabulated\""),
+                         ({"sampling": "tabulated", "alpha_sample": 0.1}, "no effect with sampling=\"tabulated\"")]:
         with pytest.raises(RuntimeError, match=message):
             mi.load_dict({"type": "pbrdf", "filename": str(SPECTRALON), **bad})
 

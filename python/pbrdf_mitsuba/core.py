@@ -188,7 +188,8 @@ class Bsdf:
         out = {"vers_edges": np.ctypeslib.as_array(v.vers_edges, (nh + 1,)).copy(),
                "marginal": np.ctypeslib.as_array(v.marginal, (ni, nh + 1)).copy(),
                "conditional": np.ctypeslib.as_array(v.conditional, (ni, nh, nphi + 1)).copy(),
-               "density": np.ctypeslib.as_array(v.density, (ni, nh, nphi)).copy(),
+               # Stored with the slices innermost.
+               "density": np.ctypeslib.as_array(v.density, (nh, nphi, ni)).transpose(2, 0, 1).copy(),
                "cosine_weight": v.cosine_weight, "margin": v.margin}
         info = _Info()
         check(lib.pbrdf_bsdf_info(self._h, ctypes.byref(info)), "pbrdf_bsdf_info")

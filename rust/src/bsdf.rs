@@ -344,14 +344,16 @@ impl Pbrdf {
         if wi.z <= 0.0 || !(s1.is_finite() && s2[0].is_finite() && s2[1].is_finite()) {
             return ([0.0; 3], 0.0);
         }
-        let wo = match self.options.sampling {
-            Sampling::Proxy => self.proxy.sample(wi, s1, s2),
+        let (wo, pdf) = match self.options.sampling {
+            Sampling::Proxy => {
+                let wo = self.proxy.sample(wi, s1, s2);
+                (wo, self.proxy.pdf(wi, wo))
+            }
             Sampling::Tabulated => self.tabulated().sample(wi, s1, s2),
         };
         if !wo.is_finite() {
             return ([0.0; 3], 0.0);
         }
-        let pdf = self.pdf_unit(wi, wo);
         let wo32 = [wo.x as f32, wo.y as f32, wo.z as f32];
         if !(pdf > 0.0) {
             return (wo32, 0.0);

@@ -4,12 +4,15 @@
 //! The domain is the half vector h, as (θh, φh) with φh measured from wi's
 //! azimuth: a reflection lobe of any width, height or shape sits at small
 //! θh whatever θi is, and retro-reflection at h ≈ wi, so one fixed grid
-//! resolves both. The θh bins are quadratic (edges (k/Nh)²·π/2, the KAIST
-//! grid's own spacing), so a lobe of roughness 0.02 spans a dozen of them;
-//! φh bins are uniform. Within a cell the density is constant over h's
-//! solid angle.
+//! resolves both. The θh bins are quadratic near the normal (edges at
+//! 1 − cos θh = (k/Nh)⁴, i.e. sin(θh/2) ∝ k², the KAIST grid's spacing), so a
+//! lobe of roughness 0.02 spans a dozen of them; φh bins are uniform. Within
+//! a cell the density is constant over h's solid angle. Bins and slices are
+//! found from 1 − cos θ = sin²θ/(1 + cos θ) and square roots, with one atan2
+//! (φh) per query.
 //!
-//! Each of `N_THETA_I` slices (θi at the slice centres) holds a piecewise-
+//! Each of `N_THETA_I` slices (centres uniform in √(1 − cos θi), which is
+//! nearly uniform in θi) holds a piecewise-
 //! constant 2D distribution: a marginal over θh bins and a conditional over
 //! φh bins. A cell's mass is the target times the Jacobian,
 //! target(wi, wo)·cosθo·4(wi·h) (dωo/dωh = 1/(4 wi·h)), summed over 3×3
@@ -37,11 +40,11 @@ use crate::sampling::square_to_cosine_hemisphere;
 use crate::table::Table;
 use glam::DVec3;
 use rayon::prelude::*;
-use std::f64::consts::{FRAC_1_PI, FRAC_PI_2, PI};
+use std::f64::consts::{FRAC_1_PI, PI};
 
-/// θi slices (centres at (s + ½)/N·π/2).
+/// θi slices (centres at √(1 − cos θi) = (s + ½)/N).
 pub const N_THETA_I: usize = 32;
-/// θh bins (edges (k/N)²·π/2).
+/// θh bins (edges at 1 − cos θh = (k/N)⁴).
 pub const N_THETA_H: usize = 128;
 /// φh bins (uniform on [−π, π), relative to wi's azimuth).
 pub const N_PHI: usize = 64;
@@ -59,7 +62,7 @@ pub struct Tabulated {
     marginal: Vec<f32>,
     /// Per slice and θh bin, the conditional CDF over φh bins (N_PHI + 1 each).
     conditional: Vec<f32>,
-    /// Per slice, θh bin and φh bin: the density over h's solid angle.
+    /// Per θh bin, φh bin and slice (innermost): the density over h's solid angle.
     density: Vec<f32>,
     /// Seconds the build took.
     pub build_seconds: f64,
@@ -74,14 +77,16 @@ pub struct View<'a> {
     pub marginal: &'a [f32],
     /// Conditional CDFs, slice- then θh-bin-major.
     pub conditional: &'a [f32],
-    /// Densities over h's solid angle, slice-, θh-, then φh-bin-major.
+    /// Densities over h's solid angle, θh-bin-, then φh-bin-major, the
+    /// slices innermost.
     pub density: &'a [f32],
 }
 
-/// θh of a unit half vector (its well-conditioned form, as `rusinkiewicz`).
+/// 1 − cos θ of a unit vector above the horizon, in the form exact near the
+/// normal: sin²θ / (1 + cos θ).
 #[inline]
-fn theta_of(h: DVec3) -> f64 {
-    h.truncate().length().atan2(h.z)
+fn vers_of(v: DVec3) -> f64 {
+    (v.x * v.x + v.y * v.y) / (1.0 + v.z)
 }
 
 /// (cos, sin) of wi's azimuth ((1, 0) at the normal).
@@ -147,9 +152,10 @@ fn cdf(masses: &[f64]) -> Vec<f32> {
     out
 }
 
-/// 1 − cos θh = 2 sin²(θh/2) at the bin edges θh = (k/N)²·π/2.
+/// 1 − cos θh at the bin edges: (k/N)⁴, i.e. sin(θh/2) = (k/N)²·sin(π/4),
+/// which is Matusik's quadratic spacing near the normal.
 fn vers_edges() -> Vec<f64> {
-    (0..=N_THETA_H).map(|k| 2.0 * (0.5 * FRAC_PI_2 * (k as f64 / N_THETA_H as f64).powi(2)).sin().powi(2)).collect()
+    (0..=N_THETA_H).map(|k| (k as f64 / N_THETA_H as f64).powi(4)).collect()
 }
 
 /// (cos θ, sin θ) from v = 1 − cos θ (well conditioned near θ = 0).
@@ -182,6 +188,12 @@ fn distributions(vers_edges: &[f64], masses: &[f64]) -> (Vec<f32>, Vec<f32>, Vec
         conditional.extend(c);
     }
     (marginal, conditional, density)
+}
+
+/// Per-slice densities (each θh- then φh-bin-major) with the slices innermost.
+fn interleave(slices: Vec<&[f32]>) -> Vec<f32> {
+    let cells = slices[0].len();
+    (0..cells * slices.len()).map(|i| slices[i % slices.len()][i / slices.len()]).collect()
 }
 
 /// Trilinear interpolation of per-node values `g` on the table's grids
@@ -239,19 +251,19 @@ impl Tabulated {
             density: Vec::with_capacity(N_THETA_I * N_THETA_H * N_PHI),
             build_seconds: 0.0,
         };
-        for (m, c, d) in slices {
+        for (m, c, _) in &slices {
             t.marginal.extend(m);
             t.conditional.extend(c);
-            t.density.extend(d);
         }
+        t.density = interleave(slices.iter().map(|(_, _, d)| &d[..]).collect());
         t.build_seconds = start.elapsed().as_secs_f64();
         Ok(t)
     }
 
     /// The CDFs and densities of slice `s`.
     fn slice(grid: &NodeGrid, vers_edges: &[f64], s: usize) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
-        let theta_i = (s as f64 + 0.5) / N_THETA_I as f64 * FRAC_PI_2;
-        let wi = DVec3::new(theta_i.sin(), 0.0, theta_i.cos());
+        let (cos_i, sin_i) = from_vers(((s as f64 + 0.5) / N_THETA_I as f64).powi(2));
+        let wi = DVec3::new(sin_i, 0.0, cos_i);
         let dphi = 2.0 * PI / N_PHI as f64;
         // At each point: M00 and the polarized energy, and the Jacobian-
         // weighted cosine cosθo·4(wi·h) times the point's share of its
@@ -310,7 +322,7 @@ impl Tabulated {
         Tabulated {
             marginal: m.repeat(N_THETA_I),
             conditional: c.repeat(N_THETA_I),
-            density: d.repeat(N_THETA_I),
+            density: interleave(vec![&d[..]; N_THETA_I]),
             vers_edges,
             build_seconds: 0.0,
         }
@@ -326,24 +338,27 @@ impl Tabulated {
         View { vers_edges: &self.vers_edges, marginal: &self.marginal, conditional: &self.conditional, density: &self.density }
     }
 
-    /// The two slices around wi's θi and the weight of the upper one.
+    /// The two slices around wi (slice coordinate √(1 − cos θi), about
+    /// θi/√2: nearly uniform in θi) and the weight of the upper one.
     #[inline]
     fn slices(wi: DVec3) -> (usize, f64) {
-        let t = (theta_of(wi) * (N_THETA_I as f64 / FRAC_PI_2) - 0.5).clamp(0.0, (N_THETA_I - 1) as f64);
+        let t = (vers_of(wi).sqrt() * N_THETA_I as f64 - 0.5).clamp(0.0, (N_THETA_I - 1) as f64);
         let lo = (t.floor() as usize).min(N_THETA_I - 2);
         (lo, t - lo as f64)
     }
 
-    /// The density over h's solid angle in slice `s` at h.
+    /// The pdf's mixture of the two slices' densities over h's solid angle
+    /// in cell (k, j) (the slices are innermost: one cache line).
     #[inline]
-    fn density_at(&self, s: usize, k: usize, j: usize) -> f64 {
-        self.density[(s * N_THETA_H + k) * N_PHI + j] as f64
+    fn density_at(&self, lo: usize, f: f64, k: usize, j: usize) -> f64 {
+        let at = (k * N_PHI + j) * N_THETA_I + lo;
+        (1.0 - f) * self.density[at] as f64 + f * self.density[at + 1] as f64
     }
 
     /// The (θh, φh) bin of the unit half vector `h` for `wi`.
     #[inline]
     fn bin(wi: DVec3, h: DVec3) -> (usize, usize) {
-        let k = ((theta_of(h) * (1.0 / FRAC_PI_2)).sqrt() * N_THETA_H as f64).floor() as usize;
+        let k = (vers_of(h).sqrt().sqrt() * N_THETA_H as f64).floor() as usize;
         let (c, s) = azimuth(wi);
         // Signed zeros made +0: atan2 then agrees on every implementation
         // (h = n exactly, or wo in wi's plane of incidence).
@@ -361,17 +376,24 @@ impl Tabulated {
         }
         let h = (wi + wo).normalize();
         let (k, j) = Self::bin(wi, h);
-        let (s, f) = Self::slices(wi);
-        let d = (1.0 - f) * self.density_at(s, k, j) + f * self.density_at(s + 1, k, j);
+        let (lo, f) = Self::slices(wi);
+        Self::mixture(wo, h, self.density_at(lo, f, k, j))
+    }
+
+    /// The pdf over ωo of the mixture, given the tabulated density `d` over h.
+    #[inline]
+    fn mixture(wo: DVec3, h: DVec3, d: f64) -> f64 {
         let w = COSINE_WEIGHT as f64;
         w * wo.z * FRAC_1_PI + (1.0 - w) * d / (4.0 * wo.dot(h))
     }
 
-    /// A direction for unit `wi` (above the horizon); may lie below the
-    /// horizon (then its pdf is 0).
-    pub fn sample(&self, wi: DVec3, s1: f32, s2: [f32; 2]) -> DVec3 {
+    /// A direction for unit `wi` (above the horizon) and its pdf, 0 when it
+    /// lies below the horizon. A tabulated sample's pdf comes from the cell
+    /// it was drawn in (the one `pdf` finds: samples keep clear of edges).
+    pub fn sample(&self, wi: DVec3, s1: f32, s2: [f32; 2]) -> (DVec3, f64) {
         if s1 < COSINE_WEIGHT {
-            return square_to_cosine_hemisphere([s2[0] as f64, s2[1] as f64]);
+            let wo = square_to_cosine_hemisphere([s2[0] as f64, s2[1] as f64]);
+            return (wo, self.pdf(wi, wo));
         }
         let (lo, f) = Self::slices(wi);
         let w = COSINE_WEIGHT as f64;
@@ -387,7 +409,11 @@ impl Tabulated {
         let (c, s) = azimuth(wi);
         let (x, y) = (sin_t * cp, sin_t * sp);
         let h = DVec3::new(x * c - y * s, x * s + y * c, cos_t);
-        h * (2.0 * wi.dot(h)) - wi
+        let wo = h * (2.0 * wi.dot(h)) - wi;
+        if wo.z <= 0.0 {
+            return (wo, 0.0);
+        }
+        (wo, Self::mixture(wo, h, self.density_at(lo, f, k, j)))
     }
 }
 
@@ -457,7 +483,7 @@ mod tests {
                 let total = integrate(|wo| t.pdf(wi, wo));
                 let (n, mut u, mut lost) = (400_000, rng(7), 0usize);
                 for _ in 0..n {
-                    lost += (t.sample(wi, u(), [u(), u()]).z <= 0.0) as usize;
+                    lost += (t.sample(wi, u(), [u(), u()]).0.z <= 0.0) as usize;
                 }
                 let kept = 1.0 - lost as f64 / n as f64;
                 assert!((total - kept).abs() < 5e-3, "wi {wi}: pdf integrates to {total}, sampling keeps {kept}");
@@ -481,7 +507,7 @@ mod tests {
         let mut hist = vec![0.0f64; nz * np];
         let mut u = rng(11);
         for _ in 0..n {
-            let wo = t.sample(wi, u(), [u(), u()]);
+            let (wo, _) = t.sample(wi, u(), [u(), u()]);
             if wo.z > 0.0 {
                 hist[cell(wo)] += 1.0 / n as f64;
             }
@@ -512,14 +538,14 @@ mod tests {
         for theta_i in [0.2f64, 0.7, 1.2] {
             let wi = DVec3::new(theta_i.sin(), 0.0, theta_i.cos());
             let mirror = DVec3::new(-wi.x, 0.0, wi.z);
-            let near = (0..10_000).filter(|_| t.sample(wi, u(), [u(), u()]).dot(mirror) > (0.1f64).cos()).count();
+            let near = (0..10_000).filter(|_| t.sample(wi, u(), [u(), u()]).0.dot(mirror) > (0.1f64).cos()).count();
             assert!(near > 8_000, "θi {theta_i}: {near} of 10000 samples within 0.1 rad of the mirror");
         }
         // Retro-reflection: samples gather around wi (a cosine lobe would put
         // about 9 % there; the lobe holds about 60 % of the reflected energy).
         let t = Tabulated::build(&lobe_table(0.3, 0.01, 0.0, 1.0)).unwrap();
         let wi = DVec3::new(0.7f64.sin(), 0.0, 0.7f64.cos());
-        let near = (0..10_000).filter(|_| t.sample(wi, u(), [u(), u()]).dot(wi) > (0.3f64).cos()).count();
+        let near = (0..10_000).filter(|_| t.sample(wi, u(), [u(), u()]).0.dot(wi) > (0.3f64).cos()).count();
         assert!(near > 4_500, "retro: {near} of 10000 samples within 0.3 rad of wi");
     }
 
@@ -541,16 +567,20 @@ mod tests {
     }
 
     proptest! {
-        /// Every sample above the horizon has a positive pdf, and the pdf
-        /// at the sampled direction is the sampled bin's.
+        /// Every sample above the horizon has a positive pdf, the one `pdf`
+        /// gives at its direction.
         #[test]
         fn samples_have_positive_pdf(s1 in 0.0f32..1.0, u in 0.0f32..1.0, v in 0.0f32..1.0, x in -0.95f64..0.95, y in -0.3f64..0.3) {
             thread_local! { static T: Tabulated = Tabulated::build(&lobe_table(0.05, 0.05, 0.25, 0.2)).unwrap(); }
             let wi = DVec3::new(x, y, 1.0 - x * x).normalize();
             T.with(|t| {
-                let wo = t.sample(wi, s1, [u, v]);
+                let (wo, pdf) = t.sample(wi, s1, [u, v]);
                 prop_assert!((wo.length() - 1.0).abs() < 1e-9);
-                if wo.z > 1e-9 { prop_assert!(t.pdf(wi, wo) > 0.0); }
+                if wo.z > 1e-9 {
+                    // The sampled cell's pdf is the one `pdf` finds.
+                    prop_assert!(pdf > 0.0);
+                    prop_assert!((t.pdf(wi, wo) - pdf).abs() <= 1e-12 * pdf, "{} vs {}", t.pdf(wi, wo), pdf);
+                }
                 Ok(())
             })?;
         }

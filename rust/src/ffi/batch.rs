@@ -83,7 +83,7 @@ pub unsafe extern "C" fn pbrdf_pdf_batch(bsdf: *const PbrdfBsdf, batch: *const P
             return Err(Fail::null("pbrdf_pdf_batch"));
         }
         batch::pdf(&b.bsdf, &inp, std::slice::from_raw_parts_mut(out, q.n));
-        Ok(())
+        table_status(b)
     })
 }
 

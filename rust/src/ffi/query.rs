@@ -90,7 +90,8 @@ pub unsafe extern "C" fn pbrdf_pdf(bsdf: *const PbrdfBsdf, wi: *const f32, wo: *
             return Err(Fail::null("pbrdf_pdf"));
         };
         *pdf = b.bsdf.pdf(wi, wo);
-        Ok(())
+        // Tabulated sampling reads the table when its distributions are built.
+        table_status(b)
     })
 }
 

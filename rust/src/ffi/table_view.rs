@@ -170,13 +170,15 @@ pub unsafe extern "C" fn pbrdf_bsdf_release_table(bsdf: *const PbrdfBsdf) -> Pbr
 
 /// The tabulated sampling distributions of a handle (`PbrdfSampling::Tabulated`),
 /// for another implementation of `pbrdf_sample` / `pbrdf_pdf`. Pointers stay
-/// valid while the handle lives. Layout and rules (rust/src/tabulated.rs):
-/// slice s of `n_theta_i` holds θi = (s + ½)/n_theta_i·π/2; a query's θi
-/// gives t = clamp(θi·n_theta_i/(π/2) − ½, 0, n_theta_i − 1), lower slice
-/// min(⌊t⌋, n_theta_i − 2) and upper weight t − lower. θh bin
-/// k = min(⌊n_theta_h·√(θh/(π/2))⌋, n_theta_h − 1), φh bin (φh in [−π, π)
-/// from wi's azimuth) j = min(⌊(φh + π)·n_phi/(2π)⌋, n_phi − 1). Samples
-/// keep `margin` (a fraction of the cell) inside their cell.
+/// valid while the handle lives. Layout and rules (rust/src/tabulated.rs),
+/// with vers(v) = (v.x² + v.y²)/(1 + v.z) = 1 − cos θ: a query's
+/// t = clamp(√vers(wi)·n_theta_i − ½, 0, n_theta_i − 1) gives the lower
+/// slice min(⌊t⌋, n_theta_i − 2) and the upper one's weight t − lower; the
+/// half vector's θh bin is k = min(⌊n_theta_h·vers(h)^¼⌋, n_theta_h − 1)
+/// and its φh bin (φh in [−π, π) from wi's azimuth)
+/// j = min(⌊(φh + π)·n_phi/(2π)⌋, n_phi − 1). Samples keep `margin` (a
+/// fraction of the cell) inside their cell; a tabulated sample's pdf is its
+/// cell's.
 #[repr(C)]
 #[derive(Debug, Clone, Copy)]
 pub struct PbrdfTabulatedView {
@@ -237,8 +239,46 @@ pub unsafe extern "C" fn pbrdf_bsdf_tabulated(bsdf: *const PbrdfBsdf, view: *mut
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::ffi::handle::{pbrdf_bsdf_free, pbrdf_options_default};
+    use crate::ffi::handle::{pbrdf_bsdf_free, pbrdf_options_default, PbrdfOptions};
     use crate::ffi::test_util::{last_error, open, SPECTRALON};
+
+    #[test]
+    fn tabulated_view_or_an_error() {
+        use crate::ffi::handle::PbrdfSampling;
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("t.pbsdf");
+        std::fs::copy(SPECTRALON, &p).unwrap();
+        let mut view = std::mem::MaybeUninit::<PbrdfTabulatedView>::uninit();
+        let (r, h, m) = open(SPECTRALON, pbrdf_options_default());
+        assert_eq!(r, PbrdfResult::Ok, "{m}");
+        unsafe {
+            assert_eq!(pbrdf_bsdf_tabulated(h, view.as_mut_ptr()), PbrdfResult::InvalidArgument);
+            assert!(last_error().contains("proxy"));
+            pbrdf_bsdf_free(h);
+        }
+        let opts = PbrdfOptions { sampling: PbrdfSampling::Tabulated as u32, ..pbrdf_options_default() };
+        let (r, h, m) = open(p.to_str().unwrap(), opts);
+        assert_eq!(r, PbrdfResult::Ok, "{m}");
+        unsafe {
+            assert_eq!(pbrdf_bsdf_tabulated(h, view.as_mut_ptr()), PbrdfResult::Ok);
+            let v = view.assume_init();
+            let (ni, nh, np) = (v.n_theta_i, v.n_theta_h, v.n_phi);
+            let marginal = std::slice::from_raw_parts(v.marginal, ni * (nh + 1));
+            assert!(marginal.chunks(nh + 1).all(|c| c[0] == 0.0 && c[nh] == 1.0));
+            assert_eq!(std::slice::from_raw_parts(v.density, ni * nh * np).len(), 32 * 128 * 64);
+            assert!(v.cosine_weight > 0.0 && v.margin > 0.0);
+            pbrdf_bsdf_free(h);
+        }
+        // A handle on a file truncated before the build: the error names the file.
+        let (_, h, _) = open(p.to_str().unwrap(), opts);
+        std::fs::OpenOptions::new().write(true).open(&p).unwrap().set_len(1000).unwrap();
+        unsafe {
+            assert_eq!(pbrdf_bsdf_tabulated(h, view.as_mut_ptr()), PbrdfResult::FileChanged);
+            let e = last_error();
+            assert!(e.contains("t.pbsdf") && e.contains("changed on disk"), "{e}");
+            pbrdf_bsdf_free(h);
+        }
+    }
 
     #[test]
     fn a_copy_of_the_loaded_contents_or_an_error() {
