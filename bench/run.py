@@ -5,11 +5,12 @@ same run (this machine is shared and noisy: ratios are what count).
     .venv/bin/python bench/run.py [--quick] [--only SECTION ...]
 
 writes bench/results.md and bench/*.png. Sections: load, scalar, llvm,
-storage, accuracy, convergence, render. Tables: the real Spectralon data
-(22×9×9×5), a full-resolution table (361×91×91×5×4×4 float32, 912 MiB: the
-Spectralon data resampled onto the full KAIST grid, generated into
-bench/data/, not committed) and synthetic gold-like specular tables (rough
-α = 0.15, sharp α = 0.02)."""
+storage, accuracy, convergence, tabulated, render. Tables: the real
+Spectralon data (22×9×9×5), a full-resolution table (361×91×91×5×4×4
+float32, 912 MiB: the Spectralon data resampled onto the full KAIST grid,
+generated into bench/data/, not committed), synthetic gold-like specular
+tables (rough α = 0.15, sharp α = 0.02) and a layered one that no GGX lobe
+fits (two lobes and retro-reflection)."""
 
 from __future__ import annotations
 
@@ -391,6 +392,8 @@ def tabulated_section(t, lines):
               "test (llvm_ad_spectral, 101² cells, 64² points each) at three incident directions. "
               "`typical render`: the bench render of section 7 (256², 64 spp) with that table and tabulated sampling, "
               "scalar_spectral_polarized, warm.", "",
+              "Build times: the first build in the process / a second one (a new BSDF after the first was freed): "
+              "the first may read the file from disk, the second finds it in the page cache.", "",
               "| table | build s (polarized) | build s (M00 only) | memory | typical render s | build / render | "
               "chi-square p-values (θi 10°, 60°, 78°) |", "|---|---|---|---|---|---|---|"]
     for name in ("low-res", "rough", "sharp", "layered", "full"):
@@ -400,9 +403,10 @@ def tabulated_section(t, lines):
         render = probe("render", "scalar_spectral_polarized",
                        json.dumps({"type": "pbrdf", "filename": str(t[name]), "sampling": "tabulated"}), 256, 64)
         p = ", ".join(f"{c['p_value']:.3f}" + ("" if c["passed"] else " (fails)") for c in r["chi2"])
-        b = r["polarized"]["build_seconds"]
-        lines.append(f"| {NAMES[name]} | {b:.3f} | {r['m00']['build_seconds']:.3f} | "
-                     f"{r['polarized']['bytes'] / 2**20:.2f} MiB | {render['warm']:.2f} | {b / render['warm']:.1%} | {p} |")
+        pol, m00 = r["polarized"], r["m00"]
+        lines.append(f"| {NAMES[name]} | {pol['first']:.3f} / {pol['again']:.3f} | {m00['first']:.3f} / "
+                     f"{m00['again']:.3f} | {pol['bytes'] / 2**20:.2f} MiB | {render['warm']:.2f} | "
+                     f"{pol['first'] / render['warm']:.1%} / {pol['again'] / render['warm']:.1%} | {p} |")
         print(lines[-1], flush=True)
     lines.append("")
 

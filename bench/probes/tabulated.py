@@ -1,10 +1,10 @@
 """The tabulated sampling distributions of one table (prints JSON): build
-time and memory in a fresh process (polarized and M00-only layouts, through
-the core), and Mitsuba's chi-square test at three incident directions.
+time (first and again) and memory in a fresh process (polarized and M00-only
+layouts, through the core), and Mitsuba's chi-square test at three incident directions.
     python tabulated.py TABLE
 """
 
-import json, sys, time
+import json, sys
 import numpy as np
 import mitsuba as mi
 mi.set_variant('llvm_ad_spectral')
@@ -15,12 +15,14 @@ from mitsuba.chi2 import BSDFAdapter, ChiSquareTest, SphericalDomain
 table = sys.argv[1]
 out = {}
 for name, kw in (("polarized", {}), ("m00", {"polarized": False})):
-    b = Bsdf(table, sampling="tabulated", **kw)
-    t = time.perf_counter()
-    b.tabulated()
-    out[name] = {"seconds": time.perf_counter() - t, "build_seconds": b.info["tabulated_seconds"],
-                 "bytes": b.info["tabulated_bytes"]}
-    del b
+    # Twice: the first build may read the file from disk, the second (a new
+    # BSDF, the first freed) finds it in the page cache.
+    for key in ("first", "again"):
+        b = Bsdf(table, sampling="tabulated", **kw)
+        b.tabulated()
+        out.setdefault(name, {})[key] = b.info["tabulated_seconds"]
+        out[name]["bytes"] = b.info["tabulated_bytes"]
+        del b
 out["chi2"] = []
 for wi in ([0.17365, 0, 0.98481], [0.0, -0.86603, 0.5], [0.8, 0.3, 0.2]):
     sample, pdf = BSDFAdapter("pbrdf", {"type": "pbrdf", "filename": table, "sampling": "tabulated"}, wi=wi)

@@ -221,18 +221,29 @@ impl Table {
     /// band (entries not kept are 0), with the validity rules applied
     /// (`validate`). One parallel pass over the table; a table read on
     /// demand is read around its cache, which stays as it is.
-    pub fn reduce_nodes<T: Copy + Default + Send>(&self, f: impl Fn(&mut dyn Iterator<Item = [f32; 16]>) -> T + Sync) -> Result<Vec<T>> {
+    pub fn reduce_nodes<T: Copy + Default + Send>(&self, f: impl Fn(&[[f32; 16]]) -> T + Sync) -> Result<Vec<T>> {
         if let Some(e) = self.error() {
             return Err(e.clone());
         }
         let e = self.layout.entries;
         self.data
             .reduce_nodes(self.strides[1], self.strides[2], |node| {
-                f(&mut node.chunks_exact(e).map(|v| {
+                let matrix = |v: &[f32]| {
                     let mut m = [0f32; 16];
                     m[..e].copy_from_slice(v);
                     validate(m)
-                }))
+                };
+                // Up to 16 bands on the stack (the KAIST tables have 5).
+                let mut mats = [[0f32; 16]; 16];
+                let n = node.len() / e;
+                if n <= mats.len() {
+                    for (m, v) in mats.iter_mut().zip(node.chunks_exact(e)) {
+                        *m = matrix(v);
+                    }
+                    f(&mats[..n])
+                } else {
+                    f(&node.chunks_exact(e).map(matrix).collect::<Vec<_>>())
+                }
             })
             .map_err(|f| self.describe(f))
     }

@@ -231,14 +231,20 @@ impl Tabulated {
     pub fn build(table: &Table) -> Result<Tabulated> {
         let start = std::time::Instant::now();
         let g = table.reduce_nodes(|mats| {
-            let (mut sum, mut n) = ([0.0f64; 2], 0usize);
+            let mut sum = [0.0f32; 2];
             for m in mats {
-                let rest: f64 = m[1..].iter().map(|&x| (x as f64) * (x as f64)).sum();
-                sum[0] += m[0] as f64;
+                // Σ of the squares but M00's, in four lanes (vectorized).
+                let mut lanes = [0.0, m[1] * m[1], m[2] * m[2], m[3] * m[3]];
+                for row in m[4..].chunks_exact(4) {
+                    for (l, x) in lanes.iter_mut().zip(row) {
+                        *l += x * x;
+                    }
+                }
+                let rest = (lanes[0] + lanes[1]) + (lanes[2] + lanes[3]);
+                sum[0] += m[0];
                 sum[1] += (rest / 3.0).sqrt();
-                n += 1;
             }
-            sum.map(|x| (x / n.max(1) as f64) as f32)
+            sum.map(|x| x / mats.len().max(1) as f32)
         })?;
         let grid = NodeGrid { axes: [&table.phi_d, &table.theta_d, &table.theta_h], g };
         let vers_edges = vers_edges();
