@@ -1,5 +1,6 @@
 //! The measured pBRDF as a BSDF: eval (Mueller matrix on Mitsuba's Stokes
-//! bases, times cosθo), pdf and sample of the proxy (docs/ARCHITECTURE.md).
+//! bases, times cosθo), pdf and sample of the proxy or of the tabulated
+//! distributions (docs/ARCHITECTURE.md).
 //!
 //! Mirrored step by step in Dr.Jit operations by `cpp_plugin/jit_lookup.h`
 //! (held to this code by `python_tests/test_jit_path.py`): change both.
@@ -38,9 +39,9 @@ pub enum Mode {
 /// How directions are importance-sampled.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Sampling {
-    /// The Lambert + GGX proxy (`sampling`).
+    /// The Lambert + GGX proxy (module `sampling`).
     Proxy,
-    /// Distributions tabulated from the table (`tabulated`), built on first use.
+    /// Distributions tabulated from the table (module `tabulated`), built on first use.
     Tabulated,
 }
 
@@ -324,15 +325,11 @@ impl Pbrdf {
     /// Density (solid angle) of `sample` choosing `wo` given `wi`.
     pub fn pdf(&self, wi: [f32; 3], wo: [f32; 3]) -> f32 {
         match (unit(wi), unit(wo)) {
-            (Some(wi), Some(wo)) => self.pdf_unit(wi, wo) as f32,
+            (Some(wi), Some(wo)) => match self.options.sampling {
+                Sampling::Proxy => self.proxy.pdf(wi, wo) as f32,
+                Sampling::Tabulated => self.tabulated().pdf(wi, wo) as f32,
+            },
             _ => 0.0,
-        }
-    }
-
-    fn pdf_unit(&self, wi: DVec3, wo: DVec3) -> f64 {
-        match self.options.sampling {
-            Sampling::Proxy => self.proxy.pdf(wi, wo),
-            Sampling::Tabulated => self.tabulated().pdf(wi, wo),
         }
     }
 

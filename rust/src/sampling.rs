@@ -229,15 +229,15 @@ impl Proxy {
     }
 }
 
+/// Helpers of this module's and `tabulated`'s tests.
 #[cfg(test)]
-mod tests {
-    use super::*;
-    use proptest::prelude::*;
+pub(crate) mod test_util {
+    use glam::DVec3;
+    use std::f64::consts::PI;
 
-    /// Integrates a density over the hemisphere with a midpoint rule in
-    /// (t, φ), cosθ = 1 − t², which resolves lobes near the normal.
-    fn integrate(f: impl Fn(DVec3) -> f64) -> f64 {
-        let n = 800;
+    /// Integrates a density over the hemisphere with an n × n midpoint rule
+    /// in (t, φ), cosθ = 1 − t², which resolves lobes near the normal.
+    pub fn integrate(n: usize, f: impl Fn(DVec3) -> f64) -> f64 {
         let mut s = 0.0;
         for i in 0..n {
             let t = (i as f64 + 0.5) / n as f64;
@@ -251,6 +251,24 @@ mod tests {
         s * 2.0 * PI / (n * n) as f64
     }
 
+    /// Uniform f32 numbers in [0, 1) from a xorshift generator.
+    pub fn uniform(seed: u64) -> impl FnMut() -> f32 {
+        let mut state = seed;
+        move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 40) as f32 / (1u64 << 24) as f32
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::test_util::{integrate, uniform};
+    use super::*;
+    use proptest::prelude::*;
+
     #[test]
     fn exported_thresholds_are_what_they_say() {
         assert_eq!(PBRDF_VNDF_STRAIGHT_SIN2, 2.0 * f32::EPSILON as f64);
@@ -261,16 +279,10 @@ mod tests {
         for alpha in [0.1, 0.5] {
             for wi in [DVec3::Z, DVec3::new(0.6, 0.0, 0.8), DVec3::new(0.0, -0.8, 0.6)] {
                 let p = Proxy::new(alpha);
-                let total = integrate(|wo| p.pdf(wi, wo));
+                let total = integrate(800, |wo| p.pdf(wi, wo));
                 // What sampling loses: GGX reflections below the horizon
                 // (the lobe's tails), counted over 2·10⁶ random samples.
-                let (n, mut state, mut lost) = (2_000_000usize, 0x9e37_79b9_7f4a_7c15u64, 0usize);
-                let mut u = || {
-                    state ^= state << 13;
-                    state ^= state >> 7;
-                    state ^= state << 17;
-                    (state >> 40) as f32 / (1u64 << 24) as f32
-                };
+                let (n, mut u, mut lost) = (2_000_000usize, uniform(0x9e37_79b9_7f4a_7c15), 0usize);
                 for _ in 0..n {
                     lost += (p.sample(wi, u(), [u(), u()]).z <= 0.0) as usize;
                 }

@@ -427,6 +427,7 @@ impl Tabulated {
 mod tests {
     use super::*;
     use crate::grid::TableAxis;
+    use crate::sampling::test_util::{integrate, uniform as rng};
     use crate::sampling::Ggx;
     use proptest::prelude::*;
 
@@ -451,34 +452,6 @@ mod tests {
         Table::from_vec(phi, td, th, bands, v).unwrap()
     }
 
-    fn rng(seed: u64) -> impl FnMut() -> f32 {
-        let mut state = seed;
-        move || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            (state >> 40) as f32 / (1u64 << 24) as f32
-        }
-    }
-
-    /// ∫ pdf dωo over the upper hemisphere, by Monte Carlo with the
-    /// sampler's own samples is circular; integrate on a fine midpoint grid
-    /// in (t, φ) with cosθ = 1 − t² instead (resolves lobes at the normal).
-    fn integrate(f: impl Fn(DVec3) -> f64) -> f64 {
-        let n = 1000;
-        let mut sum = 0.0;
-        for i in 0..n {
-            let t = (i as f64 + 0.5) / n as f64;
-            let z = 1.0 - t * t;
-            let r = (1.0 - z * z).sqrt();
-            for j in 0..n {
-                let p = 2.0 * PI * (j as f64 + 0.5) / n as f64;
-                sum += 2.0 * t * f(DVec3::new(r * p.cos(), r * p.sin(), z));
-            }
-        }
-        sum * 2.0 * PI / (n * n) as f64
-    }
-
     #[test]
     fn pdf_integrates_to_what_sampling_keeps() {
         for table in [lobe_table(0.05, 0.05, 0.25, 0.0), lobe_table(0.3, 0.2, 0.0, 1.0)] {
@@ -486,7 +459,7 @@ mod tests {
             for wi in
                 [DVec3::new(0.1, 0.0, 1.0).normalize(), DVec3::new(0.6, 0.3, 0.6).normalize(), DVec3::new(-0.95, 0.0, 0.2).normalize()]
             {
-                let total = integrate(|wo| t.pdf(wi, wo));
+                let total = integrate(1000, |wo| t.pdf(wi, wo));
                 let (n, mut u, mut lost) = (400_000, rng(7), 0usize);
                 for _ in 0..n {
                     lost += (t.sample(wi, u(), [u(), u()]).0.z <= 0.0) as usize;
