@@ -86,7 +86,7 @@ file only marshals data in and out of it.
 - Sampling (tabulated): with probability 0.05 a cosine-weighted direction,
   otherwise a half vector drawn from a piecewise-constant distribution over
   (θh, φh) tabulated from the table's M00 and polarized energy at 32
-  incident angles (about 1 MiB per table; built in one parallel pass over
+  incident angles (2.0 MiB per table; built in one parallel pass over
   the table, logged on the symbolic path).
 - JIT variants run the symbolic path by default, held to the Rust core in
   the tests. With ``jit_path="batch"`` they evaluate on the host and require

@@ -1,11 +1,13 @@
 //! The whole table open path on arbitrary bytes: TensorFile header parsing,
-//! grids, the row cache, lookups, layout conversions and the full read. Any
+//! grids, the row cache, lookups, layout conversions, the full read and the
+//! node pass of the tabulated sampling's build (its slices are arithmetic on
+//! the grids, 0.1 s per table: too slow to run per input). Any
 //! input must give a table or an error naming the file, never a panic, a
 //! crash or a hang.
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use pbrdf::bsdf::{Color, Mode, Options, Pbrdf};
+use pbrdf::bsdf::{Color, Mode, Options, Pbrdf, Sampling};
 use pbrdf::rusinkiewicz::HalfDiff;
 use pbrdf::storage::{Layout, Precision};
 use pbrdf::table::Table;
@@ -40,11 +42,12 @@ fuzz_target!(|data: &[u8]| {
         let _ = t.lookup(&c, 550.0);
     }
     let _ = t.read_all();
+    let _ = t.reduce_nodes(|mats| mats.iter().map(|m| m[0] + m[15]).sum::<f32>());
     let n = t.bands.len();
     let _ = t.convert(Layout { entries: 1, bands: (0, n), precision: Precision::Half });
     let _ = t.convert(Layout { entries: 16, bands: (n - 1, n), precision: Precision::Single });
     for (polarized, color, wavelength, alpha) in [(true, Color::Spectral, None, Some(0.1)), (false, Color::Rgb, Some(600.0), None)] {
-        let opts = Options { alpha_sample: alpha, wavelength, polarized, color, precision: Precision::Single };
+        let opts = Options { alpha_sample: alpha, sampling: Sampling::Proxy, wavelength, polarized, color, precision: Precision::Single };
         if let Ok(b) = Pbrdf::open(&path, opts) {
             let mut out = vec![0f32; b.values_per_query()];
             b.eval([0.3, 0.1, 0.9], [-0.2, 0.4, 0.8], &[450.0, 500.0, 550.0, 600.0], Mode::Radiance, &mut out);
