@@ -396,6 +396,7 @@ def tabulated_section(t, lines):
               "the first may read the file from disk, the second finds it in the page cache.", "",
               "| table | build s (polarized) | build s (M00 only) | memory | typical render s | build / render | "
               "chi-square p-values (θi 10°, 60°, 78°) |", "|---|---|---|---|---|---|---|"]
+    speed = {}
     for name in ("low-res", "rough", "sharp", "layered", "full"):
         if name not in t:
             continue
@@ -408,6 +409,15 @@ def tabulated_section(t, lines):
                      f"{m00['again']:.3f} | {pol['bytes'] / 2**20:.2f} MiB | {render['warm']:.2f} | "
                      f"{pol['first'] / render['warm']:.1%} / {pol['again'] / render['warm']:.1%} | {p} |")
         print(lines[-1], flush=True)
+        speed[name] = r["throughput"]
+    lines += ["", "The core's batch throughput (`Bsdf.pdf`, `Bsdf.sample` through the C ABI, 2^20 random queries, "
+              "best of 3, 2 threads; M queries/s; a sample includes its pdf and the table's value):", "",
+              "| table | pdf: proxy | pdf: tabulated | ratio | sample: proxy | sample: tabulated | ratio |",
+              "|---|---|---|---|---|---|---|"]
+    for name, r in speed.items():
+        p, q = r["proxy"], r["tabulated"]
+        lines.append(f"| {NAMES[name]} | {p['pdf'] / 1e6:.1f} | {q['pdf'] / 1e6:.1f} | {q['pdf'] / p['pdf']:.2f}× | "
+                     f"{p['sample'] / 1e6:.2f} | {q['sample'] / 1e6:.2f} | {q['sample'] / p['sample']:.2f}× |")
     lines.append("")
 
 
