@@ -196,63 +196,60 @@ class Bsdf:
         self.info.update(tabulated_bytes=info.tabulated_bytes, tabulated_seconds=info.tabulated_seconds)
         return out
 
+    def _batch(self, what, wi, wo=None, wavelengths=None, sample1=None, sample2=None, needs_wavelengths=True):
+        """A _Batch over float32 copies of the inputs, and those copies (to
+        keep alive while the core reads them)."""
+        if needs_wavelengths and wavelengths is None and not self.fixed_wavelength:
+            raise ValueError(f"Bsdf.{what}: wavelengths are needed (the BSDF renders all bands)")
+        keep = [np.ascontiguousarray(wi, np.float32)]
+        n = keep[0].shape[1]
+        # Spectral batches carry wavelengths even where they are not read (pdf).
+        keep.append(np.ascontiguousarray(np.broadcast_to(0.0 if wavelengths is None else wavelengths, (4, n)), np.float32))
+        q = _Batch()
+        q.n = n
+        for k in range(3):
+            q.wi[k] = keep[0][k].ctypes.data_as(_FP)
+        for k in range(4):
+            q.wavelengths[k] = keep[1][k].ctypes.data_as(_FP)
+        if wo is not None:
+            keep.append(np.ascontiguousarray(wo, np.float32))
+            for k in range(3):
+                q.wo[k] = keep[-1][k].ctypes.data_as(_FP)
+        if sample1 is not None:
+            keep += [np.ascontiguousarray(sample1, np.float32), np.ascontiguousarray(sample2, np.float32)]
+            q.sample1 = keep[-2].ctypes.data_as(_FP)
+            q.sample2[0], q.sample2[1] = keep[-1][0].ctypes.data_as(_FP), keep[-1][1].ctypes.data_as(_FP)
+        return q, keep
+
+    def _values(self, out: np.ndarray) -> np.ndarray:
+        """The core's component-major values as (n, 4, 4, channels) or (n, channels)."""
+        n = out.shape[1]
+        ch = self.values_per_query // (16 if self.polarized else 1)
+        return out.T.reshape((n, 4, 4, ch) if self.polarized else (n, ch))
+
     def eval(self, wi, wo, wavelengths=None, mode: int = RADIANCE) -> np.ndarray:
         """BSDF·cosθo for local directions wi, wo (3, n) at ``wavelengths``
         (nm, broadcast to (4, n); needed unless the BSDF has a fixed
         wavelength): (n, 4, 4, channels) when polarized, else (n, channels)."""
-        wi = np.ascontiguousarray(wi, np.float32)
-        wo = np.ascontiguousarray(wo, np.float32)
-        n = wi.shape[1]
-        if wavelengths is None and not self.fixed_wavelength:
-            raise ValueError("Bsdf.eval: wavelengths are needed (the BSDF renders all bands)")
-        wl = np.ascontiguousarray(np.broadcast_to(0.0 if wavelengths is None else wavelengths, (4, n)), np.float32)
-        q = _Batch()
-        q.n = n
-        for k in range(3):
-            q.wi[k] = wi[k].ctypes.data_as(_FP)
-            q.wo[k] = wo[k].ctypes.data_as(_FP)
-        for k in range(4):
-            q.wavelengths[k] = wl[k].ctypes.data_as(_FP)
-        out = np.empty((self.values_per_query, n), np.float32)
+        q, _keep = self._batch("eval", wi, wo, wavelengths)
+        out = np.empty((self.values_per_query, q.n), np.float32)
         check(library().pbrdf_eval_batch(self._h, ctypes.byref(q), mode, out.ctypes.data_as(_FP)), "pbrdf_eval_batch")
-        ch = self.values_per_query // (16 if self.polarized else 1)
-        return out.T.reshape((n, 4, 4, ch) if self.polarized else (n, ch))
+        return self._values(out)
 
     def pdf(self, wi, wo) -> np.ndarray:
         """Density (solid angle) of ``sample`` choosing wo given wi, (3, n) each: (n,)."""
-        wi = np.ascontiguousarray(wi, np.float32)
-        wo = np.ascontiguousarray(wo, np.float32)
-        q = _Batch()
-        q.n = wi.shape[1]
-        wl = np.full(q.n, 550.0, np.float32)  # not read, but spectral batches carry them
-        for k in range(3):
-            q.wi[k] = wi[k].ctypes.data_as(_FP)
-            q.wo[k] = wo[k].ctypes.data_as(_FP)
-        for k in range(4):
-            q.wavelengths[k] = wl.ctypes.data_as(_FP)
+        q, _keep = self._batch("pdf", wi, wo, needs_wavelengths=False)
         out = np.empty(q.n, np.float32)
         check(library().pbrdf_pdf_batch(self._h, ctypes.byref(q), out.ctypes.data_as(_FP)), "pbrdf_pdf_batch")
         return out
 
     def sample(self, wi, sample1, sample2, wavelengths=None, mode: int = RADIANCE):
         """Sampled directions for wi (3, n) from random numbers sample1 (n,)
-        and sample2 (2, n): (wo (3, n), pdf (n,), weight as ``eval``'s values)."""
-        wi = np.ascontiguousarray(wi, np.float32)
-        s1 = np.ascontiguousarray(sample1, np.float32)
-        s2 = np.ascontiguousarray(sample2, np.float32)
-        n = wi.shape[1]
-        wl = np.ascontiguousarray(np.broadcast_to(550.0 if wavelengths is None else wavelengths, (4, n)), np.float32)
-        q = _Batch()
-        q.n = n
-        for k in range(3):
-            q.wi[k] = wi[k].ctypes.data_as(_FP)
-        for k in range(4):
-            q.wavelengths[k] = wl[k].ctypes.data_as(_FP)
-        q.sample1 = s1.ctypes.data_as(_FP)
-        q.sample2[0], q.sample2[1] = s2[0].ctypes.data_as(_FP), s2[1].ctypes.data_as(_FP)
-        wo, pdf = np.empty((3, n), np.float32), np.empty(n, np.float32)
-        out = np.empty((self.values_per_query, n), np.float32)
+        and sample2 (2, n) at ``wavelengths`` (as ``eval``): (wo (3, n),
+        pdf (n,), weight as ``eval``'s values)."""
+        q, _keep = self._batch("sample", wi, wavelengths=wavelengths, sample1=sample1, sample2=sample2)
+        wo, pdf = np.empty((3, q.n), np.float32), np.empty(q.n, np.float32)
+        out = np.empty((self.values_per_query, q.n), np.float32)
         check(library().pbrdf_sample_batch(self._h, ctypes.byref(q), mode, wo.ctypes.data_as(_FP),
                                            pdf.ctypes.data_as(_FP), out.ctypes.data_as(_FP)), "pbrdf_sample_batch")
-        ch = self.values_per_query // (16 if self.polarized else 1)
-        return wo, pdf, out.T.reshape((n, 4, 4, ch) if self.polarized else (n, ch))
+        return wo, pdf, self._values(out)
