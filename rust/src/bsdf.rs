@@ -506,4 +506,61 @@ mod tests {
             assert!((w[e] * pdf - v[e]).abs() < 1e-5, "{e}");
         }
     }
+
+    /// BSDFs on one file share tables only where the layouts are the same:
+    /// whichever options opened the file first, each BSDF answers as if it
+    /// were alone (here: on its own copy of the file, which nothing shares).
+    #[test]
+    fn every_pair_of_option_sets_on_one_file_answers_as_alone() {
+        let src = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/data/spectralon_lowres.pbsdf");
+        let base = Options {
+            alpha_sample: Some(0.1),
+            sampling: Sampling::Proxy,
+            wavelength: None,
+            polarized: true,
+            color: Color::Spectral,
+            precision: Precision::Single,
+        };
+        let sets = [
+            base,
+            Options { wavelength: Some(450.0), ..base },
+            Options { wavelength: Some(600.0), ..base },
+            Options { wavelength: Some(520.0), polarized: false, ..base },
+            Options { precision: Precision::Half, ..base },
+            Options { sampling: Sampling::Tabulated, ..base },
+            Options { polarized: false, ..base },
+            Options { polarized: false, color: Color::Rgb, ..base },
+            Options { color: Color::Mono, precision: Precision::Half, ..base },
+        ];
+        let dir = tempfile::tempdir().unwrap();
+        let queries = [(0.3, 0.2, 0.5, 2.0), (1.1, 0.0, 0.2, 0.1), (0.05, 1.0, 1.3, -2.5)];
+        let answers = |b: &Pbrdf| {
+            let mut v = Vec::new();
+            for &(ti, pi, to, po) in &queries {
+                v.extend(eval(b, sph(ti, pi), sph(to, po), Mode::Radiance));
+                let f = |d: DVec3| [d.x as f32, d.y as f32, d.z as f32];
+                v.push(b.pdf(f(sph(ti, pi)), f(sph(to, po))));
+            }
+            v
+        };
+        let alone: Vec<Vec<f32>> = sets
+            .iter()
+            .enumerate()
+            .map(|(k, o)| {
+                let p = dir.path().join(format!("alone{k}.pbsdf"));
+                std::fs::copy(&src, &p).unwrap();
+                answers(&Pbrdf::open(&p, *o).unwrap())
+            })
+            .collect();
+        for (i, a) in sets.iter().enumerate() {
+            for (j, b) in sets.iter().enumerate() {
+                let p = dir.path().join(format!("pair{i}_{j}.pbsdf"));
+                std::fs::copy(&src, &p).unwrap();
+                let first = Pbrdf::open(&p, *a).unwrap();
+                let second = Pbrdf::open(&p, *b).unwrap();
+                assert_eq!(answers(&second), alone[j], "options {b:?} opened after {a:?}");
+                assert_eq!(answers(&first), alone[i], "options {a:?} opened before {b:?}");
+            }
+        }
+    }
 }

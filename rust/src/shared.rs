@@ -1,8 +1,15 @@
 //! One table per file and layout per process: BSDFs that reference the same
 //! file (the same contents: device, inode, size and times) and need the same
-//! layout share one `Table`, opened and converted once. Tables are held
-//! weakly, so a table is freed with the last BSDF using it; a file changed
-//! on disk is opened anew for new BSDFs, while existing ones keep theirs.
+//! layout share one `Table`, opened and converted once. The key is the file's
+//! identity and, for a conversion, its exact layout (entries, bands kept,
+//! precision), so a band subset never stands in for the full table. Tables
+//! are held weakly, so a table is freed with the last BSDF using it; a file
+//! changed on disk is opened anew for new BSDFs, while existing ones keep
+//! theirs.
+//!
+//! Each key has its own slot: loading one table never waits for another
+//! (a scene's BSDFs on different files load in parallel), and concurrent
+//! loads of one key wait for the first and share its result.
 
 use crate::error::{Error, Result};
 use crate::storage::Layout;
@@ -12,35 +19,69 @@ use crate::tensor_file::Identity;
 use std::path::Path;
 use std::sync::{Arc, Mutex, Weak};
 
-struct Entry {
-    identity: Identity,
-    layout: Layout,
-    table: Weak<Table>,
+/// What a shared table is: a file as stored, or a conversion of it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Key {
+    Stored(Identity),
+    Converted(Identity, Layout),
 }
 
-/// Held while a table is opened or converted, so that each is made once.
-static OPEN: Mutex<Vec<Entry>> = Mutex::new(Vec::new());
+/// One value per key, made once while its slot is locked.
+type Slot<T> = Arc<Mutex<Weak<T>>>;
 
-fn find(open: &[Entry], identity: Identity, layout: Option<Layout>) -> Option<Arc<Table>> {
-    open.iter()
-        .filter(|e| e.identity == identity && layout.is_none_or(|l| l == e.layout))
-        .filter_map(|e| e.table.upgrade())
-        .find(|t| layout.is_some() || t.layout() == Layout::full(t.bands.len()))
+/// Slots by key, locked only to find or add a slot, never while a value is made.
+struct Registry<K, T>(Mutex<Vec<(K, Slot<T>)>>);
+
+impl<K, T> Registry<K, T> {
+    const fn new() -> Self {
+        Registry(Mutex::new(Vec::new()))
+    }
+
+    /// The value of the first slot whose key `matches` (else of a new slot
+    /// under `key`), made by `make` if the slot holds none. `make` also says
+    /// whether its value may be shared under this key.
+    fn get(&self, matches: impl Fn(&K) -> bool, key: impl FnOnce() -> K, make: impl FnOnce() -> Result<(Arc<T>, bool)>) -> Result<Arc<T>> {
+        let slot = {
+            let mut slots = self.0.lock().unwrap_or_else(|e| e.into_inner());
+            // A slot only the registry holds is locked by nobody: drop it once its value is gone.
+            slots.retain(|(_, s)| Arc::strong_count(s) > 1 || s.lock().unwrap_or_else(|e| e.into_inner()).strong_count() > 0);
+            match slots.iter().find(|(k, _)| matches(k)) {
+                Some((_, s)) => s.clone(),
+                None => {
+                    let s = Slot::default();
+                    slots.push((key(), s.clone()));
+                    s
+                }
+            }
+        };
+        let mut held = slot.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(v) = held.upgrade() {
+            return Ok(v);
+        }
+        let (v, share) = make()?;
+        if share {
+            *held = Arc::downgrade(&v);
+        }
+        Ok(v)
+    }
 }
+
+static TABLES: Registry<Key, Table> = Registry::new();
 
 /// The table at `path` as stored, shared with every other user of the same file.
 pub fn open(path: &Path) -> Result<Arc<Table>> {
     let meta = std::fs::metadata(path).map_err(|e| Error::io(path, &e))?;
-    let mut open = OPEN.lock().unwrap_or_else(|e| e.into_inner());
-    if let Some(t) = find(&open, Identity::of(&meta), None) {
-        return Ok(t);
-    }
-    let t = Arc::new(Table::open(path)?);
-    open.retain(|e| e.table.strong_count() > 0);
-    if let Some(identity) = t.identity {
-        open.push(Entry { identity, layout: t.layout(), table: Arc::downgrade(&t) });
-    }
-    Ok(t)
+    let key = Key::Stored(Identity::of(&meta));
+    TABLES.get(
+        |k| *k == key,
+        || key,
+        || {
+            let t = Table::open(path)?;
+            // Shared only if the file opened is the one looked up (not replaced in between).
+            let same_file = t.identity.map(Key::Stored) == Some(key);
+            Ok((Arc::new(t), same_file))
+        },
+    )
 }
 
 /// `raw` (a table as stored, from `open`) in `layout`, converted once and
@@ -49,32 +90,23 @@ pub fn in_layout(raw: &Arc<Table>, layout: Layout) -> Result<Arc<Table>> {
     if layout == raw.layout() {
         return Ok(raw.clone());
     }
-    let mut open = OPEN.lock().unwrap_or_else(|e| e.into_inner());
-    if let Some(t) = raw.identity.and_then(|id| find(&open, id, Some(layout))) {
-        return Ok(t);
-    }
-    let t = Arc::new(raw.convert(layout)?);
-    open.retain(|e| e.table.strong_count() > 0);
-    if let Some(identity) = t.identity {
-        open.push(Entry { identity, layout, table: Arc::downgrade(&t) });
-    }
-    Ok(t)
+    let Some(identity) = raw.identity else { return Ok(Arc::new(raw.convert(layout)?)) };
+    let key = Key::Converted(identity, layout);
+    TABLES.get(|k| *k == key, || key, || Ok((Arc::new(raw.convert(layout)?), true)))
 }
 
-/// Tabulated sampling distributions, one per shared table.
-static TABULATED: Mutex<Vec<(Weak<Table>, Weak<Tabulated>)>> = Mutex::new(Vec::new());
+/// Tabulated sampling distributions, one per shared table (keyed by the
+/// table itself, held weakly).
+static TABULATED: Registry<Weak<Table>, Tabulated> = Registry::new();
 
 /// The sampling distributions of `table`, built once and shared by every
 /// BSDF on it (held weakly, like the tables).
 pub fn tabulated(table: &Arc<Table>) -> Result<Arc<Tabulated>> {
-    let mut built = TABULATED.lock().unwrap_or_else(|e| e.into_inner());
-    built.retain(|(t, d)| t.strong_count() > 0 && d.strong_count() > 0);
-    if let Some(d) = built.iter().find(|(t, _)| std::ptr::eq(t.as_ptr(), Arc::as_ptr(table))).and_then(|(_, d)| d.upgrade()) {
-        return Ok(d);
-    }
-    let d = Arc::new(Tabulated::build(table)?);
-    built.push((Arc::downgrade(table), Arc::downgrade(&d)));
-    Ok(d)
+    TABULATED.get(
+        |t| t.strong_count() > 0 && std::ptr::eq(t.as_ptr(), Arc::as_ptr(table)),
+        || Arc::downgrade(table),
+        || Ok((Arc::new(Tabulated::build(table)?), true)),
+    )
 }
 
 #[cfg(test)]

@@ -109,7 +109,7 @@ pub struct PbrdfBsdf {
     pub(crate) bsdf: Pbrdf,
     warnings: Vec<CString>,
     /// The copy handed out by `pbrdf_bsdf_table` until released.
-    pub(crate) copy: Mutex<Option<Vec<f32>>>,
+    pub(crate) copy: Mutex<Option<super::table_view::Held>>,
 }
 
 /// The library version, e.g. "0.1.0" (static string).

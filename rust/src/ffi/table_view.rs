@@ -99,6 +99,11 @@ fn axis(a: &Axis) -> PbrdfAxis {
 /// 1 slices instead of one per band, and agrees with `pbrdf_eval` up to f32
 /// rounding of the sums.
 ///
+/// Lifetime: the view's pointers are owned by the handle. `data` stays valid
+/// until `pbrdf_bsdf_release_table` or `pbrdf_bsdf_free`, the other pointers
+/// until `pbrdf_bsdf_free`. Calling again before the release returns the
+/// same view (the same pointers); after it, a new copy.
+///
 /// # Safety
 /// `bsdf` and `view` must be valid pointers.
 #[no_mangle]
@@ -106,56 +111,76 @@ pub unsafe extern "C" fn pbrdf_bsdf_table(bsdf: *const PbrdfBsdf, view: *mut Pbr
     guard("pbrdf_bsdf_table", || {
         let (Some(b), Some(view)) = (bsdf.as_ref(), view.as_mut()) else { return Err(Fail::null("pbrdf_bsdf_table")) };
         let t = b.bsdf.table();
-        let mut copy = b.copy.lock().unwrap_or_else(|e| e.into_inner());
-        if copy.is_none() {
-            *copy = t.read_all()?;
+        let mut held = b.copy.lock().unwrap_or_else(|e| e.into_inner());
+        if held.is_none() {
+            *held = hold(b)?;
         }
+        let (axis3, entries) = (axis(&t.bands), t.entries());
         let w = b.bsdf.band_weights();
-        let colour = !w.is_empty() && b.bsdf.options().wavelength.is_none();
-        if colour {
-            let values = match (copy.as_deref(), t.entries_in_memory()) {
-                (Some(v), _) | (None, Some(Entries::Single(v))) => Some(v),
-                _ => None,
-            };
-            let channels = b.bsdf.channels();
-            if let Some(integrated) = values.and_then(|v| integrate_colour(v, t.entries(), w, channels)) {
-                let e = t.entries();
-                let [_, nd, nh, _] = t.shape();
-                *view = PbrdfTableView {
-                    axes: [axis(&t.phi_d), axis(&t.theta_d), axis(&t.theta_h), channel_axis(channels)],
-                    entries: e,
-                    strides: [nd * nh * channels * e, nh * channels * e, channels * e, e],
-                    data: integrated.as_ptr() as *const core::ffi::c_void,
-                    len: integrated.len(),
-                    precision: PbrdfPrecision::Single as u32,
-                    band_weights: std::ptr::null(),
-                    degenerate_samples: b.bsdf.degenerate_samples(),
-                };
-                *copy = Some(integrated);
-                return Ok(());
-            }
-        }
-        let (data, precision) = match (copy.as_deref(), t.entries_in_memory()) {
-            (Some(v), _) | (None, Some(Entries::Single(v))) => (v.as_ptr() as *const core::ffi::c_void, PbrdfPrecision::Single),
-            (None, Some(Entries::Half(v))) => (v.as_ptr() as *const core::ffi::c_void, PbrdfPrecision::Half),
-            (None, None) => return Err(Fail::argument("pbrdf_bsdf_table: the table is not in memory")),
-        };
-        *view = PbrdfTableView {
-            axes: [axis(&t.phi_d), axis(&t.theta_d), axis(&t.theta_h), axis(&t.bands)],
-            entries: t.entries(),
+        let mut v = PbrdfTableView {
+            axes: [axis(&t.phi_d), axis(&t.theta_d), axis(&t.theta_h), axis3],
+            entries,
             strides: t.strides(),
-            data,
+            data: std::ptr::null(),
             len: t.len(),
-            precision: precision as u32,
+            precision: PbrdfPrecision::Single as u32,
             band_weights: if w.is_empty() { std::ptr::null() } else { w.as_ptr() as *const f64 },
             degenerate_samples: b.bsdf.degenerate_samples(),
         };
+        match held.as_ref() {
+            Some(Held::Integrated(values)) => {
+                let channels = b.bsdf.channels();
+                let [_, nd, nh, _] = t.shape();
+                v.axes[3] = channel_axis(channels);
+                v.strides = [nd * nh * channels * entries, nh * channels * entries, channels * entries, entries];
+                v.data = values.as_ptr() as *const core::ffi::c_void;
+                v.len = values.len();
+                v.band_weights = std::ptr::null();
+            }
+            Some(Held::Copy(values)) => v.data = values.as_ptr() as *const core::ffi::c_void,
+            None => match t.entries_in_memory() {
+                Some(Entries::Single(values)) => v.data = values.as_ptr() as *const core::ffi::c_void,
+                Some(Entries::Half(values)) => {
+                    v.data = values.as_ptr() as *const core::ffi::c_void;
+                    v.precision = PbrdfPrecision::Half as u32;
+                }
+                None => return Err(Fail::argument("pbrdf_bsdf_table: the table is not in memory")),
+            },
+        }
+        *view = v;
         Ok(())
     })
 }
 
-/// Frees the copy `pbrdf_bsdf_table` made of a table read on demand (no
-/// effect otherwise); the view's `data` is invalid afterwards.
+/// What `pbrdf_bsdf_table` hands out besides the table held in memory.
+pub(crate) enum Held {
+    /// The whole table read from the file (it was read on demand).
+    Copy(Vec<f32>),
+    /// The bands integrated into the colour channels.
+    Integrated(Vec<f32>),
+}
+
+/// The copy a view of `b` needs, if any: always made from the table as held,
+/// never from an earlier view.
+fn hold(b: &PbrdfBsdf) -> Result<Option<Held>, Fail> {
+    let t = b.bsdf.table();
+    let copy = t.read_all()?;
+    let w = b.bsdf.band_weights();
+    if !w.is_empty() && b.bsdf.options().wavelength.is_none() {
+        let values = match (copy.as_deref(), t.entries_in_memory()) {
+            (Some(v), _) | (None, Some(Entries::Single(v))) => Some(v),
+            _ => None,
+        };
+        if let Some(integrated) = values.and_then(|v| integrate_colour(v, t.entries(), w, b.bsdf.channels())) {
+            return Ok(Some(Held::Integrated(integrated)));
+        }
+    }
+    Ok(copy.map(Held::Copy))
+}
+
+/// Frees the copy `pbrdf_bsdf_table` made (of a table read on demand, or
+/// integrated into colour channels; no effect otherwise): the last view's
+/// `data` is invalid afterwards.
 ///
 /// # Safety
 /// `bsdf` must be a valid handle.
@@ -277,6 +302,37 @@ mod tests {
             let e = last_error();
             assert!(e.contains("t.pbsdf") && e.contains("changed on disk"), "{e}");
             pbrdf_bsdf_free(h);
+        }
+    }
+
+    /// A second call returns the first view (the copy is never integrated
+    /// again); after a release, a view equal to the first one.
+    #[test]
+    fn repeated_calls_return_the_same_view_in_every_colour_mode() {
+        use crate::ffi::handle::PbrdfColor;
+        for (color, polarized, expect_channels) in
+            [(PbrdfColor::Spectral, true, 5), (PbrdfColor::Rgb, true, 3), (PbrdfColor::Mono, true, 1), (PbrdfColor::Rgb, false, 3)]
+        {
+            let (r, h, m) = open(SPECTRALON, PbrdfOptions { color: color as u32, polarized, ..pbrdf_options_default() });
+            assert_eq!(r, PbrdfResult::Ok, "{m}");
+            let view = || unsafe {
+                let mut v = std::mem::MaybeUninit::<PbrdfTableView>::uninit();
+                assert_eq!(pbrdf_bsdf_table(h, v.as_mut_ptr()), PbrdfResult::Ok, "{}", last_error());
+                let v = v.assume_init();
+                let data = std::slice::from_raw_parts(v.data as *const f32, v.len).to_vec();
+                (v, data)
+            };
+            let (a, da) = view();
+            let (b, db) = view();
+            let e = if polarized { 16 } else { 1 };
+            assert_eq!((a.axes[3].len, a.len), (expect_channels, 22 * 9 * 9 * expect_channels * e), "{color:?}");
+            assert_eq!((a.data, a.len, a.strides, a.axes[3].len), (b.data, b.len, b.strides, b.axes[3].len), "{color:?}");
+            assert!(da.iter().zip(&db).all(|(x, y)| x.to_bits() == y.to_bits()));
+            unsafe { assert_eq!(pbrdf_bsdf_release_table(h), PbrdfResult::Ok) };
+            let (c, dc) = view();
+            assert_eq!((c.len, c.strides, c.axes[3].len), (a.len, a.strides, a.axes[3].len), "{color:?}");
+            assert!(da.iter().zip(&dc).all(|(x, y)| x.to_bits() == y.to_bits()), "{color:?}");
+            unsafe { pbrdf_bsdf_free(h) };
         }
     }
 
