@@ -38,8 +38,7 @@ fuzz_target!(|data: &[u8]| {
         HalfDiff { phi_d: -3.2, theta_d: 1.6, theta_h: 1.6 },
         HalfDiff { phi_d: f64::NAN, theta_d: 0.0, theta_h: 0.0 },
     ] {
-        let c = t.corners(&a);
-        let _ = t.lookup(&c, 550.0);
+        let _ = t.lookup_at(&a, 550.0);
     }
     let _ = t.read_all();
     let _ = t.reduce_nodes(|mats| mats.iter().map(|m| m[0] + m[15]).sum::<f32>());

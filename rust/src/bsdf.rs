@@ -563,4 +563,50 @@ mod tests {
             }
         }
     }
+
+    /// Entries at the largest magnitude a table may hold keep every value
+    /// and sample weight finite, in every colour mode and sampler.
+    #[test]
+    fn entries_at_the_limit_give_finite_values_and_weights() {
+        use crate::grid::Axis;
+        use std::f64::consts::PI;
+        let axis = |n: usize, hi: f64| Axis::new((0..n).map(|i| hi * i as f64 / (n - 1) as f64).collect()).unwrap();
+        let n = 4 * 4 * 4 * 2;
+        let lim = crate::storage::MAX_ENTRY;
+        let values: Vec<f32> = (0..n * 16)
+            .map(|i| {
+                if i % 16 == 0 {
+                    lim
+                } else if i % 3 == 0 {
+                    -lim
+                } else {
+                    lim
+                }
+            })
+            .collect();
+        let table = Arc::new(
+            Table::from_vec(axis(4, 2.0 * PI), axis(4, PI / 2.0), axis(4, PI / 2.0), Axis::new(vec![450.0, 650.0]).unwrap(), values)
+                .unwrap(),
+        );
+        let mut rng = 1u64;
+        let mut u = || {
+            rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((rng >> 40) as f32 + 0.5) / (1u64 << 24) as f32
+        };
+        for color in [Color::Spectral, Color::Rgb, Color::Mono] {
+            for (sampling, alpha) in [(Sampling::Proxy, Some(0.01)), (Sampling::Proxy, Some(1.0)), (Sampling::Tabulated, None)] {
+                let o = Options { alpha_sample: alpha, sampling, wavelength: None, polarized: true, color, precision: Precision::Single };
+                let b = Pbrdf::new(table.clone(), o).unwrap();
+                let mut out = vec![0.0; b.values_per_query()];
+                for _ in 0..2000 {
+                    let wi = sph(1.55 * u() as f64, 2.0 * PI * u() as f64);
+                    let wi = [wi.x as f32, wi.y as f32, wi.z as f32];
+                    let (wo, pdf) = b.sample(wi, u(), [u(), u()], &WL, Mode::Radiance, &mut out);
+                    assert!(pdf.is_finite() && out.iter().all(|v| v.is_finite()), "{color:?} {sampling:?} {alpha:?}: {wi:?} -> {wo:?}");
+                    b.eval(wi, wo, &WL, Mode::Importance, &mut out);
+                    assert!(out.iter().all(|v| v.is_finite()), "{color:?}: eval {wi:?} {wo:?}");
+                }
+            }
+        }
+    }
 }

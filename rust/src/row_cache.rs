@@ -12,7 +12,7 @@
 //! SIGBUS and never a mix of old and new contents.
 
 use crate::error::Error;
-use crate::storage::{first_infinite, Fault};
+use crate::storage::{first_out_of_range, Fault};
 use crate::tensor_file::Source;
 use memmap2::MmapMut;
 use std::sync::atomic::{AtomicU8, Ordering};
@@ -126,7 +126,7 @@ impl RowCache {
     /// `read_rows`, then a check for infinite values.
     fn read_checked(&self, r: usize, dst: &mut [f32]) -> Result<(), Fault> {
         self.read_rows(r, dst)?;
-        first_infinite(dst, r * self.row_len)
+        first_out_of_range(dst, r * self.row_len)
     }
 
     /// The whole table as one owned array (read in parallel, checked), for

@@ -40,8 +40,8 @@ impl Layout {
 /// source's storage order.
 #[derive(Debug)]
 pub(crate) enum Fault {
-    /// Element `i` is infinite.
-    Infinite(usize),
+    /// Element `i` is infinite or its magnitude exceeds `MAX_ENTRY`.
+    OutOfRange(usize, f32),
     /// Element `i` holds a value the target precision cannot hold.
     Unrepresentable(usize, f32),
     /// The file could not be read as loaded (changed on disk, I/O error).
@@ -50,10 +50,23 @@ pub(crate) enum Fault {
     Failed,
 }
 
-/// `Err(Infinite)` with the index (offset by `start`) of the first infinite value.
-pub(crate) fn first_infinite(v: &[f32], start: usize) -> Result<(), Fault> {
-    match v.iter().position(|x| x.is_infinite()) {
-        Some(k) => Err(Fault::Infinite(start + k)),
+/// The largest magnitude of an entry. Beyond it a lookup's products (the
+/// frame rotations sum 4 entries, colour weights reach about 3, a sample
+/// weight divides by a pdf ≥ about 0.01) could overflow f32 (3.4·10³⁸):
+/// 10³⁰ leaves eight orders of magnitude, far above any measured or
+/// tabulated reflectance. NaN (a hole) is not out of range.
+pub const MAX_ENTRY: f32 = 1e30;
+
+/// Whether `x` is infinite or beyond `MAX_ENTRY` in magnitude.
+#[inline]
+pub(crate) fn out_of_range(x: f32) -> bool {
+    x.abs() > MAX_ENTRY
+}
+
+/// `Err(OutOfRange)` with the index (offset by `start`) of the first value out of range.
+pub(crate) fn first_out_of_range(v: &[f32], start: usize) -> Result<(), Fault> {
+    match v.iter().position(|&x| out_of_range(x)) {
+        Some(k) => Err(Fault::OutOfRange(start + k, v[k])),
         None => Ok(()),
     }
 }
@@ -189,8 +202,8 @@ impl Storage {
                         for e in 0..e_out {
                             let i = h * node_len + (b0 + b) * 16 + e;
                             let (x, src) = (row[i], r * row_len + i);
-                            if x.is_infinite() {
-                                return Err(Fault::Infinite(src));
+                            if out_of_range(x) {
+                                return Err(Fault::OutOfRange(src, x));
                             }
                             o[(h * nb + b) * e_out + e] = to(x).ok_or(Fault::Unrepresentable(src, x))?;
                         }
@@ -233,7 +246,7 @@ impl Storage {
                         buf
                     }
                 };
-                first_infinite(row, r * row_len)?;
+                first_out_of_range(row, r * row_len)?;
                 for (n, o) in o.iter_mut().enumerate() {
                     *o = f(&row[n * node_len..(n + 1) * node_len]);
                 }

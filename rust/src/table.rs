@@ -9,7 +9,7 @@ use crate::error::{Error, ErrorKind, Result};
 use crate::grid::{Axis, Cell, TableAxis};
 use crate::row_cache::RowCache;
 use crate::rusinkiewicz::HalfDiff;
-use crate::storage::{first_infinite, Elem, Entries, Fault, Layout, Storage};
+use crate::storage::{first_out_of_range, Elem, Entries, Fault, Layout, Storage};
 use crate::tensor_file::{Dtype, Identity, TensorFile};
 use half::f16;
 use std::path::{Path, PathBuf};
@@ -44,13 +44,16 @@ pub struct Table {
     pub warnings: Vec<String>,
 }
 
-/// The 8 spatial corners of a (φd, θd, θh) cell: element offsets and weights.
+/// The 8 spatial corners of a (φd, θd, θh) cell of one table: element
+/// offsets and weights.
 #[derive(Debug, Clone, Copy)]
-pub struct Corners {
+pub(crate) struct Corners {
     offsets: [usize; 8],
     weights: [f32; 8],
     /// False when a row of the cell could not be read: lookups give zero.
     readable: bool,
+    /// The table they were made for (its address): only its rows were made readable.
+    owner: usize,
 }
 
 impl Table {
@@ -103,7 +106,7 @@ impl Table {
         let mut table = Table::from_parts(path, axes, data, layout, warnings);
         table.identity = Some(tf.source().identity());
         if let Some(Entries::Single(v)) = table.data.entries() {
-            first_infinite(v, 0).map_err(|f| table.describe(f))?;
+            first_out_of_range(v, 0).map_err(|f| table.describe(f))?;
         }
         Ok(table)
     }
@@ -290,14 +293,22 @@ impl Table {
         idx
     }
 
-    fn infinite_entry(&self, i: usize) -> Error {
-        Error::table(&self.path, format!("field 'M' holds an infinite value at index {:?}", self.unravel(i)))
+    fn out_of_range_entry(&self, i: usize, x: f32) -> Error {
+        let what = if x.is_infinite() { "an infinite value".to_string() } else { format!("{x:e}") };
+        Error::table(
+            &self.path,
+            format!(
+                "field 'M' holds {what} at index {:?}: entries must be finite and within ±{:e} (NaN marks a hole)",
+                self.unravel(i),
+                crate::storage::MAX_ENTRY
+            ),
+        )
     }
 
     /// The error a storage fault means.
     fn describe(&self, f: Fault) -> Error {
         match f {
-            Fault::Infinite(i) => self.infinite_entry(i),
+            Fault::OutOfRange(i, x) => self.out_of_range_entry(i, x),
             Fault::Unrepresentable(i, x) => Error::table(
                 &self.path,
                 format!(
@@ -321,7 +332,7 @@ impl Table {
     /// (infinite entry, file changed on disk) records the error and gives a
     /// cell whose lookups are zero.
     #[inline]
-    pub fn corners(&self, a: &HalfDiff) -> Corners {
+    pub(crate) fn corners(&self, a: &HalfDiff) -> Corners {
         let axes = [(&self.phi_d, a.phi_d), (&self.theta_d, a.theta_d), (&self.theta_h, a.theta_h)];
         let cells: [(Cell, usize); 3] = std::array::from_fn(|k| {
             let (axis, x) = axes[k];
@@ -351,36 +362,44 @@ impl Table {
                 readable = false;
             }
         }
-        Corners { offsets, weights, readable }
+        Corners { offsets, weights, readable, owner: self as *const Table as usize }
     }
 
     /// The matrix of one band (an index into the kept bands) interpolated at
     /// the spatial corners, raw (a NaN anywhere in the cell propagates, as in
-    /// the reference). Entries not kept are 0.
+    /// the reference). Entries not kept are 0. Panics if `c` was made by
+    /// another table or `band` is not a kept band.
     #[inline]
-    pub fn band_raw(&self, c: &Corners, band: usize) -> [f32; 16] {
+    pub(crate) fn band_raw(&self, c: &Corners, band: usize) -> [f32; 16] {
+        assert!(c.owner == self as *const Table as usize, "corners of another table");
+        assert!(band < self.bands.len(), "band {band} of {}", self.bands.len());
         if !c.readable {
             return [0.0; 16];
         }
         let base = band * self.strides[3];
-        let n = self.data.len();
-        // SAFETY: `corners` keeps every offset + base + entries within the
-        // table (cell indices ≤ N − 1 per axis, band < kept bands), and made
-        // the rows readable.
+        debug_assert!(c.offsets.iter().all(|&o| o + base + self.layout.entries <= self.data.len()));
+        // SAFETY: `corners` of this table keep every offset + entries within
+        // one band's slice (cell indices ≤ N − 1 per axis) and made the rows
+        // readable; `band` was checked above.
         unsafe {
             match (&self.data, self.layout.entries) {
-                (Storage::Half(v), 16) => gather::<f16, 16>(v.as_ptr(), n, c, base),
-                (Storage::Half(v), _) => gather::<f16, 1>(v.as_ptr(), n, c, base),
-                (Storage::Single(v), 16) => gather::<f32, 16>(v.as_ptr(), n, c, base),
-                (Storage::Single(v), _) => gather::<f32, 1>(v.as_ptr(), n, c, base),
-                (Storage::Cached(r), _) => gather::<f32, 16>(r.ptr(), n, c, base),
+                (Storage::Half(v), 16) => gather::<f16, 16>(v.as_ptr(), c, base),
+                (Storage::Half(v), _) => gather::<f16, 1>(v.as_ptr(), c, base),
+                (Storage::Single(v), 16) => gather::<f32, 16>(v.as_ptr(), c, base),
+                (Storage::Single(v), _) => gather::<f32, 1>(v.as_ptr(), c, base),
+                (Storage::Cached(r), _) => gather::<f32, 16>(r.ptr(), c, base),
             }
         }
     }
 
-    /// The matrix at wavelength `lambda` (nm), with the table's validity
-    /// rules applied (`validate`).
-    pub fn lookup(&self, c: &Corners, lambda: f64) -> [f32; 16] {
+    /// The matrix at Rusinkiewicz angles `a` and wavelength `lambda` (nm),
+    /// with the table's validity rules applied (`validate`).
+    pub fn lookup_at(&self, a: &HalfDiff, lambda: f64) -> [f32; 16] {
+        self.lookup(&self.corners(a), lambda)
+    }
+
+    /// `lookup_at` in a cell already located (shared by several wavelengths).
+    pub(crate) fn lookup(&self, c: &Corners, lambda: f64) -> [f32; 16] {
         let cell = self.bands.locate(lambda);
         let lo = self.band_raw(c, cell.index);
         let m = if self.bands.len() == 1 {
@@ -409,13 +428,12 @@ impl Table {
     }
 }
 
-/// SAFETY: `data` holds `len` elements, every `offsets[k] + base + E ≤ len`,
-/// and the elements read are not being written.
+/// SAFETY: `data` holds at least `offsets[k] + base + E` elements for every
+/// k, and the elements read are not being written.
 #[inline(always)]
-unsafe fn gather<T: Elem, const E: usize>(data: *const T, len: usize, c: &Corners, base: usize) -> [f32; 16] {
+unsafe fn gather<T: Elem, const E: usize>(data: *const T, c: &Corners, base: usize) -> [f32; 16] {
     let mut m = [0f32; 16];
     for k in 0..8 {
-        debug_assert!(c.offsets[k] + base + E <= len);
         let src = data.add(c.offsets[k] + base);
         let w = c.weights[k];
         for (e, v) in m.iter_mut().take(E).enumerate() {
@@ -449,6 +467,20 @@ mod tests {
 
     pub fn spectralon() -> PathBuf {
         Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/data/spectralon_lowres.pbsdf")
+    }
+
+    /// A cell located in one table cannot be read in another (a smaller
+    /// one, where its offsets would lie past the end), nor a band not kept.
+    #[test]
+    fn corners_are_checked_against_their_table_and_band() {
+        let big = Table::open(&spectralon()).unwrap();
+        let axis = |n: usize| Axis::new((0..n).map(|i| i as f64).collect()).unwrap();
+        let small = Table::from_vec(axis(2), axis(2), axis(2), axis(1), vec![1.0; 8 * 16]).unwrap();
+        let a = HalfDiff { phi_d: 3.0, theta_d: 1.5, theta_h: 1.5 };
+        let c = big.corners(&a);
+        assert!(std::panic::catch_unwind(|| small.band_raw(&c, 0)).is_err());
+        assert!(std::panic::catch_unwind(|| big.band_raw(&c, 5)).is_err());
+        assert!(big.band_raw(&c, 4).iter().all(|v| v.is_finite()));
     }
 
     #[test]
@@ -576,6 +608,21 @@ mod tests {
         assert!(e.contains("infinite") && e.contains("[2, 2, 1, 0, 1, 1]"), "{e}");
         // M00 alone is finite.
         assert!(t.convert(Layout { entries: 1, bands: (0, 1), precision: Precision::Single }).is_ok());
+
+        // A finite entry too large for the lookup's products is refused like an infinite one.
+        for (x, shown) in [(2e38f32, "2e38"), (-1.5e31, "-1.5e31")] {
+            m[((2 * 3 + 2) * 2 + 1) * 16 + 5] = x;
+            let bytes: Vec<u8> = m.iter().flat_map(|x| x.to_le_bytes()).collect();
+            write(&p, &[("M", Dtype::F32, &[3, 3, 2, 1, 4, 4], &bytes)]).unwrap();
+            let t = Table::open(&p).unwrap();
+            assert_eq!(t.lookup_at(&HalfDiff { phi_d: 3.0, theta_d: 1.5, theta_h: 0.5 }, 500.0), [0.0; 16]);
+            let e = t.error().unwrap().to_string();
+            assert!(e.contains("inf.pbsdf") && e.contains(shown) && e.contains("1e30") && e.contains("[2, 2, 1, 0, 1, 1]"), "{e}");
+        }
+        m[((2 * 3 + 2) * 2 + 1) * 16 + 5] = 1e30;
+        let bytes: Vec<u8> = m.iter().flat_map(|x| x.to_le_bytes()).collect();
+        write(&p, &[("M", Dtype::F32, &[3, 3, 2, 1, 4, 4], &bytes)]).unwrap();
+        assert!(Table::open(&p).unwrap().read_all().is_ok());
 
         let p = small_table(dir.path(), &[0.0, 1.0], &ones);
         assert!(Table::open(&p).unwrap().warnings.is_empty());
