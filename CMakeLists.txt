@@ -1,6 +1,6 @@
 # Builds the `pbrdf` Mitsuba plugin against the installed mitsuba/drjit wheels
-# (their headers, libraries and instruction set), with the Rust core linked in as a static library, plus the core
-# as a shared library for Python (ctypes).
+# (their headers, libraries and instruction set), linked to the Rust core as a
+# shared library, the same file Python loads (ctypes): one core per process.
 cmake_minimum_required(VERSION 3.18)
 project(pbrdf_mitsuba LANGUAGES CXX)
 
@@ -26,12 +26,11 @@ list(GET WHEEL_DIRS 2 NB_DIR)
 find_program(CARGO cargo HINTS $ENV{HOME}/.cargo/bin REQUIRED)
 # The project's own target/ (shared with `cargo test`: the crate is compiled once).
 set(CARGO_TARGET_DIR "${CMAKE_SOURCE_DIR}/target")
-set(PBRDF_STATIC "${CARGO_TARGET_DIR}/release/libpbrdf.a")
 set(PBRDF_SHARED "${CARGO_TARGET_DIR}/release/libpbrdf.so")
 add_custom_target(pbrdf_core ALL
   COMMAND "${CARGO}" build --release --lib --manifest-path "${CMAKE_SOURCE_DIR}/Cargo.toml"
           --target-dir "${CARGO_TARGET_DIR}"
-  BYPRODUCTS "${PBRDF_STATIC}" "${PBRDF_SHARED}"
+  BYPRODUCTS "${PBRDF_SHARED}"
   WORKING_DIRECTORY "${CMAKE_SOURCE_DIR}"
   COMMENT "cargo build (Rust core)")
 
@@ -64,8 +63,10 @@ add_library(pbrdf MODULE cpp_plugin/pbrdf.cpp)
 add_dependencies(pbrdf pbrdf_core)
 set_target_properties(pbrdf PROPERTIES PREFIX "")
 pbrdf_against_wheel(pbrdf)
-target_link_libraries(pbrdf PRIVATE "${PBRDF_STATIC}")
-target_link_options(pbrdf PRIVATE "-Wl,--exclude-libs,ALL")
+# The core is found next to the package: lib/ from plugins/ and from replace/plugins/.
+target_link_libraries(pbrdf PRIVATE "${PBRDF_SHARED}")
+set_property(TARGET pbrdf APPEND PROPERTY INSTALL_RPATH "$ORIGIN/../lib" "$ORIGIN/../../lib")
+set_property(TARGET pbrdf APPEND PROPERTY BUILD_RPATH "${CARGO_TARGET_DIR}/release")
 
 # --- Scalar C++ harness for benchmarks and the stress suite (<pkg>/bin)
 add_executable(pbrdf_harness bench/harness.cpp)

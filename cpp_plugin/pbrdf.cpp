@@ -113,6 +113,9 @@ public:
         m_flags = BSDFFlags::GlossyReflection | BSDFFlags::FrontSide;
         m_components.push_back(m_flags);
 
+        if (pbrdf_abi_version() != PBRDF_ABI_VERSION)
+            Throw("pbrdf: the Rust core has C ABI version %u, this plugin was built for %u: reinstall the package",
+                  pbrdf_abi_version(), PBRDF_ABI_VERSION);
         m_filename = file_resolver()->resolve(props.get<std::string_view>("filename")).string();
         PbrdfOptions opts = pbrdf_options_default();
         std::string_view sampling = props.get<std::string_view>("sampling", "proxy");
@@ -146,11 +149,13 @@ public:
         opts.color = is_spectral_v<Spectrum> ? PBRDF_COLOR_SPECTRAL
                      : is_rgb_v<Spectrum>    ? PBRDF_COLOR_RGB
                                              : PBRDF_COLOR_MONO;
-        if (pbrdf_bsdf_new(m_filename.c_str(), &opts, &m_handle) != PBRDF_RESULT_OK)
+        PbrdfBsdf *handle = nullptr;
+        if (pbrdf_bsdf_new(m_filename.c_str(), &opts, &handle) != PBRDF_RESULT_OK)
             Throw("%s", last_error());
-        for (size_t i = 0; i < pbrdf_bsdf_warning_count(m_handle); ++i)
-            warn_once(m_filename + ": " + pbrdf_bsdf_warning(m_handle, i));
-        check(pbrdf_bsdf_info(m_handle, &m_info), "info");
+        m_handle.reset(handle); // freed however the constructor ends
+        for (size_t i = 0; i < pbrdf_bsdf_warning_count(m_handle.get()); ++i)
+            warn_once(m_filename + ": " + pbrdf_bsdf_warning(m_handle.get(), i));
+        check(pbrdf_bsdf_info(m_handle.get(), &m_info), "info");
         if (m_info.values_per_query != Channels * (is_polarized_v<Spectrum> ? 16 : 1))
             Throw("pbrdf: the core returns %zu values per query for this variant",
                   m_info.values_per_query);
@@ -166,15 +171,15 @@ public:
         if constexpr (dr::is_jit_v<Float>) {
             if (jit_path == "symbolic") {
                 PbrdfTableView view;
-                check(pbrdf_bsdf_table(m_handle, &view), "table");
+                check(pbrdf_bsdf_table(m_handle.get(), &view), "table");
                 m_jit = std::make_unique<Jit>(view, m_info.alpha_sample, m_info.cosine_weight,
                                               opts.fixed_wavelength ? opts.wavelength : -1.f);
-                check(pbrdf_bsdf_release_table(m_handle), "release_table"); // the JIT backend holds a copy
+                check(pbrdf_bsdf_release_table(m_handle.get()), "release_table"); // the JIT backend holds a copy
                 if (opts.sampling == PBRDF_SAMPLING_TABULATED) {
                     PbrdfTabulatedView tab;
-                    check(pbrdf_bsdf_tabulated(m_handle, &tab), "tabulated");
+                    check(pbrdf_bsdf_tabulated(m_handle.get(), &tab), "tabulated");
                     m_jit->set_tabulated(tab);
-                    check(pbrdf_bsdf_info(m_handle, &m_info), "info");
+                    check(pbrdf_bsdf_info(m_handle.get(), &m_info), "info");
                     Log(Info, "%s: tabulated sampling distributions: %.2f MiB, built in %.2f s", m_filename,
                         m_info.tabulated_bytes / 1048576.0, m_info.tabulated_seconds);
                 }
@@ -191,13 +196,11 @@ public:
     void parameters_changed(const std::vector<std::string> &) override {
         if (!(m_alpha_sample > 0.f))
             Throw("pbrdf: alpha_sample must be positive, got %f", m_alpha_sample);
-        check(pbrdf_bsdf_set_sampling(m_handle, m_alpha_sample, m_info.cosine_weight), "set_sampling");
+        check(pbrdf_bsdf_set_sampling(m_handle.get(), m_alpha_sample, m_info.cosine_weight), "set_sampling");
         m_info.alpha_sample = m_alpha_sample;
         if (m_jit)
             m_jit->set_sampling(m_alpha_sample, m_info.cosine_weight);
     }
-
-    ~Pbrdf() { pbrdf_bsdf_free(m_handle); }
 
     std::pair<BSDFSample3f, Spectrum> sample(const BSDFContext &ctx, const SurfaceInteraction3f &si,
                                              Float sample1, const Point2f &sample2,
@@ -217,7 +220,7 @@ public:
             float wi[3] = { si.wi.x(), si.wi.y(), si.wi.z() }, s2[2] = { sample2.x(), sample2.y() },
                   wl[4], wo[3], out[64];
             wavelengths(si, wl);
-            check(pbrdf_sample(m_handle, wi, sample1, s2, wl, mode(ctx), wo, &bs.pdf, out), "sample");
+            check(pbrdf_sample(m_handle.get(), wi, sample1, s2, wl, mode(ctx), wo, &bs.pdf, out), "sample");
             bs.wo = Vector3f(wo[0], wo[1], wo[2]);
             weight = unpack([&](size_t k) { return out[k]; });
         } else if (m_jit) {
@@ -230,7 +233,7 @@ public:
             PbrdfBatch q = b.query();
             size_t n = b.n;
             std::vector<float> wo(3 * n), pdf(n), out(m_info.values_per_query * n);
-            check(pbrdf_sample_batch(m_handle, &q, mode(ctx), wo.data(), pdf.data(), out.data()),
+            check(pbrdf_sample_batch(m_handle.get(), &q, mode(ctx), wo.data(), pdf.data(), out.data()),
                   "sample_batch");
             bs.wo = Vector3f(load(wo, 0, n), load(wo, 1, n), load(wo, 2, n));
             bs.pdf = load(pdf, 0, n);
@@ -250,7 +253,7 @@ public:
             float wi_[3] = { si.wi.x(), si.wi.y(), si.wi.z() }, wo_[3] = { wo.x(), wo.y(), wo.z() },
                   wl[4], out[64];
             wavelengths(si, wl);
-            check(pbrdf_eval(m_handle, wi_, wo_, wl, mode(ctx), out), "eval");
+            check(pbrdf_eval(m_handle.get(), wi_, wo_, wl, mode(ctx), out), "eval");
             return unpack([&](size_t k) { return out[k]; });
         } else if (m_jit) {
             return from_mats(m_jit->eval(si.wi, wo, jit_wavelengths(si), ctx.mode == TransportMode::Radiance, active));
@@ -258,7 +261,7 @@ public:
             Batch b(si.wi, wo, si, active);
             PbrdfBatch q = b.query();
             std::vector<float> out(m_info.values_per_query * b.n);
-            check(pbrdf_eval_batch(m_handle, &q, mode(ctx), out.data()), "eval_batch");
+            check(pbrdf_eval_batch(m_handle.get(), &q, mode(ctx), out.data()), "eval_batch");
             return unpack([&](size_t k) { return load(out, k, b.n); });
         }
     }
@@ -272,7 +275,7 @@ public:
             if (!active)
                 return 0.f;
             float wi_[3] = { si.wi.x(), si.wi.y(), si.wi.z() }, wo_[3] = { wo.x(), wo.y(), wo.z() }, p;
-            check(pbrdf_pdf(m_handle, wi_, wo_, &p), "pdf");
+            check(pbrdf_pdf(m_handle.get(), wi_, wo_, &p), "pdf");
             return p;
         } else if (m_jit) {
             return m_jit->pdf(si.wi, wo, active);
@@ -280,7 +283,7 @@ public:
             Batch b(si.wi, wo, si, active);
             PbrdfBatch q = b.query();
             std::vector<float> out(b.n);
-            check(pbrdf_pdf_batch(m_handle, &q, out.data()), "pdf_batch");
+            check(pbrdf_pdf_batch(m_handle.get(), &q, out.data()), "pdf_batch");
             return load(out, 0, b.n);
         }
     }
@@ -301,8 +304,8 @@ public:
             Batch b(si.wi, wo, si, active);
             PbrdfBatch q = b.query();
             std::vector<float> out(m_info.values_per_query * b.n), p(b.n);
-            check(pbrdf_eval_batch(m_handle, &q, mode(ctx), out.data()), "eval_batch");
-            check(pbrdf_pdf_batch(m_handle, &q, p.data()), "pdf_batch");
+            check(pbrdf_eval_batch(m_handle.get(), &q, mode(ctx), out.data()), "eval_batch");
+            check(pbrdf_pdf_batch(m_handle.get(), &q, p.data()), "pdf_batch");
             return { unpack([&](size_t k) { return load(out, k, b.n); }), load(p, 0, b.n) };
         }
     }
@@ -467,7 +470,10 @@ private:
     };
 
     std::string m_filename;
-    PbrdfBsdf *m_handle = nullptr;
+    struct HandleFree {
+        void operator()(PbrdfBsdf *h) const { pbrdf_bsdf_free(h); }
+    };
+    std::unique_ptr<PbrdfBsdf, HandleFree> m_handle;
     PbrdfInfo m_info{};
     ScalarFloat m_alpha_sample;
     std::unique_ptr<Jit> m_jit;

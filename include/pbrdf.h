@@ -19,9 +19,20 @@
 #include <stdlib.h>
 
 /**
- * Version of this C ABI; bumped on every incompatible change.
+ * Version of the BSDF interface: handles, queries, batches and table
+ * views (`handle`, `query`, `batch`, `table_view`), what a renderer's
+ * plugin uses. Bumped on every incompatible change to it (a function
+ * removed or its signature changed, a struct's layout, a value's meaning);
+ * additions keep it.
  */
 #define PBRDF_ABI_VERSION 5
+
+/**
+ * Version of the tools interface: the rig's solvers and the workbench's
+ * array calls (`rig`, `workbench`), what the Python tools use. Bumped on
+ * their incompatible changes, independently of `PBRDF_ABI_VERSION`.
+ */
+#define PBRDF_TOOLS_ABI_VERSION 1
 
 /**
  * Below this squared length a cross product or difference is treated as
@@ -45,6 +56,15 @@
  * The floor of the VNDF slope's denominator on the disk's rim.
  */
 #define PBRDF_VNDF_NORM_MIN 1e-30
+
+/**
+ * The largest magnitude of an entry. Beyond it a lookup's products (the
+ * frame rotations sum 4 entries, colour weights reach about 3, a sample
+ * weight divides by a pdf ≥ about 0.01) could overflow f32 (3.4·10³⁸):
+ * 10³⁰ leaves eight orders of magnitude, far above any measured or
+ * tabulated reflectance. NaN (a hole) is not out of range.
+ */
+#define MAX_ENTRY 1e30
 
 /**
  * The result of every fallible call. On anything but `Ok`,
@@ -183,7 +203,8 @@ typedef struct TableAxis TableAxis;
 
 /**
  * Structure-of-arrays queries of the batch calls. Every non-null pointer
- * points at `n` floats (or `n` bytes for `active`).
+ * points at `n` floats (or `n` bytes for `active`). Inputs may share
+ * memory; output arrays must not overlap them or each other (refused).
  */
 typedef struct {
   /**
@@ -237,13 +258,14 @@ typedef struct {
    */
   float wavelength;
   /**
-   * Render one wavelength (`wavelength`) rather than all.
+   * 1: render one wavelength (`wavelength`) rather than all (0). Flags are
+   * bytes, not `bool`: any other value is refused rather than undefined.
    */
-  bool fixed_wavelength;
+  uint8_t fixed_wavelength;
   /**
-   * Return 4×4 Mueller matrices (true) or intensities only.
+   * 1: return 4×4 Mueller matrices; 0: intensities only.
    */
-  bool polarized;
+  uint8_t polarized;
   /**
    * A `PbrdfColor` value.
    */
@@ -477,10 +499,10 @@ typedef struct {
    */
   size_t entries;
   /**
-   * Whether the φd grid spans the full circle with both ends included
-   * (its first and last nodes are then the same angle and it wraps).
+   * 1 if the φd grid spans the full circle with both ends included (its
+   * first and last nodes are then the same angle and it wraps), else 0.
    */
-  bool periodic_phi;
+  uint8_t periodic_phi;
 } PbrdfFillShape;
 
 /**
@@ -559,6 +581,12 @@ PbrdfResult pbrdf_sample_batch(const PbrdfBsdf *bsdf,
                                float *weight_out);
 
 /**
+ * The number of `PbrdfBsdf` handles alive in the process (made and not yet
+ * freed), for leak checks by the handles' owners.
+ */
+size_t pbrdf_bsdf_live_count(void);
+
+/**
  * The library version, e.g. "0.1.0" (static string).
  */
 const char *pbrdf_version(void);
@@ -569,20 +597,27 @@ const char *pbrdf_version(void);
 uint32_t pbrdf_abi_version(void);
 
 /**
+ * The tools ABI version (`PBRDF_TOOLS_ABI_VERSION` of the library actually linked).
+ */
+uint32_t pbrdf_tools_abi_version(void);
+
+/**
  * Default options: alpha_sample 0.1, all wavelengths, polarized, spectral,
  * single precision.
  */
 PbrdfOptions pbrdf_options_default(void);
 
 /**
- * Opens the table at `path` (UTF-8). On success stores a new handle in
+ * Opens the table at `path` (a file name's bytes; UTF-8 outside Unix). On success stores a new handle in
  * `*out`; on failure stores null (the message, naming the file and the
  * problem, from `pbrdf_last_error`).
  *
  * # Safety
  * `path` must be a NUL-terminated string, `options` and `out` valid pointers.
  */
-PbrdfResult pbrdf_bsdf_new(const char *path, const PbrdfOptions *options, PbrdfBsdf **out);
+PbrdfResult pbrdf_bsdf_new(const char *path,
+                           const PbrdfOptions *options,
+                           PbrdfBsdf **out);
 
 /**
  * Frees a handle from `pbrdf_bsdf_new` (null is ignored).
@@ -622,13 +657,14 @@ PbrdfResult pbrdf_bsdf_error(const PbrdfBsdf *bsdf, char *message, size_t messag
 
 /**
  * Sets the sampling proxy: GGX roughness `alpha_sample` (> 0) and the
- * probability `cosine_weight` (in [0, 1]) of the cosine lobe. A parameter
- * update: the handle must not be queried meanwhile.
+ * probability `cosine_weight` (in [0, 1]) of the cosine lobe. May be
+ * called while other threads query the handle: each query uses the old
+ * proxy or the new one, never a mix.
  *
  * # Safety
  * `bsdf` must be a valid handle.
  */
-PbrdfResult pbrdf_bsdf_set_sampling(PbrdfBsdf *bsdf, float alpha_sample, float cosine_weight);
+PbrdfResult pbrdf_bsdf_set_sampling(const PbrdfBsdf *bsdf, float alpha_sample, float cosine_weight);
 
 /**
  * Number of load warnings (e.g. implicit grids, a clamped wavelength) of a handle.
@@ -779,14 +815,20 @@ PbrdfResult pbrdf_azzam_solve(const double *thetas,
  * 1 slices instead of one per band, and agrees with `pbrdf_eval` up to f32
  * rounding of the sums.
  *
+ * Lifetime: the view's pointers are owned by the handle. `data` stays valid
+ * until `pbrdf_bsdf_release_table` or `pbrdf_bsdf_free`, the other pointers
+ * until `pbrdf_bsdf_free`. Calling again before the release returns the
+ * same view (the same pointers); after it, a new copy.
+ *
  * # Safety
  * `bsdf` and `view` must be valid pointers.
  */
 PbrdfResult pbrdf_bsdf_table(const PbrdfBsdf *bsdf, PbrdfTableView *view);
 
 /**
- * Frees the copy `pbrdf_bsdf_table` made of a table read on demand (no
- * effect otherwise); the view's `data` is invalid afterwards.
+ * Frees the copy `pbrdf_bsdf_table` made (of a table read on demand, or
+ * integrated into colour channels; no effect otherwise): the last view's
+ * `data` is invalid afterwards.
  *
  * # Safety
  * `bsdf` must be a valid handle.
@@ -826,7 +868,8 @@ PbrdfResult pbrdf_mueller_validate(const float *m,
  * filtering of it (the coherency matrix's negative eigenvalues set to
  * zero: the Frobenius-nearest non-negative sum of pure Mueller matrices);
  * valid and non-finite ones are copied unchanged. `changed[i]` is 1 where
- * matrix i was replaced. `m` and `out` may be the same array.
+ * matrix i was replaced. `m` and `out` may be the same array; other
+ * overlaps between the arrays are refused.
  *
  * # Safety
  * `m` and `out` must hold `16 * count` floats, `changed` `count` bytes.

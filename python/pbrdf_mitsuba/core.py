@@ -4,6 +4,7 @@ same lookup the plugin runs, without Mitsuba's light transport."""
 from __future__ import annotations
 
 import ctypes
+import os
 
 import numpy as np
 
@@ -14,8 +15,8 @@ RADIANCE, IMPORTANCE = 0, 1
 
 class _Options(ctypes.Structure):
     _fields_ = [("alpha_sample", ctypes.c_float), ("sampling", ctypes.c_uint32), ("wavelength", ctypes.c_float),
-                ("fixed_wavelength", ctypes.c_bool),
-                ("polarized", ctypes.c_bool),
+                ("fixed_wavelength", ctypes.c_uint8),
+                ("polarized", ctypes.c_uint8),
                 ("color", ctypes.c_uint32), ("precision", ctypes.c_uint32)]
 
 
@@ -55,7 +56,8 @@ class _TabulatedView(ctypes.Structure):
 
 SPACINGS = ("uniform", "square", "irregular")
 SAMPLINGS = ("proxy", "tabulated")
-ABI_VERSION = 5
+#: The versions of the core's two C interfaces these bindings are written for.
+ABI_VERSION, TOOLS_ABI_VERSION = 5, 1
 _lib = None
 
 
@@ -72,10 +74,11 @@ def library():
     global _lib
     if _lib is None:
         lib = ctypes.CDLL(library_path())
-        lib.pbrdf_abi_version.restype = ctypes.c_uint32
-        if lib.pbrdf_abi_version() != ABI_VERSION:
-            raise ImportError(f"{library_path()}: C ABI version {lib.pbrdf_abi_version()}, expected {ABI_VERSION}: "
-                              "reinstall pbrdf_mitsuba")
+        for name, expect in (("pbrdf_abi_version", ABI_VERSION), ("pbrdf_tools_abi_version", TOOLS_ABI_VERSION)):
+            getattr(lib, name).restype = ctypes.c_uint32
+            if getattr(lib, name)() != expect:
+                raise ImportError(f"{library_path()}: {name}() is {getattr(lib, name)()}, expected {expect}: reinstall pbrdf_mitsuba")
+        lib.pbrdf_bsdf_live_count.restype = ctypes.c_size_t
         lib.pbrdf_last_error.argtypes = [ctypes.c_char_p, ctypes.c_size_t]
         lib.pbrdf_last_error.restype = ctypes.c_size_t
         lib.pbrdf_result_description.argtypes = [ctypes.c_uint32]
@@ -124,8 +127,8 @@ class Bsdf:
             raise ValueError(f"{filename}: sampling must be 'proxy' or 'tabulated', got {sampling!r}")
         o.sampling = SAMPLINGS.index(sampling)
         if wavelength is not None:  # the core checks the range
-            o.wavelength, o.fixed_wavelength = float(wavelength), True
-        o.polarized = polarized
+            o.wavelength, o.fixed_wavelength = float(wavelength), 1
+        o.polarized = 1 if polarized else 0
         if alpha_sample != "auto":
             o.alpha_sample = float(alpha_sample)
             if o.alpha_sample == 0.0:  # the C ABI's "auto"
@@ -136,7 +139,7 @@ class Bsdf:
             raise ValueError(f"{filename}: precision must be 'single' or 'half', got {precision!r}")
         o.precision = {"single": 0, "half": 1}[precision]
         self._h = ctypes.c_void_p()
-        code = lib.pbrdf_bsdf_new(str(filename).encode(), ctypes.byref(o), ctypes.byref(self._h))
+        code = lib.pbrdf_bsdf_new(os.fsencode(filename), ctypes.byref(o), ctypes.byref(self._h))
         if code != 0:
             self._h = None
             check(code, "pbrdf_bsdf_new")

@@ -14,6 +14,7 @@ use crate::storage::{Layout, Precision};
 use crate::table::{validate, Table};
 use crate::tabulated::Tabulated;
 use glam::DVec3;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, OnceLock};
 
 /// What a render's colour channels are.
@@ -62,11 +63,19 @@ pub struct Options {
     pub precision: Precision,
 }
 
+/// A proxy's roughness (rounded to f32, as the plugins use it) and cosine weight in one word.
+fn pack(p: &Proxy) -> u64 {
+    ((p.ggx.alpha as f32).to_bits() as u64) << 32 | p.cosine_weight.to_bits() as u64
+}
+
 /// The measured pBRDF as a BSDF: a shared table, its options and the sampling proxy.
 pub struct Pbrdf {
     table: Arc<Table>,
     options: Options,
-    proxy: Proxy,
+    /// The sampling proxy: GGX roughness and cosine weight as f32 bits in one
+    /// word, so that a parameter update while other threads query is not a
+    /// data race and each query sees one consistent proxy.
+    proxy: AtomicU64,
     /// The tabulated distributions (`Sampling::Tabulated`), built on first use.
     tabulated: OnceLock<Arc<Tabulated>>,
     /// Per band, the weights of each colour channel (Rgb/Mono).
@@ -151,7 +160,7 @@ impl Pbrdf {
             (None, Sampling::Tabulated) => Proxy::new(0.1),
         };
         let warnings = table.warnings.clone();
-        Ok(Pbrdf { proxy, tabulated: OnceLock::new(), table, options, band_weights, warnings })
+        Ok(Pbrdf { proxy: AtomicU64::new(pack(&proxy)), tabulated: OnceLock::new(), table, options, band_weights, warnings })
     }
 
     /// What the user should know about this BSDF (implicit grids, clamped wavelength).
@@ -159,9 +168,12 @@ impl Pbrdf {
         &self.warnings
     }
 
-    /// The sampling proxy in use.
-    pub fn proxy(&self) -> &Proxy {
-        &self.proxy
+    /// The sampling proxy in use (a snapshot: one query uses one proxy).
+    pub fn proxy(&self) -> Proxy {
+        let bits = self.proxy.load(Ordering::Relaxed);
+        let mut p = Proxy::new(f32::from_bits((bits >> 32) as u32) as f64);
+        p.cosine_weight = f32::from_bits(bits as u32);
+        p
     }
 
     /// The tabulated sampling distributions, built now if they are not yet
@@ -181,9 +193,10 @@ impl Pbrdf {
         self.tabulated.get().map(|t| &**t)
     }
 
-    /// Changes the sampling proxy (a scene parameter update; not while queries run).
-    pub fn set_proxy(&mut self, proxy: Proxy) {
-        self.proxy = proxy;
+    /// Changes the sampling proxy (a scene parameter update; queries running
+    /// meanwhile see the old proxy or the new one, never a mix).
+    pub fn set_proxy(&self, proxy: Proxy) {
+        self.proxy.store(pack(&proxy), Ordering::Relaxed);
     }
 
     /// Per kept band, the weight of each colour channel (Rgb and Mono).
@@ -326,7 +339,7 @@ impl Pbrdf {
     pub fn pdf(&self, wi: [f32; 3], wo: [f32; 3]) -> f32 {
         match (unit(wi), unit(wo)) {
             (Some(wi), Some(wo)) => match self.options.sampling {
-                Sampling::Proxy => self.proxy.pdf(wi, wo) as f32,
+                Sampling::Proxy => self.proxy().pdf(wi, wo) as f32,
                 Sampling::Tabulated => self.tabulated().pdf(wi, wo) as f32,
             },
             _ => 0.0,
@@ -343,8 +356,9 @@ impl Pbrdf {
         }
         let (wo, pdf) = match self.options.sampling {
             Sampling::Proxy => {
-                let wo = self.proxy.sample(wi, s1, s2);
-                (wo, self.proxy.pdf(wi, wo))
+                let proxy = self.proxy();
+                let wo = proxy.sample(wi, s1, s2);
+                (wo, proxy.pdf(wi, wo))
             }
             Sampling::Tabulated => self.tabulated().sample(wi, s1, s2),
         };

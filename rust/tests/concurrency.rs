@@ -11,9 +11,9 @@ fn options(k: usize) -> PbrdfOptions {
     let d = pbrdf_options_default();
     match k % 4 {
         0 => d,
-        1 => PbrdfOptions { polarized: false, ..d },
+        1 => PbrdfOptions { polarized: 0, ..d },
         2 => PbrdfOptions { precision: PbrdfPrecision::Half as u32, ..d },
-        _ => PbrdfOptions { wavelength: 530.0, fixed_wavelength: true, ..d },
+        _ => PbrdfOptions { wavelength: 530.0, fixed_wavelength: 1, ..d },
     }
 }
 
@@ -54,4 +54,74 @@ fn load_evaluate_free_from_many_threads() {
             });
         }
     });
+}
+
+/// Sampling-parameter updates while other threads sample: every sample's
+/// pdf is that of the old proxy or the new one for its direction, never of
+/// a mix of their roughness and cosine weight.
+#[test]
+fn set_sampling_while_sampling_is_never_a_mix() {
+    use pbrdf::ffi::handle::pbrdf_bsdf_set_sampling;
+    use pbrdf::ffi::query::pbrdf_sample;
+    use pbrdf::sampling::Proxy;
+    let path = CString::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../scenes/data/spectralon_lowres.pbsdf")).unwrap();
+    let mut h = std::ptr::null_mut();
+    assert_eq!(unsafe { pbrdf_bsdf_new(path.as_ptr(), &pbrdf_options_default(), &mut h) }, PbrdfResult::Ok);
+    let proxies = [(0.05f32, 0.1f32), (0.6, 0.8)];
+    let proxy = |(a, c): (f32, f32)| {
+        let mut p = Proxy::new(a as f64);
+        p.cosine_weight = c;
+        p
+    };
+    let handle = h as usize;
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    std::thread::scope(|s| {
+        let stop = &stop;
+        s.spawn(move || {
+            for k in 0.. {
+                if stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    break;
+                }
+                let (a, c) = proxies[k % 2];
+                assert_eq!(unsafe { pbrdf_bsdf_set_sampling(handle as *const _, a, c) }, PbrdfResult::Ok);
+            }
+        });
+        let samplers: Vec<_> = (0..3)
+            .map(|t| {
+                s.spawn(move || {
+                    let mut out = [0f32; 64];
+                    for j in 0..40_000u32 {
+                        let u = |k: u32| ((j.wrapping_mul(2654435761).wrapping_add(k * 40503 + t)) % 65521) as f32 / 65521.0;
+                        let wi = [0.6 * u(1) - 0.3, 0.6 * u(2) - 0.3, 0.9];
+                        let (mut wo, mut pdf) = ([0f32; 3], 0f32);
+                        let r = unsafe {
+                            pbrdf_sample(
+                                handle as *const _,
+                                wi.as_ptr(),
+                                u(3),
+                                [u(4), u(5)].as_ptr(),
+                                [500f32; 4].as_ptr(),
+                                0,
+                                wo.as_mut_ptr(),
+                                &mut pdf,
+                                out.as_mut_ptr(),
+                            )
+                        };
+                        assert_eq!(r, PbrdfResult::Ok);
+                        if pdf == 0.0 {
+                            continue;
+                        }
+                        let d = |v: [f32; 3]| glam::DVec3::new(v[0] as f64, v[1] as f64, v[2] as f64).normalize();
+                        let matches = proxies.iter().any(|&p| ((proxy(p).pdf(d(wi), d(wo)) as f32) - pdf).abs() <= 1e-4 * pdf);
+                        assert!(matches, "pdf {pdf} of {wi:?} -> {wo:?} is neither proxy's");
+                    }
+                })
+            })
+            .collect();
+        for t in samplers {
+            t.join().unwrap();
+        }
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    });
+    unsafe { pbrdf_bsdf_free(h) };
 }

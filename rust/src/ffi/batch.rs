@@ -1,6 +1,7 @@
 //! Structure-of-arrays queries (the JIT variants' batch path), evaluated in
 //! parallel by `crate::batch`.
 
+use super::arrays::Arrays;
 use super::handle::PbrdfBsdf;
 use super::query::{mode, needs_wavelengths, table_status};
 use super::result::{guard, Fail, PbrdfResult};
@@ -8,7 +9,8 @@ use crate::batch::{self, Inputs};
 use crate::bsdf::Pbrdf;
 
 /// Structure-of-arrays queries of the batch calls. Every non-null pointer
-/// points at `n` floats (or `n` bytes for `active`).
+/// points at `n` floats (or `n` bytes for `active`). Inputs may share
+/// memory; output arrays must not overlap them or each other (refused).
 #[repr(C)]
 #[derive(Debug, Clone, Copy)]
 pub struct PbrdfBatch {
@@ -28,25 +30,24 @@ pub struct PbrdfBatch {
     pub active: *const u8,
 }
 
-unsafe fn slices<'a, const N: usize>(p: &[*const f32; N], n: usize) -> Option<[&'a [f32]; N]> {
-    if p.iter().any(|x| x.is_null()) {
-        return None;
+unsafe fn slices<'a, const N: usize>(a: &mut Arrays, p: &[*const f32; N], n: usize) -> Result<[&'a [f32]; N], Fail> {
+    let mut out = [&[][..]; N];
+    for k in 0..N {
+        out[k] = a.input(p[k], n)?;
     }
-    Some(std::array::from_fn(|k| std::slice::from_raw_parts(p[k], n)))
+    Ok(out)
 }
 
-unsafe fn inputs<'a>(call: &str, b: &Pbrdf, q: &'a PbrdfBatch, need_wo: bool, need_samples: bool) -> Result<Inputs<'a>, Fail> {
+unsafe fn inputs<'a>(a: &mut Arrays, b: &Pbrdf, q: &'a PbrdfBatch, need_wo: bool, need_samples: bool) -> Result<Inputs<'a>, Fail> {
     let n = q.n;
-    let null = || Fail::null(call);
-    let wavelengths = if needs_wavelengths(b) { Some(slices(&q.wavelengths, n).ok_or_else(null)?) } else { None };
     Ok(Inputs {
         n,
-        wi: slices(&q.wi, n).ok_or_else(null)?,
-        wo: if need_wo { Some(slices(&q.wo, n).ok_or_else(null)?) } else { None },
-        wavelengths,
-        sample1: if need_samples { Some(slices(&[q.sample1], n).ok_or_else(null)?[0]) } else { None },
-        sample2: if need_samples { Some(slices(&q.sample2, n).ok_or_else(null)?) } else { None },
-        active: (!q.active.is_null()).then(|| std::slice::from_raw_parts(q.active, n)),
+        wi: slices(a, &q.wi, n)?,
+        wo: if need_wo { Some(slices(a, &q.wo, n)?) } else { None },
+        wavelengths: if needs_wavelengths(b) { Some(slices(a, &q.wavelengths, n)?) } else { None },
+        sample1: if need_samples { Some(a.input(q.sample1, n)?) } else { None },
+        sample2: if need_samples { Some(slices(a, &q.sample2, n)?) } else { None },
+        active: if q.active.is_null() { None } else { Some(a.input(q.active, n)?) },
     })
 }
 
@@ -60,11 +61,9 @@ pub unsafe extern "C" fn pbrdf_eval_batch(bsdf: *const PbrdfBsdf, batch: *const 
     guard("pbrdf_eval_batch", || {
         let m = mode(mode_)?;
         let (Some(b), Some(q)) = (bsdf.as_ref(), batch.as_ref()) else { return Err(Fail::null("pbrdf_eval_batch")) };
-        let inp = inputs("pbrdf_eval_batch", &b.bsdf, q, true, false)?;
-        if out.is_null() {
-            return Err(Fail::null("pbrdf_eval_batch"));
-        }
-        let out = std::slice::from_raw_parts_mut(out, b.bsdf.values_per_query() * q.n);
+        let mut a = Arrays::new("pbrdf_eval_batch");
+        let inp = inputs(&mut a, &b.bsdf, q, true, false)?;
+        let out = a.output(out, a.count(b.bsdf.values_per_query(), q.n)?)?;
         batch::eval(&b.bsdf, &inp, m, out);
         table_status(b)
     })
@@ -78,11 +77,9 @@ pub unsafe extern "C" fn pbrdf_eval_batch(bsdf: *const PbrdfBsdf, batch: *const 
 pub unsafe extern "C" fn pbrdf_pdf_batch(bsdf: *const PbrdfBsdf, batch: *const PbrdfBatch, out: *mut f32) -> PbrdfResult {
     guard("pbrdf_pdf_batch", || {
         let (Some(b), Some(q)) = (bsdf.as_ref(), batch.as_ref()) else { return Err(Fail::null("pbrdf_pdf_batch")) };
-        let inp = inputs("pbrdf_pdf_batch", &b.bsdf, q, true, false)?;
-        if out.is_null() {
-            return Err(Fail::null("pbrdf_pdf_batch"));
-        }
-        batch::pdf(&b.bsdf, &inp, std::slice::from_raw_parts_mut(out, q.n));
+        let mut a = Arrays::new("pbrdf_pdf_batch");
+        let inp = inputs(&mut a, &b.bsdf, q, true, false)?;
+        batch::pdf(&b.bsdf, &inp, a.output(out, q.n)?);
         table_status(b)
     })
 }
@@ -104,19 +101,56 @@ pub unsafe extern "C" fn pbrdf_sample_batch(
     guard("pbrdf_sample_batch", || {
         let m = mode(mode_)?;
         let (Some(b), Some(q)) = (bsdf.as_ref(), batch.as_ref()) else { return Err(Fail::null("pbrdf_sample_batch")) };
-        let inp = inputs("pbrdf_sample_batch", &b.bsdf, q, false, true)?;
-        if wo_out.is_null() || pdf_out.is_null() || weight_out.is_null() {
-            return Err(Fail::null("pbrdf_sample_batch"));
-        }
-        let n = q.n;
-        batch::sample(
-            &b.bsdf,
-            &inp,
-            m,
-            std::slice::from_raw_parts_mut(wo_out, 3 * n),
-            std::slice::from_raw_parts_mut(pdf_out, n),
-            std::slice::from_raw_parts_mut(weight_out, b.bsdf.values_per_query() * n),
-        );
+        let mut a = Arrays::new("pbrdf_sample_batch");
+        let inp = inputs(&mut a, &b.bsdf, q, false, true)?;
+        let wo = a.output(wo_out, a.count(3, q.n)?)?;
+        let pdf = a.output(pdf_out, q.n)?;
+        let weight = a.output(weight_out, a.count(b.bsdf.values_per_query(), q.n)?)?;
+        batch::sample(&b.bsdf, &inp, m, wo, pdf, weight);
         table_status(b)
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ffi::handle::{pbrdf_bsdf_free, pbrdf_options_default};
+    use crate::ffi::test_util::{last_error, open, SPECTRALON};
+
+    /// An output overlapping an input, or another output, is refused
+    /// before anything is written; so is a count whose arrays overflow.
+    #[test]
+    fn overlapping_or_oversized_arrays_are_refused() {
+        let (r, h, m) = open(SPECTRALON, pbrdf_options_default());
+        assert_eq!(r, PbrdfResult::Ok, "{m}");
+        let n = 4;
+        let mut buf = vec![0.5f32; 64 * n + 16 * n];
+        let p = buf.as_mut_ptr();
+        let col = |k: usize| unsafe { p.add(k * n) as *const f32 };
+        let mut q = PbrdfBatch {
+            n,
+            wi: [col(0), col(1), col(2)],
+            wo: [col(3), col(4), col(5)],
+            wavelengths: [col(6), col(7), col(8), col(9)],
+            sample1: col(10),
+            sample2: [col(11), col(12)],
+            active: std::ptr::null(),
+        };
+        unsafe {
+            // The output over the inputs' columns 8.. (and past them).
+            assert_eq!(pbrdf_eval_batch(h, &q, 0, p.add(8 * n)), PbrdfResult::InvalidArgument);
+            assert!(last_error().contains("overlaps"), "{}", last_error());
+            assert!(buf[8 * n..].iter().all(|&v| v == 0.5), "nothing written");
+            let mut out = vec![0f32; 64 * n];
+            assert_eq!(pbrdf_eval_batch(h, &q, 0, out.as_mut_ptr()), PbrdfResult::Ok);
+            // Sample outputs: the pdfs inside the weights.
+            let mut w = vec![0f32; 64 * n];
+            let mut wo = vec![0f32; 3 * n];
+            assert_eq!(pbrdf_sample_batch(h, &q, 0, wo.as_mut_ptr(), w.as_mut_ptr().add(n), w.as_mut_ptr()), PbrdfResult::InvalidArgument);
+            q.n = usize::MAX / 8;
+            assert_eq!(pbrdf_eval_batch(h, &q, 0, out.as_mut_ptr()), PbrdfResult::InvalidArgument);
+            assert!(last_error().contains("too large"), "{}", last_error());
+            pbrdf_bsdf_free(h);
+        }
+    }
 }

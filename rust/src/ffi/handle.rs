@@ -2,12 +2,13 @@
 //! sticky error, and the sampling parameters.
 
 use super::result::{boundary, code_of, free_handle, guard, write_message, Fail, PbrdfResult};
-use super::PBRDF_ABI_VERSION;
+use super::{PBRDF_ABI_VERSION, PBRDF_TOOLS_ABI_VERSION};
 use crate::bsdf::{Color, Options, Pbrdf, Sampling};
 use crate::sampling::Proxy;
 use crate::storage::Precision;
 use std::ffi::{c_char, CStr, CString};
-use std::path::Path;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 
 /// What the colour channels of a handle are.
@@ -57,10 +58,11 @@ pub struct PbrdfOptions {
     /// 360–830; outside the table's bands the nearest band is used, with a
     /// warning); anything else is refused. Ignored otherwise.
     pub wavelength: f32,
-    /// Render one wavelength (`wavelength`) rather than all.
-    pub fixed_wavelength: bool,
-    /// Return 4×4 Mueller matrices (true) or intensities only.
-    pub polarized: bool,
+    /// 1: render one wavelength (`wavelength`) rather than all (0). Flags are
+    /// bytes, not `bool`: any other value is refused rather than undefined.
+    pub fixed_wavelength: u8,
+    /// 1: return 4×4 Mueller matrices; 0: intensities only.
+    pub polarized: u8,
     /// A `PbrdfColor` value.
     pub color: u32,
     /// A `PbrdfPrecision` value: how the table is held in memory.
@@ -112,6 +114,22 @@ pub struct PbrdfBsdf {
     pub(crate) copy: Mutex<Option<super::table_view::Held>>,
 }
 
+/// Handles made by `pbrdf_bsdf_new` and not yet freed.
+static LIVE: AtomicUsize = AtomicUsize::new(0);
+
+impl Drop for PbrdfBsdf {
+    fn drop(&mut self) {
+        LIVE.fetch_sub(1, Ordering::Relaxed);
+    }
+}
+
+/// The number of `PbrdfBsdf` handles alive in the process (made and not yet
+/// freed), for leak checks by the handles' owners.
+#[no_mangle]
+pub extern "C" fn pbrdf_bsdf_live_count() -> usize {
+    LIVE.load(Ordering::Relaxed)
+}
+
 /// The library version, e.g. "0.1.0" (static string).
 #[no_mangle]
 pub extern "C" fn pbrdf_version() -> *const c_char {
@@ -124,6 +142,12 @@ pub extern "C" fn pbrdf_abi_version() -> u32 {
     PBRDF_ABI_VERSION
 }
 
+/// The tools ABI version (`PBRDF_TOOLS_ABI_VERSION` of the library actually linked).
+#[no_mangle]
+pub extern "C" fn pbrdf_tools_abi_version() -> u32 {
+    PBRDF_TOOLS_ABI_VERSION
+}
+
 /// Default options: alpha_sample 0.1, all wavelengths, polarized, spectral,
 /// single precision.
 #[no_mangle]
@@ -132,10 +156,18 @@ pub extern "C" fn pbrdf_options_default() -> PbrdfOptions {
         alpha_sample: 0.1,
         sampling: PbrdfSampling::Proxy as u32,
         wavelength: 0.0,
-        fixed_wavelength: false,
-        polarized: true,
+        fixed_wavelength: 0,
+        polarized: 1,
         color: PbrdfColor::Spectral as u32,
         precision: PbrdfPrecision::Single as u32,
+    }
+}
+
+/// A flag byte: 0 or 1.
+pub(crate) fn flag(name: &str, v: u8) -> Result<bool, Fail> {
+    match v {
+        0 | 1 => Ok(v == 1),
+        _ => Err(Fail::argument(format!("{name} must be 0 or 1, got {v}"))),
     }
 }
 
@@ -159,14 +191,26 @@ fn to_options(o: &PbrdfOptions) -> Result<Options, Fail> {
     Ok(Options {
         alpha_sample: (o.alpha_sample != 0.0).then_some(o.alpha_sample),
         sampling,
-        wavelength: o.fixed_wavelength.then_some(o.wavelength),
-        polarized: o.polarized,
+        wavelength: flag("fixed_wavelength", o.fixed_wavelength)?.then_some(o.wavelength),
+        polarized: flag("polarized", o.polarized)?,
         color,
         precision,
     })
 }
 
-/// Opens the table at `path` (UTF-8). On success stores a new handle in
+/// A path from the caller's bytes: any bytes on Unix (file names need not be
+/// UTF-8), UTF-8 elsewhere.
+fn path_of(p: &CStr) -> Result<PathBuf, Fail> {
+    #[cfg(unix)]
+    {
+        use std::os::unix::ffi::OsStrExt;
+        Ok(std::ffi::OsStr::from_bytes(p.to_bytes()).into())
+    }
+    #[cfg(not(unix))]
+    p.to_str().map(PathBuf::from).map_err(|_| Fail::argument("pbrdf_bsdf_new: path is not valid UTF-8"))
+}
+
+/// Opens the table at `path` (a file name's bytes; UTF-8 outside Unix). On success stores a new handle in
 /// `*out`; on failure stores null (the message, naming the file and the
 /// problem, from `pbrdf_last_error`).
 ///
@@ -180,13 +224,15 @@ pub unsafe extern "C" fn pbrdf_bsdf_new(path: *const c_char, options: *const Pbr
         if path.is_null() {
             return Err(Fail::null("pbrdf_bsdf_new"));
         }
-        let path = CStr::from_ptr(path).to_str().map_err(|_| Fail::argument("pbrdf_bsdf_new: path is not valid UTF-8"))?;
-        let opts = to_options(o).map_err(|f| Fail { message: format!("{path}: {}", f.message), ..f })?;
-        let bsdf = Pbrdf::open(Path::new(path), opts).map_err(|e| {
-            let message = if e.path.is_some() { e.to_string() } else { format!("{path}: {e}") };
+        let path = path_of(CStr::from_ptr(path))?;
+        let shown = path.display();
+        let opts = to_options(o).map_err(|f| Fail { message: format!("{shown}: {}", f.message), ..f })?;
+        let bsdf = Pbrdf::open(&path, opts).map_err(|e| {
+            let message = if e.path.is_some() { e.to_string() } else { format!("{shown}: {e}") };
             Fail { code: code_of(&e.kind), message }
         })?;
         let warnings = bsdf.warnings().iter().map(|w| CString::new(w.replace('\0', " ")).unwrap_or_default()).collect();
+        LIVE.fetch_add(1, Ordering::Relaxed);
         *out = Box::into_raw(Box::new(PbrdfBsdf { bsdf, warnings, copy: Mutex::new(None) }));
         Ok(())
     })
@@ -269,15 +315,16 @@ pub unsafe extern "C" fn pbrdf_bsdf_error(bsdf: *const PbrdfBsdf, message: *mut 
 }
 
 /// Sets the sampling proxy: GGX roughness `alpha_sample` (> 0) and the
-/// probability `cosine_weight` (in [0, 1]) of the cosine lobe. A parameter
-/// update: the handle must not be queried meanwhile.
+/// probability `cosine_weight` (in [0, 1]) of the cosine lobe. May be
+/// called while other threads query the handle: each query uses the old
+/// proxy or the new one, never a mix.
 ///
 /// # Safety
 /// `bsdf` must be a valid handle.
 #[no_mangle]
-pub unsafe extern "C" fn pbrdf_bsdf_set_sampling(bsdf: *mut PbrdfBsdf, alpha_sample: f32, cosine_weight: f32) -> PbrdfResult {
+pub unsafe extern "C" fn pbrdf_bsdf_set_sampling(bsdf: *const PbrdfBsdf, alpha_sample: f32, cosine_weight: f32) -> PbrdfResult {
     guard("pbrdf_bsdf_set_sampling", || {
-        let Some(b) = bsdf.as_mut() else { return Err(Fail::null("pbrdf_bsdf_set_sampling")) };
+        let Some(b) = bsdf.as_ref() else { return Err(Fail::null("pbrdf_bsdf_set_sampling")) };
         if !(alpha_sample.is_finite() && alpha_sample > 0.0 && (0.0..=1.0).contains(&cosine_weight)) {
             return Err(Fail::argument(format!(
                 "pbrdf_bsdf_set_sampling: alpha_sample must be > 0 and cosine_weight in [0, 1], got {alpha_sample} and {cosine_weight}"
@@ -350,14 +397,42 @@ mod tests {
     }
 
     #[test]
+    fn flags_other_than_0_or_1_are_refused() {
+        for o in
+            [PbrdfOptions { polarized: 2, ..pbrdf_options_default() }, PbrdfOptions { fixed_wavelength: 255, ..pbrdf_options_default() }]
+        {
+            let (r, h, m) = open(SPECTRALON, o);
+            assert!(r == PbrdfResult::InvalidArgument && h.is_null(), "{r:?}");
+            assert!(m.contains("must be 0 or 1") && m.contains("spectralon_lowres"), "{m}");
+        }
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn paths_need_not_be_utf8() {
+        use std::os::unix::ffi::OsStrExt;
+        let dir = tempfile::tempdir().unwrap();
+        let name = std::ffi::OsStr::from_bytes(b"t\xff\xfe.pbsdf");
+        std::fs::copy(SPECTRALON, dir.path().join(name)).unwrap();
+        let mut bytes = dir.path().as_os_str().as_bytes().to_vec();
+        bytes.extend_from_slice(b"/t\xff\xfe.pbsdf");
+        let p = CString::new(bytes).unwrap();
+        let mut h = std::ptr::null_mut();
+        unsafe {
+            assert_eq!(pbrdf_bsdf_new(p.as_ptr(), &pbrdf_options_default(), &mut h), PbrdfResult::Ok);
+            pbrdf_bsdf_free(h);
+        }
+    }
+
+    #[test]
     fn wavelengths_are_validated_not_reinterpreted() {
         for bad in [0.0f32, -5.0, 2000.0, 100.0, f32::NAN, f32::INFINITY] {
-            let (r, h, m) = open(SPECTRALON, PbrdfOptions { wavelength: bad, fixed_wavelength: true, ..pbrdf_options_default() });
+            let (r, h, m) = open(SPECTRALON, PbrdfOptions { wavelength: bad, fixed_wavelength: 1, ..pbrdf_options_default() });
             assert!(r == PbrdfResult::InvalidArgument && h.is_null(), "{bad}: {r:?}");
             assert!(m.contains("wavelength") && m.contains("360") && m.contains("spectralon_lowres"), "{m}");
         }
         // In Mitsuba's range but outside the bands: the edge band, with a warning saying so.
-        let (r, h, m) = open(SPECTRALON, PbrdfOptions { wavelength: 700.0, fixed_wavelength: true, ..pbrdf_options_default() });
+        let (r, h, m) = open(SPECTRALON, PbrdfOptions { wavelength: 700.0, fixed_wavelength: 1, ..pbrdf_options_default() });
         assert_eq!(r, PbrdfResult::Ok, "{m}");
         unsafe {
             let w = CStr::from_ptr(pbrdf_bsdf_warning(h, 1)).to_str().unwrap();
@@ -373,9 +448,9 @@ mod tests {
     fn layouts_and_fitted_proxy_are_reported() {
         let opts = PbrdfOptions {
             alpha_sample: 0.0,
-            polarized: false,
+            polarized: 0,
             wavelength: 520.0,
-            fixed_wavelength: true,
+            fixed_wavelength: 1,
             precision: PbrdfPrecision::Half as u32,
             ..pbrdf_options_default()
         };
@@ -393,7 +468,7 @@ mod tests {
         assert_eq!(info.table_bytes, 22 * 9 * 9 * 2 * 2);
         assert!(info.convert_seconds >= 0.0);
         // The proxy reported is the one fitted to the table held (M00 of the two bands around 520 nm).
-        let raw = crate::shared::open(Path::new(SPECTRALON)).unwrap();
+        let raw = crate::shared::open(std::path::Path::new(SPECTRALON)).unwrap();
         let held = raw.convert(crate::storage::Layout { entries: 1, bands: (1, 3), precision: Precision::Half }).unwrap();
         let fit = Proxy::fit(&held).unwrap();
         assert_eq!((info.alpha_sample, info.cosine_weight), (fit.ggx.alpha as f32, fit.cosine_weight));

@@ -15,6 +15,7 @@
 //! handed to another implementation of the lookup), `rig` (the capture rig's
 //! Mueller solvers), `workbench` (validity, repair and hole filling of tables).
 
+mod arrays;
 pub mod batch;
 pub mod handle;
 pub mod query;
@@ -23,8 +24,17 @@ pub mod rig;
 pub mod table_view;
 pub mod workbench;
 
-/// Version of this C ABI; bumped on every incompatible change.
+/// Version of the BSDF interface: handles, queries, batches and table
+/// views (`handle`, `query`, `batch`, `table_view`), what a renderer's
+/// plugin uses. Bumped on every incompatible change to it (a function
+/// removed or its signature changed, a struct's layout, a value's meaning);
+/// additions keep it.
 pub const PBRDF_ABI_VERSION: u32 = 5;
+
+/// Version of the tools interface: the rig's solvers and the workbench's
+/// array calls (`rig`, `workbench`), what the Python tools use. Bumped on
+/// their incompatible changes, independently of `PBRDF_ABI_VERSION`.
+pub const PBRDF_TOOLS_ABI_VERSION: u32 = 1;
 
 #[cfg(test)]
 pub(crate) mod test_util {

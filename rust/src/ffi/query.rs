@@ -1,5 +1,6 @@
 //! Single queries: eval, pdf and sample of one direction pair.
 
+use super::arrays::Arrays;
 use super::handle::PbrdfBsdf;
 use super::result::{code_of, guard, Fail, PbrdfResult};
 use crate::bsdf::{Color, Mode, Pbrdf};
@@ -70,10 +71,7 @@ pub unsafe extern "C" fn pbrdf_eval(
         let null = || Fail::null("pbrdf_eval");
         let (Some(b), Some(wi), Some(wo)) = (bsdf.as_ref(), arr::<3>(wi), arr::<3>(wo)) else { return Err(null()) };
         let wl = wavelengths_or_default(&b.bsdf, arr::<4>(wavelengths)).ok_or_else(null)?;
-        if out.is_null() {
-            return Err(null());
-        }
-        let out = std::slice::from_raw_parts_mut(out, b.bsdf.values_per_query());
+        let out = Arrays::new("pbrdf_eval").output(out, b.bsdf.values_per_query())?;
         b.bsdf.eval(wi, wo, &wl, m, out);
         table_status(b)
     })
@@ -118,13 +116,12 @@ pub unsafe extern "C" fn pbrdf_sample(
         let null = || Fail::null("pbrdf_sample");
         let (Some(b), Some(wi), Some(s2)) = (bsdf.as_ref(), arr::<3>(wi), arr::<2>(sample2)) else { return Err(null()) };
         let wl = wavelengths_or_default(&b.bsdf, arr::<4>(wavelengths)).ok_or_else(null)?;
-        if wo_out.is_null() || pdf_out.is_null() || weight_out.is_null() {
-            return Err(null());
-        }
-        let w = std::slice::from_raw_parts_mut(weight_out, b.bsdf.values_per_query());
+        let mut a = Arrays::new("pbrdf_sample");
+        let (wo_out, pdf_out) = (a.output(wo_out, 3)?, a.output(pdf_out, 1)?);
+        let w = a.output(weight_out, b.bsdf.values_per_query())?;
         let (wo, p) = b.bsdf.sample(wi, sample1, s2, &wl, m, w);
-        std::ptr::copy_nonoverlapping(wo.as_ptr(), wo_out, 3);
-        *pdf_out = p;
+        wo_out.copy_from_slice(&wo);
+        pdf_out[0] = p;
         table_status(b)
     })
 }

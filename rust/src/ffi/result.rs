@@ -105,7 +105,8 @@ pub(crate) fn guard(call: &str, f: impl FnOnce() -> Result<(), Fail>) -> PbrdfRe
     }
 }
 
-/// Copies `msg` into a caller buffer, always NUL-terminated and truncated to fit.
+/// Copies `msg` into a caller buffer, always NUL-terminated and truncated to
+/// fit at a character boundary (the copy stays valid UTF-8).
 ///
 /// # Safety
 /// `buf` must hold `len` bytes (or be null).
@@ -114,7 +115,10 @@ pub(crate) unsafe fn write_message(msg: &str, buf: *mut c_char, len: usize) {
         return;
     }
     let bytes = msg.as_bytes();
-    let n = bytes.len().min(len - 1);
+    let mut n = bytes.len().min(len - 1);
+    while !msg.is_char_boundary(n) {
+        n -= 1;
+    }
     std::ptr::copy_nonoverlapping(bytes.as_ptr(), buf as *mut u8, n);
     *buf.add(n) = 0;
 }
@@ -178,5 +182,12 @@ mod tests {
         let mut small = [1 as c_char; 4];
         assert_eq!(unsafe { pbrdf_last_error(small.as_mut_ptr(), small.len()) }, 5);
         assert_eq!(unsafe { CStr::from_ptr(small.as_ptr()) }.to_str().unwrap(), "bad");
+        // Truncation never splits a character: "θd" is 3 bytes, θ two of them.
+        guard("pbrdf_test", || Err(Fail::argument("θd")));
+        for (len, expect) in [(2, ""), (3, "θ"), (4, "θd")] {
+            let mut buf = [1 as c_char; 4];
+            unsafe { pbrdf_last_error(buf.as_mut_ptr(), len) };
+            assert_eq!(unsafe { CStr::from_ptr(buf.as_ptr()) }.to_str().unwrap(), expect, "{len}");
+        }
     }
 }

@@ -1,6 +1,7 @@
 //! The capture rig's Mueller solvers (paper Eq. 4 and Azzam's Fourier
 //! method) on per-pixel intensity stacks.
 
+use super::arrays::Arrays;
 use super::result::{free_handle, guard, Fail, PbrdfResult};
 use crate::polarimetry::{solve_pixels, Azzam, Design, Setting};
 
@@ -33,13 +34,10 @@ unsafe fn settings_from(
     delta_light: f64,
     delta_camera: f64,
 ) -> Result<Vec<Setting>, Fail> {
-    if thetas.is_null() {
-        return Err(Fail::null(call));
-    }
     if k == 0 {
         return Err(Fail::argument(format!("{call}: needs at least one retarder setting (k = 0)")));
     }
-    let t = std::slice::from_raw_parts(thetas, k);
+    let t = Arrays::new(call).input(thetas, k)?;
     if !t.iter().chain([&ratio, &delta_light, &delta_camera]).all(|x| x.is_finite()) {
         return Err(Fail::argument(format!("{call}: angles, ratio and retardances must be finite")));
     }
@@ -104,11 +102,9 @@ pub unsafe extern "C" fn pbrdf_design_info(design: *const PbrdfDesign, info: *mu
 pub unsafe extern "C" fn pbrdf_design_solve(design: *const PbrdfDesign, pixels: usize, f: *const f32, out: *mut f32) -> PbrdfResult {
     guard("pbrdf_design_solve", || {
         let Some(d) = design.as_ref() else { return Err(Fail::null("pbrdf_design_solve")) };
-        if f.is_null() || out.is_null() {
-            return Err(Fail::null("pbrdf_design_solve"));
-        }
-        let k = d.design.settings();
-        d.design.solve_many(std::slice::from_raw_parts(f, pixels * k), std::slice::from_raw_parts_mut(out, pixels * 16));
+        let mut a = Arrays::new("pbrdf_design_solve");
+        let f = a.input(f, a.count(pixels, d.design.settings())?)?;
+        d.design.solve_many(f, a.output(out, a.count(pixels, 16)?)?);
         Ok(())
     })
 }
@@ -131,12 +127,12 @@ pub unsafe extern "C" fn pbrdf_azzam_solve(
 ) -> PbrdfResult {
     guard("pbrdf_azzam_solve", || {
         settings_from("pbrdf_azzam_solve", thetas, k, ratio, delta_light, delta_camera)?;
-        if f.is_null() || out.is_null() {
-            return Err(Fail::null("pbrdf_azzam_solve"));
-        }
-        let t = std::slice::from_raw_parts(thetas, k);
+        let mut a = Arrays::new("pbrdf_azzam_solve");
+        let t = a.input(thetas, k)?;
+        let f = a.input(f, a.count(pixels, k)?)?;
+        let out = a.output(out, a.count(pixels, 16)?)?;
         let az = Azzam::new(ratio, delta_light, delta_camera);
-        solve_pixels(k, std::slice::from_raw_parts(f, pixels * k), std::slice::from_raw_parts_mut(out, pixels * 16), |fi| az.solve(t, fi));
+        solve_pixels(k, f, out, |fi| az.solve(t, fi));
         Ok(())
     })
 }

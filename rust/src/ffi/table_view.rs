@@ -313,7 +313,7 @@ mod tests {
         for (color, polarized, expect_channels) in
             [(PbrdfColor::Spectral, true, 5), (PbrdfColor::Rgb, true, 3), (PbrdfColor::Mono, true, 1), (PbrdfColor::Rgb, false, 3)]
         {
-            let (r, h, m) = open(SPECTRALON, PbrdfOptions { color: color as u32, polarized, ..pbrdf_options_default() });
+            let (r, h, m) = open(SPECTRALON, PbrdfOptions { color: color as u32, polarized: polarized as u8, ..pbrdf_options_default() });
             assert_eq!(r, PbrdfResult::Ok, "{m}");
             let view = || unsafe {
                 let mut v = std::mem::MaybeUninit::<PbrdfTableView>::uninit();

@@ -1,6 +1,7 @@
 //! The material workbench's numerics on caller-owned arrays: physical
 //! validity of Mueller matrices, their repair, and hole filling.
 
+use super::arrays::Arrays;
 use super::result::{guard, Fail, PbrdfResult};
 use crate::fill::{fill, FillReport, Shape};
 use crate::validity::{cloude_filter, givens_kostinski, Failure};
@@ -54,13 +55,11 @@ fn check_tol(call: &str, tol: f64) -> Result<(), Fail> {
 #[no_mangle]
 pub unsafe extern "C" fn pbrdf_mueller_validate(m: *const f32, count: usize, tol: f64, verdict: *mut u8, margin: *mut f32) -> PbrdfResult {
     guard("pbrdf_mueller_validate", || {
-        if m.is_null() || verdict.is_null() || margin.is_null() {
-            return Err(Fail::null("pbrdf_mueller_validate"));
-        }
         check_tol("pbrdf_mueller_validate", tol)?;
-        let m = std::slice::from_raw_parts(m, 16 * count);
-        let verdict = std::slice::from_raw_parts_mut(verdict, count);
-        let margin = std::slice::from_raw_parts_mut(margin, count);
+        let mut a = Arrays::new("pbrdf_mueller_validate");
+        let m = a.input(m, a.count(16, count)?)?;
+        let verdict = a.output(verdict, count)?;
+        let margin = a.output(margin, count)?;
         m.par_chunks(16).zip(verdict.par_iter_mut().zip(margin.par_iter_mut())).with_min_len(4096).for_each(|(m, (v, g))| {
             let r = givens_kostinski(&matrix(m), tol);
             *v = code(r.failure) as u8;
@@ -75,22 +74,24 @@ pub unsafe extern "C" fn pbrdf_mueller_validate(m: *const f32, count: usize, tol
 /// filtering of it (the coherency matrix's negative eigenvalues set to
 /// zero: the Frobenius-nearest non-negative sum of pure Mueller matrices);
 /// valid and non-finite ones are copied unchanged. `changed[i]` is 1 where
-/// matrix i was replaced. `m` and `out` may be the same array.
+/// matrix i was replaced. `m` and `out` may be the same array; other
+/// overlaps between the arrays are refused.
 ///
 /// # Safety
 /// `m` and `out` must hold `16 * count` floats, `changed` `count` bytes.
 #[no_mangle]
 pub unsafe extern "C" fn pbrdf_mueller_repair(m: *const f32, count: usize, tol: f64, out: *mut f32, changed: *mut u8) -> PbrdfResult {
     guard("pbrdf_mueller_repair", || {
-        if m.is_null() || out.is_null() || changed.is_null() {
-            return Err(Fail::null("pbrdf_mueller_repair"));
-        }
         check_tol("pbrdf_mueller_repair", tol)?;
-        if !std::ptr::eq(m, out) {
-            std::ptr::copy(m, out, 16 * count);
+        let mut a = Arrays::new("pbrdf_mueller_repair");
+        let n = a.count(16, count)?;
+        // In place (the same array) is allowed; otherwise the arrays must not overlap.
+        let input = if std::ptr::eq(m, out) { None } else { Some(a.input(m, n)?) };
+        let out = a.output(out, n)?;
+        let changed = a.output(changed, count)?;
+        if let Some(m) = input {
+            out.copy_from_slice(m);
         }
-        let out = std::slice::from_raw_parts_mut(out, 16 * count);
-        let changed = std::slice::from_raw_parts_mut(changed, count);
         out.par_chunks_mut(16).zip(changed.par_iter_mut()).with_min_len(1024).for_each(|(m, c)| {
             let x = matrix(m);
             let r = givens_kostinski(&x, tol);
@@ -113,9 +114,9 @@ pub struct PbrdfFillShape {
     pub nodes: [usize; 4],
     /// Matrix entries per node (16, or 1).
     pub entries: usize,
-    /// Whether the φd grid spans the full circle with both ends included
-    /// (its first and last nodes are then the same angle and it wraps).
-    pub periodic_phi: bool,
+    /// 1 if the φd grid spans the full circle with both ends included (its
+    /// first and last nodes are then the same angle and it wraps), else 0.
+    pub periodic_phi: u8,
 }
 
 /// What `pbrdf_table_fill` did.
@@ -159,16 +160,18 @@ pub unsafe extern "C" fn pbrdf_table_fill(
 ) -> PbrdfResult {
     guard("pbrdf_table_fill", || {
         let (Some(s), Some(report)) = (shape.as_ref(), report.as_mut()) else { return Err(Fail::null("pbrdf_table_fill")) };
-        if values.is_null() {
-            return Err(Fail::null("pbrdf_table_fill"));
-        }
         check_tol("pbrdf_table_fill", tol)?;
         let n = s.nodes.iter().try_fold(s.entries, |a, &b| a.checked_mul(b));
         let Some(n) = n.filter(|&n| n > 0) else {
             return Err(Fail::argument(format!("pbrdf_table_fill: bad shape {:?} × {}", s.nodes, s.entries)));
         };
-        let values = std::slice::from_raw_parts_mut(values, n);
-        let r: FillReport = fill(values, Shape { nodes: s.nodes, entries: s.entries, periodic_phi: s.periodic_phi }, tol, max_sweeps);
+        let values = Arrays::new("pbrdf_table_fill").output(values, n)?;
+        let r: FillReport = fill(
+            values,
+            Shape { nodes: s.nodes, entries: s.entries, periodic_phi: super::handle::flag("periodic_phi", s.periodic_phi)? },
+            tol,
+            max_sweeps,
+        );
         *report = PbrdfFillReport {
             missing: r.missing,
             filled: r.filled,
@@ -195,7 +198,7 @@ mod tests {
             assert_eq!(pbrdf_mueller_validate(m.as_ptr(), 1, 2.0, &mut v, &mut g), PbrdfResult::InvalidArgument);
             assert!(last_error().contains("tolerance"));
             assert_eq!(pbrdf_mueller_validate(std::ptr::null(), 1, 1e-6, &mut v, &mut g), PbrdfResult::NullArgument);
-            let shape = PbrdfFillShape { nodes: [0, 1, 1, 1], entries: 16, periodic_phi: false };
+            let shape = PbrdfFillShape { nodes: [0, 1, 1, 1], entries: 16, periodic_phi: 0 };
             let mut r = PbrdfFillReport::default();
             let mut x = [0f32; 16];
             assert_eq!(pbrdf_table_fill(x.as_mut_ptr(), &shape, 1e-6, 10, &mut r), PbrdfResult::InvalidArgument);
