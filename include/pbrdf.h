@@ -5,7 +5,10 @@
  * (a panic inside becomes PBRDF_RESULT_PANIC); after a failure,
  * pbrdf_last_error gives the message on the same thread. A handle from a
  * _new call is owned by the caller and freed once with its _free call;
- * queries on a PbrdfBsdf are read-only and may run on many threads at once.
+ * every call on a PbrdfBsdf may run on many threads at once. Output arrays
+ * must not overlap input arrays or each other (refused with
+ * PBRDF_RESULT_INVALID_ARGUMENT). Two versions: PBRDF_ABI_VERSION (the BSDF
+ * interface) and PBRDF_TOOLS_ABI_VERSION (rig and workbench array calls).
  * Directions are in the local shading frame (normal = +z), wavelengths in nm.
  * Enum-typed arguments (transport mode, colour, precision) are passed as uint32_t. */
 

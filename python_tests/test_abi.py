@@ -123,3 +123,35 @@ def test_bsdfs_on_one_file_answer_as_if_alone(variant, path, tmp_path):
     finally:
         dr.set_flag(dr.JitFlag.SymbolicLoops, True)
         dr.set_flag(dr.JitFlag.SymbolicCalls, True)
+
+
+def test_every_ctypes_struct_matches_the_header(tmp_path):
+    """Each struct Python passes across the ABI has the header's size, field
+    names and field offsets, as the C compiler lays them out."""
+    import re
+    import subprocess
+
+    from conftest import ROOT
+
+    header = (ROOT / "include" / "pbrdf.h").read_text()
+    structs = pbrdf_mitsuba.core.STRUCTS
+    lines = []
+    for name, cls in structs.items():
+        body = re.search(r"typedef struct \{([^{}]*)\} " + name + ";", header)
+        assert body, f"{name} is not in include/pbrdf.h"
+        code = re.sub(r"/\*.*?\*/", "", body.group(1), flags=re.S)
+        fields = re.findall(r"(\w+)(?:\[\w+\])?;", code)
+        assert fields == [f[0] for f in cls._fields_], f"{name}: header fields {fields}, ctypes {[f[0] for f in cls._fields_]}"
+        lines.append(f'printf("{name} %zu\\n", sizeof({name}));')
+        lines += [f'printf("{name}.{f} %zu\\n", offsetof({name}, {f}));' for f in fields]
+    src = tmp_path / "layout.c"
+    src.write_text('#include <stddef.h>\n#include <stdio.h>\n#include "pbrdf.h"\nint main(void) {\n' + "\n".join(lines) + "\nreturn 0;\n}\n")
+    subprocess.run(["cc", "-std=c11", "-I", str(ROOT / "include"), str(src), "-o", str(tmp_path / "layout")], check=True)
+    c = dict(line.rsplit(" ", 1) for line in subprocess.run([str(tmp_path / "layout")], capture_output=True, text=True,
+                                                              check=True).stdout.splitlines())
+    import ctypes
+
+    for name, cls in structs.items():
+        assert int(c[name]) == ctypes.sizeof(cls), f"{name}: sizeof {c[name]} in C, {ctypes.sizeof(cls)} in ctypes"
+        for f, *_ in cls._fields_:
+            assert int(c[f"{name}.{f}"]) == getattr(cls, f).offset, f"{name}.{f}: offset {c[name + '.' + f]} in C"

@@ -54,6 +54,11 @@ class _TabulatedView(ctypes.Structure):
                 ("density", _FP), ("cosine_weight", ctypes.c_float), ("margin", ctypes.c_double)]
 
 
+#: Every struct passed across the C ABI, by its name in include/pbrdf.h
+#: (python_tests/test_abi.py checks them against the compiled header).
+STRUCTS = {"PbrdfOptions": _Options, "PbrdfInfo": _Info, "PbrdfBatch": _Batch, "PbrdfAxis": _Axis,
+           "PbrdfTableView": _TableView, "PbrdfTabulatedView": _TabulatedView}
+
 SPACINGS = ("uniform", "square", "irregular")
 SAMPLINGS = ("proxy", "tabulated")
 #: The versions of the core's two C interfaces these bindings are written for.
