@@ -1,6 +1,8 @@
 """The rig's least-squares reconstruction (Rust core via ctypes) against
 Azzam's Fourier method: the paper's Fig. 14 experiment."""
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -29,12 +31,28 @@ def intensities(m, thetas):
 
 
 def test_design_conditioning_matches_the_spec():
-    d = pm.Design(pm.retarder_angles(36))
+    d = pm.Design(pm.uniform_angles(36))
     assert d.rank == 16 and abs(d.condition - 13.0) < 0.1
     for k, rank in [(16, 14), (20, 12), (21, 14)]:
         with pytest.warns(UserWarning, match=f"rank-deficient \\(rank {rank} of 16\\)"):
-            assert pm.Design(pm.retarder_angles(k)).rank == rank
-        assert pm.Design(pm.retarder_angles(k, jitter_deg=1.0, seed=k), warn=False).rank == 16
+            assert pm.Design(pm.uniform_angles(k)).rank == rank
+        assert pm.Design(pm.uniform_angles(k, jitter_deg=1.0, seed=k), warn=False).rank == 16
+
+
+def test_the_rigs_design_has_full_rank_for_every_k_from_16():
+    """Uniform settings alias below K = 25 (K = 16 has rank 14); the rig's
+    retarder_angles determine all 16 entries for every K ≥ 16, as well
+    conditioned as uniform ones from K = 25 on."""
+    conditions = {}
+    for k in range(16, 101):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # neither rank-deficient nor ill-conditioned
+            d = pm.Design(pm.retarder_angles(k))
+        assert d.rank == 16, (k, d.rank)
+        conditions[k] = d.condition
+    assert max(conditions.values()) == pytest.approx(conditions[16], abs=0.1) and conditions[16] < 70
+    assert all(abs(conditions[k] - 13.0) < 0.1 for k in range(pm.UNIFORM_FROM, 101))
+    np.testing.assert_array_equal(pm.retarder_angles(36), pm.uniform_angles(36))
 
 
 # Truncated SVD threshold for the Fig. 14 comparison: with σ = 1° jitter a
@@ -49,7 +67,7 @@ def test_fig14_least_squares_with_jitter_beats_azzam():
     m = random_valid_mueller(10_000, rng)
     rows = []
     for k in range(12, 41):
-        uni, jit = pm.retarder_angles(k), pm.retarder_angles(k, jitter_deg=1.0, seed=k)
+        uni, jit = pm.uniform_angles(k), pm.uniform_angles(k, jitter_deg=1.0, seed=k)
         f_uni = intensities(m, uni) + rng.normal(scale=0.01, size=(len(m), k))
         f_jit = intensities(m, jit) + rng.normal(scale=0.01, size=(len(m), k))
         err = lambda est: float(np.sqrt(np.mean((est - m) ** 2)))

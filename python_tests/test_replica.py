@@ -1,12 +1,13 @@
 """The rig replica as a job (pbrdf_mitsuba.replica) on a reduced rig: resume,
-sharding and engines give a serial run's results, and faults (a worker
-killed mid-task, a full disk, Ctrl-C) leave no corrupt output and are
-picked up by the next run."""
+sharding and engines give a serial run's results, faults (a worker killed
+mid-task, a full disk, Ctrl-C) leave no corrupt output and are picked up by
+the next run, and a task folder is reused only by the same task."""
 
 import errno
 import json
 import os
 import pathlib
+import shutil
 import signal
 import subprocess
 import sys
@@ -17,7 +18,7 @@ import pytest
 
 import mitsuba as mi
 from conftest import SPECTRALON, require_variant
-from pbrdf_mitsuba import replica
+from pbrdf_mitsuba import replica, synthetic
 from pbrdf_mitsuba import rig as R
 
 ANGLES = [30.0, 75.0, 120.0]
@@ -27,9 +28,10 @@ def settings(out, **kw):
     return replica.Settings(out=str(out), res=kw.pop("res", 16), spp=kw.pop("spp", 8), **kw)
 
 
-def job(out, **kw):
-    return replica.run_job(replica.tasks([str(SPECTRALON)], lambda m: [550.0], ANGLES, "direct"),
-                           settings(out), progress=False, **kw)
+def job(out, materials=(SPECTRALON,), angles=ANGLES, mode="direct", **kw):
+    return replica.run_job(replica.tasks([str(m) for m in materials], lambda m: [550.0], angles, mode),
+                           settings(out, **{k: kw.pop(k) for k in ("res", "spp", "k") if k in kw}),
+                           progress=False, **kw)
 
 
 def stacks(out):
@@ -88,13 +90,20 @@ def test_shards_and_the_local_pool_equal_a_serial_run(serial, tmp_path):
     assert os.getpid() not in pids  # it ran in worker processes
 
 
-def test_a_dask_cluster_equals_a_serial_run(serial, tmp_path):
+def test_a_dask_cluster_equals_a_serial_run_with_paths_relative_to_the_client(serial, tmp_path, monkeypatch):
+    """Relative table and output paths are the caller's: the workers, started
+    in another working directory, find the table and write where asked."""
     require_variant("llvm_ad_mono_polarized")
-    from distributed import LocalCluster
+    from distributed import Client, LocalCluster
 
+    (tmp_path / "tables").mkdir()
+    shutil.copy(SPECTRALON, tmp_path / "tables")
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
                       host="127.0.0.1") as cluster:
-        job(tmp_path / "dask", scheduler=cluster.scheduler_address)
+        monkeypatch.chdir(tmp_path)  # the workers keep the working directory they started in
+        with Client(cluster.scheduler_address) as client:
+            assert str(tmp_path) not in client.run(os.getcwd).values()
+        job("dask", materials=[f"tables/{SPECTRALON.name}"], scheduler=cluster.scheduler_address)
     assert_same(tmp_path / "dask", serial)
 
 
@@ -114,9 +123,10 @@ def test_a_full_disk_leaves_no_output_and_the_next_run_completes(serial, tmp_pat
     assert_same(tmp_path / "full", serial)
 
 
-def _command(out, *extra):
+def _command(out, *extra, spp=256):
     return [sys.executable, "-m", "pbrdf_mitsuba.rig", "--material", str(SPECTRALON), "--angles",
-            ",".join(f"{a:g}" for a in ANGLES), "--band", "550", "--res", "48", "--spp", "256", "--out", str(out), *extra]
+            ",".join(f"{a:g}" for a in ANGLES), "--band", "550", "--res", "48", "--spp", str(spp), "--out", str(out),
+            *extra]
 
 
 def _when_a_task_is_running(out, proc, timeout=120):
@@ -144,21 +154,128 @@ def test_a_worker_killed_mid_task_is_retried(tmp_path):
     assert f"{len(ANGLES)} complete tasks" in (out / "report.md").read_text()
 
 
-def test_ctrl_c_leaves_no_partial_task_and_resume_completes(tmp_path):
+def _descendants(pid) -> dict[int, str]:
+    """Every process below ``pid`` with its command line (from /proc: the
+    children of each of its threads, recursively)."""
+    found, todo = {}, [pid]
+    while todo:
+        for f in pathlib.Path(f"/proc/{todo.pop()}/task").glob("*/children"):
+            try:
+                kids = [int(c) for c in f.read_text().split()]
+                found.update({k: pathlib.Path(f"/proc/{k}/cmdline").read_text() for k in kids})
+            except OSError:  # gone meanwhile
+                continue
+            todo += kids
+    return found
+
+
+def _alive(pid) -> bool:
+    """Running, not a zombie left for its new parent to reap."""
+    try:
+        return pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_one_ctrl_c_stops_the_job_at_once_leaving_no_partial_task_and_no_process(tmp_path, workers):
+    """One SIGINT once the first task runs (each takes over 10 s): the job exits
+    within 10 s with status 130, only complete tasks remain, and none of its
+    processes (workers, resource tracker) outlives it."""
     require_variant("llvm_ad_mono_polarized")
     out = tmp_path / "interrupted"
-    proc = subprocess.Popen(_command(out), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    _when_a_task_is_running(out, proc)
-    proc.send_signal(signal.SIGINT)
-    proc.communicate(timeout=300)
-    assert proc.returncode != 0
+    proc = subprocess.Popen(_command(out, "--workers", str(workers), spp=2048), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        _when_a_task_is_running(out, proc)
+        time.sleep(1)  # into its renders
+        below = _descendants(proc.pid)
+        proc.send_signal(signal.SIGINT)
+        t0 = time.time()
+        _, err = proc.communicate(timeout=120)
+        assert proc.returncode == 130 and time.time() - t0 < 10, (proc.returncode, time.time() - t0, err[-3000:])
+    finally:
+        proc.kill()
+    assert sum("spawn_main" in c for c in below.values()) == workers, below
+    assert "interrupted" in err.strip().splitlines()[-1]
     assert not list(out.glob("**/.tmp-*"))
     assert all(replica.complete(p.parent) for p in out.glob("**/manifest.json"))
-    done = len(list(out.glob("**/manifest.json")))
-    assert done < len(ANGLES)
-    r = subprocess.run(_command(out), capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stderr[-3000:]
-    assert len(list(out.glob("**/manifest.json"))) == len(ANGLES)
+    deadline = time.time() + 10
+    while any(_alive(p) for p in below) and time.time() < deadline:
+        time.sleep(0.1)
+    assert not [c for p, c in below.items() if _alive(p)]
+
+
+def test_a_task_folder_is_reused_only_by_the_same_table_and_settings(tmp_path, capsys):
+    """A rerun into a task's folder with another --res, --spp, --retardance or
+    another table of the same file name exits 2 with one line naming the
+    folder and what differs, and leaves the folder as it was; so does a
+    folder of files the job did not write. A setting the outputs do not
+    depend on (--k in direct mode) reuses it; --redo-mismatched redoes it."""
+    require_variant("llvm_ad_mono_polarized")
+    table, other = tmp_path / "a" / SPECTRALON.name, tmp_path / "b" / SPECTRALON.name
+    table.parent.mkdir()
+    shutil.copy(SPECTRALON, table)
+    other.parent.mkdir()
+    synthetic.specular_table(other)
+    out = tmp_path / "out"
+    job(out, materials=[table], angles=[60.0], res=8, spp=2)
+    folder = out / "spectralon_lowres" / "550nm" / "direct" / "alpha060.0"
+    first = (folder / replica.MANIFEST).read_text()
+
+    def rig(*args, material=table, angle="60"):
+        code = R.main(["--material", str(material), "--angles", angle, "--band", "550", "--res", "8", "--spp", "2",
+                       "--out", str(out), *args])
+        return code, capsys.readouterr().err.strip().splitlines()
+
+    for args, material, differs in [(["--res", "12"], table, "res 8 (asked 12)"),
+                                    (["--spp", "4"], table, "spp 2 (asked 4)"),
+                                    (["--retardance", "80"], table, "retardance 90.0 (asked 80.0)"),
+                                    ([], other, "table_sha256 ")]:
+        code, err = rig(*args, material=material)
+        assert code == 2 and len(err) == 1, (args, err)
+        assert str(folder) in err[0] and differs in err[0] and "--redo-mismatched" in err[0], err
+        assert (folder / replica.MANIFEST).read_text() == first
+    mine = out / "spectralon_lowres" / "550nm" / "direct" / "alpha075.0"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("mine")
+    code, err = rig(angle="75")
+    assert code == 2 and str(mine) in err[0] and "did not write" in err[0], err
+    assert (mine / "notes.txt").read_text() == "mine"
+    assert rig("--k", "20")[0] == 0 and (folder / replica.MANIFEST).read_text() == first
+    assert rig("--res", "12", "--redo-mismatched")[0] == 0
+    man = replica.complete(folder)
+    assert man["identity"]["res"] == 12 and man["pid"] != os.getpid()
+
+
+def test_angles_that_round_alike_are_two_tasks_and_tables_sharing_a_name_are_refused(tmp_path):
+    """90.02° and 90.04° (one folder at 0.1° precision) are two tasks, each
+    with its exact angle; two tables with one file name and different
+    contents are refused before anything runs; one table given twice (a
+    copy) is one task."""
+    require_variant("llvm_ad_mono_polarized")
+    mans = job(tmp_path / "a", angles=[90.02, 90.04], res=8, spp=2)
+    assert [m["task"]["angle"] for m in mans] == [90.02, 90.04] and len({m["key"] for m in mans}) == 2
+    copy, other = tmp_path / "copy" / SPECTRALON.name, tmp_path / "other" / SPECTRALON.name
+    copy.parent.mkdir()
+    shutil.copy(SPECTRALON, copy)
+    other.parent.mkdir()
+    synthetic.specular_table(other)
+    assert len(job(tmp_path / "a", materials=[SPECTRALON, copy], angles=[90.02], res=8, spp=2)) == 1
+    with pytest.raises(ValueError, match=f"{other}.*one file name and different contents.*spectralon_lowres"):
+        job(tmp_path / "c", materials=[SPECTRALON, other], angles=[90.02])
+    assert not (tmp_path / "c").exists()
+
+
+def test_physical_mode_at_the_minimum_k_is_full_rank_and_reports_its_design(tmp_path):
+    """K = 16, the least the command line accepts (rank 14 with uniform
+    settings): the design determines all 16 entries, and the manifest and
+    the report state its rank and condition number."""
+    require_variant("llvm_ad_mono_polarized")
+    (man,) = job(tmp_path, angles=[60.0], mode="physical", res=8, spp=2, k=16)
+    assert man["design"]["k"] == 16 and man["design"]["rank"] == 16 and man["design"]["condition"] < 70
+    assert f"| physical (K = 16, rank 16, condition {man['design']['condition']:.1f}) |" in \
+        replica.report(tmp_path).read_text()
 
 
 def test_the_report_is_rebuilt_from_manifests_and_ignores_partial_tasks(serial, tmp_path):

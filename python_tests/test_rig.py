@@ -7,10 +7,13 @@ Tolerances come from Monte Carlo noise measured in the same test (two
 independent renders) plus a floor of 0.5 % of the mean intensity for what
 Mitsuba's optics model approximates (its retarder axis at 0.15° incidence)."""
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
-from conftest import require_variant
+from conftest import SPECTRALON, require_variant
 from pbrdf_mitsuba import polarimetry as pm
 from pbrdf_mitsuba import rig as R
 from pbrdf_mitsuba.reference import Table as Reference
@@ -136,3 +139,17 @@ def test_command_writes_figures_and_report(tables, tmp_path):
         assert (d / f"alpha_{suffix}").stat().st_size > 0
     report = (tmp_path / "report.md").read_text()
     assert "| specular | 550 | direct | 60 |" in report and "%" in report and "| 173 |" in report
+
+
+def test_a_rank_deficient_design_is_refused_before_anything_renders(tmp_path):
+    """A design that leaves Mueller entries undetermined is an error, not a
+    warning: uniform K = 16 (rank 14) in the API; on the command line a
+    nearly zero retardance (rank 8), one line and exit status 2."""
+    with pytest.raises(ValueError, match=r"rank 14 of 16: .* leave Mueller entries undetermined"):
+        R.physical_design(np.degrees(pm.uniform_angles(16)))
+    r = subprocess.run([sys.executable, "-m", "pbrdf_mitsuba.rig", "--material", str(SPECTRALON), "--angles", "60",
+                        "--mode", "physical", "--k", "16", "--retardance", "1", "--res", "8", "--spp", "2",
+                        "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=600)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and "rank 8 of 16" in lines[0] and "--retardance 1" in lines[0], r.stderr
+    assert not (tmp_path / "out").exists()

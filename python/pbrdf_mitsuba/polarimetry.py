@@ -30,13 +30,32 @@ def _core():
     return lib
 
 
-def retarder_angles(k: int, jitter_deg: float = 0.0, seed: int = 0) -> np.ndarray:
+def uniform_angles(k: int, jitter_deg: float = 0.0, seed: int = 0) -> np.ndarray:
     """K light-side retarder angles uniformly on [0, π) (the paper's
-    [0, π/2] is ill-conditioned), optionally jittered by N(0, jitter_deg)."""
+    [0, π/2] is ill-conditioned), optionally jittered by N(0, jitter_deg):
+    the samples Azzam's Fourier method assumes."""
     t = np.pi * np.arange(k) / k
     if jitter_deg:
         t = t + np.radians(jitter_deg) * np.random.default_rng(seed).normal(size=k)
     return t
+
+
+# The intensity of a dual-rotating-retarder setting (camera QWP at 5θ) is a
+# trigonometric polynomial in 2θ of degree 12: 25 coefficients.
+UNIFORM_FROM = 25
+
+
+def retarder_angles(k: int) -> np.ndarray:
+    """The rig's K retarder angles, a design of rank 16 for every K ≥ 16.
+    From K = 25 on, uniform on [0, π): samples every harmonic exactly
+    (condition 13.0 at quarter-wave retardance). Fewer uniform samples alias
+    harmonics onto each other and lose rank (K = 16: rank 14, 20: 12, 24:
+    15), so below 25 the angles are π·frac(k·(√2 − 1)), pairwise
+    incommensurate, where no harmonic aliases onto another (condition 67 at
+    K = 16 falling to 28 at K = 24)."""
+    if k >= UNIFORM_FROM:
+        return uniform_angles(k)
+    return np.pi * ((np.arange(k) * (np.sqrt(2.0) - 1.0)) % 1.0)
 
 
 class Design:
@@ -62,7 +81,7 @@ class Design:
         if warn and self.rank < 16:
             warnings.warn(f"retarder design with K = {len(self.thetas)} settings is rank-deficient (rank {self.rank} "
                           f"of 16): some Mueller entries are not determined. Jitter the angles "
-                          f"(retarder_angles(k, jitter_deg=1)) or change K.", stacklevel=2)
+                          f"(uniform_angles(k, jitter_deg=1)) or use retarder_angles(k).", stacklevel=2)
         elif warn and self.condition > 100:
             warnings.warn(f"retarder design with K = {len(self.thetas)} settings is ill-conditioned (condition "
                           f"{self.condition:.0f}): noise is amplified accordingly; consider rcond=1e-2.", stacklevel=2)

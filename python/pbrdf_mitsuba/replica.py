@@ -1,18 +1,31 @@
 """The acquisition replica as a job: one task per (material, band, light
-angle, mode), run serially, on a local process pool, on a Dask cluster, or
-as one shard of a plain job array, resumable and safe against faults.
+angle, mode), run in worker processes, on a Dask cluster, as one shard of a
+plain job array, or in this process, resumable and safe against faults.
 
+- A task's identity is everything its outputs depend on: the table's
+  contents (SHA-256), band, light angle (exact), mode, resolution, samples,
+  plugin, retardance and, in physical mode, the retarder angles. Its folder
+  names the material's file name, band, mode and angle (exact decimals, so
+  that 90.02° and 90.04° stay apart).
 - A task writes its outputs (image stack, figures) into a temporary folder
-  next to its final one, then its ``manifest.json`` (parameters, seed,
+  next to its final one, then its ``manifest.json`` (identity, seed,
   versions, SHA-256 of every output, timings, errors), then renames the
   folder into place: a task folder exists only when complete. A run skips
-  tasks whose folder holds a manifest whose hashes match, and redoes the
-  others (a killed worker, a full disk or Ctrl-C leave at most a temporary
-  folder, which is removed when the task runs again).
+  tasks whose folder holds a manifest of the same identity whose hashes
+  match and redoes damaged ones; a folder holding anything else (another
+  identity, files this job did not write) is refused unless
+  ``redo_mismatched`` (a killed worker, a full disk or Ctrl-C leave at most
+  a temporary folder, which is removed when the task runs again).
 - Seeds derive from the task alone, so results do not depend on the backend,
   the number of workers or the order: equal to a serial run's up to the
   order of Dr.Jit's parallel float32 accumulation into the film (relative
   differences ~1e-6; tested at 1e-4).
+- Local workers run in their own process group and the calling process only
+  supervises: Ctrl-C reaches it alone, and it kills the workers and removes
+  their temporary folders at once. (In a process that renders, Mitsuba's
+  SIGINT handler cancels the render and Dr.Jit hands the interrupt on as a
+  RuntimeError, which ``pbrdf_mitsuba.render`` retries: one Ctrl-C there
+  rarely stops anything.)
 - Workers set the Mitsuba variant once and keep their compiled kernels for
   all their tasks (a process pool's and a Dask worker's processes live for
   the whole run). Each renders with Dr.Jit's default thread count: fewer
@@ -43,9 +56,15 @@ import uuid
 import numpy as np
 
 from ._cli import Progress
+from .polarimetry import retarder_angles
 
 MANIFEST = "manifest.json"
-MANIFEST_VERSION = 1
+MANIFEST_VERSION = 2
+
+
+def _decimal(x: float, trim: str) -> str:
+    """The shortest decimal that reads back as x: names never round."""
+    return np.format_float_positional(float(x), unique=True, trim=trim)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,11 +73,14 @@ class Task:
     band: float
     angle: float
     mode: str
+    table: str  # SHA-256 of the table's bytes
 
     @property
     def key(self) -> str:
         """The task's folder, relative to the output folder."""
-        return f"{pathlib.Path(self.material).stem}/{self.band:.0f}nm/{self.mode}/alpha{self.angle:05.1f}"
+        a = _decimal(self.angle, "0")
+        return (f"{pathlib.Path(self.material).stem}/{_decimal(self.band, '-')}nm/{self.mode}/"
+                f"alpha{a.zfill(len(a) - a.index('.') + 3)}")
 
     @property
     def seed(self) -> int:
@@ -76,9 +98,14 @@ class Settings:
     retardance: dict = dataclasses.field(default_factory=dict)  # band → degrees (default 90)
 
 
-def tasks(materials, bands_of, angles, mode) -> list[Task]:
-    """Every (material, band, angle) task, in a fixed order."""
-    return [Task(str(m), float(b), float(a), mode) for m in materials for b in bands_of(m) for a in angles]
+def identity(task: Task, settings: Settings) -> dict:
+    """Everything the task's outputs depend on (JSON values, compared exactly)."""
+    ident = {"table_sha256": task.table, "band": task.band, "angle": task.angle, "mode": task.mode,
+             "res": settings.res, "spp": settings.spp, "plugin": settings.plugin,
+             "retardance": float(settings.retardance.get(task.band, 90.0))}
+    if task.mode == "physical":
+        ident["retarder_angles_deg"] = [float(t) for t in np.degrees(retarder_angles(settings.k))]
+    return ident
 
 
 def _sha256(path) -> str:
@@ -89,17 +116,75 @@ def _sha256(path) -> str:
     return h.hexdigest()
 
 
-def complete(folder) -> dict | None:
-    """The manifest of a complete task folder (every output present with its
-    recorded hash), or None."""
-    folder = pathlib.Path(folder)
+_DIGESTS = {}
+
+
+def table_digest(path) -> str:
+    """SHA-256 of a table, hashed once per process while its inode, size and
+    modification time stay the same (a worker checks it before every task)."""
+    st = os.stat(path)
+    key = (os.path.abspath(path), st.st_ino, st.st_size, st.st_mtime_ns)
+    if key not in _DIGESTS:
+        _DIGESTS[key] = _sha256(path)
+    return _DIGESTS[key]
+
+
+def tasks(materials, bands_of, angles, mode) -> list[Task]:
+    """Every (material, band, angle) task, in a fixed order."""
+    return [Task(str(m), float(b), float(a), mode, table_digest(m)) for m in materials for b in bands_of(m)
+            for a in angles]
+
+
+def _manifest(folder) -> dict | None:
     try:
-        man = json.loads((folder / MANIFEST).read_text())
-        ok = man.get("version") == MANIFEST_VERSION and all(
+        man = json.loads((pathlib.Path(folder) / MANIFEST).read_text())
+    except (OSError, ValueError):
+        return None
+    return man if isinstance(man, dict) and man.get("version") == MANIFEST_VERSION else None
+
+
+def complete(folder, ident: dict | None = None) -> dict | None:
+    """The manifest of a complete task folder (every output present with its
+    recorded hash; of the task ``ident`` if given), or None."""
+    folder = pathlib.Path(folder)
+    man = _manifest(folder)
+    try:
+        ok = man is not None and (ident is None or man["identity"] == ident) and all(
             _sha256(folder / name) == digest for name, digest in man["outputs"].items())
-    except (OSError, ValueError, KeyError, TypeError):
+    except (OSError, KeyError, TypeError, AttributeError):
         return None
     return man if ok else None
+
+
+def _show(v) -> str:
+    if isinstance(v, list):
+        return f"{len(v)} values"
+    return f"{v[:12]}…" if isinstance(v, str) and len(v) > 16 else str(v)
+
+
+def conflict(folder, ident: dict) -> str | None:
+    """What ``folder`` holds if not a run of the task ``ident`` (complete or
+    damaged, which is redone): other settings, named with their values, or
+    files this job did not write. None where it is absent or holds that task."""
+    folder = pathlib.Path(folder)
+    if not folder.exists():
+        return None
+    man = _manifest(folder)
+    if man is None or not isinstance(man.get("identity"), dict):
+        return f"files this version did not write (no {MANIFEST} of version {MANIFEST_VERSION})"
+    old = man["identity"]
+    diff = [f"{k} {_show(old.get(k))} (asked {_show(v)})" for k, v in ident.items() if old.get(k) != v]
+    return "another task: " + ", ".join(diff) if diff else None
+
+
+class Mismatch(RuntimeError):
+    """A task folder holds something other than this task: never reused,
+    replaced only on request."""
+
+
+def _refusal(folder, why: str, more: int = 0) -> Mismatch:
+    return Mismatch(f"{folder} holds {why}" + (f" (and {more} more task folders)" if more else "")
+                    + f"; rerun with --redo-mismatched to replace {'them' if more else 'it'}, or choose another --out")
 
 
 _WORKER = {}
@@ -116,14 +201,30 @@ def _worker_setup() -> None:
     _WORKER["ready"] = True
 
 
-def run_task(task: Task, settings: Settings) -> dict:
-    """Runs one task unless it is complete; returns its manifest."""
+def _temporaries(final: pathlib.Path):
+    return final.parent.glob(f".tmp-{final.name}-*")
+
+
+def _remove_temporaries(todo, out) -> None:
+    for t in todo:
+        for stale in _temporaries(pathlib.Path(out) / t.key):
+            shutil.rmtree(stale, ignore_errors=True)
+
+
+def run_task(task: Task, settings: Settings, redo_mismatched: bool = False) -> dict:
+    """Runs one task unless it is complete; returns its manifest. Raises
+    Mismatch where its folder holds something else, unless ``redo_mismatched``."""
+    ident = identity(task, settings)
     final = pathlib.Path(settings.out) / task.key
-    done = complete(final)
+    done = complete(final, ident)
     if done:
         return done
+    why = conflict(final, ident)
+    if why and not redo_mismatched:
+        raise _refusal(final, why)
+    if table_digest(task.material) != task.table:
+        raise RuntimeError(f"{task.material}: its contents changed since the job started; run it again")
     from . import __version__, rig as R
-    from . import polarimetry as pm
 
     _worker_setup()
     import drjit as dr
@@ -131,19 +232,20 @@ def run_task(task: Task, settings: Settings) -> dict:
 
     t0 = time.time()
     final.parent.mkdir(parents=True, exist_ok=True)
-    for stale in final.parent.glob(f".tmp-{final.name}-*"):
+    for stale in _temporaries(final):
         shutil.rmtree(stale, ignore_errors=True)  # left by a killed worker or a full disk
     tmp = final.parent / f".tmp-{final.name}-{uuid.uuid4().hex[:8]}"
     tmp.mkdir()
     try:
-        retardance = float(settings.retardance.get(task.band, 90.0))
         rig = R.Rig(task.material, plugin=settings.plugin, res=settings.res, band=task.band,
-                    retardance_light=retardance, retardance_camera=retardance)
-        thetas = np.degrees(pm.retarder_angles(settings.k))
+                    retardance_light=ident["retardance"], retardance_camera=ident["retardance"])
+        thetas = np.array(ident.get("retarder_angles_deg", []))
+        design = R.physical_design(thetas, (rig.retardance_light, rig.retardance_camera)) \
+            if task.mode == "physical" else None  # refused before anything renders
         # Two independent halves of the samples (seeds 2s, 2s + 1): their mean
         # is the result, their difference measures its noise floor.
         half = max(1, settings.spp // 2)
-        rec = R.record(rig, task.angle, thetas if task.mode == "physical" else None)
+        rec = R.record(rig, task.angle, thetas if design is not None else None)
         _, a = R.acquire_angle(rig, task.angle, task.mode, thetas, half, 2 * task.seed, rec)
         _, b = R.acquire_angle(rig, task.angle, task.mode, thetas, half, 2 * task.seed + 1, rec)
         arrays = {**a, **{k: (a[k] + b[k]) / 2 for k in ("m", "stack", "rendered")}}
@@ -157,13 +259,15 @@ def run_task(task: Task, settings: Settings) -> dict:
         files = R.write_figures(str(tmp / "alpha"), arrays)
         manifest = {
             "version": MANIFEST_VERSION, "task": dataclasses.asdict(task), "key": task.key, "seed": task.seed,
-            "settings": {k: v for k, v in dataclasses.asdict(settings).items() if k != "out"},
+            "identity": ident,
+            "design": None if design is None else {"k": len(thetas), "rank": design.rank,
+                                                   "condition": design.condition},
             "versions": {"pbrdf_mitsuba": __version__, "mitsuba": mi.__version__, "drjit": dr.__version__},
             "outputs": {os.path.basename(f): _sha256(f) for f in files},
             "result": row, "seconds": time.time() - t0, "host": os.uname().nodename, "pid": os.getpid(),
         }
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=1))
-        if final.exists():  # partial or stale outputs from an older run
+        if final.exists():  # a damaged run of this task, or a mismatch the caller asked to replace
             shutil.rmtree(final)
         os.rename(tmp, final)
         return manifest
@@ -172,41 +276,67 @@ def run_task(task: Task, settings: Settings) -> dict:
             shutil.rmtree(tmp, ignore_errors=True)
 
 
-def run_job(all_tasks, settings: Settings, workers: int = 1, scheduler: str | None = None,
-            shard: tuple[int, int] = (0, 1), retries: int = 2, progress: bool = True) -> list[dict]:
-    """Runs this shard's tasks (``all_tasks[i::n]``) that are not complete,
-    serially (``workers`` 1), on a local process pool, or on the Dask
-    scheduler at ``scheduler``; a task whose worker dies is retried. Returns
-    the manifests of this shard's tasks; raises RuntimeError naming the
-    tasks that failed."""
+def run_job(all_tasks, settings: Settings, workers: int = 0, scheduler: str | None = None,
+            shard: tuple[int, int] = (0, 1), retries: int = 2, progress: bool = True,
+            redo_mismatched: bool = False) -> list[dict]:
+    """Runs this shard's tasks (``all_tasks[i::n]``) that are not complete:
+    in this process (``workers`` 0), in that many worker processes
+    supervised from this one, or on the Dask scheduler at ``scheduler``; a
+    task whose worker dies is retried. Refuses, before running anything,
+    tables that would share a folder (same file name, other contents) and
+    task folders holding something else (Mismatch) unless
+    ``redo_mismatched``. Returns the manifests of this shard's tasks; raises
+    RuntimeError naming the tasks that failed."""
+    # Absolute paths: workers elsewhere (Dask) resolve relative ones on their own working directory.
+    settings = dataclasses.replace(settings, out=os.path.abspath(settings.out))
+    unique = {}
+    for t in all_tasks:
+        t = dataclasses.replace(t, material=os.path.abspath(t.material))
+        u = unique.setdefault(t.key, t)
+        if u.table != t.table:
+            raise ValueError(f"{u.material} and {t.material} have one file name and different contents: their "
+                             f"tasks would share {pathlib.Path(settings.out) / t.key.split('/')[0]}; rename one")
     i, n = shard
-    mine = all_tasks[i::n]
-    for t in mine:  # temporary folders of this shard's tasks are stale: no one else runs them
-        final = pathlib.Path(settings.out) / t.key
-        for stale in final.parent.glob(f".tmp-{final.name}-*"):
-            shutil.rmtree(stale, ignore_errors=True)
-    todo = [t for t in mine if not complete(pathlib.Path(settings.out) / t.key)]
+    mine = list(unique.values())[i::n]
+    _remove_temporaries(mine, settings.out)  # no one else runs this shard's tasks
+    todo, conflicts = [], []
+    for t in mine:
+        final, ident = pathlib.Path(settings.out) / t.key, identity(t, settings)
+        if not complete(final, ident):
+            todo.append(t)
+            why = conflict(final, ident)
+            if why:
+                conflicts.append((final, why))
+    if conflicts and not redo_mismatched:
+        raise _refusal(*conflicts[0], more=len(conflicts) - 1)
     bar = Progress(len(mine), "tasks", done=len(mine) - len(todo), always=True) if progress else None
     failed = {}
     if scheduler:
-        _run_dask(todo, settings, scheduler, retries, bar, failed)
-    elif workers <= 1:
+        _run_dask(todo, settings, scheduler, retries, bar, failed, redo_mismatched)
+    elif workers < 1:
         for t in todo:
             try:
-                run_task(t, settings)
+                run_task(t, settings, redo_mismatched)
             except (RuntimeError, ValueError, OSError) as e:
                 failed[t.key] = e
             if bar:
                 bar.step()
     else:
-        _run_pool(todo, settings, workers, retries, bar, failed)
+        _run_pool(todo, settings, workers, retries, bar, failed, redo_mismatched)
     if failed:
         raise RuntimeError(f"{len(failed)} of {len(mine)} tasks failed (run again to retry them): "
                            + "; ".join(f"{k}: {e}" for k, e in list(failed.items())[:5]))
-    return [complete(pathlib.Path(settings.out) / t.key) for t in mine]
+    return [complete(pathlib.Path(settings.out) / t.key, identity(t, settings)) for t in mine]
 
 
-def _run_pool(todo, settings, workers, retries, bar, failed):
+def _worker_init() -> None:
+    # Out of the terminal's process group: Ctrl-C reaches the supervisor
+    # alone, which kills the workers; in a worker, Mitsuba's SIGINT handler
+    # would cancel the render under way and the task would go on.
+    os.setpgrp()
+
+
+def _run_pool(todo, settings, workers, retries, bar, failed, redo_mismatched):
     import concurrent.futures as cf
     import multiprocessing as mp
 
@@ -215,8 +345,9 @@ def _run_pool(todo, settings, workers, retries, bar, failed):
     while pending:
         # A fresh pool per round: a worker killed mid-task breaks the pool;
         # its unfinished tasks go into the next round (up to `retries` times).
-        with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-            futures = {pool.submit(run_task, t, settings): t for t in pending}
+        pool = cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_worker_init)
+        try:
+            futures = {pool.submit(run_task, t, settings, redo_mismatched): t for t in pending}
             pending = []
             for fut in cf.as_completed(futures):
                 t = futures[fut]
@@ -232,13 +363,23 @@ def _run_pool(todo, settings, workers, retries, bar, failed):
                     failed[t.key] = e
                 if bar:
                     bar.step()
+        except BaseException:
+            # Ctrl-C: shutdown() would wait for the running tasks. The pool
+            # has no public way to end its workers before Python 3.14.
+            for p in list(pool._processes.values()):
+                p.kill()
+                p.join()
+            _remove_temporaries(todo, settings.out)
+            raise
+        finally:
+            pool.shutdown(cancel_futures=True)
 
 
-def _run_dask(todo, settings, scheduler, retries, bar, failed):
+def _run_dask(todo, settings, scheduler, retries, bar, failed, redo_mismatched):
     from distributed import Client, as_completed
 
     with Client(scheduler) as client:
-        futures = {client.submit(run_task, t, settings, key=f"pbrdf-{t.key}-{uuid.uuid4().hex[:6]}",
+        futures = {client.submit(run_task, t, settings, redo_mismatched, key=f"pbrdf-{t.key}-{uuid.uuid4().hex[:6]}",
                                  retries=retries, pure=False): t for t in todo}
         for fut in as_completed(futures):
             t = futures[fut]
@@ -250,39 +391,52 @@ def _run_dask(todo, settings, scheduler, retries, bar, failed):
                 bar.step()
 
 
+def _mode(m) -> str:
+    d = m.get("design")
+    return m["task"]["mode"] + ("" if d is None else f" (K = {d['k']}, rank {d['rank']}, condition {d['condition']:.1f})")
+
+
 def report(out) -> pathlib.Path:
     """Rebuilds ``out/report.md`` and ``out/errors.svg`` from the complete
-    tasks' manifests under ``out`` (partial tasks never count)."""
+    tasks' manifests under ``out`` (partial tasks never count), one table per
+    set of settings and versions."""
     out = pathlib.Path(out)
     mans = [m for m in (complete(p.parent) for p in sorted(out.glob(f"**/{MANIFEST}"))) if m]
     lines = [f"# Rig replica: {len(mans)} complete tasks", ""]
     if mans:
-        s = mans[0]["settings"]
-        lines += [f"{s['res']}² px, {s['spp']} spp, K = {s['k']} (physical mode), plugin {s['plugin']}; "
-                  f"versions {mans[0]['versions']}. Each task renders two independent halves of its samples; the "
-                  "result is their mean, and its noise floor the RMSE of their difference / 2 (relative to the "
-                  "recording's mean M00).", "",
-                  "| material | band (nm) | mode | α (°) | pixels | images rel. RMSE | Mueller RMSE / M00 | "
-                  "noise floor | worst entry | s |", "|---|---|---|---|---|---|---|---|---|---|"]
+        lines += ["Each task renders two independent halves of its samples; the result is their mean, and its noise "
+                  "floor the RMSE of their difference / 2 (relative to the recording's mean M00). Physical mode "
+                  "states its design: K retarder settings, the rank (16 determines every Mueller entry) and the "
+                  "condition number (the noise amplification).", ""]
+    groups = {}
+    for m in mans:
+        i = m["identity"]
+        groups.setdefault(f"{i['res']}² px, {i['spp']} spp, plugin {i['plugin']}; versions {m['versions']}",
+                          []).append(m)
     fmt = lambda v, f: "–" if v is None else format(v, f)  # noqa: E731
-    for m in sorted(mans, key=lambda m: (m["task"]["material"], m["task"]["band"], m["task"]["mode"],
-                                         m["task"]["angle"])):
-        r, t = m["result"], m["task"]
-        worst = "–" if r["worst_entry"] is None else f"M{r['worst_entry'][0]}{r['worst_entry'][1]}"
-        lines.append(f"| {pathlib.Path(t['material']).stem} | {t['band']:g} | {t['mode']} | {t['angle']:g} | "
-                     f"{r['pixels']} | {fmt(r['image_rel_rmse'], '.3%')} | {fmt(r['mueller_rmse_over_m00'], '.4f')} | "
-                     f"{fmt(r.get('mueller_noise_floor'), '.4f')} | {worst} | {m['seconds']:.1f} |")
+    for setup, group in sorted(groups.items()):
+        lines += [f"{setup}:", "", "| material | band (nm) | mode | α (°) | pixels | images rel. RMSE | "
+                  "Mueller RMSE / M00 | noise floor | worst entry | s |", "|---|---|---|---|---|---|---|---|---|---|"]
+        for m in sorted(group, key=lambda m: (m["task"]["material"], m["task"]["band"], m["task"]["mode"],
+                                              m["task"]["angle"])):
+            r, t = m["result"], m["task"]
+            worst = "–" if r["worst_entry"] is None else f"M{r['worst_entry'][0]}{r['worst_entry'][1]}"
+            lines.append(f"| {pathlib.Path(t['material']).stem} | {t['band']:g} | {_mode(m)} | {t['angle']:g} | "
+                         f"{r['pixels']} | {fmt(r['image_rel_rmse'], '.3%')} | "
+                         f"{fmt(r['mueller_rmse_over_m00'], '.4f')} | {fmt(r.get('mueller_noise_floor'), '.4f')} | "
+                         f"{worst} | {m['seconds']:.1f} |")
+        lines.append("")
     ranked = sorted((m for m in mans if m["result"]["mueller_rmse_over_m00"] is not None),
                     key=lambda m: -m["result"]["mueller_rmse_over_m00"] / max(m["result"].get("mueller_noise_floor")
                                                                                or 1e-30, 1e-30))
     if ranked:
-        lines += ["", "Worst tasks (Mueller error over noise floor):", ""]
+        lines += ["Worst tasks (Mueller error over noise floor):", ""]
         for m in ranked[:5]:
             r = m["result"]
             lines.append(f"- `{m['key']}`: {r['mueller_rmse_over_m00']:.4f} "
                          f"({r['mueller_rmse_over_m00'] / max(r.get('mueller_noise_floor') or 1e-30, 1e-30):.1f}× "
                          "the noise floor)")
-    (out / "report.md").write_text("\n".join(lines) + "\n")
+    (out / "report.md").write_text("\n".join(lines).rstrip("\n") + "\n")
     _error_plot(mans, out / "errors.svg")
     return out / "report.md"
 

@@ -238,13 +238,23 @@ def physical_settings(thetas_deg):
     return [([("polarizer", 0.0), ("retarder", t)], [("retarder", 5 * t), ("polarizer", 0.0)]) for t in thetas_deg]
 
 
+def physical_design(thetas_deg, retardance=(90.0, 90.0), rcond: float = 1e-6) -> pm.Design:
+    """The least-squares design of retarder settings θ (degrees) with the
+    (light, camera) QWP retardances; refuses one that does not determine all
+    16 Mueller entries (a solve would report the missing ones as 0)."""
+    design = pm.Design(np.radians(thetas_deg), 5.0, *np.radians(retardance), warn=False, rcond=rcond)
+    if design.rank < 16:
+        raise ValueError(f"rank {design.rank} of 16: these {len(design.thetas)} retarder settings (retardance "
+                         f"{retardance[0]:g}°/{retardance[1]:g}°) leave Mueller entries undetermined")
+    return design
+
+
 def acquire_physical(rig: Rig, alpha_deg: float, thetas_deg, spp: int = 256, seed: int = 0, rcond: float = 1e-6):
     """Physical mode: one render through both optics arms per retarder
     setting, then the per-pixel least-squares reconstruction (paper Eq. 4)."""
+    design = physical_design(thetas_deg, (rig.retardance_light, rig.retardance_camera), rcond)
     f = np.stack([render_stokes(rig.scene(alpha_deg, lo, co, spp=spp), seed + k)[..., 0]
                   for k, (lo, co) in enumerate(physical_settings(thetas_deg))], axis=-1)
-    design = pm.Design(np.radians(thetas_deg), 5.0, np.radians(rig.retardance_light),
-                       np.radians(rig.retardance_camera), rcond=rcond)
     return design.solve(f), f, design
 
 
@@ -411,7 +421,7 @@ def main(argv=None):
     ap.add_argument("--mode", choices=["direct", "physical"], default="direct",
                     help="direct: 4 illumination states and the stokes integrator; physical: K retarder "
                          "settings and least squares (paper Eq. 4)")
-    ap.add_argument("--out", default="out/rig", help="output folder: <material>/<band>nm/<mode>/alphaXXX.X/ per task, "
+    ap.add_argument("--out", default="out/rig", help="output folder: <material>/<band>nm/<mode>/alpha<angle>/ per task, "
                     "report.md and errors.svg")
     ap.add_argument("--res", type=positive_int, default=64, help="image width and height in pixels")
     ap.add_argument("--spp", type=positive_int, default=256, help="samples per pixel")
@@ -421,10 +431,15 @@ def main(argv=None):
                     help="the BSDF plugin rendering the material")
     ap.add_argument("--retardance", type=float_list(0, 180, "--retardance"), default=[90.0],
                     help="QWP retardance in degrees, one value or one per band (achromatic plates deviate)")
-    ap.add_argument("--workers", type=positive_int, default=1, help="local worker processes (1: in this process)")
+    ap.add_argument("--workers", type=positive_int, default=1,
+                    help="local worker processes (this process only supervises them, so that one Ctrl-C stops "
+                         "the job at once)")
     ap.add_argument("--scheduler", default=None, help="a Dask scheduler's address (e.g. tcp://host:8786): run there")
     ap.add_argument("--shard", type=_shard, default=(0, 1), metavar="I/N",
                     help="run only tasks I, I+N, I+2N, … (a job array's element I of N; no engine needed)")
+    ap.add_argument("--redo-mismatched", action="store_true",
+                    help="replace task folders that hold other settings, another table or files the job did not "
+                         "write (refused otherwise)")
     a = ap.parse_args(argv)
     for mat in a.material:
         if not os.path.isfile(mat):
@@ -460,14 +475,26 @@ def main(argv=None):
         if len(ret) not in (1, len(all_bands)):
             ap.error("--retardance needs one value or one per band")
         retardance = dict(zip(all_bands, ret * len(all_bands) if len(ret) == 1 else ret))
+        if a.mode == "physical":
+            for r in sorted(set(retardance.values())):
+                try:
+                    physical_design(np.degrees(pm.retarder_angles(a.k)), (r, r))
+                except ValueError as e:
+                    ap.error(f"--k {a.k}, --retardance {r:g}: {e}")
         settings = replica.Settings(out=a.out, res=a.res, spp=a.spp, k=a.k, plugin=a.plugin, retardance=retardance)
         todo = replica.tasks(a.material, bands.get, angles, a.mode)
-        replica.run_job(todo, settings, workers=a.workers, scheduler=a.scheduler, shard=a.shard)
+        replica.run_job(todo, settings, workers=a.workers, scheduler=a.scheduler, shard=a.shard,
+                        redo_mismatched=a.redo_mismatched)
         print(f"{replica.report(a.out)}: {len(todo)} tasks"
               + (f" (shard {a.shard[0]}/{a.shard[1]})" if a.shard != (0, 1) else ""), flush=True)
         return 0
 
-    return run_cli(ap.prog, body)
+    try:
+        return run_cli(ap.prog, body)
+    except KeyboardInterrupt:
+        print(f"\n{ap.prog}: interrupted: complete tasks are kept, no partial one; run again to resume",
+              file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":
