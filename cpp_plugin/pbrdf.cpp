@@ -188,6 +188,8 @@ public:
     }
 
     void traverse(TraversalCallback *cb) override {
+        if (m_info.sampling == PBRDF_SAMPLING_TABULATED)
+            return; // the proxy's parameters would have no effect
         cb->put("alpha_sample", m_alpha_sample, ParamFlags::NonDifferentiable);
         // The proxy's cosine-lobe probability (fitted with "auto"), for inspection.
         cb->put("cosine_weight", m_info.cosine_weight, ParamFlags::NonDifferentiable | ParamFlags::ReadOnly);
@@ -316,9 +318,11 @@ public:
             << "  filename = \"" << m_filename << "\"," << std::endl
             << "  shape = [" << m_info.shape[0] << ", " << m_info.shape[1] << ", " << m_info.shape[2]
             << ", " << m_info.shape[3] << "]," << std::endl
-            << "  alpha_sample = " << m_info.alpha_sample << "," << std::endl
-            << "  cosine_weight = " << m_info.cosine_weight << "," << std::endl
-            << "  sampling = " << (m_info.sampling == PBRDF_SAMPLING_TABULATED ? "tabulated" : "proxy") << "," << std::endl
+            << "  sampling = " << (m_info.sampling == PBRDF_SAMPLING_TABULATED ? "tabulated" : "proxy") << "," << std::endl;
+        if (m_info.sampling != PBRDF_SAMPLING_TABULATED)
+            oss << "  alpha_sample = " << m_info.alpha_sample << "," << std::endl
+                << "  cosine_weight = " << m_info.cosine_weight << "," << std::endl;
+        oss
             << "  jit_path = " << (dr::is_jit_v<Float> ? (m_jit ? "symbolic" : "batch") : "none (scalar)") << std::endl
             << "]";
         return oss.str();
@@ -419,6 +423,14 @@ private:
                       "or set dr.set_flag(dr.JitFlag.SymbolicLoops, False) and "
                       "dr.set_flag(dr.JitFlag.SymbolicCalls, False) before rendering. (Dr.Jit traces "
                       "every BSDF alive in the process: a batch-path BSDF of another scene counts too.)");
+            if constexpr (dr::is_diff_v<Float>) {
+                bool grad = false;
+                for (const Float *f : in)
+                    grad |= dr::grad_enabled(*f);
+                if (grad)
+                    Throw("pbrdf: jit_path=\"batch\" evaluates the table on the host, where no gradient can "
+                          "flow: differentiate with jit_path=\"symbolic\" (the default)");
+            }
             std::vector<Float> arrays(in.size());
             size_t i = 0;
             for (const Float *f : in)

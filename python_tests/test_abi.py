@@ -145,7 +145,8 @@ def test_every_ctypes_struct_matches_the_header(tmp_path):
         lines.append(f'printf("{name} %zu\\n", sizeof({name}));')
         lines += [f'printf("{name}.{f} %zu\\n", offsetof({name}, {f}));' for f in fields]
     src = tmp_path / "layout.c"
-    src.write_text('#include <stddef.h>\n#include <stdio.h>\n#include "pbrdf.h"\nint main(void) {\n' + "\n".join(lines) + "\nreturn 0;\n}\n")
+    head = '#include <stddef.h>\n#include <stdio.h>\n#include "pbrdf.h"\nint main(void) {\n'
+    src.write_text(head + "\n".join(lines) + "\nreturn 0;\n}\n")
     subprocess.run(["cc", "-std=c11", "-I", str(ROOT / "include"), str(src), "-o", str(tmp_path / "layout")], check=True)
     c = dict(line.rsplit(" ", 1) for line in subprocess.run([str(tmp_path / "layout")], capture_output=True, text=True,
                                                               check=True).stdout.splitlines())

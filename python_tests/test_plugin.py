@@ -185,6 +185,17 @@ def test_the_fitted_proxy_is_visible_in_traverse():
         p["cosine_weight"] = 0.5
 
 
+def test_tabulated_sampling_reports_what_it_uses():
+    """With tabulated sampling the proxy's parameters do nothing: they are
+    neither reported nor writable."""
+    require_variant("scalar_spectral_polarized")
+    bsdf = mi.load_dict({"type": "pbrdf", "filename": str(SPECTRALON), "sampling": "tabulated"})
+    assert "sampling = tabulated" in str(bsdf) and "alpha_sample" not in str(bsdf)
+    assert not any("alpha_sample" in k or "cosine_weight" in k for k in mi.traverse(bsdf).keys())
+    proxy = mi.load_dict({"type": "pbrdf", "filename": str(SPECTRALON)})
+    assert "sampling = proxy" in str(proxy) and "alpha_sample = 0.1" in str(proxy)
+
+
 @pytest.mark.parametrize("bad", [0.0, -5.0, 2000.0, 100.0])
 def test_a_wavelength_outside_the_spectral_range_is_an_error(bad):
     """It used to be reinterpreted: 0 and -5 rendered all bands, 2000 the 650 nm band."""
@@ -204,3 +215,25 @@ mi.load_dict({{'type': 'pbrdf', 'filename': {str(SPECTRALON)!r}, 'wavelength': 7
     r = run_python(code)
     assert r.returncode == 0 and "wavelength 700 nm lies outside the table's bands" in r.stdout + r.stderr, r.stderr
     assert "the 650 nm band is used" in r.stdout + r.stderr
+
+
+def test_the_batch_path_refuses_gradients():
+    """The batch path evaluates on the host, where no gradient can flow: a
+    query whose directions carry gradients is an error, not a zero gradient."""
+    require_variant("llvm_ad_rgb")
+    import drjit as dr
+
+    dr.set_flag(dr.JitFlag.SymbolicLoops, False)
+    dr.set_flag(dr.JitFlag.SymbolicCalls, False)
+    try:
+        bsdf = mi.load_dict({"type": "pbrdf", "filename": str(SPECTRALON), "jit_path": "batch"})
+        si = dr.zeros(mi.SurfaceInteraction3f, 4)
+        si.wi = mi.Vector3f(0.3, 0.1, 0.9)
+        wo = mi.Vector3f(-0.2, 0.4, 0.8)
+        assert np.all(np.array(bsdf.eval(mi.BSDFContext(), si, wo)) > 0)  # no gradient asked: fine
+        dr.enable_grad(wo)
+        with pytest.raises(RuntimeError, match='jit_path="batch" evaluates the table on the host, where no gradient'):
+            bsdf.eval(mi.BSDFContext(), si, wo)
+    finally:
+        dr.set_flag(dr.JitFlag.SymbolicLoops, True)
+        dr.set_flag(dr.JitFlag.SymbolicCalls, True)

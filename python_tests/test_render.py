@@ -107,6 +107,22 @@ def test_batch_path_recording_is_refused_with_instructions():
     assert np.isfinite(np.array(mi.render(other))).all()
 
 
+def test_only_the_batch_refusal_is_retried(monkeypatch):
+    """Any other failure of a symbolic render (out of memory, a changed file,
+    an interrupt) is raised at once, not paid for with a second render."""
+    require_variant("llvm_ad_rgb")
+    calls = []
+
+    def failing(*args, **kwargs):
+        calls.append(1)
+        raise RuntimeError("out of memory")
+
+    monkeypatch.setattr(mi, "render", failing)
+    with pytest.raises(RuntimeError, match="out of memory"):
+        pbrdf_mitsuba.render(None)
+    assert len(calls) == 1
+
+
 @pytest.mark.parametrize("variant", ["llvm_ad_spectral_polarized", "llvm_ad_rgb"])
 def test_symbolic_and_batch_renders_agree(variant):
     """The default symbolic render (a plain mi.render) and the batch path,

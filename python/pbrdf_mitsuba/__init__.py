@@ -158,10 +158,9 @@ def render(scene, *args, **kwargs):
     render symbolically (megakernels), except where a pbrdf BSDF uses
     ``jit_path="batch"``, which evaluates on the host and refuses to be
     traced. Dr.Jit traces every BSDF alive in the process, so a batch-path
-    BSDF of another scene counts too. A symbolic render that fails is
-    therefore re-run with symbolic loops and calls off; if that fails too,
-    its error is raised (it is the informative one: the batch path's
-    refusal only says that it cannot be traced)."""
+    BSDF of another scene counts too. A symbolic render that fails with that
+    refusal is re-run with symbolic loops and calls off; any other error (out
+    of memory, a table changed on disk, an interrupt) is raised at once."""
     import drjit as dr
     import mitsuba as mi
 
@@ -169,10 +168,19 @@ def render(scene, *args, **kwargs):
         return mi.render(scene, *args, **kwargs)
     try:
         return mi.render(scene, *args, **kwargs)
-    except RuntimeError:
-        with dr.scoped_set_flag(dr.JitFlag.SymbolicLoops, False), \
-                dr.scoped_set_flag(dr.JitFlag.SymbolicCalls, False):
-            return mi.render(scene, *args, **kwargs)
+    except RuntimeError as e:
+        chain = []
+        while e is not None and len(chain) < 16:
+            chain.append(str(e))
+            e = e.__cause__ or e.__context__
+        if not any(BATCH_REFUSAL in m for m in chain):
+            raise
+    with dr.scoped_set_flag(dr.JitFlag.SymbolicLoops, False), dr.scoped_set_flag(dr.JitFlag.SymbolicCalls, False):
+        return mi.render(scene, *args, **kwargs)
+
+
+#: The batch path's refusal to be traced (cpp_plugin/pbrdf.cpp).
+BATCH_REFUSAL = 'jit_path="batch") and cannot be recorded symbolically'
 
 
 register()

@@ -82,7 +82,8 @@ def library():
         for name, expect in (("pbrdf_abi_version", ABI_VERSION), ("pbrdf_tools_abi_version", TOOLS_ABI_VERSION)):
             getattr(lib, name).restype = ctypes.c_uint32
             if getattr(lib, name)() != expect:
-                raise ImportError(f"{library_path()}: {name}() is {getattr(lib, name)()}, expected {expect}: reinstall pbrdf_mitsuba")
+                raise ImportError(f"{library_path()}: {name}() is {getattr(lib, name)()}, expected {expect}: "
+                                  "reinstall pbrdf_mitsuba")
         lib.pbrdf_bsdf_live_count.restype = ctypes.c_size_t
         lib.pbrdf_last_error.argtypes = [ctypes.c_char_p, ctypes.c_size_t]
         lib.pbrdf_last_error.restype = ctypes.c_size_t
