@@ -64,6 +64,20 @@ def test_direct_mode_renders_match_the_recording(setup, table):
     close(m1[inner], rec["mueller"][inner], noise(m1[inner], m2[inner]), scale, "direct-mode Mueller image")
 
 
+def test_direct_mode_uses_the_rigs_retardance(tables):
+    """A light-arm plate of 70° (not a quarter wave) changes the fourth light
+    state: the direct mode reconstructs with the plate the scene has, so
+    its Mueller image still matches the recording."""
+    require_variant("llvm_ad_mono_polarized")
+    rig = R.Rig(str(tables["specular"]), res=16, retardance_light=70.0, retardance_camera=70.0)
+    rec = R.record(rig, ALPHA, None, supersample=4)
+    inner = rec["interior"]
+    m1, _ = R.acquire_direct(rig, ALPHA, 64, seed=0)
+    m2, _ = R.acquire_direct(rig, ALPHA, 64, seed=100)
+    scale = float(np.abs(rec["mueller"][inner][:, 0, 0]).mean())
+    close(m1[inner], rec["mueller"][inner], noise(m1[inner], m2[inner]), scale, "direct-mode Mueller image at 70°")
+
+
 @pytest.mark.parametrize("table", ["specular", "spectralon"])
 def test_physical_mode_matches_the_recording_and_the_direct_mode(setup, table):
     require_variant("llvm_ad_mono_polarized")

@@ -215,10 +215,11 @@ def render_stokes(scene, seed: int = 0) -> np.ndarray:
     return img[..., first:first + 12].reshape(img.shape[:2] + (4, 3)).mean(-1)
 
 
-def direct_light_states() -> np.ndarray:
+def direct_light_states(retardance_deg: float = 90.0) -> np.ndarray:
     """The direct mode's light Stokes vectors as columns (4 × 4), unit
-    unpolarized input, in the light's frame."""
-    return np.array([(pm.retarder(np.radians(q)) @ pm.linear_polarizer(np.radians(p)))[:, 0]
+    unpolarized input, in the light's frame, through a retarder of the
+    given retardance (the light arm's)."""
+    return np.array([(pm.retarder(np.radians(q), np.radians(retardance_deg)) @ pm.linear_polarizer(np.radians(p)))[:, 0]
                      for p, q in DIRECT_STATES]).T
 
 
@@ -226,7 +227,7 @@ def acquire_direct(rig: Rig, alpha_deg: float, spp: int = 256, seed: int = 0):
     """Direct mode: four renders with linearly independent light states and
     the stokes integrator; M (res, res, 4, 4) from the light's frame to the
     camera's solves S_out = M·S_in exactly per pixel."""
-    s_in = direct_light_states()
+    s_in = direct_light_states(rig.retardance_light)
     outs = np.stack([render_stokes(rig.scene(alpha_deg, [("polarizer", p), ("retarder", q)], spp=spp), seed + k)
                      for k, (p, q) in enumerate(DIRECT_STATES)], axis=-1)
     return outs @ np.linalg.inv(s_in), outs
@@ -303,7 +304,7 @@ def acquire_angle(rig: Rig, alpha: float, mode: str, thetas=None, spp: int = 256
         m, outs = acquire_direct(rig, alpha, spp, seed)
         stack = outs.reshape(rig.res, rig.res, 16)
         rendered = np.moveaxis(outs[..., 0, :], -1, 0)
-        recorded = np.moveaxis((rec["mueller"] @ direct_light_states())[..., 0, :], -1, 0)
+        recorded = np.moveaxis((rec["mueller"] @ direct_light_states(rig.retardance_light))[..., 0, :], -1, 0)
     else:
         m, f, _ = acquire_physical(rig, alpha, thetas, spp, seed)
         stack = f
