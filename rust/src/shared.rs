@@ -133,6 +133,55 @@ mod tests {
         assert!(Arc::ptr_eq(&s, &t) && !Arc::ptr_eq(&s, &tabulated(&c).unwrap()));
     }
 
+    /// A value being made for one key holds up neither other keys nor the
+    /// registry; concurrent requests for the same key make it once.
+    #[test]
+    fn slots_are_locked_per_key() {
+        use std::sync::atomic::{AtomicUsize, Ordering};
+        use std::sync::mpsc;
+        use std::time::Duration;
+        static R: Registry<u32, u32> = Registry::new();
+        static MADE: AtomicUsize = AtomicUsize::new(0);
+        let (started, wait_started) = mpsc::channel();
+        let (release, wait_release) = mpsc::channel::<()>();
+        std::thread::scope(|s| {
+            let slow = s.spawn(move || {
+                R.get(
+                    |k| *k == 1,
+                    || 1,
+                    || {
+                        started.send(()).unwrap();
+                        wait_release.recv_timeout(Duration::from_secs(20)).expect("key 2 waited for key 1");
+                        Ok((Arc::new(1), true))
+                    },
+                )
+            });
+            wait_started.recv().unwrap();
+            let fast = R.get(|k| *k == 2, || 2, || Ok((Arc::new(2), true))).unwrap();
+            release.send(()).unwrap();
+            let slow = slow.join().unwrap().unwrap();
+            assert_eq!((*slow, *fast), (1, 2));
+            let same: Vec<_> = (0..4)
+                .map(|_| {
+                    s.spawn(|| {
+                        R.get(
+                            |k| *k == 3,
+                            || 3,
+                            || {
+                                MADE.fetch_add(1, Ordering::SeqCst);
+                                std::thread::sleep(Duration::from_millis(50));
+                                Ok((Arc::new(3), true))
+                            },
+                        )
+                        .unwrap()
+                    })
+                })
+                .collect();
+            let values: Vec<Arc<u32>> = same.into_iter().map(|t| t.join().unwrap()).collect();
+            assert!(values.iter().all(|v| Arc::ptr_eq(v, &values[0])) && MADE.load(Ordering::SeqCst) == 1);
+        });
+    }
+
     #[test]
     fn a_file_changed_on_disk_is_opened_anew() {
         let dir = tempfile::tempdir().unwrap();
