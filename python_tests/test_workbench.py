@@ -3,6 +3,7 @@ Spectralon data and on synthetic tables with known answers."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -92,6 +93,27 @@ def test_validate_counts_failures_names_the_worst_and_maps_them(tmp_path):
     assert png.startswith(b"\x89PNG") and int.from_bytes(png[16:20], "big") > 100
 
 
+def test_a_tabulated_gold_conductor_is_valid_and_repair_leaves_it_bit_identical(tmp_path):
+    """Every lit bin of a tabulated roughconductor is a pure Mueller matrix
+    (checked here with numpy: rank-1 coherency), so N = G·Mᵀ·G·M = c·I, whose
+    four eigenvalues Mitsuba's f32 evaluation and the change of bases leave
+    only nearly equal. An eigenvector picked by that rounding is space-like
+    as often as not (19 bins at 450 and 500 nm on this grid failed so); the
+    most time-like vector of the leading eigenspace passes every bin, and
+    repair, which replaces only invalid matrices, changes none."""
+    require_variant("llvm_ad_spectral_polarized")
+    src, out = tmp_path / "au.pbsdf", tmp_path / "r.pbsdf"
+    T.tabulate("roughconductor", src, shape=(31, 24, 24), bands=[450.0, 500.0], params={"material": "Au", "alpha": 0.2},
+               progress=False)
+    t = T.load(src)
+    lit = t.m[..., 0, 0] > 0
+    w = np.linalg.eigvalsh(np.array([_coherency_of(m) for m in t.m[lit].astype(np.float64)]))
+    assert lit.mean() > 0.5 and (np.abs(w[:, :3]) < 1e-5 * w[:, 3:]).all()
+    assert T.validate(src, progress=False)["valid_all_bins"] == 1.0
+    assert T.repair(src, out, progress=False)["changed"] == 0
+    assert np.array_equal(tensor_file.read(out)["M"], tensor_file.read(src)["M"])
+
+
 def test_reciprocity_is_exact_for_a_reciprocal_model_on_aligned_nodes(tmp_path):
     """φd + π lands on nodes for an odd φd count: a tabulated model's M00 error is rounding."""
     p = tmp_path / "b.pbsdf"
@@ -119,6 +141,25 @@ def test_repaired_spectralon_validates_fully_and_keeps_valid_matrices(tmp_path):
     assert T.validate(out, progress=False)["valid_all_bins"] == 1.0
     assert u.history[-1]["command"] == "repair" and u.history[-1]["result"]["changed"] == 632
     assert "repair" in cli("info", out).stdout
+
+
+def test_repair_and_fill_keep_the_kaist_format_that_mitsubas_builtin_reads(tmp_path):
+    """The shipped file's grid fields are empty with shape (0, N), the KAIST
+    format, which Mitsuba's measured_polarized requires (empty fields of
+    shape (0,) are "Invalid file structure" to it): the outputs of repair and
+    fill keep every field's shape, add only their history, and load there."""
+    require_variant("scalar_spectral_polarized")
+    import mitsuba as mi
+
+    shapes = {f["name"]: f["shape"] for f in tensor_file.header(SPECTRALON)}
+    assert shapes["phi_d"] == (0, 22) and shapes["theta_h"] == (0, 9)
+    repaired, filled = tmp_path / "r.pbsdf", tmp_path / "f.pbsdf"
+    T.repair(SPECTRALON, repaired, progress=False)
+    T.fill(SPECTRALON, filled, remove_theta_d=3)
+    for out in (repaired, filled):
+        got = {f["name"]: f["shape"] for f in tensor_file.header(out)}
+        assert {k: got.pop(k) for k in shapes} == shapes and list(got) == ["history"]
+        mi.load_dict({"type": "measured_polarized", "filename": str(out)})
 
 
 def _mueller_of(h):
@@ -211,6 +252,32 @@ def test_outputs_are_never_written_in_place_or_over_a_file(tmp_path):
     r = cli("info", bad, check=False)
     assert r.returncode == 2 and "bad.pbsdf" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert cli("tabulate", "hyde2009", tmp_path / "h.pbsdf", "--param", "q=1", check=False).returncode == 2
+
+
+def test_arguments_out_of_range_are_one_line_errors_that_write_nothing(tmp_path):
+    """Removing θd ≤ 95° removes every bin (fill wrote an all-NaN table and
+    said it converged), alpha = −1 was tabulated, a band with nothing
+    measured cannot be filled, and a fixed n below a dielectric's 1 is
+    outside its range: each is one line naming the input where there is
+    one, exit status 2 from the command line, and no output file."""
+    out = tmp_path / "o.pbsdf"
+    for args, words in [(("fill", SPECTRALON, out, "--remove-theta-d", 95), ("spectralon_lowres.pbsdf", "[0, 90)")),
+                        (("tabulate", "baek2018", out, "--param", "alpha=-1"), ("alpha = -1", "[0.005, 1]")),
+                        (("fit", SPECTRALON, "baek2018", "--fix", "n=0.5"), ("spectralon_lowres.pbsdf", "n = 0.5"))]:
+        r = cli(*args, check=False)
+        assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, (args, r.stderr)
+        assert all(w in r.stderr for w in words) and not out.exists(), (args, r.stderr)
+    for bad in ({"rho_d": float("nan")}, {"ks": -0.1}, {"n": 0.5}, {"k": 11.0}, {"alpha": "rough"}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            T.tabulate("hyde2009", out, shape=(5, 4, 4), bands=[550.0], params=bad, progress=False)
+    T.tabulate("hyde2009", out, shape=(5, 4, 4), bands=[550.0], params={"n": 0.5, "k": 2.0}, progress=False)  # a conductor
+    shape = (5, 4, 4)
+    m = np.full(shape + (2, 4, 4), 0.1, np.float32)
+    m[..., 1, :, :] = np.nan
+    p = tmp_path / "t.pbsdf"
+    small_table(p, m, shape)
+    with pytest.raises(ValueError, match="t.pbsdf: no measured bin to fill from at 550 nm"):
+        T.fill(p, tmp_path / "f.pbsdf")
 
 
 # --------------------------------------------------------------------- info
@@ -367,6 +434,62 @@ def test_fit_recovers_the_parameters_of_a_tabulated_model(tmp_path):
     for k, v in truth.items():
         assert r["parameters"][k] == pytest.approx(v, rel=0.01), (k, r["parameters"])
     assert r["relative_rmse"] < 1e-3
+
+
+def test_a_conductor_fit_recovers_gold_and_reports_what_it_left_at_a_bound(tmp_path):
+    """hyde2009 with gold's index at 550 nm (n = 0.43 below 1, k = 2.45) and
+    no diffuse term: the fit recovers n (it was held above 1 and reported
+    n = 1 as if fitted), leaves rho_d at its lower bound 0 and says so, and
+    gives standard errors for the parameters inside their ranges only."""
+    truth = {"ks": 1.0, "alpha": 0.2, "n": 0.43, "k": 2.45, "rho_d": 0.0, "rho_v": 0.0}
+    p = tmp_path / "au.pbsdf"
+    T.tabulate("hyde2009", p, shape=(19, 12, 12), bands=[550.0], params=truth, progress=False)
+    b = T.fit(p, "hyde2009", conductor=True, progress=False)["per_band"][0]
+    for k in ("ks", "alpha", "n", "k"):
+        assert b["parameters"][k] == pytest.approx(truth[k], rel=1e-4), (k, b["parameters"])
+        assert b["standard_errors"][k] > 0
+    assert b["at_bound"]["rho_d"] == "lower" and b["parameters"]["rho_d"] == 0.0 and b["standard_errors"]["rho_d"] is None
+    assert set(b["at_bound"]) <= {"rho_d", "rho_v"} and b["parameters"]["rho_v"] < 1e-6
+    assert b["converged"] and b["ranges"]["n"] == [0.01, 10.0] and b["relative_rmse"] < 1e-4
+
+
+def test_a_fit_that_runs_to_the_end_of_a_range_stops_there_and_says_so(tmp_path):
+    """An ideal mirror (a conductor with k → ∞: |rs| = |rp| = 1, retardance
+    π) drives hyde2009's index out of any range: the fit stays in range (it
+    overflowed the complex index, a traceback) and names, in text and JSON,
+    the parameters it left at a bound."""
+    shape = (13, 10, 12)
+    grids = [g.astype(np.float64) for g in tensor_file.kaist_grids(*shape)] + [np.array([450.0])]
+    p = tmp_path / "mirror.pbsdf"
+    small_table(p, models.tabulate_analytic("hyde2009", grids, [{"ks": 1.0, "alpha": 0.2, "n": 1.0, "k": 1e6}]), shape)
+    b = json.loads(cli("fit", p, "hyde2009", "--conductor", "--json").stdout)["per_band"][0]
+    assert b["at_bound"]["k"] == "upper" and b["parameters"]["k"] == models.RANGES["k"][1]
+    assert all(lo <= b["parameters"][k] <= hi for k, (lo, hi) in b["ranges"].items()) and b["converged"]
+    assert all((b["standard_errors"][k] is None) == (k in b["at_bound"]) for k in b["ranges"])
+    text = cli("fit", p, "hyde2009", "--conductor").stdout
+    assert "k 10 (at its upper bound)" in text and "converged in" in text and " ± " in text
+
+
+def test_standard_errors_match_the_scatter_of_fits_to_noisy_tables(tmp_path):
+    """Eight fits of baek2018 to one tabulated model plus independent noise
+    (0.01, about 7 % of the diffuse M00): the estimates scatter as the
+    standard errors say, within a factor of 2 (measured 0.96–1.15; the
+    estimate that ignores the weights' effect on the noise is 3× off for ks)."""
+    from pbrdf_mitsuba.table import fitting
+
+    truth = {"ks": 0.3, "alpha": 0.18, "n": 1.6, "rho_d": 0.45}
+    p = tmp_path / "b.pbsdf"
+    T.tabulate("baek2018", p, shape=(13, 9, 12), bands=[550.0], params=truth, progress=False)
+    t = T.load(p)
+    rng = np.random.default_rng(1)
+    lit = t.m[..., :1, :1] != 0
+    fits = [fitting.fit_band("baek2018", dataclasses.replace(t, m=t.m + (0.01 * rng.normal(size=t.m.shape) * lit)
+                                                             .astype(np.float32)), 0) for _ in range(8)]
+    est = np.array([[f["parameters"][k] for k in truth] for f in fits])
+    se = np.array([[f["standard_errors"][k] for k in truth] for f in fits]).mean(0)
+    ratio = est.std(0, ddof=1) / se
+    assert ((0.5 < ratio) & (ratio < 2)).all(), ratio
+    assert (np.abs(est.mean(0) - list(truth.values())) < 3 * se).all()
 
 
 def test_fit_of_real_spectralon_and_its_figure(tmp_path):

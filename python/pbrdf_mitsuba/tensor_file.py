@@ -55,8 +55,9 @@ def _fields(path, head: bytes) -> list[dict]:
 
 
 def read(path, mmap: bool = False) -> dict[str, np.ndarray]:
-    """All fields of a TensorFile as arrays (fields with zero elements are
-    empty arrays); with ``mmap``, read-only views of the file."""
+    """All fields of a TensorFile as arrays of their shapes (an empty field
+    keeps its shape, such as the KAIST files' (0, N) grids, so that writing
+    it back keeps the format); with ``mmap``, read-only views of the file."""
     size = os.path.getsize(path)
     out = {}
     for fld in header(path):
@@ -65,7 +66,7 @@ def read(path, mmap: bool = False) -> dict[str, np.ndarray]:
         if n and fld["offset"] + n * dt.itemsize > size:
             raise ValueError(f"{path}: field '{fld['name']}' runs past the end of the file")
         if not n:
-            out[fld["name"]] = np.zeros(0, dt)
+            out[fld["name"]] = np.zeros(shape, dt)
         elif mmap:
             out[fld["name"]] = np.memmap(path, dt, "r", fld["offset"], shape)
         else:
@@ -97,7 +98,8 @@ def write(path, fields: dict[str, np.ndarray]) -> None:
             f.write(header)
             for (_, v), off in zip(items, offsets):
                 f.write(bytes(off - f.tell()))
-                f.write(memoryview(v.astype(v.dtype.newbyteorder("<"), copy=False)).cast("B"))
+                if v.size:  # a view with a zero in its shape cannot be cast to bytes
+                    f.write(memoryview(v.astype(v.dtype.newbyteorder("<"), copy=False)).cast("B"))
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

@@ -2,10 +2,11 @@
 //!
 //! * `givens_kostinski`: M maps every physical Stokes vector to a physical one
 //!   iff, for `N = G·Mᵀ·G·M` with `G = diag(1, −1, −1, −1)`, all eigenvalues
-//!   of N are real and the eigenvector S of the largest is time-like,
+//!   of N are real and the eigenspace of the largest holds a time-like S,
 //!   `Sᵀ·G·S ≥ 0`, with positive intensity (Givens & Kostinski 1993; the
 //!   paper's §9). The intensity condition is read as: with S signed so that
 //!   s0 ≥ 0, `(M·S)_0 ≥ 0` (a sign of an eigenvector alone is arbitrary).
+//!   A pure M has `N = c·I`: every vector is an eigenvector, and e0 passes.
 //! * `cloude_filter`: the nearest (Frobenius) Mueller matrix that is a
 //!   non-negative sum of pure (Jones) Mueller matrices, by clipping the
 //!   negative eigenvalues of the coherency matrix (Cloude 1986). The map from
@@ -36,8 +37,9 @@ pub struct Verdict {
     /// None when valid within the tolerance.
     pub failure: Option<Failure>,
     /// How far the matrix is from failing (≥ −tol when valid): the smallest of
-    /// `−|Im σ|/‖M‖²`, `Sᵀ·G·S` and `(M·S)_0` for unit S and M scaled
-    /// to M00 = 1; −∞ for non-finite matrices.
+    /// `−|Im σ|/‖M‖²`, `Sᵀ·G·S` and `(M·S)_0` for S the most time-like unit
+    /// vector of the leading eigenspace and M scaled to M00 = 1; −∞ for
+    /// non-finite matrices.
     pub margin: f64,
 }
 
@@ -94,17 +96,17 @@ pub fn givens_kostinski(m: &[f64; 16], tol: f64) -> Verdict {
             n[i][j] = g[i] * (0..4).map(|k| g[k] * a[k][i] * a[k][j]).sum::<f64>();
         }
     }
-    // Eigenvalues are judged on N's scale, ‖M‖² with M00 = 1 (≥ 1): a
+    // Eigenvalues are judged on N's scale, ‖M‖² with M00 = 1 (≥ 1), both
+    // their imaginary parts and which of them count as the largest: a
     // singular pure M (a polarizer) has N = 0, whose rounding-level
-    // eigenvalues are as good as real.
+    // eigenvalues are as good as real and as good as equal.
     let size: f64 = a.iter().flatten().map(|x| x * x).sum();
     let ev = eigenvalues(n);
     let imag = ev.iter().fold(0.0f64, |x, &(_, im)| x.max(im.abs())) / size;
     if imag > tol {
         return Verdict { failure: Some(Failure::ComplexEigenvalues), margin: -imag };
     }
-    let sigma = ev.iter().fold(f64::NEG_INFINITY, |x, &(re, _)| x.max(re));
-    let mut v = null_vector(&n, sigma, size);
+    let mut v = leading_vector(&n, &ev, tol * size);
     if v[0] < 0.0 {
         v = v.map(|x| -x);
     }
@@ -321,66 +323,41 @@ fn householder_q(mut r: M4, n: usize) -> M4 {
     q
 }
 
-/// A unit vector in the null space of `N − σ·I`, by inverse iteration from a
-/// generic start with the shift 1e-6·‖M‖² above σ: eigenvalues closer to σ
-/// than that (a multiple eigenvalue split by rounding, as in a pure M, whose
-/// N is c·I) are amplified alike, so the result is the start's projection on
-/// their joint eigenspace, not a direction picked by rounding.
-fn null_vector(n: &M4, sigma: f64, size: f64) -> [f64; 4] {
-    let shift = sigma + 1e-6 * size;
-    let mut a = *n;
-    for i in 0..4 {
-        a[i][i] -= shift;
+/// The most time-like unit vector of the eigenspace of N's largest
+/// eigenvalue σ1, taken as all eigenvalues within `width` of it: rounding
+/// splits a multiple eigenvalue (a pure M in f32 has N = c·I only nearly),
+/// and its eigenvectors are then directions picked by rounding, space-like
+/// as often as not. With `B = G·N = Mᵀ·G·M` symmetric, that eigenspace is the
+/// null space of `B − σ̄·G` (σ̄ the cluster's mean; N − σ̄·I = G·(B − σ̄·G)),
+/// spanned by as many of its (orthonormal) eigenvectors, those of the
+/// eigenvalues nearest zero; in an orthonormal basis, the most time-like
+/// unit vector is the normalized projection of e0 (Sᵀ·G·S = 2·s0² − 1).
+fn leading_vector(n: &M4, ev: &[(f64, f64); 4], width: f64) -> [f64; 4] {
+    let sigma = ev.iter().fold(f64::NEG_INFINITY, |x, &(re, _)| x.max(re));
+    let (count, sum) = ev.iter().filter(|&&(re, _)| sigma - re <= width).fold((0, 0.0), |(c, s), &(re, _)| (c + 1, s + re));
+    if count == 4 {
+        // The eigenspace is the whole space (a pure M): e0 itself.
+        return [1.0, 0.0, 0.0, 0.0];
     }
-    let lu = Lu::new(a, 1e-300f64.max(f64::EPSILON * size * 1e-6));
-    let mut v = [1.0, 0.5, 0.25, 0.125];
-    for _ in 0..4 {
-        v = lu.solve(v);
-        let len = v.iter().map(|x| x * x).sum::<f64>().sqrt();
-        if !(len > 0.0 && len.is_finite()) {
-            return [1.0, 0.0, 0.0, 0.0];
+    let mean = sum / count as f64;
+    let g = [1.0, -1.0, -1.0, -1.0];
+    let c: M4 = std::array::from_fn(|i| std::array::from_fn(|j| g[i] * (n[i][j] - if i == j { mean } else { 0.0 })));
+    let (w, u) = symmetric_eigen(c);
+    let mut order = [0, 1, 2, 3];
+    order.sort_by(|&i, &j| w[i].abs().total_cmp(&w[j].abs()));
+    let basis = &order[..count];
+    let mut s = [0.0; 4];
+    for &k in basis {
+        for (i, x) in s.iter_mut().enumerate() {
+            *x += u[0][k] * u[i][k];
         }
-        v = v.map(|x| x / len);
     }
-    v
-}
-
-/// LU with partial pivoting; zero pivots are replaced by `tiny`.
-struct Lu {
-    a: M4,
-    perm: [usize; 4],
-}
-
-impl Lu {
-    fn new(mut a: M4, tiny: f64) -> Lu {
-        let mut perm = [0, 1, 2, 3];
-        for k in 0..4 {
-            let p = (k..4).max_by(|&i, &j| a[i][k].abs().total_cmp(&a[j][k].abs())).unwrap_or(k);
-            a.swap(k, p);
-            perm.swap(k, p);
-            if a[k][k].abs() < tiny {
-                a[k][k] = tiny;
-            }
-            for i in k + 1..4 {
-                let f = a[i][k] / a[k][k];
-                a[i][k] = f;
-                for j in k + 1..4 {
-                    a[i][j] -= f * a[k][j];
-                }
-            }
-        }
-        Lu { a, perm }
-    }
-
-    fn solve(&self, b: [f64; 4]) -> [f64; 4] {
-        let mut x = [0.0; 4];
-        for i in 0..4 {
-            x[i] = b[self.perm[i]] - (0..i).map(|j| self.a[i][j] * x[j]).sum::<f64>();
-        }
-        for i in (0..4).rev() {
-            x[i] = (x[i] - (i + 1..4).map(|j| self.a[i][j] * x[j]).sum::<f64>()) / self.a[i][i];
-        }
-        x
+    let len = s.iter().map(|x| x * x).sum::<f64>().sqrt();
+    if len > 0.0 {
+        s.map(|x| x / len)
+    } else {
+        // e0 is orthogonal to the eigenspace: all of it is equally space-like.
+        std::array::from_fn(|i| u[i][basis[0]])
     }
 }
 
@@ -521,6 +498,42 @@ mod tests {
         std::array::from_fn(|k| m[k / 4][k % 4])
     }
 
+    /// LU with partial pivoting, to hide a spectrum by a similarity.
+    struct Lu {
+        a: M4,
+        perm: [usize; 4],
+    }
+
+    impl Lu {
+        fn new(mut a: M4) -> Lu {
+            let mut perm = [0, 1, 2, 3];
+            for k in 0..4 {
+                let p = (k..4).max_by(|&i, &j| a[i][k].abs().total_cmp(&a[j][k].abs())).unwrap_or(k);
+                a.swap(k, p);
+                perm.swap(k, p);
+                for i in k + 1..4 {
+                    let f = a[i][k] / a[k][k];
+                    a[i][k] = f;
+                    for j in k + 1..4 {
+                        a[i][j] -= f * a[k][j];
+                    }
+                }
+            }
+            Lu { a, perm }
+        }
+
+        fn solve(&self, b: [f64; 4]) -> [f64; 4] {
+            let mut x = [0.0; 4];
+            for i in 0..4 {
+                x[i] = b[self.perm[i]] - (0..i).map(|j| self.a[i][j] * x[j]).sum::<f64>();
+            }
+            for i in (0..4).rev() {
+                x[i] = (x[i] - (i + 1..4).map(|j| self.a[i][j] * x[j]).sum::<f64>()) / self.a[i][i];
+            }
+            x
+        }
+    }
+
     fn polarizer(angle: f64) -> [f64; 16] {
         to16(crate::polarimetry::linear_polarizer(angle))
     }
@@ -538,7 +551,7 @@ mod tests {
         // A rotation block (±i) and two real eigenvalues, hidden by a similarity.
         let d = [[2.0, 0.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 0.0, -3.0]];
         let p = [[1.0, 2.0, 0.0, 1.0], [0.0, 1.0, 3.0, 0.0], [1.0, 0.0, 1.0, 2.0], [0.0, 1.0, 0.0, 1.0]];
-        let lu = Lu::new(p, 1e-300);
+        let lu = Lu::new(p);
         // P·D·P⁻¹, column by column.
         let pd = mul(&p, &d);
         let mut pinv = [[0.0; 4]; 4];
@@ -584,6 +597,48 @@ mod tests {
         assert!(!givens_kostinski(&d, 1e-6).is_valid());
     }
 
+    /// The Stokes frame rotated by `angle`.
+    fn rotator(angle: f64) -> [f64; 16] {
+        let (s, c) = (2.0 * angle).sin_cos();
+        to16([[1.0, 0.0, 0.0, 0.0], [0.0, c, s, 0.0], [0.0, -s, c, 0.0], [0.0, 0.0, 0.0, 1.0]])
+    }
+
+    /// A linear diattenuator with amplitude transmittances `p` along `angle` and `q` across it.
+    fn diattenuator(angle: f64, p: f64, q: f64) -> [f64; 16] {
+        let (a, b, c) = (0.5 * (p * p + q * q), 0.5 * (p * p - q * q), p * q);
+        let d = to16([[a, b, 0.0, 0.0], [b, a, 0.0, 0.0], [0.0, 0.0, c, 0.0], [0.0, 0.0, 0.0, c]]);
+        matmul(&matmul(&rotator(-angle), &d), &rotator(angle))
+    }
+
+    /// A pure Mueller matrix from 10 numbers in [0, 1): a product of a rotator,
+    /// diattenuators and retarders, from neutral to nearly a polarizer, with
+    /// every factor and partial product passed through `round`.
+    fn pure(x: &[f64; 10], round: fn(f64) -> f64) -> [f64; 16] {
+        let t = std::f64::consts::TAU;
+        let parts = [
+            rotator(x[0] * t),
+            diattenuator(x[1] * t, 0.1 + 0.9 * x[2], x[3]),
+            retarder(x[4] * t, x[5] * t),
+            diattenuator(x[6] * t, 1.0, x[7]),
+            retarder(x[8] * t, x[9] * t),
+        ]
+        .map(|p| p.map(round));
+        parts.iter().skip(1).fold(parts[0], |m, p| matmul(&m, p).map(round))
+    }
+
+    fn f32_rounding(v: f64) -> f64 {
+        v as f32 as f64
+    }
+
+    // What the f32 test below relies on: the generator's matrices are pure.
+    #[test]
+    fn the_generated_matrices_have_rank_one_coherency() {
+        for x in [[0.1, 0.2, 0.9, 0.3, 0.4, 0.1, 0.7, 0.05, 0.3, 0.6], [0.5; 10], [0.9, 0.5, 0.2, 0.99, 0.1, 0.5, 0.4, 1e-3, 0.8, 0.25]] {
+            let w = coherency_eigenvalues(&pure(&x, |v| v));
+            assert!(w[..3].iter().all(|v| v.abs() < 1e-12 * w[3]), "{w:?}");
+        }
+    }
+
     #[test]
     fn coherency_is_an_isometry_and_pure_matrices_have_rank_one() {
         let m = matmul(&polarizer(0.4), &retarder(0.2, 0.9));
@@ -618,6 +673,27 @@ mod tests {
             prop_assert!(coherency_eigenvalues(&f)[0] > -1e-9);
             let v = givens_kostinski(&f, 1e-6);
             prop_assert!(v.is_valid(), "{:?} -> {:?}: {:?}", m, f, v);
+        }
+    }
+
+    proptest! {
+        // A leading eigenvector picked by rounding fails about 4 % of these:
+        // enough cases that such a test cannot pass.
+        #![proptest_config(ProptestConfig::with_cases(4096))]
+
+        // Pure matrices lie on the boundary of the physical set (N = c·I); made
+        // in f32 arithmetic (as a renderer makes them) they are off it by ~1e-7
+        // of M00, out as often as in, and N's eigenvectors are directions picked
+        // by rounding: within the tolerance every one passes, while lowering
+        // M00 by 1e-4 (light would leave more than fully polarized) is caught.
+        #[test]
+        fn pure_matrices_in_f32_pass_and_perturbed_ones_fail(x in proptest::array::uniform10(0.0..1.0f64)) {
+            let m = pure(&x, f32_rounding);
+            let v = givens_kostinski(&m, 1e-6);
+            prop_assert!(v.is_valid(), "{:?}: {:?}", m, v);
+            let mut low = m;
+            low[0] *= 1.0 - 1e-4;
+            prop_assert!(!givens_kostinski(&low, 1e-6).is_valid(), "{:?}", low);
         }
     }
 }

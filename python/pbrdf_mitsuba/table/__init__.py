@@ -346,7 +346,15 @@ def fill(path, out, tol: float = 1e-7, max_sweeps: int = 20000, remove_theta_d: 
     t = load(path)
     m = np.ascontiguousarray(t.m, np.float32).copy()
     if remove_theta_d is not None:
+        top = np.degrees(t.grids[1][-1])
+        if not 0 <= remove_theta_d < top:
+            raise ValueError(f"{path}: --remove-theta-d must be in [0, {top:g}) degrees (θd ≤ {top:g}° is every bin), "
+                             f"got {remove_theta_d:g}")
         m[:, t.grids[1] <= np.radians(remove_theta_d) + 1e-9] = np.nan
+    # A band with nothing measured would stay NaN: nothing to fill it from.
+    empty = [f"{b:g}" for k, b in enumerate(t.bands) if not np.isfinite(m[..., k, :, :]).any()]
+    if empty:
+        raise ValueError(f"{path}: no measured bin to fill from at {', '.join(empty)} nm")
     with busy("fill"):
         r = poisson_fill(m, t.periodic_phi, tol, max_sweeps)
     if not r["converged"]:
@@ -388,13 +396,8 @@ def tabulate(model: str, out, shape=(91, 46, 46), bands=BANDS, params: dict | No
     grids = list(tensor_file.kaist_grids(*shape)) + [np.asarray(bands, float)]
     g64 = [g.astype(np.float64) for g in grids]
     if model in models.MODELS:
-        names = models.MODELS[model][1]
-        unknown = sorted(set(params) - set(names))
-        if unknown:
-            raise ValueError(f"{model}: unknown parameter(s) {', '.join(unknown)}; it has {', '.join(names)}")
-        p = {**models.DEFAULTS[model], **{k: float(v) for k, v in params.items()}}
-        m = models.tabulate_analytic(model, g64, [p] * len(bands))
-        params = p
+        params = models.check_parameters(model, {**models.DEFAULTS[model], **params}, "tabulate")
+        m = models.tabulate_analytic(model, g64, [params] * len(bands))
     else:
         from .. import set_variant
 

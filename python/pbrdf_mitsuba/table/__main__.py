@@ -206,6 +206,16 @@ def main(argv=None) -> int:
     return run(ap.prog, body)
 
 
+def _uncertainty(b, name):
+    """What is known of a fitted parameter: ± its standard error, or why there is none."""
+    if name in b["fixed"]:
+        return " (fixed)"
+    if name in b["at_bound"]:
+        return f" (at its {b['at_bound'][name]} bound)"
+    se = b["standard_errors"][name]
+    return " (undetermined)" if se is None else f" ± {se:.2g}"
+
+
 def _print_summary(c, r):
     if c == "repair":
         rc = r["relative_change"]
@@ -221,8 +231,10 @@ def _print_summary(c, r):
               f"nodes at {', '.join(f'{b:g}' for b in r['bands'])} nm")
     elif c == "fit":
         for b in r["per_band"]:
-            ps = ", ".join(f"{k} {v:.4g}" for k, v in b["parameters"].items())
-            print(f"fit {r['model']} at {b['band']:.0f} nm: {ps}; relative RMSE {b['relative_rmse']:.4f} over "
+            ps = ", ".join(f"{k} {v:.4g}{_uncertainty(b, k)}" for k, v in b["parameters"].items())
+            how = (f"converged in {b['iterations']} iterations" if b["converged"] else
+                   f"NOT converged in {b['iterations']} iterations (the best parameters found)")
+            print(f"fit {r['model']} at {b['band']:.0f} nm: {ps}; {how}; relative RMSE {b['relative_rmse']:.4f} over "
                   f"{b['bins']} bins")
             print("  per entry: " + " | ".join(" ".join(f"{x:.3f}" for x in row) for row in b["relative_rmse_per_entry"]))
         if "png" in r:

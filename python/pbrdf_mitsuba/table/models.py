@@ -133,6 +133,45 @@ MODELS = {"hyde2009": (hyde2009, ("ks", "alpha", "n", "k", "rho_d", "rho_v")),
           "baek2018": (baek2018, ("ks", "alpha", "n", "rho_d"))}
 DEFAULTS = {"hyde2009": {"ks": 1.0, "alpha": 0.2, "n": 1.5, "k": 0.0, "rho_d": 0.3, "rho_v": 0.0},
             "baek2018": {"ks": 1.0, "alpha": 0.2, "n": 1.5, "rho_d": 0.3}}
+# Each parameter's range, closed: what tabulate and --fix accept and the box
+# a fit searches. Finite, so that no parameter can overflow the Fresnel terms
+# (η² of a complex index), and physical: albedos of at most 1, roughness from
+# what a table's grid resolves to uniformly distributed microfacets (GGX's 1).
+RANGES = {"ks": (0.0, 100.0), "alpha": (0.005, 1.0), "n": (1.0, 10.0), "k": (0.0, 10.0),
+          "rho_d": (0.0, 1.0), "rho_v": (0.0, 1.0)}
+# A conductor's real index may be below 1 (gold's is 0.43 at 550 nm); a
+# dielectric's, in air, is not.
+CONDUCTOR_N = (0.01, 10.0)
+
+
+def ranges(model: str, conductor: bool) -> dict:
+    """The range of each of ``model``'s parameters."""
+    return {n: CONDUCTOR_N if n == "n" and conductor else RANGES[n] for n in MODELS[model][1]}
+
+
+def check_parameters(model: str, params: dict, where: str, conductor: bool | None = None) -> dict:
+    """``params`` as floats, or a ValueError naming ``where``, the parameter
+    and its range: unknown names, non-numbers and values out of range (n's
+    for a conductor when ``conductor``, by default when ``params`` has k > 0)."""
+    names = MODELS[model][1]
+    unknown = sorted(set(params) - set(names))
+    if unknown:
+        raise ValueError(f"{where}: {model} has no parameter {', '.join(unknown)}; it has {', '.join(names)}")
+    out = {}
+    for name, v in params.items():
+        try:
+            out[name] = float(v)
+        except (TypeError, ValueError):
+            raise ValueError(f"{where}: {model} parameter {name} = {v!r} is not a number") from None
+    if conductor is None:
+        conductor = out.get("k", 0.0) > 0
+    for name, v in out.items():
+        lo, hi = ranges(model, conductor)[name]
+        if not lo <= v <= hi:
+            also = f" (a dielectric's; with k > 0, a conductor's: [{CONDUCTOR_N[0]:g}, {CONDUCTOR_N[1]:g}])" \
+                if name == "n" and not conductor and "k" in names else ""
+            raise ValueError(f"{where}: {model} parameter {name} = {v:g} is outside its range [{lo:g}, {hi:g}]{also}")
+    return out
 
 
 def tabulate_analytic(model: str, grids, params_per_band) -> np.ndarray:
