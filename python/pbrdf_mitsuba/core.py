@@ -54,10 +54,21 @@ class _TabulatedView(ctypes.Structure):
                 ("density", _FP), ("cosine_weight", ctypes.c_float), ("margin", ctypes.c_double)]
 
 
+class FillShape(ctypes.Structure):
+    _fields_ = [("nodes", ctypes.c_size_t * 4), ("entries", ctypes.c_size_t), ("periodic_phi", ctypes.c_uint8)]
+
+
+class FillReport(ctypes.Structure):
+    _fields_ = [("missing", ctypes.c_size_t), ("filled", ctypes.c_size_t), ("unreachable", ctypes.c_size_t),
+                ("iterations", ctypes.c_size_t), ("converged", ctypes.c_bool), ("last_update", ctypes.c_double),
+                ("residual", ctypes.c_double)]
+
+
 #: Every struct passed across the C ABI, by its name in include/pbrdf.h
 #: (python_tests/test_abi.py checks them against the compiled header).
 STRUCTS = {"PbrdfOptions": _Options, "PbrdfInfo": _Info, "PbrdfBatch": _Batch, "PbrdfAxis": _Axis,
-           "PbrdfTableView": _TableView, "PbrdfTabulatedView": _TabulatedView}
+           "PbrdfTableView": _TableView, "PbrdfTabulatedView": _TabulatedView, "PbrdfFillShape": FillShape,
+           "PbrdfFillReport": FillReport}
 
 SPACINGS = ("uniform", "square", "irregular")
 SAMPLINGS = ("proxy", "tabulated")
@@ -104,6 +115,11 @@ def library():
         lib.pbrdf_eval_batch.argtypes = [ctypes.c_void_p, ctypes.POINTER(_Batch), ctypes.c_uint32, _FP]
         lib.pbrdf_pdf_batch.argtypes = [ctypes.c_void_p, ctypes.POINTER(_Batch), _FP]
         lib.pbrdf_sample_batch.argtypes = [ctypes.c_void_p, ctypes.POINTER(_Batch), ctypes.c_uint32, _FP, _FP, _FP]
+        # The tools interface: the workbench's array calls.
+        u8, d, n = ctypes.POINTER(ctypes.c_uint8), ctypes.c_double, ctypes.c_size_t
+        lib.pbrdf_mueller_validate.argtypes = [_FP, n, d, u8, _FP]
+        lib.pbrdf_mueller_repair.argtypes = [_FP, n, d, _FP, u8]
+        lib.pbrdf_table_fill.argtypes = [_FP, ctypes.POINTER(FillShape), d, n, ctypes.POINTER(FillReport)]
         _lib = lib
     return _lib
 

@@ -18,7 +18,7 @@ import numpy as np
 
 from .. import tensor_file
 from .._cli import Progress, busy
-from ..core import Bsdf, check, library
+from ..core import Bsdf, FillReport, FillShape, check, library
 
 FAILURES = ("valid", "not finite", "complex eigenvalues", "space-like eigenvector", "negative intensity")
 GRID_FIELDS = ("phi_d", "theta_d", "theta_h")
@@ -137,21 +137,10 @@ def _ptr(a, kind=ctypes.c_float):
     return a.ctypes.data_as(ctypes.POINTER(kind))
 
 
-def _bind():
-    lib = library()
-    if not getattr(lib, "_pbrdf_workbench_bound", False):
-        F, U8, D, S = ctypes.POINTER(ctypes.c_float), ctypes.POINTER(ctypes.c_uint8), ctypes.c_double, ctypes.c_size_t
-        lib.pbrdf_mueller_validate.argtypes = [F, S, D, U8, F]
-        lib.pbrdf_mueller_repair.argtypes = [F, S, D, F, U8]
-        lib.pbrdf_table_fill.argtypes = [F, ctypes.POINTER(_FillShape), D, S, ctypes.POINTER(_FillReport)]
-        lib._pbrdf_workbench_bound = True
-    return lib
-
-
 def givens_kostinski(m, tol: float = 1e-6, progress: str = ""):
     """Per matrix of ``m`` (..., 4, 4): the failure code (0 = valid; see
     FAILURES) and the margin (≥ −tol when valid), from the core."""
-    lib = _bind()
+    lib = library()
     flat = np.ascontiguousarray(m, np.float32).reshape(-1, 16)
     n = len(flat)
     verdict = np.empty(n, np.uint8)
@@ -171,7 +160,7 @@ def givens_kostinski(m, tol: float = 1e-6, progress: str = ""):
 def cloude_repair(m, tol: float = 1e-6, progress: str = ""):
     """``m`` (..., 4, 4) with each invalid finite matrix replaced by its
     Cloude filtering, and a mask of those replaced."""
-    lib = _bind()
+    lib = library()
     flat = np.ascontiguousarray(m, np.float32).reshape(-1, 16)
     out = np.empty_like(flat)
     changed = np.empty(len(flat), np.uint8)
@@ -312,28 +301,18 @@ def repair(path, out, tol: float = 1e-6, force: bool = False, progress: bool = T
 
 # --------------------------------------------------------------------- fill
 
-class _FillShape(ctypes.Structure):
-    _fields_ = [("nodes", ctypes.c_size_t * 4), ("entries", ctypes.c_size_t), ("periodic_phi", ctypes.c_bool)]
-
-
-class _FillReport(ctypes.Structure):
-    _fields_ = [("missing", ctypes.c_size_t), ("filled", ctypes.c_size_t), ("unreachable", ctypes.c_size_t),
-                ("iterations", ctypes.c_size_t), ("converged", ctypes.c_bool), ("last_update", ctypes.c_double),
-                ("residual", ctypes.c_double)]
-
-
 def poisson_fill(m: np.ndarray, periodic_phi: bool, tol: float = 1e-7, max_sweeps: int = 20000) -> dict:
     """Fills the NaN bins of ``m`` (φd, θd, θh, bands, 4, 4), in place, in the
     core; returns its report."""
-    lib = _bind()
+    lib = library()
     if not (m.flags.c_contiguous and m.dtype == np.float32):
         raise ValueError("poisson_fill: needs a C-contiguous float32 array")
-    s = _FillShape()
+    s = FillShape()
     s.nodes[:] = m.shape[:4]
-    s.entries, s.periodic_phi = 16, periodic_phi
-    r = _FillReport()
+    s.entries, s.periodic_phi = 16, int(bool(periodic_phi))
+    r = FillReport()
     check(lib.pbrdf_table_fill(_ptr(m), ctypes.byref(s), tol, max_sweeps, ctypes.byref(r)), "pbrdf_table_fill")
-    return {name: getattr(r, name) for name, _ in _FillReport._fields_}
+    return {name: getattr(r, name) for name, _ in FillReport._fields_}
 
 
 def fill(path, out, tol: float = 1e-7, max_sweeps: int = 20000, remove_theta_d: float | None = None,
