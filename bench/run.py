@@ -28,6 +28,9 @@ import numpy as np
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 DATA = ROOT / "bench" / "data"
 LOWRES = ROOT / "scenes" / "data" / "spectralon_lowres.pbsdf"
+# The tests' float64 oracle and synthetic tables (python_tests/reference.py,
+# synthetic.py): kept out of the package, shared with the benchmarks.
+sys.path.insert(0, str(ROOT / "python_tests"))
 
 
 def run_json(args, timeout=3600):
@@ -90,7 +93,7 @@ def full_resolution_table(path: pathlib.Path) -> pathlib.Path:
 
 
 def tables(quick: bool) -> dict[str, pathlib.Path]:
-    from pbrdf_mitsuba import synthetic
+    import synthetic
     from pbrdf_mitsuba.table import explicit_grids
 
     DATA.mkdir(parents=True, exist_ok=True)
@@ -204,7 +207,8 @@ def llvm_section(t, lines, n):
 # --- 4. Storage modes: error against the full f32 table vs memory ---------------------
 
 def storage_section(t, lines, n=1 << 20):
-    from pbrdf_mitsuba.reference import random_queries
+    from reference import random_queries
+
     from pbrdf_mitsuba.core import Bsdf, CoreError
 
     lines += ["## 4. Storage modes: accuracy against the f32 table vs memory", "",
@@ -250,12 +254,12 @@ def storage_section(t, lines, n=1 << 20):
 # --- 5. f32 lookup against the float64 reference ------------------------------------
 
 def accuracy_section(t, lines, n=200_000):
-    from pbrdf_mitsuba.reference import random_queries
+    from reference import Table, normalize, random_queries
+
     from pbrdf_mitsuba.core import Bsdf
-    from pbrdf_mitsuba.reference import Table, normalize
 
     lines += ["## 5. f32 lookup vs a float64 reference lookup", "",
-              f"{n} random pairs (pbrdf_mitsuba/reference.py, float64 numpy); relative to the matrix's largest "
+              f"{n} random pairs (python_tests/reference.py, float64 numpy); relative to the matrix's largest "
               "entry. The stress suite (python_tests/test_stress.py) asserts ≤ 1e-5 of the largest node of the cells "
               "reached; relative to the matrix's own largest entry the error is larger where a sharp lobe's value lies "
               "far below its cell's peak node.", "",

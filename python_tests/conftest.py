@@ -9,9 +9,14 @@ import pytest
 
 import mitsuba as mi
 import pbrdf_mitsuba  # noqa: F401  (registers the plugin, points Dr.Jit at libLLVM 19)
-from pbrdf_mitsuba import synthetic
+import pbrdf_mitsuba.reference
+import reference
+import synthetic
 from pbrdf_mitsuba.table import explicit_grids
-from pbrdf_mitsuba.reference import random_queries  # noqa: F401  (shared by the tests)
+
+# Until test_workbench.py imports random_queries from this folder's
+# reference.py: the package's transitional reference module lacks it.
+pbrdf_mitsuba.reference.random_queries = reference.random_queries
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 SPECTRALON = ROOT / "scenes" / "data" / "spectralon_lowres.pbsdf"

@@ -44,7 +44,7 @@ def test_chi2_tabulated(table, wi, tables):
 def test_auto_fits_the_measured_lobe(tables, tmp_path):
     """alpha_sample="auto" recovers the roughness of synthetic GGX lobes and
     gives the near-Lambertian Spectralon a mostly cosine proxy."""
-    from pbrdf_mitsuba import synthetic
+    import synthetic
     from pbrdf_mitsuba.core import Bsdf
 
     for alpha in (0.02, 0.15, 0.4):

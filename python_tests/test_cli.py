@@ -61,15 +61,15 @@ def test_render_cli_takes_an_extension_in_out(tmp_path):
     (["--band", "550,600", "--retardance", "90,91,92"], ["--retardance"]),
 ])
 def test_rig_cli_refuses_bad_arguments(args, needles, tmp_path):
-    r = run("pbrdf_mitsuba.rig", "--material", str(SPECTRALON), "--angles", "60", "--out", str(tmp_path), *args)
+    r = run("pbrdf_mitsuba.rig", "run", "--material", str(SPECTRALON), "--angles", "60", "--out", str(tmp_path), *args)
     assert_user_error(r, *needles)
 
 
 def test_rig_cli_refuses_a_missing_or_bad_table(tmp_path):
-    assert_user_error(run("pbrdf_mitsuba.rig", "--material", str(tmp_path / "no.pbsdf")), "no.pbsdf", "no such file")
+    assert_user_error(run("pbrdf_mitsuba.rig", "run", "--material", str(tmp_path / "no.pbsdf")), "no.pbsdf", "no such file")
     bad = tmp_path / "bad.pbsdf"
     bad.write_bytes(b"not a table")
-    assert_user_error(run("pbrdf_mitsuba.rig", "--material", str(bad), "--angles", "60"), "bad.pbsdf", "TensorFile")
+    assert_user_error(run("pbrdf_mitsuba.rig", "run", "--material", str(bad), "--angles", "60"), "bad.pbsdf", "TensorFile")
 
 
 def test_testing_cli_refuses_bad_arguments(tmp_path):
@@ -82,14 +82,14 @@ def test_testing_cli_refuses_bad_arguments(tmp_path):
 
 
 def test_help_shows_defaults():
-    for mod in (["pbrdf_mitsuba", "render"], ["pbrdf_mitsuba.rig"], ["pbrdf_mitsuba.testing", "regenerate"]):
+    for mod in (["pbrdf_mitsuba", "render"], ["pbrdf_mitsuba.rig", "run"], ["pbrdf_mitsuba.testing", "regenerate"]):
         r = run(*mod, "--help")
         assert r.returncode == 0 and "default:" in r.stdout, r.stdout
 
 
 @pytest.mark.skipif(not has_llvm(), reason="the rig renders in llvm_ad_mono_polarized")
 def test_rig_cli_runs_all_bands(tmp_path):
-    r = run("pbrdf_mitsuba.rig", "--material", str(SPECTRALON), "--angles", "60", "--band", "all",
+    r = run("pbrdf_mitsuba.rig", "run", "--material", str(SPECTRALON), "--angles", "60", "--band", "all",
             "--res", "16", "--spp", "4", "--out", str(tmp_path))
     assert r.returncode == 0, r.stderr[-2000:]
     bands = tmp_path / "spectralon_lowres"

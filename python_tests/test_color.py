@@ -7,7 +7,7 @@ import pytest
 
 import mitsuba as mi
 from conftest import SPECTRALON, require_variant
-from pbrdf_mitsuba.reference import Table as Reference
+from reference import Table as Reference
 
 
 def eval_scalar(variant, filename, wi, wo, wavelengths=None, **kw):

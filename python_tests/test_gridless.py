@@ -8,8 +8,9 @@ import sys
 import numpy as np
 
 import mitsuba as mi
-from conftest import SPECTRALON, jit_interaction, random_queries, require_variant
-from pbrdf_mitsuba.reference import Table as Reference
+from conftest import SPECTRALON, jit_interaction, require_variant
+from reference import Table as Reference
+from reference import random_queries
 
 
 def sph(theta_deg, phi_deg=0.0):

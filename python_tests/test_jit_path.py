@@ -13,7 +13,8 @@ import pytest
 import drjit as dr
 import mitsuba as mi
 from adversarial import queries
-from conftest import jit_interaction, random_queries, require_variant
+from conftest import jit_interaction, require_variant
+from reference import random_queries
 
 CONFIGS = {
     "spectralon": ("spectralon", {"alpha_sample": 0.3}),

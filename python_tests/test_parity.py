@@ -19,9 +19,9 @@ import numpy as np
 import pytest
 
 import mitsuba as mi
-from conftest import jit_interaction, random_queries, require_variant
-from pbrdf_mitsuba.reference import Table as Reference
-from pbrdf_mitsuba.reference import proxy_pdf
+from conftest import jit_interaction, require_variant
+from reference import Table as Reference
+from reference import proxy_pdf, random_queries
 
 N = 100_000
 

@@ -18,8 +18,10 @@ import pytest
 
 import mitsuba as mi
 from conftest import SPECTRALON, require_variant
-from pbrdf_mitsuba import replica, synthetic
+import synthetic
+from pbrdf_mitsuba import replica
 from pbrdf_mitsuba import rig as R
+from pbrdf_mitsuba.rig.__main__ import main as rig_command
 
 ANGLES = [30.0, 75.0, 120.0]
 
@@ -124,7 +126,7 @@ def test_a_full_disk_leaves_no_output_and_the_next_run_completes(serial, tmp_pat
 
 
 def _command(out, *extra, spp=256):
-    return [sys.executable, "-m", "pbrdf_mitsuba.rig", "--material", str(SPECTRALON), "--angles",
+    return [sys.executable, "-m", "pbrdf_mitsuba.rig", "run", "--material", str(SPECTRALON), "--angles",
             ",".join(f"{a:g}" for a in ANGLES), "--band", "550", "--res", "48", "--spp", str(spp), "--out", str(out),
             *extra]
 
@@ -224,8 +226,8 @@ def test_a_task_folder_is_reused_only_by_the_same_table_and_settings(tmp_path, c
     first = (folder / replica.MANIFEST).read_text()
 
     def rig(*args, material=table, angle="60"):
-        code = R.main(["--material", str(material), "--angles", angle, "--band", "550", "--res", "8", "--spp", "2",
-                       "--out", str(out), *args])
+        code = rig_command(["run", "--material", str(material), "--angles", angle, "--band", "550", "--res", "8",
+                            "--spp", "2", "--out", str(out), *args])
         return code, capsys.readouterr().err.strip().splitlines()
 
     for args, material, differs in [(["--res", "12"], table, "res 8 (asked 12)"),

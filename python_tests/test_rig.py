@@ -16,8 +16,8 @@ import pytest
 from conftest import SPECTRALON, require_variant
 from pbrdf_mitsuba import polarimetry as pm
 from pbrdf_mitsuba import rig as R
-from pbrdf_mitsuba.reference import Table as Reference
-from pbrdf_mitsuba.reference import normalize
+from reference import Table as Reference
+from reference import normalize
 
 ALPHA = 60.0
 RES, SPP = 24, 128
@@ -146,7 +146,9 @@ def test_builtin_through_the_same_pipeline_agrees(setup, tables):
 def test_command_writes_figures_and_report(tables, tmp_path):
     """The reduced rig from the command line: two arm angles, one band."""
     require_variant("llvm_ad_mono_polarized")
-    assert R.main(["--material", str(tables["specular"]), "--angles", "60,173", "--band", "550",
+    from pbrdf_mitsuba.rig.__main__ import main
+
+    assert main(["run", "--material", str(tables["specular"]), "--angles", "60,173", "--band", "550",
                    "--mode", "direct", "--out", str(tmp_path), "--res", "16", "--spp", "32"]) == 0
     d = tmp_path / "specular" / "550nm" / "direct" / "alpha060.0"
     for suffix in ("stack.exr", "mueller.png", "dop.png", "aolp.png", "cop.png", "top.png", "rendered_vs_recorded.png"):
@@ -161,7 +163,7 @@ def test_a_rank_deficient_design_is_refused_before_anything_renders(tmp_path):
     nearly zero retardance (rank 8), one line and exit status 2."""
     with pytest.raises(ValueError, match=r"rank 14 of 16: .* leave Mueller entries undetermined"):
         R.physical_design(np.degrees(pm.uniform_angles(16)))
-    r = subprocess.run([sys.executable, "-m", "pbrdf_mitsuba.rig", "--material", str(SPECTRALON), "--angles", "60",
+    r = subprocess.run([sys.executable, "-m", "pbrdf_mitsuba.rig", "run", "--material", str(SPECTRALON), "--angles", "60",
                         "--mode", "physical", "--k", "16", "--retardance", "1", "--res", "8", "--spp", "2",
                         "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=600)
     lines = r.stderr.strip().splitlines()

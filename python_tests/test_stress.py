@@ -22,8 +22,8 @@ import pytest
 import mitsuba as mi
 import pbrdf_mitsuba
 from adversarial import failures, queries, write
-from conftest import jit_interaction, random_queries, require_variant
-from pbrdf_mitsuba.reference import Table, dot, normalize
+from conftest import jit_interaction, require_variant
+from reference import Table, dot, normalize, random_queries
 
 N = int(os.environ.get("PBRDF_STRESS_N", 10_000_000))
 

@@ -26,16 +26,25 @@ except importlib.metadata.PackageNotFoundError:  # not installed (a source check
 _HERE = os.path.dirname(os.path.abspath(__file__))
 
 
-def _find_libllvm() -> str | None:
-    """libLLVM 19 from Debian's package (the LLVM variants of the Mitsuba 3.9 wheels crash with Debian's default LLVM 15)."""
-    for pattern in ("/usr/lib/x86_64-linux-gnu/libLLVM-19.so", "/usr/lib/llvm-19/lib/libLLVM-19.so",
-                    "/usr/lib/*/libLLVM-19.so*", "/usr/lib/llvm-19/lib/libLLVM.so*"):
-        hits = sorted(glob.glob(pattern))
+# Where Debian and Ubuntu's libllvm19 package puts libLLVM 19.
+_LIBLLVM_PATTERNS = ("/usr/lib/x86_64-linux-gnu/libLLVM-19.so", "/usr/lib/llvm-19/lib/libLLVM-19.so",
+                     "/usr/lib/*/libLLVM-19.so*", "/usr/lib/llvm-19/lib/libLLVM.so*")
+
+
+def _find_libllvm(patterns=_LIBLLVM_PATTERNS) -> str | None:
+    """The first existing file matching ``patterns`` (a link is followed; a
+    dangling one does not count)."""
+    for pattern in patterns:
+        hits = [p for p in sorted(glob.glob(pattern)) if os.path.isfile(p)]
         if hits:
             return hits[0]
     return None
 
 
+# Dr.Jit finds libLLVM through DRJIT_LIBLLVM_PATH or the loader's default
+# name, and the LLVM variants of the Mitsuba 3.9 wheels crash with Debian's
+# default LLVM 15: point it at Debian's libLLVM 19 where one is installed,
+# never over a path the user set.
 if "DRJIT_LIBLLVM_PATH" not in os.environ:
     _llvm = _find_libllvm()
     if _llvm:

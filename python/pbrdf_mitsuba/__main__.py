@@ -1,7 +1,8 @@
 """Command line: ``python -m pbrdf_mitsuba render SCENE.xml --out out/demo``
-renders a scene and writes ``out/demo.exr`` (all channels, s0..s3 in
-polarized variants) and ``out/demo.png`` (a preview: s0 tonemapped, then
-s1, s2, s3 in false colour, red positive and blue negative)."""
+(or ``pbrdf-render SCENE.xml --out out/demo``) renders a scene and writes
+``out/demo.exr`` (all channels, s0..s3 in polarized variants) and
+``out/demo.png`` (a preview: s0 tonemapped, then s1, s2, s3 in false colour,
+red positive and blue negative)."""
 
 from __future__ import annotations
 
@@ -10,6 +11,8 @@ import sys
 import time
 
 import numpy as np
+
+from ._cli import Parser, positive_int, run
 
 
 def _srgb(x):
@@ -40,12 +43,7 @@ def preview(img: np.ndarray, channels: list[str]) -> np.ndarray:
     return np.concatenate(panels, axis=1)
 
 
-def main(argv=None) -> int:
-    from ._cli import Parser, positive_int, run
-
-    ap = Parser(prog="python -m pbrdf_mitsuba", description=__doc__.split("\n\n")[0])
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    r = sub.add_parser("render", help="render a scene to EXR and PNG", description=__doc__.split("\n\n")[0])
+def _arguments(r) -> None:
     r.add_argument("scene", help="a Mitsuba scene XML file")
     r.add_argument("--out", default="out/render",
                    help="output path; .exr and .png are written (an .exr or .png extension given is dropped)")
@@ -54,7 +52,9 @@ def main(argv=None) -> int:
     r.add_argument("--res", type=positive_int, default=None, help="image width and height (default: the scene's)")
     r.add_argument("-D", action="append", default=[], metavar="NAME=VALUE",
                    help="scene parameter ($NAME in the XML); repeatable")
-    a = ap.parse_args(argv)
+
+
+def _run(a, r) -> int:
     params = {}
     for kv in a.D:
         name, eq, value = kv.partition("=")
@@ -68,7 +68,23 @@ def main(argv=None) -> int:
     if not os.path.isfile(a.scene):
         r.error(f"{a.scene}: no such scene file")
     out = a.out[:-4] if a.out.lower().endswith((".exr", ".png")) else a.out
-    return run(ap.prog, lambda: _render(a.scene, a.variant, out, params))
+    return run(r.prog, lambda: _render(a.scene, a.variant, out, params))
+
+
+def main(argv=None) -> int:
+    """``python -m pbrdf_mitsuba render ...``."""
+    ap = Parser(prog="python -m pbrdf_mitsuba", description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="command", required=True, parser_class=Parser)
+    r = sub.add_parser("render", help="render a scene to EXR and PNG", description=__doc__.split("\n\n")[0])
+    _arguments(r)
+    return _run(ap.parse_args(argv), r)
+
+
+def render_main(argv=None) -> int:
+    """``pbrdf-render ...``: the render subcommand as a command of its own."""
+    r = Parser(prog="pbrdf-render", description=__doc__.split("\n\n")[0])
+    _arguments(r)
+    return _run(r.parse_args(argv), r)
 
 
 def _render(scene_file, variant, out, params) -> int:

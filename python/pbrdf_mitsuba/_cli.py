@@ -12,6 +12,13 @@ import sys
 import time
 
 
+def command_name(module: str) -> str:
+    """The name a command's messages start with: the console script's
+    (``pbrdf-rig``) when run as one, else ``python -m module``."""
+    name = os.path.basename(sys.argv[0])
+    return name if name.startswith("pbrdf-") else f"python -m {module}"
+
+
 class Parser(argparse.ArgumentParser):
     """argparse with defaults shown in --help and one-line errors."""
 

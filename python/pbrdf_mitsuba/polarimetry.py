@@ -1,6 +1,8 @@
 """Mueller polarimetry of the dual-rotating-retarder rig (paper §3, Eq. 2–4)
 through the Rust core (ctypes): least-squares reconstruction with a
-precomputed pseudo-inverse, and Azzam's Fourier method for comparison."""
+precomputed pseudo-inverse, and Azzam's Fourier method for comparison; and
+in numpy, the Mueller matrices of the rig's optics and of Fresnel reflection
+(the workbench's analytic models)."""
 
 from __future__ import annotations
 
@@ -136,3 +138,29 @@ def settings(thetas, ratio=5.0, delta_light=np.pi / 2, delta_camera=np.pi / 2):
         a = (linear_polarizer(0.0) @ retarder(ratio * t, delta_camera))[0]
         out.append((p, a))
     return out
+
+
+# Fresnel reflection, for the analytic models of the workbench.
+def fresnel_amplitudes(cos_i, eta: complex):
+    """s and p amplitude reflection coefficients (rs, rp) at incidence
+    cosine ``cos_i``, from air into a medium of complex index ``eta``."""
+    c = np.asarray(cos_i, complex)
+    ct = np.sqrt(1 - (1 - c * c) / eta**2)
+    return (c - eta * ct) / (c + eta * ct), (eta * c - ct) / (eta * c + ct)
+
+
+def fresnel_mueller(theta: np.ndarray, eta: complex) -> np.ndarray:
+    """Mueller matrix of Fresnel reflection at incidence angle ``theta`` in the
+    s/p basis of the plane of incidence (x = s), with Mitsuba's handedness
+    (its ``specular_reflection``; the retardance terms' sign checked against
+    Mitsuba's ``roughconductor`` by the workbench's tests): (..., 4, 4)."""
+    rs, rp = fresnel_amplitudes(np.cos(theta), eta)
+    a, b = 0.5 * (abs(rs) ** 2 + abs(rp) ** 2), 0.5 * (abs(rs) ** 2 - abs(rp) ** 2)
+    x = np.conj(rs) * rp
+    m = np.zeros(theta.shape + (4, 4))
+    m[..., 0, 0] = m[..., 1, 1] = a
+    m[..., 0, 1] = m[..., 1, 0] = b
+    m[..., 2, 2] = m[..., 3, 3] = x.real
+    m[..., 2, 3] = x.imag
+    m[..., 3, 2] = -x.imag
+    return m

@@ -201,13 +201,12 @@ def _worker_setup() -> None:
     _WORKER["ready"] = True
 
 
-def _temporaries(final: pathlib.Path):
-    return final.parent.glob(f".tmp-{final.name}-*")
-
-
-def _remove_temporaries(todo, out) -> None:
+def _remove_temporaries(out, todo) -> None:
+    """Removes the temporary folders of the tasks ``todo`` under ``out``:
+    left by a killed worker, a full disk or Ctrl-C."""
     for t in todo:
-        for stale in _temporaries(pathlib.Path(out) / t.key):
+        final = pathlib.Path(out) / t.key
+        for stale in final.parent.glob(f".tmp-{final.name}-*"):
             shutil.rmtree(stale, ignore_errors=True)
 
 
@@ -232,8 +231,7 @@ def run_task(task: Task, settings: Settings, redo_mismatched: bool = False) -> d
 
     t0 = time.time()
     final.parent.mkdir(parents=True, exist_ok=True)
-    for stale in _temporaries(final):
-        shutil.rmtree(stale, ignore_errors=True)  # left by a killed worker or a full disk
+    _remove_temporaries(settings.out, [task])  # an earlier attempt's (a retry after its worker died)
     tmp = final.parent / f".tmp-{final.name}-{uuid.uuid4().hex[:8]}"
     tmp.mkdir()
     try:
@@ -298,7 +296,7 @@ def run_job(all_tasks, settings: Settings, workers: int = 0, scheduler: str | No
                              f"tasks would share {pathlib.Path(settings.out) / t.key.split('/')[0]}; rename one")
     i, n = shard
     mine = list(unique.values())[i::n]
-    _remove_temporaries(mine, settings.out)  # no one else runs this shard's tasks
+    _remove_temporaries(settings.out, mine)  # no one else runs this shard's tasks
     todo, conflicts = [], []
     for t in mine:
         final, ident = pathlib.Path(settings.out) / t.key, identity(t, settings)
@@ -369,7 +367,7 @@ def _run_pool(todo, settings, workers, retries, bar, failed, redo_mismatched):
             for p in list(pool._processes.values()):
                 p.kill()
                 p.join()
-            _remove_temporaries(todo, settings.out)
+            _remove_temporaries(settings.out, todo)
             raise
         finally:
             pool.shutdown(cancel_futures=True)

@@ -7,36 +7,32 @@ the light, camera optics (QWP at θ' = 5θ, then a polarizer at 0°) facing the
 sphere. Next-event estimation reaches the light through the optics with the
 ``volpath`` integrator (null transmission on shadow rays).
 
-Conventions: a Stokes frame is (x, y, z) with z the propagation direction,
-y the rig's up (+y) and x = y × z, horizontal. Optics angles are measured in
-that frame as in paper Eq. 2. On a sheet facing the light, Mitsuba's
-``polarizer`` measures its angle the same way and its ``retarder`` with the
-opposite sign (both found by rendering, locked by tests); ``scene`` converts.
+Conventions: Stokes frames are ``geometry``'s camera frames, (x, y, z) with
+z the propagation direction, y the rig's up (+y) and x = y × z, horizontal.
+Optics angles are measured in them as in paper Eq. 2. On a sheet facing the
+light, Mitsuba's ``polarizer`` measures its angle the same way and its
+``retarder`` with the opposite sign (both found by rendering, locked by
+tests); ``scene`` converts.
 
 The "recording" is what the camera would see if the table were the truth,
 computed per pixel from the geometry with the core's C ABI and Mueller
-calculus, without Mitsuba's light transport.
+calculus, without Mitsuba's light transport. The command line
+(``python -m pbrdf_mitsuba.rig``, ``pbrdf-rig``) runs the rig as a job
+(``replica``) and lives in ``rig/__main__.py``.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import sys
 
 import numpy as np
 
-from . import polarimetry as pm
-from .core import Bsdf
-from .reference import normalize, rotator, stokes_basis
+from .. import geometry as geo
+from .. import polarimetry as pm
+from ..core import Bsdf
 
-UP = np.array([0.0, 1.0, 0.0])
 # The paper's 147 arm positions.
 PAPER_ANGLES = np.linspace(9.0, 173.0, 147)
-
-
-def _frame_x(d):
-    """x axis of the rig's Stokes frame for propagation directions d (3, n)."""
-    return normalize(np.cross(UP[:, None], d, axis=0))
 
 
 @dataclasses.dataclass
@@ -62,15 +58,23 @@ class Rig:
         return float(np.degrees(2 * np.arctan(1.08 * self.radius / self.camera_distance)))
 
     def light_position(self, alpha_deg: float) -> np.ndarray:
-        a = np.radians(alpha_deg)
-        return self.light_distance * np.array([np.sin(a), 0.0, np.cos(a)])
+        return self.light_distance * geo.arm_direction(alpha_deg)
+
+    def _sensor(self, **film) -> dict:
+        """The camera on +z looking at the sphere, y up (Mitsuba's perspective sensor)."""
+        import mitsuba as mi
+
+        return {"type": "perspective", "fov": self.fov,
+                "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0, self.camera_distance], target=[0, 0, 0],
+                                                           up=geo.UP.tolist()),
+                "film": {"type": "hdrfilm", "width": self.res, "height": self.res, **film}}
 
     # ---------------------------------------------------------------- scenes
     def _sheet(self, center, normal, bsdf):
         import mitsuba as mi
 
         d = -normal  # propagation direction through a sheet facing the light
-        x = _frame_x(d[:, None])[:, 0]
+        x = geo.camera_frame_x(d[:, None])[:, 0]
         y = np.cross(normal, x)
         m = np.eye(4)
         m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = x, y, normal, center
@@ -90,15 +94,11 @@ class Rig:
         import mitsuba as mi
 
         L = self.light_position(alpha_deg)
-        a = L / np.linalg.norm(L)
+        a = geo.arm_direction(alpha_deg)
         integ = {"type": "volpath", "max_depth": 2 + len(light_optics) + len(camera_optics)}
         d = {"type": "scene",
              "integrator": {"type": "stokes", "integrator": integ} if stokes else integ,
-             "sensor": {"type": "perspective", "fov": self.fov,
-                        "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0, self.camera_distance],
-                                                                    target=[0, 0, 0], up=UP.tolist()),
-                        "film": {"type": "hdrfilm", "width": self.res, "height": self.res,
-                                 "rfilter": {"type": "box"}},
+             "sensor": {**self._sensor(rfilter={"type": "box"}),
                         "sampler": {"type": "independent", "sample_count": spp}},
              "light": {"type": "point", "position": L.tolist(),
                        "intensity": {"type": "uniform", "value": self.light_intensity}},
@@ -118,15 +118,14 @@ class Rig:
 
     # ------------------------------------------------------------- geometry
     def pixel_geometry(self, alpha_deg: float, supersample: int = 4):
-        """Per pixel and sub-pixel sample: hit mask, position, normal, and the
-        directions to the camera and the light. Rays come from Mitsuba's own
-        camera model (sensor.sample_ray); the rest is computed here."""
+        """Per pixel and sub-pixel sample, what ``geometry.sphere_pixels``
+        gives (hit and lit masks, position, normal, directions to the camera
+        and the light, squared distance to the light) and the samples'
+        ``shape`` (res, res, s, s). Rays come from Mitsuba's own camera model
+        (sensor.sample_ray)."""
         import mitsuba as mi
 
-        sensor = mi.load_dict({"type": "perspective", "fov": self.fov,
-                               "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0, self.camera_distance],
-                                                                           target=[0, 0, 0], up=UP.tolist()),
-                               "film": {"type": "hdrfilm", "width": self.res, "height": self.res}})
+        sensor = mi.load_dict(self._sensor())
         s = supersample
         offs = (np.arange(s) + 0.5) / s
         j, i, v, u = np.meshgrid(np.arange(self.res), np.arange(self.res), offs, offs, indexing="ij")
@@ -136,55 +135,20 @@ class Rig:
             d = np.array(ray.d)
         else:
             d = np.stack([np.array(sensor.sample_ray(0, 0.5, p, [0.5, 0.5])[0].d) for p in pos.T], axis=1)
-        o = np.array([0.0, 0.0, self.camera_distance])[:, None]
-        # Closest approach first: |o| ≫ r makes the textbook quadratic cancel.
-        d = normalize(d.astype(np.float64))
-        t_c = -(o * d).sum(0)
-        p = o + t_c * d
-        h2 = self.radius ** 2 - (p * p).sum(0)
-        hit = h2 > 0
-        x = o + (t_c - np.sqrt(np.maximum(h2, 0))) * d
-        n = normalize(x)
-        L = self.light_position(alpha_deg)[:, None]
-        to_light = L - x
-        dist2 = np.einsum("in,in->n", to_light, to_light)
-        wi = to_light / np.sqrt(dist2)
-        wo = -d
-        lit = hit & (np.einsum("in,in->n", n, wi) > 0) & (np.einsum("in,in->n", n, wo) > 0)
-        return dict(shape=(self.res, self.res, s, s), hit=hit, lit=lit, x=x, n=n, to_camera=wo, to_light=wi,
-                    dist2=dist2)
+        geom = geo.sphere_pixels([0.0, 0.0, self.camera_distance], d, self.radius, self.light_position(alpha_deg))
+        return dict(shape=(self.res, self.res, s, s), **geom)
 
     def camera_mueller(self, geom, bsdf: Bsdf):
         """Per sample, the Mueller matrix (n, 4, 4) from the light's Stokes
         frame to the camera's, including cosθ and the inverse-square falloff."""
-        n, wo_w, wi_w = geom["n"], geom["to_camera"], geom["to_light"]
-        # Any tangent frame: the result is expressed on world bases below.
-        helper = np.where(np.abs(n[0:1]) < 0.9, np.array([[1.0], [0], [0]]), np.array([[0.0], [1], [0]]))
-        s = normalize(np.cross(helper, n, axis=0))
-        t = np.cross(n, s, axis=0)
-        to_local = lambda v: np.stack([np.einsum("in,in->n", s, v), np.einsum("in,in->n", t, v),
-                                       np.einsum("in,in->n", n, v)])
-        to_world = lambda v: s * v[0] + t * v[1] + n * v[2]
-        wi_l, wo_l = to_local(wo_w), to_local(wi_w)  # Mitsuba: si.wi toward the camera
-        m = bsdf.eval(wi_l, wo_l)[..., 0].astype(np.float64)  # radiance mode
-        m = np.nan_to_num(m)
-        d_in, d_out = -wi_w, wo_w
-        b_in, b_out = to_world(stokes_basis(-wo_l)), to_world(stokes_basis(wi_l))
-        r_in = rotator(d_in, _frame_x(d_in), b_in)  # light frame → BSDF input basis
-        r_out = rotator(d_out, b_out, _frame_x(d_out))  # BSDF output basis → camera frame
-        m = r_out @ m @ r_in
-        falloff = self.light_intensity / geom["dist2"]
-        return m * (falloff * geom["lit"])[:, None, None]
+        return geo.camera_mueller(geom, bsdf, self.light_intensity)
 
     def table_frames(self, geom):
         """Eq. 6: rotations C_in (light frame → the table's incident frame)
         and C_out (table's outgoing frame → camera frame), per sample."""
         a, b = geom["to_light"], geom["to_camera"]
-        diff = normalize(a - b)
-        x1 = normalize(np.cross(diff, a, axis=0))
-        x2 = normalize(np.cross(diff, b, axis=0))
-        d_in, d_out = -a, b
-        return rotator(d_in, _frame_x(d_in), x1), rotator(d_out, x2, _frame_x(d_out))
+        x = geo.table_frame_x(a, b)
+        return geo.rotator(-a, geo.camera_frame_x(-a), x), geo.rotator(b, x, geo.camera_frame_x(b))
 
 
 def average_pixels(values, shape):
@@ -208,7 +172,7 @@ def render_stokes(scene, seed: int = 0) -> np.ndarray:
     """(res, res, 4) camera Stokes image of a rig scene (stokes integrator)."""
     import mitsuba as mi
 
-    from . import render
+    from .. import render
 
     img = np.array(render(scene, seed=seed))
     first = 1 if mi.is_monochromatic else 3
@@ -289,7 +253,7 @@ def _write_exr(path, stack):
 def use_rig_variant() -> None:
     """Sets llvm_ad_mono_polarized, the rig's variant (with a clear error
     where libLLVM is missing)."""
-    from . import set_variant
+    from .. import set_variant
 
     set_variant("llvm_ad_mono_polarized")
 
@@ -334,7 +298,7 @@ def compare(arrays, alpha: float, band: float, mode: str) -> dict:
 def write_figures(prefix: str, arrays) -> list[str]:
     """Writes the image stack and the labelled figures of one light angle
     (file names ``prefix`` + suffix); returns the paths."""
-    from . import visualize
+    from .. import visualize
 
     m, inner = arrays["m"], arrays["inner"]
     files = {"_stack.exr": None, "_mueller.png": visualize.mueller_grid(m, inner),
@@ -346,157 +310,3 @@ def write_figures(prefix: str, arrays) -> list[str]:
         _write_exr(path, arrays["stack"]) if img is None else _write_png(path, img)
         out.append(path)
     return out
-
-
-def run(material, angles, band=550.0, mode="direct", out="out/rig", res=64, spp=256, k=36, plugin="pbrdf",
-        retardance=90.0, log=print):
-    """Acquires, reconstructs and writes the figures for each light angle
-    into ``out`` (one process, in order); returns the report rows. The
-    command line runs the same per-angle work as a resumable job
-    (``pbrdf_mitsuba.replica``)."""
-    import os
-    import time
-
-    use_rig_variant()
-    os.makedirs(out, exist_ok=True)
-    rig = Rig(str(material), plugin=plugin, res=res, band=band, retardance_light=retardance,
-              retardance_camera=retardance)
-    thetas = np.degrees(pm.retarder_angles(k))
-    report = []
-    for n, alpha in enumerate(angles):
-        t0 = time.time()
-        row, arrays = acquire_angle(rig, alpha, mode, thetas, spp)
-        write_figures(f"{out}/alpha{alpha:05.1f}_{band:.0f}nm", arrays)
-        row["seconds"] = time.time() - t0
-        report.append(row)
-        log(f"[{n + 1}/{len(angles)}] α = {alpha:g}°: {row['pixels']} fully lit pixels, images rel. RMSE "
-            f"{row['image_rel_rmse'] or float('nan'):.3%}, Mueller RMSE/M00 "
-            f"{row['mueller_rmse_over_m00'] or float('nan'):.4f} ({row['seconds']:.1f} s)", flush=True)
-    return report
-
-
-def table_bands(material) -> list[float]:
-    """The band centres (nm) of a table, as the core reads them."""
-    return Bsdf(material).band_centres  # reads the header and grids only
-
-
-def _shard(s: str) -> tuple[int, int]:
-    import argparse
-
-    try:
-        i, n = (int(v) for v in s.split("/"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected i/n (e.g. 0/8), got {s!r}") from None
-    if not (n >= 1 and 0 <= i < n):
-        raise argparse.ArgumentTypeError(f"shard {s}: needs 0 ≤ i < n")
-    return i, n
-
-
-def main(argv=None):
-    """``python -m pbrdf_mitsuba.rig [report OUT | options]``: the replica job, or its report."""
-    import os
-
-    from . import replica
-    from ._cli import Parser, float_list, positive_int
-    from ._cli import run as run_cli
-
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if argv[:1] == ["report"]:
-        rp = Parser(prog="python -m pbrdf_mitsuba.rig report",
-                    description="Rebuilds report.md and errors.svg of a replica's output folder from its manifests.")
-        rp.add_argument("out", help="the replica's output folder")
-        a = rp.parse_args(argv[1:])
-        if not os.path.isdir(a.out):
-            rp.error(f"{a.out}: no such folder")
-        return run_cli(rp.prog, lambda: print(replica.report(a.out)) or 0)
-
-    ap = Parser(prog="python -m pbrdf_mitsuba.rig", description=__doc__.split("\n\n")[0] + " Runs the "
-                "acquisition as a resumable job of one task per (material, band, light angle, mode); "
-                "'report OUT' rebuilds the report from the manifests.")
-    ap.add_argument("--material", required=True, nargs="+", help="one or more .pbsdf tables")
-    ap.add_argument("--angles", default="paper",
-                    help="light arm longitudes in degrees, comma-separated, each strictly between 0 (the camera) "
-                         "and 180; 'paper': the paper's 147 positions, 9 to 173")
-    ap.add_argument("--band", "--bands", dest="band", default="550",
-                    help="band centre(s) in nm, comma-separated, each one of the table's bands; or 'all'")
-    ap.add_argument("--mode", choices=["direct", "physical"], default="direct",
-                    help="direct: 4 illumination states and the stokes integrator; physical: K retarder "
-                         "settings and least squares (paper Eq. 4)")
-    ap.add_argument("--out", default="out/rig", help="output folder: <material>/<band>nm/<mode>/alpha<angle>/ per task, "
-                    "report.md and errors.svg")
-    ap.add_argument("--res", type=positive_int, default=64, help="image width and height in pixels")
-    ap.add_argument("--spp", type=positive_int, default=256, help="samples per pixel")
-    ap.add_argument("--k", type=positive_int, default=36,
-                    help="retarder settings in physical mode (at least 16: M has 16 entries)")
-    ap.add_argument("--plugin", choices=["pbrdf", "measured_polarized"], default="pbrdf",
-                    help="the BSDF plugin rendering the material")
-    ap.add_argument("--retardance", type=float_list(0, 180, "--retardance"), default=[90.0],
-                    help="QWP retardance in degrees, one value or one per band (achromatic plates deviate)")
-    ap.add_argument("--workers", type=positive_int, default=1,
-                    help="local worker processes (this process only supervises them, so that one Ctrl-C stops "
-                         "the job at once)")
-    ap.add_argument("--scheduler", default=None, help="a Dask scheduler's address (e.g. tcp://host:8786): run there")
-    ap.add_argument("--shard", type=_shard, default=(0, 1), metavar="I/N",
-                    help="run only tasks I, I+N, I+2N, … (a job array's element I of N; no engine needed)")
-    ap.add_argument("--redo-mismatched", action="store_true",
-                    help="replace task folders that hold other settings, another table or files the job did not "
-                         "write (refused otherwise)")
-    a = ap.parse_args(argv)
-    for mat in a.material:
-        if not os.path.isfile(mat):
-            ap.error(f"{mat}: no such file")
-    if a.mode == "physical" and a.k < 16:
-        ap.error(f"--k {a.k}: physical mode needs at least 16 retarder settings to determine the 16 Mueller entries")
-    if a.angles.strip() == "paper":
-        angles = [float(x) for x in PAPER_ANGLES]
-    else:
-        try:
-            angles = float_list(0, 180, "--angles")(a.angles)
-        except Exception as e:  # noqa: BLE001 (argparse's type error, reported as one line)
-            ap.error(str(e))
-
-    def body():
-        bands = {}
-        for mat in a.material:
-            have = table_bands(mat)
-            if a.band.strip() == "all":
-                bands[mat] = have
-                continue
-            try:
-                want = [float(b) for b in a.band.split(",")]
-            except ValueError:
-                ap.error(f"--band {a.band}: expected numbers in nm or 'all'")
-            missing = [b for b in want if not any(abs(b - h) < 1e-3 for h in have)]
-            if missing:
-                ap.error(f"--band {missing[0]:g}: not one of the table's bands ({', '.join(f'{h:g}' for h in have)} nm); "
-                         "the rig renders the table's bands, it does not extrapolate")
-            bands[mat] = want
-        all_bands = sorted({b for bs in bands.values() for b in bs})
-        ret = a.retardance
-        if len(ret) not in (1, len(all_bands)):
-            ap.error("--retardance needs one value or one per band")
-        retardance = dict(zip(all_bands, ret * len(all_bands) if len(ret) == 1 else ret))
-        if a.mode == "physical":
-            for r in sorted(set(retardance.values())):
-                try:
-                    physical_design(np.degrees(pm.retarder_angles(a.k)), (r, r))
-                except ValueError as e:
-                    ap.error(f"--k {a.k}, --retardance {r:g}: {e}")
-        settings = replica.Settings(out=a.out, res=a.res, spp=a.spp, k=a.k, plugin=a.plugin, retardance=retardance)
-        todo = replica.tasks(a.material, bands.get, angles, a.mode)
-        replica.run_job(todo, settings, workers=a.workers, scheduler=a.scheduler, shard=a.shard,
-                        redo_mismatched=a.redo_mismatched)
-        print(f"{replica.report(a.out)}: {len(todo)} tasks"
-              + (f" (shard {a.shard[0]}/{a.shard[1]})" if a.shard != (0, 1) else ""), flush=True)
-        return 0
-
-    try:
-        return run_cli(ap.prog, body)
-    except KeyboardInterrupt:
-        print(f"\n{ap.prog}: interrupted: complete tasks are kept, no partial one; run again to resume",
-              file=sys.stderr)
-        return 130
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,0 +1,137 @@
+"""``python -m pbrdf_mitsuba.rig`` (``pbrdf-rig``): the capture rig replica
+as a resumable job of one task per (material, band, light angle, mode).
+
+    run --material TABLE... [--angles ...] [--band ...] [--mode ...]   render, reconstruct, compare, report
+    report OUT                                                          rebuild report.md and errors.svg
+
+Every subcommand answers a bad argument with one line and exit status 2."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import numpy as np
+
+from .. import polarimetry as pm
+from .. import replica
+from .._cli import Parser, command_name, float_list, positive_int, run
+from . import PAPER_ANGLES, physical_design
+
+
+def _shard(s: str) -> tuple[int, int]:
+    try:
+        i, n = (int(v) for v in s.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected i/n (e.g. 0/8), got {s!r}") from None
+    if not (n >= 1 and 0 <= i < n):
+        raise argparse.ArgumentTypeError(f"shard {s}: needs 0 ≤ i < n")
+    return i, n
+
+
+def main(argv=None) -> int:
+    ap = Parser(prog=command_name("pbrdf_mitsuba.rig"), description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="command", required=True, parser_class=Parser)
+    r = sub.add_parser("run", help="run the job: render, reconstruct, compare with the recording, report",
+                       description="Renders the rig for each (material, band, light angle), reconstructs the "
+                       "Mueller images, compares them with the recording and writes the report; complete tasks "
+                       "are skipped.")
+    r.add_argument("--material", required=True, nargs="+", help="one or more .pbsdf tables")
+    r.add_argument("--angles", default="paper",
+                   help="light arm longitudes in degrees, comma-separated, each strictly between 0 (the camera) "
+                        "and 180; 'paper': the paper's 147 positions, 9 to 173")
+    r.add_argument("--band", "--bands", dest="band", default="550",
+                   help="band centre(s) in nm, comma-separated, each one of the table's bands; or 'all'")
+    r.add_argument("--mode", choices=["direct", "physical"], default="direct",
+                   help="direct: 4 illumination states and the stokes integrator; physical: K retarder "
+                        "settings and least squares (paper Eq. 4)")
+    r.add_argument("--out", default="out/rig", help="output folder: <material>/<band>nm/<mode>/alpha<angle>/ per "
+                   "task, report.md and errors.svg")
+    r.add_argument("--res", type=positive_int, default=64, help="image width and height in pixels")
+    r.add_argument("--spp", type=positive_int, default=256, help="samples per pixel")
+    r.add_argument("--k", type=positive_int, default=36,
+                   help="retarder settings in physical mode (at least 16: M has 16 entries)")
+    r.add_argument("--plugin", choices=["pbrdf", "measured_polarized"], default="pbrdf",
+                   help="the BSDF plugin rendering the material")
+    r.add_argument("--retardance", type=float_list(0, 180, "--retardance"), default=[90.0],
+                   help="QWP retardance in degrees, one value or one per band (achromatic plates deviate)")
+    r.add_argument("--workers", type=positive_int, default=1,
+                   help="local worker processes (this process only supervises them, so that one Ctrl-C stops "
+                        "the job at once)")
+    r.add_argument("--scheduler", default=None, help="a Dask scheduler's address (e.g. tcp://host:8786): run there")
+    r.add_argument("--shard", type=_shard, default=(0, 1), metavar="I/N",
+                   help="run only tasks I, I+N, I+2N, … (a job array's element I of N; no engine needed)")
+    r.add_argument("--redo-mismatched", action="store_true",
+                   help="replace task folders that hold other settings, another table or files the job did not "
+                        "write (refused otherwise)")
+    rp = sub.add_parser("report", help="rebuild report.md and errors.svg from the manifests",
+                        description="Rebuilds report.md and errors.svg of a replica's output folder from its "
+                        "manifests.")
+    rp.add_argument("out", help="the replica's output folder")
+    a = ap.parse_args(argv)
+    prog = f"{ap.prog} {a.command}"
+    if a.command == "report":
+        if not os.path.isdir(a.out):
+            rp.error(f"{a.out}: no such folder")
+        return run(prog, lambda: print(replica.report(a.out)) or 0)
+    try:
+        return run(prog, lambda: _run(a, r))
+    except KeyboardInterrupt:
+        print(f"\n{prog}: interrupted: complete tasks are kept, no partial one; run again to resume", file=sys.stderr)
+        return 130
+
+
+def _run(a, r) -> int:
+    """The ``run`` subcommand: arguments checked against the tables before anything renders."""
+    from ..core import Bsdf
+
+    for mat in a.material:
+        if not os.path.isfile(mat):
+            r.error(f"{mat}: no such file")
+    if a.mode == "physical" and a.k < 16:
+        r.error(f"--k {a.k}: physical mode needs at least 16 retarder settings to determine the 16 Mueller entries")
+    if a.angles.strip() == "paper":
+        angles = [float(x) for x in PAPER_ANGLES]
+    else:
+        try:
+            angles = float_list(0, 180, "--angles")(a.angles)
+        except argparse.ArgumentTypeError as e:
+            r.error(str(e))
+    bands = {}
+    for mat in a.material:
+        have = Bsdf(mat).band_centres  # reads the header and grids only
+        if a.band.strip() == "all":
+            bands[mat] = have
+            continue
+        try:
+            want = [float(b) for b in a.band.split(",")]
+        except ValueError:
+            r.error(f"--band {a.band}: expected numbers in nm or 'all'")
+        missing = [b for b in want if not any(abs(b - h) < 1e-3 for h in have)]
+        if missing:
+            r.error(f"--band {missing[0]:g}: not one of the table's bands ({', '.join(f'{h:g}' for h in have)} nm); "
+                    "the rig renders the table's bands, it does not extrapolate")
+        bands[mat] = want
+    all_bands = sorted({b for bs in bands.values() for b in bs})
+    ret = a.retardance
+    if len(ret) not in (1, len(all_bands)):
+        r.error("--retardance needs one value or one per band")
+    retardance = dict(zip(all_bands, ret * len(all_bands) if len(ret) == 1 else ret))
+    if a.mode == "physical":
+        for d in sorted(set(retardance.values())):
+            try:
+                physical_design(np.degrees(pm.retarder_angles(a.k)), (d, d))
+            except ValueError as e:
+                r.error(f"--k {a.k}, --retardance {d:g}: {e}")
+    settings = replica.Settings(out=a.out, res=a.res, spp=a.spp, k=a.k, plugin=a.plugin, retardance=retardance)
+    todo = replica.tasks(a.material, bands.get, angles, a.mode)
+    replica.run_job(todo, settings, workers=a.workers, scheduler=a.scheduler, shard=a.shard,
+                    redo_mismatched=a.redo_mismatched)
+    print(f"{replica.report(a.out)}: {len(todo)} tasks"
+          + (f" (shard {a.shard[0]}/{a.shard[1]})" if a.shard != (0, 1) else ""), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

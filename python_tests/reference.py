@@ -1,0 +1,159 @@
+"""An independent float64 numpy implementation of the lookup
+(docs/ARCHITECTURE.md), written from the conventions, not from the Rust
+core nor from the package's geometry: the ground truth that the tests hold
+both plugins (and the built-in) to where they disagree, the reference for
+grid-less files, and the benchmarks' accuracy yardstick (bench/ puts this
+folder on its path). Also the random queries they share. It lives with the
+tests, out of the package, so that no product code can come to depend on
+it."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pbrdf_mitsuba import tensor_file
+
+
+def normalize(v):
+    return v / np.linalg.norm(v, axis=0)
+
+
+def cross(a, b):
+    return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def dot(a, b):
+    return (a * b).sum(0)
+
+
+def rotate_z(v, angle):
+    c, s = np.cos(angle), np.sin(angle)
+    return np.stack([c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]])
+
+
+def stokes_basis(w):
+    """Mitsuba's implicit Stokes basis: Duff et al.'s first tangent."""
+    sign = np.where(w[2] >= 0, 1.0, -1.0)
+    a = -1.0 / (sign + w[2])
+    b = w[0] * w[1] * a
+    return np.stack([1 + sign * w[0] ** 2 * a, sign * b, -sign * w[0]])
+
+
+def rotator(fwd, cur, tgt):
+    """Mueller rotation taking Stokes basis `cur` to `tgt` about `fwd`: (n, 4, 4)."""
+    theta = np.arctan2(dot(fwd, cross(cur, tgt)), dot(cur, tgt))
+    c, s = np.cos(2 * theta), np.sin(2 * theta)
+    r = np.zeros(theta.shape + (4, 4))
+    r[:, 0, 0] = r[:, 3, 3] = 1
+    r[:, 1, 1] = r[:, 2, 2] = c
+    r[:, 1, 2], r[:, 2, 1] = s, -s
+    return r
+
+
+class Table:
+    def __init__(self, path, implicit_grids: bool = False):
+        f = tensor_file.read(path)
+        self.m = f["M"].astype(np.float64)
+        if implicit_grids or f["phi_d"].size == 0:
+            self.grids = [g.astype(np.float64) for g in tensor_file.kaist_grids(*self.m.shape[:3])]
+        else:
+            self.grids = [f[k].astype(np.float64).ravel() for k in ("phi_d", "theta_d", "theta_h")]
+        self.grids.append(f["wvls"].astype(np.float64))
+
+    def interpolate(self, coords):
+        """Multilinear interpolation with clamping; coords: 4 arrays (φd, θd, θh, λ)."""
+        idx, wts = [], []
+        for g, x in zip(self.grids, coords):
+            i = np.clip(np.searchsorted(g, x, side="left") - 1, 0, len(g) - 2)
+            t = np.clip((x - g[i]) / (g[i + 1] - g[i]), 0, 1)
+            idx.append(i)
+            wts.append(t)
+        out = 0
+        for corner in range(16):
+            bits = [(corner >> k) & 1 for k in range(4)]
+            w = np.prod([t if b else 1 - t for t, b in zip(wts, bits)], axis=0)
+            v = self.m[tuple(i + b for i, b in zip(idx, bits))]
+            out = out + w[:, None, None] * v
+        nan = np.isnan(out[:, 0, 0])
+        out = np.nan_to_num(out)
+        out[nan] = 0
+        out[:, 0, 0] = np.maximum(out[:, 0, 0], 0)
+        return out
+
+    @staticmethod
+    def coords(a, b):
+        """Rusinkiewicz (φd, θd, θh) of light arriving along −a, leaving along b,
+        both rotated so that b has azimuth 0, and the halfway vector."""
+        h = normalize(a + b)
+        n = np.array([0.0, 0.0, 1.0])[:, None]
+        bb = normalize(cross(n, h))
+        t = normalize(cross(bb, h))
+        theta_d = np.arccos(np.clip(dot(h, a), -1, 1))
+        theta_h = np.arccos(np.clip(h[2], -1, 1))
+        ip = normalize(a - dot(a, h) * h)
+        phi_d = np.arctan2(dot(bb, ip), dot(t, ip))
+        return phi_d, theta_d, theta_h
+
+    def cell_nodes(self, wi, wo):
+        """The table's nodes (all bands) at the 8 corners of the cell of each
+        radiance-mode query: (n, 8·bands, 4, 4)."""
+        phi = np.mod(np.arctan2(wi[1], wi[0]), 2 * np.pi)
+        coords = self.coords(rotate_z(wo, -phi), rotate_z(wi, -phi))
+        idx = [np.clip(np.searchsorted(g, x, side="left") - 1, 0, len(g) - 2) for g, x in zip(self.grids, coords)]
+        nodes = [self.m[idx[0] + (c >> 2 & 1), idx[1] + (c >> 1 & 1), idx[2] + (c & 1)] for c in range(8)]
+        return np.concatenate(nodes, axis=1)
+
+    def eval(self, wi, wo, wavelengths, importance=False):
+        """BSDF·cosθo as (n, 4 wavelengths, 4, 4) for unit wi, wo of shape (3, n)."""
+        wo_hat, wi_hat = (wi, wo) if importance else (wo, wi)
+        phi = np.mod(np.arctan2(wi_hat[1], wi_hat[0]), 2 * np.pi)
+        a, b = rotate_z(wo_hat, -phi), rotate_z(wi_hat, -phi)
+        phi_d, theta_d, theta_h = self.coords(a, b)
+        # Table frames (paper §4): vertical axis in the plane of a and b.
+        z1 = -a
+        x1 = cross(normalize(cross(normalize(cross(a - b, z1)), z1)), z1)
+        z2 = b
+        x2 = cross(normalize(cross(normalize(cross(b - a, z2)), z2)), z2)
+        x1, x2 = rotate_z(x1, phi), rotate_z(x2, phi)
+        r_in = rotator(-wo_hat, x1, stokes_basis(-wo_hat))
+        r_out = rotator(wi_hat, x2, stokes_basis(wi_hat))
+        out = []
+        for k in range(wavelengths.shape[0]):
+            m = self.interpolate([phi_d, theta_d, theta_h, wavelengths[k]])
+            m = r_out @ m @ np.transpose(r_in, (0, 2, 1))
+            out.append(m * wo[2][:, None, None])
+        valid = (wi[2] > 0) & (wo[2] > 0)
+        return np.stack(out, axis=1) * valid[:, None, None, None]
+
+
+def proxy_pdf(wi, wo, alpha, normalize_inputs=True):
+    """The sampling proxy's density in float64."""
+    if normalize_inputs:
+        wi, wo = normalize(wi), normalize(wo)
+    h = normalize(wi + wo)
+    a2 = alpha * alpha
+    k = (h[0] ** 2 + h[1] ** 2) / a2 + h[2] ** 2
+    d = 1 / (np.pi * a2 * k * k)
+    g1 = 2 / (1 + np.sqrt(1 + a2 * (wi[0] ** 2 + wi[1] ** 2) / wi[2] ** 2))
+    ggx = d * g1 * np.abs(dot(wi, h)) / wi[2] / (4 * dot(wo, h))
+    return np.where((wi[2] > 0) & (wo[2] > 0), 0.1 * wo[2] / np.pi + 0.9 * ggx, 0.0)
+
+
+def random_queries(n: int, seed: int):
+    """Random direction pairs over the upper hemisphere (a fifth of them near
+    the mirror direction, where specular tables peak) and random wavelengths
+    covering the bands and beyond (clamping)."""
+    rng = np.random.default_rng(seed)
+
+    def hemi(k):
+        v = rng.normal(size=(3, k))
+        v[2] = np.abs(v[2]) + 1e-3
+        return v / np.linalg.norm(v, axis=0)
+
+    wi, wo = hemi(n), hemi(n)
+    k = n // 5
+    mirror = np.stack([-wi[0, :k], -wi[1, :k], wi[2, :k]]) + 0.05 * rng.normal(size=(3, k))
+    mirror[2] = np.abs(mirror[2]) + 1e-3
+    wo[:, :k] = mirror / np.linalg.norm(mirror, axis=0)
+    wl = rng.uniform(400, 700, size=(4, n))
+    return wi, wo, wl, rng.uniform(size=n), rng.uniform(size=(2, n))
