@@ -9,14 +9,8 @@ import pytest
 
 import mitsuba as mi
 import pbrdf_mitsuba  # noqa: F401  (registers the plugin, points Dr.Jit at libLLVM 19)
-import pbrdf_mitsuba.reference
-import reference
 import synthetic
 from pbrdf_mitsuba.table import explicit_grids
-
-# Until test_workbench.py imports random_queries from this folder's
-# reference.py: the package's transitional reference module lacks it.
-pbrdf_mitsuba.reference.random_queries = reference.random_queries
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 SPECTRALON = ROOT / "scenes" / "data" / "spectralon_lowres.pbsdf"

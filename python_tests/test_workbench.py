@@ -13,8 +13,8 @@ import pytest
 
 from conftest import SPECTRALON, require_variant
 from pbrdf_mitsuba import table as T
-from pbrdf_mitsuba import tensor_file
-from pbrdf_mitsuba.reference import random_queries
+from pbrdf_mitsuba import geometry, tensor_file
+from reference import random_queries
 from pbrdf_mitsuba.table import models
 
 G = np.diag([1.0, -1, -1, -1])
@@ -322,9 +322,9 @@ def test_explicit_grids_make_the_builtin_read_a_gridless_file_right(tmp_path):
 
 def _mitsuba_bases(m, a, b):
     """Table-frame matrices onto Mitsuba's bases, with the cosine (what eval returns)."""
-    from pbrdf_mitsuba.reference import rotator, stokes_basis
+    from reference import rotator, stokes_basis
 
-    x1, x2 = models.table_frames(a, b)
+    x1 = x2 = geometry.table_frame_x(a, b)
     r_in, r_out = rotator(-a, x1, stokes_basis(-a)), rotator(b, x2, stokes_basis(b))
     return r_out @ m @ np.transpose(r_in, (0, 2, 1)) * a[2][:, None, None]
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..geometry import rusinkiewicz_directions
 from . import models
 
 
@@ -102,7 +103,7 @@ def fit_band(model: str, t, band_index: int, fixed: dict | None = None, conducto
     free = [n for n in names if n not in fixed]
     lo, hi = np.array([box[n][0] for n in free]), np.array([box[n][1] for n in free])
     phi_d, theta_d, theta_h = models.grid_nodes(t.grids)
-    a, b = models.node_directions(phi_d, theta_d, theta_h)
+    a, b = rusinkiewicz_directions(phi_d, theta_d, theta_h)
     meas = t.m[..., band_index, :, :].reshape(-1, 4, 4).astype(np.float64)
     # Each bin weighs the solid angle of direction pairs it stands for
     # (dωi·dωo ∝ sinθh·sinθd·cosθd·dθh·dθd·dφd, with the node's cell widths),

@@ -8,25 +8,16 @@ from __future__ import annotations
 
 import numpy as np
 
+from .. import geometry as geo
 from ..core import Bsdf
-from ..rig import Rig
 
 
 def sphere_geometry(res: int, light_deg: float) -> dict:
-    """Per pixel centre: the sphere's normal, the directions to the camera
-    and to the light, and which pixels are lit and seen."""
-    c = (np.arange(res) + 0.5) / res * 2 - 1
-    x, y = np.meshgrid(c, -c)  # image rows top to bottom: y from +1 to −1
-    r2 = x * x + y * y
-    hit = r2 < 1
-    n = np.stack([x, y, np.sqrt(np.maximum(1 - r2, 0))]).reshape(3, -1)
-    a = np.radians(light_deg)
-    to_light = np.repeat(np.array([[np.sin(a)], [0.0], [np.cos(a)]]), n.shape[1], 1)
-    to_camera = np.repeat(np.array([[0.0], [0.0], [1.0]]), n.shape[1], 1)
-    lit = hit.ravel() & ((n * to_light).sum(0) > 0) & (n[2] > 0)
-    n = np.where(hit.ravel(), n, np.array([[0.0], [0.0], [1.0]]))
-    return {"res": res, "hit": hit, "lit": lit.reshape(res, res), "n": n, "to_camera": to_camera,
-            "to_light": to_light, "dist2": np.ones(n.shape[1])}
+    """Per pixel centre, what ``geometry.sphere_pixels`` gives (the sphere's
+    normal, the directions to the camera and to the light, which pixels are
+    hit and lit), with ``hit`` and ``lit`` as (res, res) images."""
+    g = geo.sphere_pixels(*geo.orthographic_rays(res), 1.0, geo.arm_direction(light_deg), distant=True)
+    return {**g, "res": res, "hit": g["hit"].reshape(res, res), "lit": g["lit"].reshape(res, res)}
 
 
 def sphere_mueller(path, res: int, light_deg: float, band: float) -> tuple[np.ndarray, dict]:
@@ -34,10 +25,8 @@ def sphere_mueller(path, res: int, light_deg: float, band: float) -> tuple[np.nd
     frame to the camera's (BSDF·cosθ, unit irradiance), and its geometry
     (with the core's warnings, e.g. a band outside the table's)."""
     g = sphere_geometry(res, light_deg)
-    rig = Rig(material=str(path), light_intensity=1.0)
-    geom = {**g, "lit": g["lit"].ravel()}
     bsdf = Bsdf(path, wavelength=band)
-    m = rig.camera_mueller(geom, bsdf)
+    m = geo.camera_mueller({**g, "lit": g["lit"].ravel()}, bsdf)
     return m.reshape(res, res, 4, 4), {**g, "warnings": bsdf.warnings}
 
 

@@ -26,34 +26,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..reference import cross, dot, normalize, rotator, stokes_basis
-from ..synthetic import fresnel_amplitudes, fresnel_mueller
+from ..geometry import cross, dot, normalize, rotator, rusinkiewicz_directions, stokes_basis, table_frame_x
+from ..polarimetry import fresnel_amplitudes, fresnel_mueller
 
 N = np.array([0.0, 0.0, 1.0])[:, None]
-
-
-def node_directions(phi_d, theta_d, theta_h):
-    """Directions (a toward the light, b toward the viewer), each (3, n),
-    of Rusinkiewicz angles with φh = 0 (the inverse of the lookup's
-    coordinates: h = (sin θh, 0, cos θh), b̂ = n × h, t = b̂ × h)."""
-    phi_d, theta_d, theta_h = (np.asarray(x, np.float64).ravel() for x in (phi_d, theta_d, theta_h))
-    h = np.stack([np.sin(theta_h), 0 * theta_h, np.cos(theta_h)])
-    bb = np.stack([0 * theta_h, np.ones_like(theta_h), 0 * theta_h])
-    t = cross(bb, h)
-    a = np.cos(theta_d) * h + np.sin(theta_d) * (np.cos(phi_d) * t + np.sin(phi_d) * bb)
-    b = 2 * dot(a, h) * h - a
-    return a, b
-
-
-def table_frames(a, b):
-    """x axes of the table's incident (propagating along −a) and outgoing
-    (along b) Stokes frames; where a = b any frame is right (isotropy)."""
-    d = a - b
-    deg = np.linalg.norm(d, axis=0) < 1e-9
-    d = np.where(deg, np.array([[1.0], [0.0], [0.0]]) - a * a[0], d)
-    x1 = cross(normalize(cross(normalize(cross(d, -a)), -a)), -a)
-    x2 = cross(normalize(cross(normalize(cross(-d, b)), b)), b)
-    return x1, x2
 
 
 def grid_nodes(grids):
@@ -115,7 +91,7 @@ def baek2018(a, b, ks, alpha, n, rho_d=0.0):
     col = np.stack([to0, to1, 0 * to0, 0 * to0], -1)
     row = np.stack([ti0, ti1, 0 * ti0, 0 * ti0], -1)
     d[:] = col[:, :, None] * row[:, None, :]
-    x1, x2 = table_frames(a, b)
+    x1 = x2 = table_frame_x(a, b)
     s_in, s_out = _s_axis(a, x1), _s_axis(b, x2)
     d = rotator(b, s_out, x2) @ d @ np.transpose(rotator(-a, s_in, x1), (0, 2, 1))
     m = m + (rho_d / np.pi) * d
@@ -177,7 +153,7 @@ def check_parameters(model: str, params: dict, where: str, conductor: bool | Non
 def tabulate_analytic(model: str, grids, params_per_band) -> np.ndarray:
     """The model at every node: (φd, θd, θh, bands, 4, 4) float64."""
     fn, _ = MODELS[model]
-    a, b = node_directions(*grid_nodes(grids))
+    a, b = rusinkiewicz_directions(*grid_nodes(grids))
     shape = tuple(len(g) for g in grids[:3])
     return np.stack([fn(a, b, **p).reshape(shape + (4, 4)) for p in params_per_band], axis=3)
 
@@ -208,8 +184,8 @@ def tabulate_mitsuba(bsdf_dict: dict, grids, bands, progress=None) -> np.ndarray
     """A Mitsuba polarized BSDF at every node and band, converted from
     Mitsuba's Stokes bases to the table frames and divided by the cosine:
     (φd, θd, θh, bands, 4, 4) float64; zero below the horizon."""
-    a, b = node_directions(*grid_nodes(grids))
-    x1, x2 = table_frames(a, b)
+    a, b = rusinkiewicz_directions(*grid_nodes(grids))
+    x1 = x2 = table_frame_x(a, b)
     r_in = rotator(-a, x1, stokes_basis(-a))  # table frame → Mitsuba's incident basis
     r_out = rotator(b, x2, stokes_basis(b))
     up = (a[2] > 1e-6) & (b[2] > 1e-6)
