@@ -373,35 +373,43 @@ private:
         }
     }
 
-    /// bsdf.rs `eval_unit`: the mean over approach directions where the frame
-    /// is degenerate (a loop that runs once for every other lane).
+    /// bsdf.rs `eval_unit`. Ordinary lanes are straight-line code, so AD
+    /// flows through them; where the frame is degenerate (h = n or a = b, a
+    /// set of measure zero, where no gradient is defined) the value is the
+    /// mean over approach directions, a loop over those lanes alone on
+    /// detached directions (AD through a symbolic loop would lose every lane's
+    /// gradient).
     Mats eval_unit(const Vector3d &wi, const Vector3d &wo, const Wavelength &wl, bool radiance,
                    Mask active) const {
         Vector3d a = radiance ? wo : wi, b = radiance ? wi : wo;
         Frame f0 = frame(a, b, Float64(0.0), Float64(1.0));
+        Mats value = matrices(a, b, f0, wl, active);
+        Mask degenerate = active && Mask(f0.degenerate);
         uint32_t k = m_degenerate_samples;
-        UInt32 count = dr::select(Mask(f0.degenerate), k, 1u);
+        Vector3d da = dr::detach(a), db = dr::detach(b);
+        Wavelength dwl = dr::detach(wl);
         using Acc = dr::Array<dr::Array<Float64, 16>, Channels>;
         auto [j, acc] = dr::while_loop(
             dr::make_tuple(UInt32(0), dr::zeros<Acc>()),
-            [&](UInt32 &j, Acc &) { return active && j < count; },
+            [&](UInt32 &j, Acc &) { return degenerate && j < k; },
             [&](UInt32 &j, Acc &acc) {
                 Float64 psi = 2.0 * dr::Pi<double> * Float64(j) / (double) k;
                 auto [sp, cp] = dr::sincos(psi);
-                Frame f = frame(a, b, sp, cp);
-                Mats m = matrices(a, b, f, wl, active);
-                Float64 scale = dr::select(f0.degenerate, 1.0 / (double) k, 1.0);
+                Mats m = matrices(da, db, frame(da, db, sp, cp), dwl, degenerate);
                 for (size_t ch = 0; ch < Channels; ++ch)
                     for (size_t e = 0; e < 16; ++e)
-                        acc[ch][e] += Float64(m[ch][e]) * scale;
+                        acc[ch][e] += Float64(m[ch][e]) * (1.0 / (double) k);
                 j += 1u;
             },
-            "pbrdf::eval");
+            "pbrdf::degenerate_mean");
+        for (size_t ch = 0; ch < Channels; ++ch)
+            for (size_t e = 0; e < 16; ++e)
+                value[ch][e] = dr::select(degenerate, Float(acc[ch][e]), value[ch][e]);
         Float cos_o = Float(wo.z());
         Mats out;
         for (size_t ch = 0; ch < Channels; ++ch)
             for (size_t e = 0; e < 16; ++e)
-                out[ch][e] = dr::select(active, Float(acc[ch][e]) * cos_o, 0.f);
+                out[ch][e] = dr::select(active, value[ch][e] * cos_o, 0.f);
         return out;
     }
 
