@@ -64,11 +64,16 @@ class FillReport(ctypes.Structure):
                 ("residual", ctypes.c_double)]
 
 
+class DesignInfo(ctypes.Structure):
+    _fields_ = [("settings", ctypes.c_size_t), ("rank", ctypes.c_size_t), ("condition", ctypes.c_double),
+                ("singular_values", ctypes.c_double * 16)]
+
+
 #: Every struct passed across the C ABI, by its name in include/pbrdf.h
 #: (python_tests/test_abi.py checks them against the compiled header).
 STRUCTS = {"PbrdfOptions": _Options, "PbrdfInfo": _Info, "PbrdfBatch": _Batch, "PbrdfAxis": _Axis,
            "PbrdfTableView": _TableView, "PbrdfTabulatedView": _TabulatedView, "PbrdfFillShape": FillShape,
-           "PbrdfFillReport": FillReport}
+           "PbrdfFillReport": FillReport, "PbrdfDesignInfo": DesignInfo}
 
 SPACINGS = ("uniform", "square", "irregular")
 SAMPLINGS = ("proxy", "tabulated")
@@ -115,8 +120,14 @@ def library():
         lib.pbrdf_eval_batch.argtypes = [ctypes.c_void_p, ctypes.POINTER(_Batch), ctypes.c_uint32, _FP]
         lib.pbrdf_pdf_batch.argtypes = [ctypes.c_void_p, ctypes.POINTER(_Batch), _FP]
         lib.pbrdf_sample_batch.argtypes = [ctypes.c_void_p, ctypes.POINTER(_Batch), ctypes.c_uint32, _FP, _FP, _FP]
-        # The tools interface: the workbench's array calls.
-        u8, d, n = ctypes.POINTER(ctypes.c_uint8), ctypes.c_double, ctypes.c_size_t
+        # The tools interface: the rig's solvers and the workbench's array calls.
+        u8, d, n, p = ctypes.POINTER(ctypes.c_uint8), ctypes.c_double, ctypes.c_size_t, ctypes.c_void_p
+        pd = ctypes.POINTER(d)
+        lib.pbrdf_design_new.argtypes = [pd, n, d, d, d, d, ctypes.POINTER(p)]
+        lib.pbrdf_design_info.argtypes = [p, ctypes.POINTER(DesignInfo)]
+        lib.pbrdf_design_solve.argtypes = [p, n, _FP, _FP]
+        lib.pbrdf_design_free.argtypes = [p]
+        lib.pbrdf_azzam_solve.argtypes = [pd, n, d, d, d, n, _FP, _FP]
         lib.pbrdf_mueller_validate.argtypes = [_FP, n, d, u8, _FP]
         lib.pbrdf_mueller_repair.argtypes = [_FP, n, d, _FP, u8]
         lib.pbrdf_table_fill.argtypes = [_FP, ctypes.POINTER(FillShape), d, n, ctypes.POINTER(FillReport)]

@@ -11,25 +11,8 @@ import warnings
 
 import numpy as np
 
-from .core import check, library
-
-
-class _DesignInfo(ctypes.Structure):
-    _fields_ = [("settings", ctypes.c_size_t), ("rank", ctypes.c_size_t), ("condition", ctypes.c_double),
-                ("singular_values", ctypes.c_double * 16)]
-
-
-def _core():
-    lib = library()
-    if not getattr(lib, "_pbrdf_rig_bound", False):
-        P, D, F = ctypes.c_void_p, ctypes.c_double, ctypes.POINTER(ctypes.c_float)
-        lib.pbrdf_design_new.argtypes = [ctypes.POINTER(D), ctypes.c_size_t, D, D, D, D, ctypes.POINTER(P)]
-        lib.pbrdf_design_info.argtypes = [P, ctypes.POINTER(_DesignInfo)]
-        lib.pbrdf_design_solve.argtypes = [P, ctypes.c_size_t, F, F]
-        lib.pbrdf_design_free.argtypes = [P]
-        lib.pbrdf_azzam_solve.argtypes = [ctypes.POINTER(D), ctypes.c_size_t, D, D, D, ctypes.c_size_t, F, F]
-        lib._pbrdf_rig_bound = True
-    return lib
+from .core import DesignInfo, check
+from .core import library as _core
 
 
 def uniform_angles(k: int, jitter_deg: float = 0.0, seed: int = 0) -> np.ndarray:
@@ -76,7 +59,7 @@ class Design:
         self._h = ctypes.c_void_p()
         check(lib.pbrdf_design_new(self.thetas.ctypes.data_as(ctypes.POINTER(ctypes.c_double)), len(self.thetas),
                                     ratio, delta_light, delta_camera, rcond, ctypes.byref(self._h)), "design_new")
-        info = _DesignInfo()
+        info = DesignInfo()
         check(lib.pbrdf_design_info(self._h, ctypes.byref(info)), "design_info")
         self.rank, self.condition = int(info.rank), float(info.condition)
         self.singular_values = np.array(info.singular_values[:])
