@@ -5,16 +5,21 @@
 
 use super::result::Fail;
 
-/// The arrays of one call, as they are taken.
+/// The most arrays one call takes (a batch sample: 13 inputs, 3 outputs).
+const MAX_ARRAYS: usize = 24;
+
+/// The arrays of one call, as they are taken (no allocation: scalar queries
+/// take one per call).
 pub(crate) struct Arrays<'c> {
     call: &'c str,
     /// Byte ranges taken so far, and whether each is an output.
-    spans: Vec<(usize, usize, bool)>,
+    spans: [(usize, usize, bool); MAX_ARRAYS],
+    taken: usize,
 }
 
 impl<'c> Arrays<'c> {
     pub fn new(call: &'c str) -> Self {
-        Arrays { call, spans: Vec::new() }
+        Arrays { call, spans: [(0, 0, false); MAX_ARRAYS], taken: 0 }
     }
 
     /// `a · b` elements, or an error if that overflows.
@@ -34,11 +39,12 @@ impl<'c> Arrays<'c> {
             return Err(Fail::argument(format!("{}: an array pointer is not aligned for its element type", self.call)));
         }
         let (start, end) = (p as usize, p as usize + bytes);
-        if bytes > 0 && self.spans.iter().any(|&(s, e, out)| (out || output) && s < end && start < e) {
+        if bytes > 0 && self.spans[..self.taken].iter().any(|&(s, e, out)| (out || output) && s < end && start < e) {
             return Err(Fail::argument(format!("{}: an output array overlaps another array argument", self.call)));
         }
         if bytes > 0 {
-            self.spans.push((start, end, output));
+            self.spans[self.taken] = (start, end, output);
+            self.taken += 1;
         }
         Ok(())
     }
