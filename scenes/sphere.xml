@@ -1,7 +1,8 @@
 <!-- A measured pBRDF sphere on a diffuse ground plane, lit by a point light
      and a uniform environment; the stokes integrator writes s0..s3.
      Parameters: bsdf (pbrdf or measured_polarized), table, alpha, spp, res,
-     light (the point light's intensity), albedo (the ground's reflectance). -->
+     light (the point light's intensity), albedo (the ground's reflectance).
+     The ids name the objects' parameters in mi.traverse (ball.bsdf.alpha_sample). -->
 <scene version="3.0.0">
     <default name="bsdf" value="pbrdf"/>
     <default name="table" value="data/spectralon_lowres.pbsdf"/>
@@ -18,7 +19,7 @@
         </integrator>
     </integrator>
 
-    <sensor type="perspective">
+    <sensor type="perspective" id="camera">
         <float name="fov" value="30"/>
         <transform name="to_world">
             <lookat origin="0, 1.2, 4.5" target="0, 0.1, 0" up="0, 1, 0"/>
@@ -33,7 +34,7 @@
         </film>
     </sensor>
 
-    <shape type="sphere">
+    <shape type="sphere" id="ball">
         <point name="center" x="0" y="0.5" z="0"/>
         <float name="radius" value="0.5"/>
         <bsdf type="$bsdf">
@@ -42,7 +43,7 @@
         </bsdf>
     </shape>
 
-    <shape type="rectangle">
+    <shape type="rectangle" id="ground">
         <transform name="to_world">
             <rotate x="1" angle="-90"/>
             <scale value="3"/>
@@ -52,12 +53,12 @@
         </bsdf>
     </shape>
 
-    <emitter type="point">
+    <emitter type="point" id="light">
         <point name="position" x="2" y="3" z="2.5"/>
         <rgb name="intensity" value="$light"/>
     </emitter>
 
-    <emitter type="constant">
+    <emitter type="constant" id="sky">
         <rgb name="radiance" value="0.3"/>
     </emitter>
 </scene>

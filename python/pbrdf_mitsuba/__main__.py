@@ -2,7 +2,8 @@
 (or ``pbrdf-render SCENE.xml --out out/demo``) renders a scene and writes
 ``out/demo.exr`` (all channels, s0..s3 in polarized variants) and
 ``out/demo.png`` (a preview: s0 tonemapped, then s1, s2, s3 in false colour,
-red positive and blue negative)."""
+red positive and blue negative). ``--res`` and ``--spp`` are set on the
+scene's film and sampler, so a scene need not declare ``$res`` or ``$spp``."""
 
 from __future__ import annotations
 
@@ -48,8 +49,9 @@ def _arguments(r) -> None:
     r.add_argument("--out", default="out/render",
                    help="output path; .exr and .png are written (an .exr or .png extension given is dropped)")
     r.add_argument("--variant", default="scalar_spectral_polarized", help="Mitsuba variant")
-    r.add_argument("--spp", type=positive_int, default=None, help="samples per pixel (default: the scene's)")
-    r.add_argument("--res", type=positive_int, default=None, help="image width and height (default: the scene's)")
+    r.add_argument("--spp", type=positive_int, default=None, help="samples per pixel (default: the scene's sampler's)")
+    r.add_argument("--res", type=positive_int, default=None,
+                   help="image width and height, the crop window reset to the whole film (default: the scene's film)")
     r.add_argument("-D", action="append", default=[], metavar="NAME=VALUE",
                    help="scene parameter ($NAME in the XML); repeatable")
 
@@ -61,14 +63,10 @@ def _run(a, r) -> int:
         if not eq or not name:
             r.error(f"-D {kv}: expected NAME=VALUE")
         params[name] = value
-    if a.spp:
-        params["spp"] = a.spp
-    if a.res:
-        params["res"] = a.res
     if not os.path.isfile(a.scene):
         r.error(f"{a.scene}: no such scene file")
     out = a.out[:-4] if a.out.lower().endswith((".exr", ".png")) else a.out
-    return run(r.prog, lambda: _render(a.scene, a.variant, out, params))
+    return run(r.prog, lambda: _render(a.scene, a.variant, out, params, a.res, a.spp))
 
 
 def main(argv=None) -> int:
@@ -87,7 +85,19 @@ def render_main(argv=None) -> int:
     return _run(r.parse_args(argv), r)
 
 
-def _render(scene_file, variant, out, params) -> int:
+def _set_resolution(sensor, res: int) -> None:
+    """Makes the sensor's film res × res pixels with the crop window on the
+    whole film, whatever the scene file says (passing ``res`` as a scene
+    parameter instead would be refused by a scene that does not use ``$res``)."""
+    import mitsuba as mi
+
+    p = mi.traverse(sensor)
+    p["film.size"] = p["film.crop_size"] = mi.ScalarVector2u(res, res)
+    p["film.crop_offset"] = mi.ScalarPoint2u(0, 0)
+    p.update()
+
+
+def _render(scene_file, variant, out, params, res, spp) -> int:
     import mitsuba as mi
 
     import pbrdf_mitsuba
@@ -96,12 +106,15 @@ def _render(scene_file, variant, out, params) -> int:
 
     t = time.time()
     scene = pbrdf_mitsuba.load_scene(scene_file, **params)
+    sensor = scene.sensors()[0]
+    if res:
+        _set_resolution(sensor, res)
     p = mi.traverse(scene)
     for key in sorted(k for k in p.keys() if k.endswith(".cosine_weight")):
         stem = key[: -len(".cosine_weight")]
         print(f"{stem}: sampling proxy alpha_sample = {p[stem + '.alpha_sample']:.4g}, "
               f"cosine_weight = {p[key]:.3g}", flush=True)
-    spp = scene.sensors()[0].sampler().sample_count()
+    spp = spp or sensor.sampler().sample_count()
     passes = max(1, -(-spp // 256))  # passes of ≤ 256 spp, with progress
     total = None
     for k in range(passes):
