@@ -28,9 +28,11 @@ def test_every_scene_has_a_reference():
                                      "scalar_spectral", "scalar_rgb", "llvm_ad_rgb"])
 @pytest.mark.parametrize("scene", SCENES, ids=lambda p: p.stem)
 def test_scene_regression(scene, variant):
-    """Polarized variants: s0..s3; unpolarized ones: their intensity against s0."""
+    """Polarized variants: s0..s3; unpolarized ones: their intensity against
+    s0; RGB ones against the spectral reference (the scenes' other spectra
+    are flat, so the expectations agree)."""
     require_variant(variant)
-    c = testing.check_render(scene, REFS / f"{scene.stem}.npz", variant, passes=8, spp=32)
+    c = testing.check_render(scene, REFS / f"{scene.stem}.npz", variant, passes=8, spp=32, across_colour_modes=True)
     print(variant, scene.stem, c)
 
 

@@ -4,19 +4,26 @@ authors' own pytest suites).
 A reference stores, per pixel and channel, the mean and per-pass variance of
 many independent renders, and the same for block means at a few scales (the
 whole image, blocks of 8 and of 4 pixels). A check renders a few passes with
-other seeds and z-tests every pixel channel and every block mean against the
-reference, the whole family at one false-positive rate (Šidák-corrected
-over all tests), as Mitsuba's own render tests do per pixel
+other, fixed seeds and t-tests every pixel channel and every block mean
+against the reference, the whole family at one false-positive rate
+(Šidák-corrected over all tests), as Mitsuba's own render tests do per pixel
 (``src/render/tests/test_renders.py``). The block means see small global
-shifts that per-pixel tests cannot (a 2 % change of a light or an albedo);
-the README and ``bench/render_checks.md`` have the measured false-positive
-rate and power.
+shifts that per-pixel tests cannot (a 2 % change of a light or an albedo).
+
+Test and reference may sample differently (another ``alpha_sample``,
+sampler or backend) and so differ in variance: every test is Welch's, each
+side with its own variance and Welch–Satterthwaite degrees of freedom
+(Mitsuba's estimators are heavy-tailed, so each estimate is guarded; see
+``compare``). ``bench/render_checks.md`` has the measured
+false-positive rates (also under sampling-only changes) and power.
 
 Channels: scenes with the ``stokes`` integrator give s0..s3 per colour
-(``S0.R`` … ``S3.B``); others, and every unpolarized variant (which renders
-the ``stokes`` integrator's inner integrator), give ``R``, ``G``, ``B`` (mono
-variants: ``Y``). An RGB render is checked against the s0 channels of a
-Stokes reference.
+(``S0.R`` … ``S3.B``; in mono variants every colour slot holds Y); others,
+and every unpolarized variant (which renders the ``stokes`` integrator's
+inner integrator), give ``R``, ``G``, ``B`` (mono variants: ``Y``). A render
+and a reference must share the colour mode (mono, RGB or spectral: their
+expected images differ); an intensity render is checked against the s0
+channels of a Stokes reference.
 
 Scenes take the image size as a parameter ``res`` (``<default name="res"
 value="..."/>``, used as the film's width and height); the sample count is
@@ -45,9 +52,16 @@ import time
 import numpy as np
 
 STOKES_CHANNELS = [f"S{k}.{c}" for k in range(4) for c in "RGB"]
-RGB_CHANNELS = ["R", "G", "B"]
+INTENSITY_CHANNELS = ["R", "G", "B", "Y"]
 #: Block sizes (pixels) of the aggregate tests; 0 is the whole image.
 SCALES = (0, 8, 4)
+COLOUR_MODES = ("mono", "rgb", "spectral")
+
+
+def colour_mode(variant: str) -> str | None:
+    """mono, rgb or spectral: what a Mitsuba variant renders colour as (None
+    for a name that is not a variant's)."""
+    return next((m for m in COLOUR_MODES if m in variant.split("_")), None)
 
 
 def _load_scene(scene_file, res: int, **params):
@@ -63,7 +77,8 @@ def _load_scene(scene_file, res: int, **params):
 
 def _render_passes(scene_file, variant: str, passes: int, spp: int, res: int, seed: int = 0, **params):
     """(passes, H, W, C) images and their channel names: s0..s3 per colour
-    with the ``stokes`` integrator in a polarized variant, RGB otherwise."""
+    with the ``stokes`` integrator in a polarized variant, the intensity
+    otherwise."""
     import pbrdf_mitsuba
 
     pbrdf_mitsuba.set_variant(variant)
@@ -73,7 +88,7 @@ def _render_passes(scene_file, variant: str, passes: int, spp: int, res: int, se
         img = np.array(pbrdf_mitsuba.render(scene, seed=seed + k, spp=spp))
         if sel is None:
             names = pbrdf_mitsuba.channel_names(scene)
-            channels = STOKES_CHANNELS if "S0.R" in names else [c for c in names if c in ("R", "G", "B", "Y")]
+            channels = STOKES_CHANNELS if "S0.R" in names else [c for c in names if c in INTENSITY_CHANNELS]
             sel = [names.index(c) for c in channels]
         out.append(img[..., sel])
     return np.stack(out), channels
@@ -143,6 +158,19 @@ class Reference:
         return Reference(imgs.mean(0), imgs.var(0, ddof=1), imgs.shape[0], spp, imgs.shape[1], variant,
                          list(channels), blocks)
 
+    def channel_of(self, channel: str) -> int:
+        """The index of the channel that a render's ``channel`` (of this
+        colour mode) estimates: the same name, or for an intensity channel
+        the s0 of its colour (Y: S0.R, as mono Stokes channels hold Y in
+        every colour slot)."""
+        if channel in self.channels:
+            return self.channels.index(channel)
+        s0 = "S0.R" if channel == "Y" and colour_mode(self.variant) == "mono" else f"S0.{channel}"
+        if channel in INTENSITY_CHANNELS and s0 in self.channels:
+            return self.channels.index(s0)
+        raise ValueError(f"the render's channel {channel} is not in the reference's ({', '.join(self.channels)}"
+                         f", rendered in {self.variant})")
+
 
 def make_reference(scene_file, variant="scalar_spectral_polarized", passes=64, spp=64, res=32, **params) -> Reference:
     """Renders ``passes`` independent passes (seeds 10⁶ on) and keeps their statistics."""
@@ -155,6 +183,11 @@ def make_reference(scene_file, variant="scalar_spectral_polarized", passes=64, s
     return Reference.from_passes(imgs, channels, spp, variant)
 
 
+#: Test kinds by their key in ``compare``, as messages name them.
+_KINDS = {"pixel": "pixel", "block0": "mean of whole image",
+          **{f"block{b}": f"mean of {b}×{b} px blocks" for b in SCALES if b}}
+
+
 @dataclasses.dataclass
 class Comparison:
     ok: bool
@@ -162,28 +195,50 @@ class Comparison:
     threshold: float
     n_tests: int
     n_failed: int
-    #: The worst tests: (what, location, channel, test value, reference value, z).
+    #: The failed tests, largest |z| first: (what, location, channel, test value, reference value, z).
     failures: list
     #: Why the check failed without a test (non-finite values), if it did.
     reason: str | None = None
-    #: Per pixel, the largest |z| over the channels (for a difference image).
+    #: Per channel, the whole image's (channel, test mean, reference mean, z).
+    whole_image: list = dataclasses.field(default_factory=list)
+    #: Per pixel, the largest |z| over the channels' pixel tests, as the
+    #: normal quantile of each test's p-value (so that one threshold holds
+    #: for tests of any degrees of freedom).
     z_pixels: np.ndarray | None = None
+    #: The failed block means: (block size, row, column); size 0 is the whole image.
+    failed_blocks: list = dataclasses.field(default_factory=list)
 
     def __str__(self):
         if self.reason:
             return f"FAILED: {self.reason}"
-        s = (f"{'passed' if self.ok else 'FAILED'}: min p-value {self.p_min:.3g} vs Šidák threshold "
-             f"{self.threshold:.3g} over {self.n_tests} tests (pixel channels and block means), "
-             f"{self.n_failed} below it")
-        for what, loc, ch, t, r, z in self.failures[:5]:
-            s += f"\n  {what} {loc} {ch}: test {t:.6g} vs reference {r:.6g} (z = {z:.1f})"
+        s = (f"{'passed' if self.ok else 'FAILED'}: {self.n_failed} of {self.n_tests} tests (pixel channels and "
+             f"block means) below the Šidák threshold p < {self.threshold:.3g}; smallest p {self.p_min:.3g}")
+        s += "\n  whole image, test vs reference (Stokes s1..s3 in % of the reference's s0):"
+        ref = {ch: r for ch, _, r, _ in self.whole_image}
+        rows = {}  # one per Stokes component
+        for ch, t, r, z in self.whole_image:
+            scale = abs(ref.get("S0" + ch[2:], r) if ch[:2] in ("S1", "S2", "S3") else r)
+            rel = f"{100 * (t - r) / scale:+.2f} %" if scale > 0 else f"{t - r:+.3g}"
+            rows.setdefault(ch.split(".")[0] if "." in ch else "", []).append(f"{ch} {rel} (z {z:+.1f})")
+        s += "".join("\n    " + ", ".join(row) for row in rows.values())
+        if self.failures:
+            counts = {}
+            for what, _, ch, *_ in self.failures:  # in order of |z|: each kind and channel where first seen
+                counts.setdefault(what, {}).setdefault(ch, 0)
+                counts[what][ch] += 1
+            s += "\n  failed, per test kind and channel (largest |z| first): " + "; ".join(
+                f"{what}: " + ", ".join(f"{ch} {n}" for ch, n in chs.items()) for what, chs in counts.items())
+            s += "\n  worst:"
+            for what, loc, ch, t, r, z in self.failures[:5]:
+                s += f"\n    {what}{loc} {ch}: test {t:.6g} vs reference {r:.6g} (z = {z:+.1f})"
         return s
 
 
 def _z(diff, se2, scale):
+    """diff / √se2; where se2 is 0 (every sample agreed), 0 for a rounding-sized diff, else ±inf."""
     with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(se2 > 0, np.abs(diff) / np.sqrt(se2),
-                        np.where(np.abs(diff) <= 1e-5 * np.maximum(1, np.abs(scale)), 0, np.inf))
+        return np.where(se2 > 0, diff / np.sqrt(se2),
+                        np.where(np.abs(diff) <= 1e-5 * np.maximum(1, np.abs(scale)), 0, np.sign(diff) * np.inf))
 
 
 def _betainc(a, b, x):
@@ -212,127 +267,217 @@ def _betainc(a, b, x):
 
 
 def _p_two_sided(z, dof):
-    """P(|T| ≥ z) for Student's t with ``dof`` degrees of freedom."""
-    z = np.asarray(z, float)
+    """P(|T| ≥ |z|) for Student's t with ``dof`` degrees of freedom."""
+    z = np.abs(np.asarray(z, float))
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         x = np.where(np.isinf(z), 0.0, dof / (dof + z * z))
-    return np.where(z <= 0, 1.0, _betainc(dof / 2, 0.5, x))
+    return np.where(z == 0, 1.0, _betainc(dof / 2, 0.5, x))
+
+
+def _normal_z(p):
+    """|z| of the standard normal whose two-sided p-value is ``p`` (bisection; at most 38)."""
+    p = np.asarray(p, float)
+    erfc = np.vectorize(math.erfc)
+    lo, hi = np.zeros_like(p), np.full_like(p, 38.0)
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        above = erfc(mid / math.sqrt(2)) > p
+        lo, hi = np.where(above, mid, lo), np.where(above, hi, mid)
+    return lo
+
+
+# Variance estimates are pairs (per-pass variance, degrees of freedom).
+
+def _satterthwaite(total, sq_over_dof):
+    """The degrees of freedom of a sum of variance estimates, (Σ v)² / Σ v²/dof (inf where all are 0)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(sq_over_dof > 0, total * total / sq_over_dof, np.inf)
+
+
+def _largest(*estimates):
+    """Elementwise the largest estimate, with its degrees of freedom."""
+    v = np.stack([e[0] for e in estimates])
+    dof = np.stack([np.broadcast_to(e[1], v.shape[1:]) for e in estimates])
+    i = v.argmax(0)[None]
+    return np.take_along_axis(v, i, 0)[0], np.take_along_axis(dof, i, 0)[0]
+
+
+def _around(x, fill=0.0):
+    """``x`` (H, W, C) at the 9 positions of each pixel's 3 × 3 neighbourhood (``fill`` outside the image)."""
+    h, w = x.shape[:2]
+    x = np.pad(x, ((1, 1), (1, 1), (0, 0)), constant_values=fill)
+    return [x[dy:dy + h, dx:dx + w] for dy in range(3) for dx in range(3)]
+
+
+def _neighbourhood(v, dof):
+    """Per pixel, over its 3 × 3 neighbourhood in the image: the mean of the
+    estimates, and the largest."""
+    dof = np.broadcast_to(dof, v.shape)
+    total = sum(_around(v))
+    mean = (total / sum(_around(np.ones(v.shape[:2] + (1,)))), _satterthwaite(total, sum(_around(v * v / dof))))
+    return mean, _largest(*zip(_around(v), _around(dof, 1.0)))
+
+
+def _block_sums(est, block: int, n: int):
+    """The per-pass variance of the means of blocks of ``n`` pixels that vary
+    independently, each as ``est`` says, with its degrees of freedom."""
+    v, dof = est
+    mean, sq = block_means(v, block), block_means(v * v / dof, block)
+    return mean / n, _satterthwaite(n * mean, n * sq)
+
+
+def _filter_correlation(ref: Reference, sel, block: int, n: int) -> float:
+    """How much more the reference's block means vary than their pixels'
+    variances add up to, averaged over blocks and channels (at least 1):
+    neighbouring pixels share samples through the film's reconstruction
+    filter (Mitsuba's default Gaussian: about 2.3 for 4 × 4 px blocks, 3 for a
+    32² image; box filter: 1)."""
+    summed = block_means(ref.var[..., sel], block) / n
+    ok = summed > 0
+    return max(1.0, float(np.mean(ref.blocks[block][1][..., sel][ok] / summed[ok]))) if ok.any() else 1.0
 
 
 def compare(imgs: np.ndarray, spp: int, ref: Reference, alpha: float = 0.01, channels=None) -> Comparison:
-    """z-tests the mean of ``imgs`` (passes, H, W, C) rendered at ``spp``
+    """t-tests the mean of ``imgs`` (passes, H, W, C) rendered at ``spp``
     against ``ref``: every pixel channel and every block mean, at overall
     false-positive rate ``alpha``. ``channels`` names the image's channels
-    (default: the reference's; RGB images are matched to S0.R, S0.G, S0.B).
-    p-values are Student's t: per pixel with the larger of the reference's
-    (scaled to ``spp``) and the test's own variance and Welch–Satterthwaite
-    degrees of freedom (pixels are heavy-tailed, and 8 passes estimate a
-    variance poorly); per block mean with the pooled variance of test and
-    reference (the classical two-sample t-test: block means are
-    near-Gaussian)."""
+    (default: the reference's; see ``Reference.channel_of``), in the
+    reference's colour mode.
+
+    Welch's test, as test and reference may sample differently: each side's
+    own per-pass variance and Welch–Satterthwaite degrees of freedom. The
+    estimators are heavy-tailed and skewed (rare bright paths carry much of
+    a pixel's mean), so passes that missed them give a mean and a variance
+    both too small; a pixel's neighbours integrate nearly the same light and
+    rarely all missed them. So a pixel's variance is the largest estimate in
+    its 3 × 3 neighbourhood, the test's at least the reference's (scaled to
+    ``spp``). A block mean's variance is summed from its pixels' (many
+    degrees of freedom, where the block means' own variance over 8 passes
+    has 7): the test's from the larger of their own estimates and their
+    neighbourhoods' means, the reference's from the pixel tests' estimates,
+    which are larger still, as a reference's misses are shared by every
+    check against it (and weigh 1/64 to the test's 1/8); both times the
+    reference's ratio of its block-mean variances to the sums of its pixel
+    variances (pixels correlated by the film's filter)."""
     channels = list(ref.channels if channels is None else channels)
-    names = {c: c for c in ref.channels}
-    names.update({c: f"S0.{c}" for c in RGB_CHANNELS if f"S0.{c}" in ref.channels})
-    try:
-        sel = [ref.channels.index(names[c]) for c in channels]
-    except KeyError as e:
-        raise ValueError(f"channel {e} is not in the reference's channels {ref.channels}") from None
+    sel = [ref.channel_of(c) for c in channels]
     if imgs.shape[1:3] != ref.mean.shape[:2] or imgs.shape[-1] != len(channels):
         raise ValueError(f"image shape {imgs.shape[1:]} does not match the reference's {ref.mean.shape[:2]} "
                          f"with channels {channels}")
     bad = _nonfinite(imgs, channels, "the test render")
     if bad:
         return Comparison(False, 0.0, 0.0, 0, 1, [], reason=bad)
-    k = imgs.shape[0]
-    zs, tests = [], []
-    for what, t_all, r_mean, r_var in [("pixel", imgs, ref.mean, ref.var)] + [
-            (f"block{b}", block_means(imgs, b), *ref.blocks[b]) for b in SCALES]:
-        t_mean = t_all.mean(0)
-        rm, rv = r_mean[..., sel], r_var[..., sel]
-        own = t_all.var(0, ddof=1)
-        scaled = rv * ref.spp / spp  # the reference's per-pass variance at the test's spp
-        p1, k1 = ref.passes - 1, k - 1
-        if what == "pixel":
-            # Pixels are heavy-tailed (a rare bright path inflates both a
-            # pass's mean and the test's own variance): the larger variance,
-            # Welch–Satterthwaite degrees of freedom (k − 1 for the test's
-            # term when its own variance is used).
-            test_term, ref_term = np.maximum(scaled, own) / k, rv / ref.passes
-            dof_test = np.where(own >= scaled, k1, p1)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                dof = (test_term + ref_term) ** 2 / (test_term ** 2 / dof_test + ref_term ** 2 / p1)
-            dof = np.where(np.isfinite(dof) & (dof > 0), dof, p1)
-        else:
-            # Block means are near-Gaussian and, under the null, test and
-            # reference share one per-pass variance: the pooled estimate
-            # (the classical two-sample t-test, k + passes − 2 dof).
-            pooled = (k1 * own * spp / ref.spp + p1 * rv) / (k1 + p1)
-            test_term, ref_term = pooled * ref.spp / spp / k, pooled / ref.passes
-            dof = np.full(rm.shape, float(k1 + p1))
-        se2 = test_term + ref_term
-        z = _z(t_mean - rm, se2, rm)
-        valid = np.isfinite(rm) & np.isfinite(rv)
-        zs.append(np.where(valid, z, 0))
-        tests.append((what, t_mean, rm, valid, dof))
-    n = int(sum(t[3].sum() for t in tests))
-    threshold = 1 - (1 - alpha) ** (1 / max(n, 1))
-    failures, p_min, n_failed = [], 1.0, 0
-    for z, (what, t_mean, rm, valid, dof) in zip(zs, tests):
-        p = np.where(valid, _p_two_sided(z, dof), 1.0)
+    k, passes = imgs.shape[0], ref.passes
+    t_mean, r_var = imgs.mean(0), ref.var[..., sel]
+    own, r_own = (imgs.var(0, ddof=1), k - 1), (r_var, passes - 1)
+    (near, near_max), (_, r_max) = _neighbourhood(*own), _neighbourhood(*r_own)
+    tests = [("pixel", t_mean, ref.mean[..., sel], _largest(near_max, (r_var * ref.spp / spp, passes - 1)), r_max)]
+    for b in SCALES:
+        n = t_mean.shape[0] * t_mean.shape[1] if b == 0 else b * b
+        rho = _filter_correlation(ref, sel, b, n)
+        tv, td = _largest(_block_sums(own, b, n), _block_sums(near, b, n))
+        rv, rd = _block_sums(r_max, b, n)
+        tests.append((f"block{b}", block_means(t_mean, b), ref.blocks[b][0][..., sel], (rho * tv, td), (rho * rv, rd)))
+    n_tests = sum(t[1].size for t in tests)
+    threshold = 1 - (1 - alpha) ** (1 / n_tests)
+    failures, failed_blocks, p_min, z_pixels, whole = [], [], 1.0, None, []
+    for what, tm, rm, (tv, td), (rv, rd) in tests:
+        se_t, se_r = tv / k, rv / passes
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dof = (se_t + se_r) ** 2 / (se_t ** 2 / td + se_r ** 2 / rd)
+        z = _z(tm - rm, se_t + se_r, rm)
+        p = _p_two_sided(z, np.where(np.isfinite(dof) & (dof > 0), dof, passes - 1))
         p_min = min(p_min, float(p.min()))
-        fail = p < threshold
-        n_failed += int(fail.sum())
-        for idx in np.argwhere(fail):
-            y, x, c = (int(i) for i in idx)
-            loc = f"(y, x) = ({y}, {x})" if what == "pixel" else (
-                "whole image" if what == "block0" else f"block (row, col) = ({y}, {x}) of {what[5:]}×{what[5:]} px")
-            failures.append((p[y, x, c], what if what == "pixel" else "mean of", loc, channels[c],
-                             float(t_mean[y, x, c]), float(rm[y, x, c]), float(z[y, x, c])))
-    failures.sort(key=lambda f: f[0])
-    return Comparison(n_failed == 0, p_min, threshold, n, n_failed, [f[1:] for f in failures],
-                      z_pixels=zs[0].max(-1))
+        if what == "pixel":
+            z_pixels = _normal_z(p.min(-1))
+        if what == "block0":
+            whole = [(ch, float(tm[0, 0, c]), float(rm[0, 0, c]), float(z[0, 0, c])) for c, ch in enumerate(channels)]
+        for y, x, c in np.argwhere(p < threshold):
+            loc = (f" (y, x) = ({y}, {x})" if what == "pixel" else "" if what == "block0" else
+                   f" (row, col) = ({y}, {x})")
+            failures.append((_KINDS[what], loc, channels[c], float(tm[y, x, c]), float(rm[y, x, c]), float(z[y, x, c])))
+            if what != "pixel":
+                failed_blocks.append((int(what[5:]), int(y), int(x)))
+    failures.sort(key=lambda f: -abs(f[-1]))
+    return Comparison(not failures, p_min, threshold, n_tests, len(failures), failures, None, whole, z_pixels,
+                      sorted(set(failed_blocks)))
 
 
 def write_difference(path_stem, imgs: np.ndarray, ref: Reference, channels, c: Comparison) -> list[str]:
-    """Writes ``<stem>-diff.exr`` (test mean − reference mean, per channel)
-    and ``<stem>-z.png`` (per pixel the largest |z|; white at the failure
-    threshold) for a failed check; returns the paths."""
+    """Writes ``<stem>-diff.exr`` (test mean − reference mean, channels
+    named as the render's) and ``<stem>-z.png`` (the z map; see ``_z_map``)
+    for a failed check; returns the paths."""
     import mitsuba as mi
+
+    from .visualize import write_png
 
     stem = pathlib.Path(path_stem)
     stem.parent.mkdir(parents=True, exist_ok=True)
-    names = {n: i for i, n in enumerate(ref.channels)}
-    sel = [names.get(ch, names.get(f"S0.{ch}")) for ch in channels]
-    diff = np.ascontiguousarray(imgs.mean(0) - ref.mean[..., sel], np.float32)
-    exr = mi.Bitmap(diff, mi.Bitmap.PixelFormat.MultiChannel, [ch.replace(".", "_") for ch in channels])
-    exr.write(str(stem) + "-diff.exr")
+    diff = np.ascontiguousarray(imgs.mean(0) - ref.mean[..., [ref.channel_of(ch) for ch in channels]], np.float32)
+    mi.Bitmap(diff, mi.Bitmap.PixelFormat.MultiChannel, list(channels)).write(str(stem) + "-diff.exr")
     written = [str(stem) + "-diff.exr"]
-    if c.z_pixels is not None and c.threshold > 0:
-        z_fail = math.sqrt(2) * _erfcinv(c.threshold)
-        v = np.clip(np.nan_to_num(c.z_pixels.astype(float), posinf=1e9) / z_fail, 0, 1)
-        png = (np.repeat(v[..., None], 3, -1) * 255 + 0.5).astype(np.uint8)
-        mi.Bitmap(np.repeat(np.repeat(png, 8, 0), 8, 1)).write(str(stem) + "-z.png")
+    if c.z_pixels is not None:
+        write_png(str(stem) + "-z.png", _z_map(c))
         written.append(str(stem) + "-z.png")
     return written
 
 
-def _erfcinv(p: float) -> float:
-    """x with erfc(x) = p (bisection; p in (0, 1])."""
-    lo, hi = 0.0, 40.0
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if math.erfc(mid) > p else (lo, mid)
-    return lo
+def _z_map(c: Comparison) -> np.ndarray:
+    """Per pixel the largest |z| of its channels' tests (black 0, yellow at
+    the failure threshold, white from 1.5 times it) with a colour bar, and
+    the failed block means outlined in cyan (the whole image: its frame)."""
+    from .visualize import heat, labelled, text_image
+
+    h, w = c.z_pixels.shape
+    z_fail = float(_normal_z(c.threshold))
+    up = -(-400 // w)  # labels at twice the font's size
+    img = np.repeat(np.repeat(heat(c.z_pixels / (1.5 * z_fail)), up, 0), up, 1)
+    for b, row, col in c.failed_blocks:
+        y0, x0, bh, bw = (0, 0, h * up, w * up) if b == 0 else (row * b * up, col * b * up, b * up, b * up)
+        for ys, xs in ((slice(y0, y0 + 2), slice(x0, x0 + bw)), (slice(y0 + bh - 2, y0 + bh), slice(x0, x0 + bw)),
+                       (slice(y0, y0 + bh), slice(x0, x0 + 2)), (slice(y0, y0 + bh), slice(x0 + bw - 2, x0 + bw))):
+            img[ys, xs] = (0.0, 0.9, 1.0)
+    bar = np.repeat(heat(np.linspace(0, 1, img.shape[1]))[None], 12, 0)
+    ticks = np.zeros((16, img.shape[1], 3))
+    for frac, label in ((0, "0"), (2 / 3, f"{z_fail:.1f}"), (1, f"{1.5 * z_fail:.1f}")):
+        t = text_image(label, 2)
+        x0 = min(max(int(frac * img.shape[1]) - t.shape[1] // 2, 0), img.shape[1] - t.shape[1])
+        ticks[2:2 + t.shape[0], x0:x0 + t.shape[1]] = t
+    return labelled(np.concatenate([img, np.zeros((4, img.shape[1], 3)), bar, ticks]), [
+        "PER PIXEL THE LARGEST |Z| OVER THE CHANNELS",
+        f"FAILS AT {z_fail:.1f} (YELLOW), CYAN: FAILED BLOCK MEANS"], min_width=img.shape[1])
+
+
+def _check_colour_modes(ref: Reference, variant: str, reference, across_colour_modes: bool) -> None:
+    """Refuses, before rendering, a render whose expected image differs from
+    the reference's by construction: another colour mode."""
+    __tracebackhide__ = True
+    mine, theirs = colour_mode(variant), colour_mode(ref.variant)
+    if mine == theirs or (across_colour_modes and {mine, theirs} == {"rgb", "spectral"}):
+        return
+    raise ValueError(f"{reference} was rendered in {ref.variant} ({theirs or 'unknown'} colour), this check renders "
+                     f"in {variant} ({mine} colour): their expected images differ, so the check cannot tell a "
+                     "regression from the colour mode; make a reference in a "
+                     f"{mine} variant (python -m pbrdf_mitsuba.testing regenerate SCENE.xml --variant {variant})")
 
 
 def check_render(scene_file, reference, variant: str, passes: int = 8, spp: int | None = None,
-                 alpha: float = 0.01, output_dir=None, **params) -> Comparison:
+                 alpha: float = 0.01, output_dir=None, across_colour_modes: bool = False, **params) -> Comparison:
     """Renders ``scene_file`` in ``variant`` (``passes`` passes of ``spp``
-    samples, default the reference's) and tests it against ``reference`` (a
-    path or a Reference); raises AssertionError on failure, naming the worst
-    channels and writing a difference image into ``output_dir`` (default:
-    the current folder's ``render_check_failures/``)."""
+    samples, default the reference's, seeds 0 on: a failure repeats until
+    the reference or the scene changes) and tests it against ``reference``
+    (a path or a Reference); raises AssertionError on failure, with a
+    summary and the worst tests, writing difference images into
+    ``output_dir`` (default: the current folder's
+    ``render_check_failures/``). The variant must have the reference's
+    colour mode; ``across_colour_modes`` allows RGB against spectral, whose
+    expectations agree where every spectrum but the tables' is flat (grey
+    surfaces, white lights) and each path meets one table, as in
+    ``scenes/sphere.xml``."""
+    __tracebackhide__ = True
     ref = reference if isinstance(reference, Reference) else Reference.load(reference)
+    _check_colour_modes(ref, variant, "the reference" if isinstance(reference, Reference) else reference,
+                        across_colour_modes)
     spp = spp or ref.spp
     if passes < 2:
         raise ValueError(f"a check needs at least 2 passes to estimate its own variance, got {passes}")
@@ -341,7 +486,7 @@ def check_render(scene_file, reference, variant: str, passes: int = 8, spp: int 
     if not c.ok:
         out = pathlib.Path(output_dir or "render_check_failures") / f"{pathlib.Path(scene_file).stem}-{variant}"
         files = write_difference(out, imgs, ref, channels, c)
-        raise AssertionError(f"{scene_file} in {variant} vs {getattr(reference, 'variant', reference)}: {c}\n"
+        raise AssertionError(f"{scene_file} in {variant} vs reference in {ref.variant}: {c}\n"
                              f"  difference images: {', '.join(files)}")
     return c
 
@@ -357,6 +502,7 @@ try:
         base = pathlib.Path(str(request.fspath)).parent
 
         def check(scene_file, reference, variant, **kw):
+            __tracebackhide__ = True
             resolve = lambda p: p if isinstance(p, Reference) else (base / p)  # noqa: E731
             kw.setdefault("output_dir", tmp_path)
             return check_render(resolve(scene_file), resolve(reference), variant, **kw)
