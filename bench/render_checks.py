@@ -57,7 +57,7 @@ def main():
     def runs(ref, n, seed0, scene=SCENE, **params):
         out = []
         for r in range(n):
-            imgs, ch = testing._render_passes(scene, VARIANT, 8, ref.spp, ref.res, seed=seed0 + 8 * r, **params)
+            imgs, ch = testing.render_passes(scene, VARIANT, 8, ref.spp, ref.res, seed=seed0 + 8 * r, **params)
             out.append(testing.compare(imgs, ref.spp, ref, channels=ch))
         return out
 
@@ -68,7 +68,7 @@ def main():
         if table not in references:
             references[table] = []
             for i in (1, 2):
-                imgs, ch = testing._render_passes(SCENE, VARIANT, 64, 64, 32, seed=i * 1_000_000, table=table)
+                imgs, ch = testing.render_passes(SCENE, VARIANT, 64, 64, 32, seed=i * 1_000_000, table=table)
                 references[table].append(testing.Reference.from_passes(imgs, ch, 64, VARIANT))
         return [c for i, ref in enumerate(references[table])
                 for c in runs(ref, (n + i) // 2, 10_000 * (i + 1), scene, table=table, **params)]

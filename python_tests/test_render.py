@@ -43,8 +43,8 @@ def test_render_parity_with_builtin(tables):
     scene = ROOT / "scenes" / "sphere.xml"
     ref = testing.Reference.load(REFS / "sphere.npz")
     kw = dict(passes=8, spp=32, res=ref.res, table=str(tables["spectralon"]))
-    ours, _ = testing._render_passes(scene, "scalar_spectral_polarized", **kw)
-    builtin, channels = testing._render_passes(scene, "scalar_spectral_polarized", bsdf="measured_polarized", **kw)
+    ours, _ = testing.render_passes(scene, "scalar_spectral_polarized", **kw)
+    builtin, channels = testing.render_passes(scene, "scalar_spectral_polarized", bsdf="measured_polarized", **kw)
     for name, imgs in (("pbrdf", ours), ("measured_polarized", builtin)):
         c = testing.compare(imgs, 32, ref)
         assert c.ok, f"{name}: {c}"
@@ -62,7 +62,7 @@ def test_a_wrong_render_fails_the_check():
     require_variant("scalar_spectral_polarized")
     scene = ROOT / "scenes" / "sphere.xml"
     ref = testing.Reference.load(REFS / "sphere.npz")
-    imgs, _ = testing._render_passes(scene, "scalar_spectral_polarized", passes=8, spp=32, res=ref.res)
+    imgs, _ = testing.render_passes(scene, "scalar_spectral_polarized", passes=8, spp=32, res=ref.res)
     mask = np.zeros(imgs.shape[1:3], bool)
     mask[ref.res // 4: ref.res // 2, ref.res // 3: 2 * ref.res // 3] = True  # the sphere
     assert testing.compare(imgs, 32, ref).ok
@@ -133,7 +133,7 @@ def test_symbolic_and_batch_renders_agree(variant):
     mi.file_resolver().append(str(ROOT / "scenes"))
     xml = (ROOT / "scenes" / "sphere.xml").read_text()
     if not mi.is_polarized:
-        xml = pbrdf_mitsuba._without_stokes(ROOT / "scenes" / "sphere.xml")
+        xml = pbrdf_mitsuba.without_stokes(ROOT / "scenes" / "sphere.xml")
     symbolic = np.array(mi.render(mi.load_string(xml, res=32, spp=16), seed=3))
     batch = np.array(pbrdf_mitsuba.render(mi.load_string(_with_bsdf_strings(xml, jit_path="batch"), res=32, spp=16),
                                           seed=3))

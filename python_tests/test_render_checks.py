@@ -29,7 +29,7 @@ VARIANT = "scalar_spectral_polarized"
 def passes():
     require_variant(VARIANT)
     ref = testing.Reference.load(REF)
-    imgs, channels = testing._render_passes(SCENE, VARIANT, 8, ref.spp, ref.res, seed=7)
+    imgs, channels = testing.render_passes(SCENE, VARIANT, 8, ref.spp, ref.res, seed=7)
     return ref, imgs, channels
 
 
@@ -140,7 +140,7 @@ def test_another_colour_mode_is_refused_before_rendering(monkeypatch):
     def render(*args, **kwargs):
         raise _Rendered
 
-    monkeypatch.setattr(testing, "_render_passes", render)
+    monkeypatch.setattr(testing, "render_passes", render)
     with pytest.raises(ValueError, match=r"sphere\.npz was rendered in scalar_spectral_polarized \(spectral colour\)"
                                          r", this check renders in scalar_rgb \(rgb colour\)"):
         testing.check_render(SCENE, REF, "scalar_rgb")
@@ -206,11 +206,11 @@ def test_a_sampling_only_change_passes_and_a_real_change_still_fails(rough_gold)
     mean by 0.5 %, below what 8 passes resolve at this noise)."""
     table, ref = rough_gold
     for seed in SAMPLING_SEEDS:
-        imgs, channels = testing._render_passes(SCENE, VARIANT, 8, ref.spp, ref.res, seed=seed, table=table,
+        imgs, channels = testing.render_passes(SCENE, VARIANT, 8, ref.spp, ref.res, seed=seed, table=table,
                                                 alpha="0.02")
         c = testing.compare(imgs, ref.spp, ref, channels=channels)
         assert c.ok, f"seed {seed}: {c}"
-    imgs, channels = testing._render_passes(SCENE, VARIANT, 8, ref.spp, ref.res, seed=SAMPLING_SEEDS[0], table=table,
+    imgs, channels = testing.render_passes(SCENE, VARIANT, 8, ref.spp, ref.res, seed=SAMPLING_SEEDS[0], table=table,
                                             alpha="0.02", light="12.6")
     c = testing.compare(imgs, ref.spp, ref, channels=channels)
     assert not c.ok and "mean of whole image" in {f[0] for f in c.failures}, c

@@ -136,10 +136,10 @@ def load_scene(path, **params):
     if mi.is_polarized:
         return mi.load_file(path, **params)
     _resolver_add(os.path.dirname(os.path.abspath(path)), front=False)
-    return mi.load_string(_without_stokes(path), **params)
+    return mi.load_string(without_stokes(path), **params)
 
 
-def _without_stokes(scene_file) -> str:
+def without_stokes(scene_file) -> str:
     """The scene's XML with a top-level ``stokes`` integrator replaced by the
     integrator it wraps."""
     import xml.etree.ElementTree as ET

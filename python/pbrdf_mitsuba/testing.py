@@ -75,7 +75,7 @@ def _load_scene(scene_file, res: int, **params):
     return pbrdf_mitsuba.load_scene(scene_file, res=res, **params)
 
 
-def _render_passes(scene_file, variant: str, passes: int, spp: int, res: int, seed: int = 0, **params):
+def render_passes(scene_file, variant: str, passes: int, spp: int, res: int, seed: int = 0, **params):
     """(passes, H, W, C) images and their channel names: s0..s3 per colour
     with the ``stokes`` integrator in a polarized variant, the intensity
     otherwise."""
@@ -176,7 +176,7 @@ def make_reference(scene_file, variant="scalar_spectral_polarized", passes=64, s
     """Renders ``passes`` independent passes (seeds 10⁶ on) and keeps their statistics."""
     if passes < 2:
         raise ValueError(f"a reference needs at least 2 passes to estimate its variance, got {passes}")
-    imgs, channels = _render_passes(scene_file, variant, passes, spp, res, seed=1_000_000, **params)
+    imgs, channels = render_passes(scene_file, variant, passes, spp, res, seed=1_000_000, **params)
     bad = _nonfinite(imgs, channels, f"the reference render of {scene_file}")
     if bad:
         raise ValueError(bad)
@@ -481,7 +481,7 @@ def check_render(scene_file, reference, variant: str, passes: int = 8, spp: int 
     spp = spp or ref.spp
     if passes < 2:
         raise ValueError(f"a check needs at least 2 passes to estimate its own variance, got {passes}")
-    imgs, channels = _render_passes(scene_file, variant, passes, spp, ref.res, seed=0, **params)
+    imgs, channels = render_passes(scene_file, variant, passes, spp, ref.res, seed=0, **params)
     c = compare(imgs, spp, ref, alpha, channels)
     if not c.ok:
         out = pathlib.Path(output_dir or "render_check_failures") / f"{pathlib.Path(scene_file).stem}-{variant}"
