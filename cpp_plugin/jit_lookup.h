@@ -168,7 +168,10 @@ private:
     };
 
     /// A direction made unit length in float64 (bsdf.rs `unit`); false for
-    /// NaN, ±Inf and zero input.
+    /// NaN, ±Inf and zero input, which become the normal: every later index
+    /// (a table cell, a sampling bin) is then in range even where the lane's
+    /// result is masked, since a gather at a NaN-derived index could read
+    /// anywhere.
     static std::pair<Vector3d, Mask64> unit(const Vector3f &v) {
         // Subnormal components count as zero, as in the core.
         Vector3d w(dr::select(dr::abs(v) < std::numeric_limits<float>::min(), 0.f, v));
@@ -176,7 +179,8 @@ private:
         Mask64 ok = dr::isfinite(l2) && l2 > 0.0;
         Float64 len = dr::sqrt(dr::select(ok, l2, 1.0));
         // Component-wise division, as the core (not a multiplication by 1/len).
-        return { Vector3d(w.x() / len, w.y() / len, w.z() / len), ok };
+        Vector3d u(w.x() / len, w.y() / len, w.z() / len);
+        return { dr::select(ok, u, Vector3d(0.0, 0.0, 1.0)), ok };
     }
 
     struct Frame { Vector3d h, b, t, d; Mask64 degenerate; };
@@ -493,7 +497,8 @@ private:
         Float64 gj = (phi + dr::Pi<double>) * ((double) T.nphi / (2.0 * dr::Pi<double>));
         UInt32 j = UInt32(dr::minimum(dr::floor(gj), (double) (T.nphi - 1)));
         auto [lo, f] = tab_slices(wi);
-        Mask valid = Mask(wi.z() > 0.0 && wo.z() > 0.0);
+        // A NaN bin would gather anywhere: such lanes are masked (their pdf is 0).
+        Mask valid = Mask(wi.z() > 0.0 && wo.z() > 0.0 && dr::isfinite(g) && dr::isfinite(gj));
         return dr::select(valid, tab_mixture(wo, h, tab_density(lo, f, k, j, valid)), 0.0);
     }
 
