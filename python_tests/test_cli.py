@@ -2,6 +2,7 @@
 with one line and exit status 2, never a traceback; and does what it says
 with good ones."""
 
+import re
 import subprocess
 import sys
 
@@ -85,6 +86,43 @@ def test_help_shows_defaults():
     for mod in (["pbrdf_mitsuba", "render"], ["pbrdf_mitsuba.rig", "run"], ["pbrdf_mitsuba.testing", "regenerate"]):
         r = run(*mod, "--help")
         assert r.returncode == 0 and "default:" in r.stdout, r.stdout
+        assert "(default: None)" not in r.stdout and "(default: False)" not in r.stdout, r.stdout
+
+
+def _subcommands():
+    from pbrdf_mitsuba._cli import subcommands
+    from pbrdf_mitsuba.rig.__main__ import parser as rig
+    from pbrdf_mitsuba.table.__main__ import parser as table
+
+    return {f"{ap.prog} {name}": p for ap in (rig(), table()) for name, p in subcommands(ap).items()}
+
+
+def test_every_option_has_help_that_states_its_default_at_most_once():
+    """No "(default: all) (default: None)": a help that says its default
+    gets none appended, and None, False, [] and flags show none."""
+    from pbrdf_mitsuba._cli import HelpFormatter
+
+    for name, p in _subcommands().items():
+        fmt = HelpFormatter(name)
+        for a in p._actions:
+            text = fmt._get_help_string(a)
+            assert a.help and text.count("default") <= 1, (name, a.dest, text)
+            assert not re.search(r"\(default: (None|False|True|\[\])\)", text), (name, a.dest, text)
+    assert "(default: all the table's)" in " ".join(_subcommands()["python -m pbrdf_mitsuba.table fit"].format_help().split())
+
+
+def test_tabulate_and_fit_help_list_the_models_parameters_and_ranges():
+    from pbrdf_mitsuba.table import models
+
+    for cmd in ("tabulate", "fit"):
+        text = _subcommands()[f"python -m pbrdf_mitsuba.table {cmd}"].format_help()
+        for model, (_, names) in models.MODELS.items():
+            assert model in text
+            for name in names:
+                lo, hi = models.ranges(model, False)[name]
+                assert re.search(rf"\b{name}\s+{re.escape(models.MEANINGS[name])}\s+\[{lo:g}, {hi:g}\]", text), (cmd, name)
+        assert f"[{models.CONDUCTOR_N[0]:g}, {models.CONDUCTOR_N[1]:g}]" in text
+        assert ("default 0.2" in text) == (cmd == "tabulate")
 
 
 @pytest.mark.skipif(not has_llvm(), reason="the rig renders in llvm_ad_mono_polarized")
@@ -95,13 +133,12 @@ def test_rig_cli_runs_all_bands(tmp_path):
     bands = tmp_path / "spectralon_lowres"
     assert sorted(p.name for p in bands.iterdir()) == ["450nm", "500nm", "550nm", "600nm", "650nm"]
     assert (tmp_path / "report.md").exists() and (tmp_path / "errors.svg").exists()
+    assert "Monochrome mode" not in r.stdout + r.stderr
     import mitsuba as mi
 
-    # Figures are upscaled and labelled: a strip of white text above the image.
-    for fig in ("mueller", "dop", "cop", "rendered_vs_recorded"):
+    for fig in ("mueller", "polarization", "rendered_vs_recorded"):
         png = np.array(mi.Bitmap(str(bands / "550nm" / "direct" / "alpha060.0" / f"alpha_{fig}.png")))
-        assert png.shape[1] >= 96 * 3 if fig == "rendered_vs_recorded" else png.shape[1] >= 256, (fig, png.shape)
-        assert (png[:12] == 255).any(), fig
+        assert png.shape[0] > 500 and png.shape[1] > 900, (fig, png.shape)
 
 
 @pytest.mark.parametrize("variant", ["scalar_rgb", "scalar_spectral", "llvm_ad_mono_polarized", "llvm_ad_rgb"])

@@ -1,7 +1,9 @@
 """The rig replica as a job (pbrdf_mitsuba.replica) on a reduced rig: resume,
 sharding and engines give a serial run's results, faults (a worker killed
 mid-task, a full disk, Ctrl-C) leave no corrupt output and are picked up by
-the next run, and a task folder is reused only by the same task."""
+the next run, and a task folder is reused only by the same task. The jobs
+here write no figures (``--no-figures``: the job's machinery does not
+depend on them; test_figures.py checks them)."""
 
 import errno
 import json
@@ -27,7 +29,7 @@ ANGLES = [30.0, 75.0, 120.0]
 
 
 def settings(out, **kw):
-    return replica.Settings(out=str(out), res=kw.pop("res", 16), spp=kw.pop("spp", 8), **kw)
+    return replica.Settings(out=str(out), res=kw.pop("res", 16), spp=kw.pop("spp", 8), figures=False, **kw)
 
 
 def job(out, materials=(SPECTRALON,), angles=ANGLES, mode="direct", **kw):
@@ -68,7 +70,7 @@ def test_resume_skips_complete_tasks_and_redoes_partial_ones(serial, tmp_path):
     keys = sorted(str(p.parent) for p in out.glob("**/manifest.json"))
     before = {k: (pathlib.Path(k) / "manifest.json").read_text() for k in keys}
     # A corrupted output, and a temporary folder a killed worker left behind.
-    (pathlib.Path(keys[1]) / "alpha_dop.png").write_bytes(b"garbage")
+    (pathlib.Path(keys[1]) / "alpha_mueller.exr").write_bytes(b"garbage")
     stale = pathlib.Path(keys[2]).parent / f".tmp-{pathlib.Path(keys[2]).name}-deadbeef"
     stale.mkdir()
     (stale / "alpha_stack.exr").write_bytes(b"partial")
@@ -111,16 +113,16 @@ def test_a_dask_cluster_equals_a_serial_run_with_paths_relative_to_the_client(se
 
 def test_a_full_disk_leaves_no_output_and_the_next_run_completes(serial, tmp_path, monkeypatch):
     require_variant("llvm_ad_mono_polarized")
-    real = R._write_png
+    real = R._write_exr
 
-    def full(path, img):
+    def full(path, *_):
         raise OSError(errno.ENOSPC, "No space left on device", str(path))
 
-    monkeypatch.setattr(R, "_write_png", full)
+    monkeypatch.setattr(R, "_write_exr", full)
     with pytest.raises(RuntimeError, match=r"3 of 3 tasks failed.*No space left on device"):
         job(tmp_path / "full")
     assert not list((tmp_path / "full").glob("**/.tmp-*")) and not list((tmp_path / "full").glob("**/manifest.json"))
-    monkeypatch.setattr(R, "_write_png", real)
+    monkeypatch.setattr(R, "_write_exr", real)
     job(tmp_path / "full")
     assert_same(tmp_path / "full", serial)
 
@@ -128,7 +130,7 @@ def test_a_full_disk_leaves_no_output_and_the_next_run_completes(serial, tmp_pat
 def _command(out, *extra, spp=256):
     return [sys.executable, "-m", "pbrdf_mitsuba.rig", "run", "--material", str(SPECTRALON), "--angles",
             ",".join(f"{a:g}" for a in ANGLES), "--band", "550", "--res", "48", "--spp", str(spp), "--out", str(out),
-            *extra]
+            "--no-figures", *extra]
 
 
 def _when_a_task_is_running(out, proc, timeout=120):
@@ -227,7 +229,7 @@ def test_a_task_folder_is_reused_only_by_the_same_table_and_settings(tmp_path, c
 
     def rig(*args, material=table, angle="60"):
         code = rig_command(["run", "--material", str(material), "--angles", angle, "--band", "550", "--res", "8",
-                            "--spp", "2", "--out", str(out), *args])
+                            "--spp", "2", "--out", str(out), "--no-figures", *args])
         return code, capsys.readouterr().err.strip().splitlines()
 
     for args, material, differs in [(["--res", "12"], table, "res 8 (asked 12)"),
@@ -276,6 +278,11 @@ def test_physical_mode_at_the_minimum_k_is_full_rank_and_reports_its_design(tmp_
     require_variant("llvm_ad_mono_polarized")
     (man,) = job(tmp_path, angles=[60.0], mode="physical", res=8, spp=2, k=16)
     assert man["design"]["k"] == 16 and man["design"]["rank"] == 16 and man["design"]["condition"] < 70
+    # The stack's channels name the settings (EXR stores them sorted), its header the angles.
+    stack = mi.Bitmap(str(tmp_path / man["key"] / "alpha_stack.exr"))
+    thetas = man["identity"]["retarder_angles_deg"]
+    assert [f.name for f in stack.struct_()] == sorted(R.stack_channels("physical", thetas))
+    assert json.loads(stack.metadata()["settings"])["retarder_angles_deg"] == thetas
     assert f"| physical (K = 16, rank 16, condition {man['design']['condition']:.1f}) |" in \
         replica.report(tmp_path).read_text()
 
@@ -288,10 +295,13 @@ def test_the_report_is_rebuilt_from_manifests_and_ignores_partial_tasks(serial, 
     shutil.copytree(serial, out)
     first = replica.report(out).read_text()
     (out / "report.md").unlink()
-    r = subprocess.run([sys.executable, "-m", "pbrdf_mitsuba.rig", "report", str(out)], capture_output=True, text=True)
+    r = subprocess.run([sys.executable, "-m", "pbrdf_mitsuba.rig", "report", str(out), "--log"], capture_output=True,
+                       text=True)
     assert r.returncode == 0, r.stderr
     assert (out / "report.md").read_text() == first and f"{len(ANGLES)} complete tasks" in first
-    assert "noise floor" in first and "Worst tasks" in first and (out / "errors.svg").read_text().startswith("<svg")
+    assert "noise floor" in first and "Worst tasks" in first
+    svg = (out / "errors.svg").read_text()
+    assert svg.startswith("<svg") and "(log scale)" in svg
     # A task whose output no longer matches its manifest does not count.
     next(out.glob("**/alpha_stack.exr")).write_bytes(b"truncated")
     assert f"{len(ANGLES) - 1} complete tasks" in replica.report(out).read_text()

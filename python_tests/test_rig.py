@@ -143,15 +143,20 @@ def test_builtin_through_the_same_pipeline_agrees(setup, tables):
     close(mb[inner], m1[inner], np.sqrt(2) * noise(m1[inner], m2[inner]), scale, "built-in vs pbrdf")
 
 
-def test_command_writes_figures_and_report(tables, tmp_path):
-    """The reduced rig from the command line: two arm angles, one band."""
+def test_command_writes_figures_and_report(tables, tmp_path, capfd):
+    """The reduced rig from the command line: two arm angles, one band; no
+    "Monochrome mode enabled" warning per render (the film asks for
+    luminance, as the mono variant has it)."""
     require_variant("llvm_ad_mono_polarized")
     from pbrdf_mitsuba.rig.__main__ import main
 
     assert main(["run", "--material", str(tables["specular"]), "--angles", "60,173", "--band", "550",
                    "--mode", "direct", "--out", str(tmp_path), "--res", "16", "--spp", "32"]) == 0
+    out, err = capfd.readouterr()
+    assert "Monochrome mode" not in out + err, (out + err)[-2000:]
     d = tmp_path / "specular" / "550nm" / "direct" / "alpha060.0"
-    for suffix in ("stack.exr", "mueller.png", "dop.png", "aolp.png", "cop.png", "top.png", "rendered_vs_recorded.png"):
+    for suffix in ("mueller.exr", "mueller_recorded.exr", "stack.exr", "mueller.png", "polarization.png",
+                   "rendered_vs_recorded.png"):
         assert (d / f"alpha_{suffix}").stat().st_size > 0
     report = (tmp_path / "report.md").read_text()
     assert "| specular | 550 | direct | 60 |" in report and "%" in report and "| 173 |" in report

@@ -19,15 +19,50 @@ def command_name(module: str) -> str:
     return name if name.startswith("pbrdf-") else f"python -m {module}"
 
 
+class HelpFormatter(argparse.HelpFormatter):
+    """Each option's help followed by its default, written as the option
+    takes it (``91,46,46``), unless the help says what the default is or
+    there is none to show (None, an empty list, a flag's)."""
+
+    def _get_help_string(self, action):
+        text, d = action.help or "", action.default
+        if ("default" in text or d is None or d is argparse.SUPPRESS or (isinstance(d, list) and not d)
+                or action.nargs == 0 or not (action.option_strings or action.nargs in ("?", "*"))):
+            return text
+        shown = lambda v: f"{v:g}" if isinstance(v, float) else str(v)  # noqa: E731
+        value = ",".join(map(shown, d)) if isinstance(d, (list, tuple)) else shown(d)
+        return f"{text} (default: {value.replace('%', '%%')})"
+
+    def _fill_text(self, text, width, indent):
+        # Each line of a description or epilog wrapped on its own: a table keeps its rows and columns.
+        import textwrap
+
+        lines = []
+        for line in text.splitlines():
+            lead = indent + line[: len(line) - len(line.lstrip())]
+            lines.append(textwrap.fill(line.strip(), width, initial_indent=lead, subsequent_indent=lead + "    "))
+        return "\n".join(lines)
+
+
 class Parser(argparse.ArgumentParser):
     """argparse with defaults shown in --help and one-line errors."""
 
     def __init__(self, *args, **kwargs):
-        kwargs.setdefault("formatter_class", argparse.ArgumentDefaultsHelpFormatter)
+        kwargs.setdefault("formatter_class", HelpFormatter)
         super().__init__(*args, **kwargs)
 
     def error(self, message):
         self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def subcommands(parser: argparse.ArgumentParser) -> dict:
+    """A parser's subcommand parsers, by name."""
+    return next(a.choices for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+
+
+def percent(x) -> str:
+    """A fraction as summaries and figures write it (one format: the same numbers in both)."""
+    return "n/a" if x is None else f"{100 * x:.2f} %"
 
 
 def positive_int(s: str) -> int:

@@ -4,10 +4,10 @@ plain job array, or in this process, resumable and safe against faults.
 
 - A task's identity is everything its outputs depend on: the table's
   contents (SHA-256), band, light angle (exact), mode, resolution, samples,
-  plugin, retardance and, in physical mode, the retarder angles. Its folder
-  names the material's file name, band, mode and angle (exact decimals, so
-  that 90.02° and 90.04° stay apart).
-- A task writes its outputs (image stack, figures) into a temporary folder
+  plugin, retardance, whether it makes figures and, in physical mode, the
+  retarder angles. Its folder names the material's file name, band, mode
+  and angle (exact decimals, so that 90.02° and 90.04° stay apart).
+- A task writes its outputs (EXR images, figures) into a temporary folder
   next to its final one, then its ``manifest.json`` (identity, seed,
   versions, SHA-256 of every output, timings, errors), then renames the
   folder into place: a task folder exists only when complete. A run skips
@@ -59,7 +59,7 @@ from ._cli import Progress
 from .polarimetry import retarder_angles
 
 MANIFEST = "manifest.json"
-MANIFEST_VERSION = 2
+MANIFEST_VERSION = 3
 
 
 def _decimal(x: float, trim: str) -> str:
@@ -96,13 +96,14 @@ class Settings:
     k: int = 36
     plugin: str = "pbrdf"
     retardance: dict = dataclasses.field(default_factory=dict)  # band → degrees (default 90)
+    figures: bool = True  # the PNG figures besides the EXR images (needs matplotlib)
 
 
 def identity(task: Task, settings: Settings) -> dict:
     """Everything the task's outputs depend on (JSON values, compared exactly)."""
     ident = {"table_sha256": task.table, "band": task.band, "angle": task.angle, "mode": task.mode,
              "res": settings.res, "spp": settings.spp, "plugin": settings.plugin,
-             "retardance": float(settings.retardance.get(task.band, 90.0))}
+             "retardance": float(settings.retardance.get(task.band, 90.0)), "figures": settings.figures}
     if task.mode == "physical":
         ident["retarder_angles_deg"] = [float(t) for t in np.degrees(retarder_angles(settings.k))]
     return ident
@@ -254,7 +255,8 @@ def run_task(task: Task, settings: Settings, redo_mismatched: bool = False) -> d
             # The mean of two halves has a quarter of the variance of their difference.
             diff = (a["m"] - b["m"])[inner]
             row["mueller_noise_floor"] = float(np.mean(np.sqrt(np.mean(diff ** 2, axis=0)) / 2) / max(scale, 1e-30))
-        files = R.write_figures(str(tmp / "alpha"), arrays)
+        files = R.write_outputs(str(tmp / "alpha"), arrays, row, {"material": pathlib.Path(task.material).name, **ident},
+                                settings.figures)
         manifest = {
             "version": MANIFEST_VERSION, "task": dataclasses.asdict(task), "key": task.key, "seed": task.seed,
             "identity": ident,
@@ -285,6 +287,10 @@ def run_job(all_tasks, settings: Settings, workers: int = 0, scheduler: str | No
     task folders holding something else (Mismatch) unless
     ``redo_mismatched``. Returns the manifests of this shard's tasks; raises
     RuntimeError naming the tasks that failed."""
+    if settings.figures:
+        from .visualize import require_matplotlib
+
+        require_matplotlib(" (or leave the figures out: --no-figures)")  # before any task renders
     # Absolute paths: workers elsewhere (Dask) resolve relative ones on their own working directory.
     settings = dataclasses.replace(settings, out=os.path.abspath(settings.out))
     unique = {}
@@ -394,10 +400,12 @@ def _mode(m) -> str:
     return m["task"]["mode"] + ("" if d is None else f" (K = {d['k']}, rank {d['rank']}, condition {d['condition']:.1f})")
 
 
-def report(out) -> pathlib.Path:
-    """Rebuilds ``out/report.md`` and ``out/errors.svg`` from the complete
-    tasks' manifests under ``out`` (partial tasks never count), one table per
-    set of settings and versions."""
+def report(out, log: bool = False) -> pathlib.Path:
+    """Rebuilds ``out/report.md`` and ``out/errors.svg`` (``log``: its error
+    axis logarithmic) from the complete tasks' manifests under ``out``
+    (partial tasks never count), one table per set of settings and versions."""
+    from .rig import error_text
+
     out = pathlib.Path(out)
     mans = [m for m in (complete(p.parent) for p in sorted(out.glob(f"**/{MANIFEST}"))) if m]
     lines = [f"# Rig replica: {len(mans)} complete tasks", ""]
@@ -411,7 +419,6 @@ def report(out) -> pathlib.Path:
         i = m["identity"]
         groups.setdefault(f"{i['res']}² px, {i['spp']} spp, plugin {i['plugin']}; versions {m['versions']}",
                           []).append(m)
-    fmt = lambda v, f: "–" if v is None else format(v, f)  # noqa: E731
     for setup, group in sorted(groups.items()):
         lines += [f"{setup}:", "", "| material | band (nm) | mode | α (°) | pixels | images rel. RMSE | "
                   "Mueller RMSE / M00 | noise floor | worst entry | s |", "|---|---|---|---|---|---|---|---|---|---|"]
@@ -420,9 +427,8 @@ def report(out) -> pathlib.Path:
             r, t = m["result"], m["task"]
             worst = "–" if r["worst_entry"] is None else f"M{r['worst_entry'][0]}{r['worst_entry'][1]}"
             lines.append(f"| {pathlib.Path(t['material']).stem} | {t['band']:g} | {_mode(m)} | {t['angle']:g} | "
-                         f"{r['pixels']} | {fmt(r['image_rel_rmse'], '.3%')} | "
-                         f"{fmt(r['mueller_rmse_over_m00'], '.4f')} | {fmt(r.get('mueller_noise_floor'), '.4f')} | "
-                         f"{worst} | {m['seconds']:.1f} |")
+                         f"{r['pixels']} | {error_text(r, 'image_rel_rmse')} | {error_text(r, 'mueller_rmse_over_m00')} | "
+                         f"{error_text(r, 'mueller_noise_floor')} | {worst} | {m['seconds']:.1f} |")
         lines.append("")
     ranked = sorted((m for m in mans if m["result"]["mueller_rmse_over_m00"] is not None),
                     key=lambda m: -m["result"]["mueller_rmse_over_m00"] / max(m["result"].get("mueller_noise_floor")
@@ -431,45 +437,97 @@ def report(out) -> pathlib.Path:
         lines += ["Worst tasks (Mueller error over noise floor):", ""]
         for m in ranked[:5]:
             r = m["result"]
-            lines.append(f"- `{m['key']}`: {r['mueller_rmse_over_m00']:.4f} "
+            lines.append(f"- `{m['key']}`: {error_text(r, 'mueller_rmse_over_m00')} "
                          f"({r['mueller_rmse_over_m00'] / max(r.get('mueller_noise_floor') or 1e-30, 1e-30):.1f}× "
                          "the noise floor)")
     (out / "report.md").write_text("\n".join(lines).rstrip("\n") + "\n")
-    _error_plot(mans, out / "errors.svg")
+    _error_plot(mans, out / "errors.svg", log)
     return out / "report.md"
 
 
-def _error_plot(mans, path) -> None:
-    """Mueller error and noise floor against light angle, one colour per band (SVG)."""
-    w, h, pad = 640, 360, 48
+SVG_FONT = 12  # px
+SUPERSCRIPT = str.maketrans("-0123456789", "⁻⁰¹²³⁴⁵⁶⁷⁸⁹")
+
+
+def text_width(text: str, size: float = SVG_FONT) -> float:
+    """A bound on the width of ``text`` in a sans-serif font (0.6 em per
+    character: more than the average of wide and narrow glyphs)."""
+    return 0.6 * size * len(text)
+
+
+def _nice(x: float) -> float:
+    """The smallest 1, 2, 2.5 or 5 × 10ᵏ at least ``x``."""
+    e = 10.0 ** np.floor(np.log10(x))
+    return next(f * e for f in (1, 2, 2.5, 5, 10) if f * e >= x * (1 - 1e-12))
+
+
+def _error_plot(mans, path, log: bool = False) -> None:
+    """The Mueller error (solid, with dots) and its noise floor (dashed)
+    against the light angle, one colour per (material, band, mode), as SVG
+    written by hand (the report needs no plotting library). Margins are
+    sized from the labels (``text_width``), so that none is clipped;
+    ``log``: a logarithmic error axis (for errors that span decades)."""
+    from xml.sax.saxutils import escape
+
     series = {}
     for m in mans:
         r = m["result"]
         if r["mueller_rmse_over_m00"] is not None:
             key = (pathlib.Path(m["task"]["material"]).stem, m["task"]["band"], m["task"]["mode"])
             series.setdefault(key, []).append((m["task"]["angle"], r["mueller_rmse_over_m00"],
-                                               r.get("mueller_noise_floor") or 0.0))
-    top = max([v for s in series.values() for _, a, b in s for v in (a, b)] + [1e-6])
-    x = lambda a: pad + (w - 2 * pad) * a / 180  # noqa: E731
-    y = lambda v: h - pad - (h - 2 * pad) * v / top  # noqa: E731
-    colours = ["#1f77b4", "#2ca02c", "#d4a000", "#d62728", "#9467bd", "#8c564b", "#17becf"]
-    svg = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" font-family="sans-serif" font-size="11">',
-           f'<rect width="{w}" height="{h}" fill="white"/>',
-           f'<line x1="{pad}" y1="{h - pad}" x2="{w - pad}" y2="{h - pad}" stroke="black"/>',
-           f'<line x1="{pad}" y1="{pad}" x2="{pad}" y2="{h - pad}" stroke="black"/>',
-           f'<text x="{w / 2}" y="{h - 12}" text-anchor="middle">light angle α (°)</text>',
-           f'<text x="12" y="{h / 2}" transform="rotate(-90 12 {h / 2})" text-anchor="middle">'
-           'Mueller RMSE / M00 (solid), noise floor (dashed)</text>']
+                                               r.get("mueller_noise_floor")))
+    values = [v for pts in series.values() for p in pts for v in p[1:] if v is not None and v > 0]
+    log = log and bool(values)
+    shown = lambda v: v is not None and (v > 0 or not log)  # noqa: E731
+    if log:
+        lo, hi = int(np.floor(np.log10(min(values)))), int(np.ceil(np.log10(max(values))))
+        hi += hi == lo
+        ticks = [(10.0 ** k, f"10{str(k).translate(SUPERSCRIPT)}") for k in range(lo, hi + 1)]
+        frac = lambda v: (np.log10(v) - lo) / (hi - lo)  # noqa: E731
+    else:
+        step = _nice(max(values + [1e-6]) / 4)
+        ticks = [(k * step, f"{k * step:.3g}") for k in range(int(np.ceil(max(values + [1e-6]) / step - 1e-9)) + 1)]
+        frac = lambda v: v / ticks[-1][0]  # noqa: E731
+    labels = {key: f"{key[0]}, {key[1]:g} nm, {key[2]} mode" for key in series}
+    title = "Rig replica: reconstructed against recorded Mueller images"
+    subtitle = "dots, solid: Mueller RMSE / mean M₀₀ over fully lit pixels; dashed: its noise floor"
+    ylabel = "Mueller RMSE / mean M₀₀" + (" (log scale)" if log else "")
+    plot_w, plot_h, f = 540, 300, SVG_FONT
+    left = round(12 + f + 10 + max(text_width(t) for _, t in ticks) + 8, 1)
+    legend = max([text_width(t) for t in labels.values()] + [0]) + 40
+    top, bottom = 12 + 16 + 8 + f + 16, f + 12 + f + 14
+    w = max(left + plot_w + 16 + legend, text_width(title, 15) + 24, text_width(subtitle) + 24)
+    h = top + plot_h + bottom
+    x = lambda a: left + plot_w * a / 180  # noqa: E731
+    y = lambda v: top + plot_h * (1 - frac(v))  # noqa: E731
+    svg = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{w:.0f}" height="{h:.0f}" font-family="sans-serif" '
+           f'font-size="{f}">', f'<rect width="{w:.0f}" height="{h:.0f}" fill="white"/>',
+           f'<text x="{w / 2:.1f}" y="{12 + 15}" text-anchor="middle" font-size="15">{title}</text>',
+           f'<text x="{w / 2:.1f}" y="{12 + 16 + 8 + f}" text-anchor="middle">{subtitle}</text>']
+    for v, t in ticks:
+        svg += [f'<line x1="{left}" y1="{y(v):.1f}" x2="{left + plot_w}" y2="{y(v):.1f}" stroke="#ddd"/>',
+                f'<text x="{left - 6:.1f}" y="{y(v) + f / 3:.1f}" text-anchor="end">{t}</text>']
     for a in range(0, 181, 30):
-        svg.append(f'<text x="{x(a)}" y="{h - pad + 14}" text-anchor="middle">{a}</text>')
-    for f in (0, 0.5, 1):
-        svg.append(f'<text x="{pad - 4}" y="{y(f * top) + 4}" text-anchor="end">{f * top:.3g}</text>')
+        svg.append(f'<text x="{x(a):.1f}" y="{top + plot_h + 4 + f}" text-anchor="middle">{a}</text>')
+    svg += [f'<rect x="{left}" y="{top}" width="{plot_w}" height="{plot_h}" fill="none" stroke="black"/>',
+            f'<text x="{left + plot_w / 2:.1f}" y="{h - 10:.1f}" text-anchor="middle">light angle α (°) from the '
+            'camera</text>',
+            f'<text x="{12 + f:.1f}" y="{top + plot_h / 2:.1f}" transform="rotate(-90 {12 + f:.1f} '
+            f'{top + plot_h / 2:.1f})" text-anchor="middle">{ylabel}</text>']
+    if not series:
+        svg.append(f'<text x="{left + plot_w / 2:.1f}" y="{top + plot_h / 2:.1f}" text-anchor="middle">no complete '
+                   'task with fully lit pixels</text>')
+    colours = ["#1f77b4", "#2ca02c", "#d4a000", "#d62728", "#9467bd", "#8c564b", "#17becf"]
     for c, (key, pts) in enumerate(sorted(series.items())):
         pts.sort()
         col = colours[c % len(colours)]
-        for k, dash in ((1, ""), (2, ' stroke-dasharray="4 3"')):
-            d = " ".join(f"{x(p[0]):.1f},{y(p[k]):.1f}" for p in pts)
+        for k, dash in ((1, ""), (2, ' stroke-dasharray="5 3"')):
+            d = " ".join(f"{x(p[0]):.1f},{y(p[k]):.1f}" for p in pts if shown(p[k]))
             svg.append(f'<polyline points="{d}" fill="none" stroke="{col}"{dash}/>')
-        svg.append(f'<text x="{w - pad}" y="{pad + 14 * c}" text-anchor="end" fill="{col}">'
-                   f'{key[0]} {key[1]:g} nm {key[2]}</text>')
+        svg += [f'<circle cx="{x(p[0]):.1f}" cy="{y(p[1]):.1f}" r="2.5" fill="{col}"/>' for p in pts if shown(p[1])]
+        ly = top + 8 + 18 * c
+        lx = left + plot_w + 16
+        svg += [f'<line x1="{lx}" y1="{ly}" x2="{lx + 24}" y2="{ly}" stroke="{col}"/>',
+                f'<circle cx="{lx + 12}" cy="{ly}" r="2.5" fill="{col}"/>',
+                f'<text x="{lx + 30}" y="{ly + f / 3:.1f}" fill="{col}">{escape(labels[key])}</text>']
     path.write_text("\n".join(svg + ["</svg>"]) + "\n")

@@ -24,6 +24,7 @@ calculus, without Mitsuba's light transport. The command line
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 
@@ -33,6 +34,8 @@ from ..core import Bsdf
 
 # The paper's 147 arm positions.
 PAPER_ANGLES = np.linspace(9.0, 173.0, 147)
+# The image's half width at the sphere, in sphere radii: the sphere fills the frame.
+FRAME = 1.08
 
 
 @dataclasses.dataclass
@@ -55,7 +58,7 @@ class Rig:
 
     @property
     def fov(self) -> float:
-        return float(np.degrees(2 * np.arctan(1.08 * self.radius / self.camera_distance)))
+        return float(np.degrees(2 * np.arctan(FRAME * self.radius / self.camera_distance)))
 
     def light_position(self, alpha_deg: float) -> np.ndarray:
         return self.light_distance * geo.arm_direction(alpha_deg)
@@ -64,10 +67,12 @@ class Rig:
         """The camera on +z looking at the sphere, y up (Mitsuba's perspective sensor)."""
         import mitsuba as mi
 
+        # A mono variant's film is luminance: asked for RGB, it says so once per scene.
+        pixels = "luminance" if mi.is_monochromatic else "rgb"
         return {"type": "perspective", "fov": self.fov,
                 "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0, self.camera_distance], target=[0, 0, 0],
                                                            up=geo.UP.tolist()),
-                "film": {"type": "hdrfilm", "width": self.res, "height": self.res, **film}}
+                "film": {"type": "hdrfilm", "width": self.res, "height": self.res, "pixel_format": pixels, **film}}
 
     # ---------------------------------------------------------------- scenes
     def _sheet(self, center, normal, bsdf):
@@ -164,8 +169,9 @@ def interior(geom):
 
 
 # Illumination states of the direct mode: (polarizer, QWP) angles giving
-# horizontal, vertical, +45° and circular light.
+# horizontal, vertical, +45° and circular light, and their names.
 DIRECT_STATES = ((0.0, 0.0), (90.0, 90.0), (45.0, 45.0), (0.0, 45.0))
+STATE_NAMES = ("horizontal", "vertical", "diagonal", "circular")
 
 
 def render_stokes(scene, seed: int = 0) -> np.ndarray:
@@ -238,16 +244,21 @@ def record(rig: Rig, alpha_deg: float, thetas_deg=None, supersample: int = 3):
     return out
 
 
-def _write_png(path, img):
+def _write_png(path, fig):
+    from .. import visualize
+
+    visualize.save(fig, path)
+
+
+def _write_exr(path, image, channels, header: dict):
+    """An EXR of ``image`` (H, W, C) with its channels named and ``header``
+    (strings and numbers) as attributes."""
     import mitsuba as mi
 
-    mi.Bitmap(np.ascontiguousarray(img)).write(str(path))
-
-
-def _write_exr(path, stack):
-    import mitsuba as mi
-
-    mi.Bitmap(np.ascontiguousarray(stack, dtype=np.float32)).write(str(path))
+    bmp = mi.Bitmap(np.ascontiguousarray(image, dtype=np.float32), mi.Bitmap.PixelFormat.MultiChannel, list(channels))
+    for k, v in header.items():
+        bmp.metadata()[k] = v
+    bmp.write(str(path))
 
 
 def use_rig_variant() -> None:
@@ -258,15 +269,34 @@ def use_rig_variant() -> None:
     set_variant("llvm_ad_mono_polarized")
 
 
+def stack_channels(mode: str, thetas=None) -> list[str]:
+    """The names of the channels of a light angle's stack: per Stokes
+    component and light state in direct mode (``horizontal.S0``: EXR's
+    layer.channel), per retarder setting in physical mode (``k01_theta12p5``:
+    the angle to 0.01°, with 'p' for its point, which EXR readers would take
+    for a layer separator; the header has the exact angles)."""
+    if mode == "direct":
+        return [f"{state}.S{c}" for c in range(4) for state in STATE_NAMES]  # component major, as the stack
+    return [f"k{k:02d}_theta" + f"{t:.2f}".rstrip("0").rstrip(".").replace(".", "p") for k, t in enumerate(thetas)]
+
+
+def image_names(mode: str, thetas=None) -> list[str]:
+    """The names of the images compared with the recording (``acquire_angle``'s rendered and recorded)."""
+    if mode == "direct":
+        return [f"{state} light: s₀" for state in STATE_NAMES]
+    return [f"k = {k}: θ = {t:.4g}°" for k, t in enumerate(thetas[:6])]
+
+
 def acquire_angle(rig: Rig, alpha: float, mode: str, thetas=None, spp: int = 256, seed: int = 0, rec=None):
     """One light angle: renders (direct or physical mode), reconstructs, and
     compares with the recording (``rec`` from ``record``, made here if not
-    given). Returns the report row and the arrays the figures are made of."""
+    given). Returns the report row and the arrays the figures are made of,
+    with the names of the stack's channels and of the compared images."""
     rec = rec or record(rig, alpha, thetas if mode == "physical" else None)
     inner = rec["interior"]
     if mode == "direct":
         m, outs = acquire_direct(rig, alpha, spp, seed)
-        stack = outs.reshape(rig.res, rig.res, 16)
+        stack = outs.reshape(rig.res, rig.res, 16)  # outs is (…, component, state)
         rendered = np.moveaxis(outs[..., 0, :], -1, 0)
         recorded = np.moveaxis((rec["mueller"] @ direct_light_states(rig.retardance_light))[..., 0, :], -1, 0)
     else:
@@ -274,8 +304,15 @@ def acquire_angle(rig: Rig, alpha: float, mode: str, thetas=None, spp: int = 256
         stack = f
         rendered, recorded = np.moveaxis(f, -1, 0)[:6], np.moveaxis(rec["intensities"], -1, 0)[:6]
     arrays = {"m": m, "inner": inner, "stack": stack, "rendered": rendered, "recorded": recorded,
-              "recorded_mueller": rec["mueller"]}
+              "recorded_mueller": rec["mueller"], "stack_channels": stack_channels(mode, thetas),
+              "image_names": image_names(mode, thetas)}
     return compare(arrays, alpha, rig.band, mode), arrays
+
+
+def entry_errors(m, rec, inner) -> np.ndarray:
+    """Per Mueller entry (4 × 4), the RMSE of ``m`` against the recording
+    ``rec`` over the pixels ``inner``, relative to the recording's mean M00 there."""
+    return np.sqrt(np.mean((m - rec)[inner] ** 2, axis=0)) / float(np.abs(rec[inner][:, 0, 0]).mean())
 
 
 def compare(arrays, alpha: float, band: float, mode: str) -> dict:
@@ -286,27 +323,76 @@ def compare(arrays, alpha: float, band: float, mode: str) -> dict:
     row = {"alpha": float(alpha), "band": float(band), "mode": mode, "pixels": int(inner.sum()),
            "image_rel_rmse": None, "mueller_rmse_over_m00": None, "worst_entry": None}
     if inner.any():  # errors over pixels whose whole footprint is lit
-        scale = float(np.abs(rec[inner][:, 0, 0]).mean())
         row["image_rel_rmse"] = float(np.sqrt(np.mean((rendered - recorded)[:, inner] ** 2))
                                       / np.abs(recorded[:, inner]).mean())
-        entry = np.sqrt(np.mean((m - rec)[inner] ** 2, axis=0)) / scale
+        entry = entry_errors(m, rec, inner)
         row["mueller_rmse_over_m00"] = float(entry.mean())
         row["worst_entry"] = [int(v) for v in np.unravel_index(np.argmax(entry), (4, 4))]
     return row
 
 
-def write_figures(prefix: str, arrays) -> list[str]:
-    """Writes the image stack and the labelled figures of one light angle
-    (file names ``prefix`` + suffix); returns the paths."""
-    from .. import visualize
+# How the report and the figures write a row's errors (the same numbers in both).
+ERROR_FORMATS = {"image_rel_rmse": ".3%", "mueller_rmse_over_m00": ".4f", "mueller_noise_floor": ".4f"}
 
-    m, inner = arrays["m"], arrays["inner"]
-    files = {"_stack.exr": None, "_mueller.png": visualize.mueller_grid(m, inner),
-             "_rendered_vs_recorded.png": visualize.side_by_side(arrays["rendered"], arrays["recorded"])}
-    files.update({f"_{k}.png": v for k, v in visualize.stokes_maps(m[..., :, 0], inner).items()})
+
+def error_text(row, key) -> str:
+    """Error ``key`` of a report row, formatted ("–" where there is none)."""
+    v = row.get(key)
+    return "–" if v is None else format(v, ERROR_FORMATS[key])
+
+
+ENTRIES = [f"M{i}{j}" for i in range(4) for j in range(4)]
+
+
+def write_outputs(prefix: str, arrays, row, settings: dict, figures: bool = True) -> list[str]:
+    """Writes one light angle (file names ``prefix`` + suffix) and returns
+    the paths: the reconstructed and recorded Mueller images and the
+    rendered stack as EXR with named channels (M00…M33; per light state
+    ``horizontal.S0``…; per retarder setting ``k00_theta0``…), each with the
+    light angle, band, mode and ``settings`` (JSON) in its header; and, with
+    ``figures``, the figures, titled with the angle, band and mode and
+    ``row``'s errors as the report writes them."""
+    header = {"light_angle_deg": row["alpha"], "band_nm": row["band"], "mode": row["mode"],
+              "settings": json.dumps(settings)}
+    frames = "per pixel, from the light's Stokes frame to the camera's (x horizontal, y up, z toward the camera)"
+    res = arrays["m"].shape[0]
+    exrs = {"_mueller.exr": (arrays["m"].reshape(res, res, 16), ENTRIES, f"reconstructed Mueller image, {frames}"),
+            "_mueller_recorded.exr": (arrays["recorded_mueller"].reshape(res, res, 16), ENTRIES,
+                                      f"recorded Mueller image (the table's prediction), {frames}"),
+            "_stack.exr": (arrays["stack"], arrays["stack_channels"],
+                           "rendered Stokes images per light state" if row["mode"] == "direct" else
+                           "rendered intensities per retarder setting")}
     out = []
-    for suffix, img in files.items():
-        path = prefix + suffix
-        _write_exr(path, arrays["stack"]) if img is None else _write_png(path, img)
-        out.append(path)
+    for suffix, (image, channels, content) in exrs.items():
+        _write_exr(prefix + suffix, image, channels, {"content": content, **header})
+        out.append(prefix + suffix)
+    if figures:
+        for suffix, fig in _figures(arrays, row, settings).items():
+            _write_png(prefix + suffix, fig)
+            out.append(prefix + suffix)
     return out
+
+
+def _figures(arrays, row, settings) -> dict:
+    """The figures of one light angle, by file suffix."""
+    from .. import visualize as vz
+
+    m, rec, inner = arrays["m"], arrays["recorded_mueller"], arrays["inner"]
+    what = f"{settings['material']}: light at {row['alpha']:g}°, {row['band']:g} nm, {row['mode']} mode"
+    entries = None
+    if inner.any():
+        entries = [[format(e, ERROR_FORMATS["mueller_rmse_over_m00"]) for e in r] for r in entry_errors(m, rec, inner)]
+    unit = "radiance (≈ BSDF·cos θᵢ)"
+    return {
+        "_mueller.png": vz.mueller_comparison(
+            m, rec, inner, ("reconstructed", "recorded"),
+            f"{what}\nMueller RMSE / mean M₀₀ {error_text(row, 'mueller_rmse_over_m00')}, noise floor "
+            f"{error_text(row, 'mueller_noise_floor')} (over the {row['pixels']} fully lit pixels)",
+            entries, "RMSE / mean M₀₀ of the recording"),
+        "_polarization.png": vz.polarization_rows(
+            [m[..., :, 0], rec[..., :, 0]], inner, ("reconstructed", "recorded"),
+            f"{what}: under unpolarized light, reconstructed (top) and recorded (bottom)", FRAME, f"s₀, {unit}"),
+        "_rendered_vs_recorded.png": vz.image_comparison(
+            arrays["rendered"], arrays["recorded"], inner, arrays["image_names"], ("rendered", "recorded"),
+            f"{what}\nimages rel. RMSE {error_text(row, 'image_rel_rmse')} (over the {row['pixels']} fully lit pixels)",
+            unit, FRAME)}

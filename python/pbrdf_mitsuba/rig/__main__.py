@@ -2,7 +2,7 @@
 as a resumable job of one task per (material, band, light angle, mode).
 
     run --material TABLE... [--angles ...] [--band ...] [--mode ...]   render, reconstruct, compare, report
-    report OUT                                                          rebuild report.md and errors.svg
+    report OUT [--log]                                                  rebuild report.md and errors.svg
 
 Every subcommand answers a bad argument with one line and exit status 2."""
 
@@ -16,7 +16,7 @@ import numpy as np
 
 from .. import polarimetry as pm
 from .. import replica
-from .._cli import Parser, command_name, float_list, positive_int, run
+from .._cli import Parser, command_name, float_list, positive_int, run, subcommands
 from . import PAPER_ANGLES, physical_design
 
 
@@ -30,7 +30,7 @@ def _shard(s: str) -> tuple[int, int]:
     return i, n
 
 
-def main(argv=None) -> int:
+def parser() -> Parser:
     ap = Parser(prog=command_name("pbrdf_mitsuba.rig"), description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="command", required=True, parser_class=Parser)
     r = sub.add_parser("run", help="run the job: render, reconstruct, compare with the recording, report",
@@ -61,22 +61,33 @@ def main(argv=None) -> int:
                         "the job at once)")
     r.add_argument("--scheduler", default=None, help="a Dask scheduler's address (e.g. tcp://host:8786): run there")
     r.add_argument("--shard", type=_shard, default=(0, 1), metavar="I/N",
-                   help="run only tasks I, I+N, I+2N, … (a job array's element I of N; no engine needed)")
+                   help="run only tasks I, I+N, I+2N, … (a job array's element I of N; no engine needed; "
+                        "default: 0/1, every task)")
     r.add_argument("--redo-mismatched", action="store_true",
                    help="replace task folders that hold other settings, another table or files the job did not "
                         "write (refused otherwise)")
+    r.add_argument("--no-figures", dest="figures", action="store_false",
+                   help="write each task's EXR images (named channels, settings in the header) and the report, "
+                        "but no PNG figures (which need matplotlib)")
     rp = sub.add_parser("report", help="rebuild report.md and errors.svg from the manifests",
                         description="Rebuilds report.md and errors.svg of a replica's output folder from its "
                         "manifests.")
     rp.add_argument("out", help="the replica's output folder")
+    rp.add_argument("--log", action="store_true", help="plot the errors in errors.svg on a logarithmic axis")
+    return ap
+
+
+def main(argv=None) -> int:
+    ap = parser()
     a = ap.parse_args(argv)
     prog = f"{ap.prog} {a.command}"
+    sub = subcommands(ap)
     if a.command == "report":
         if not os.path.isdir(a.out):
-            rp.error(f"{a.out}: no such folder")
-        return run(prog, lambda: print(replica.report(a.out)) or 0)
+            sub["report"].error(f"{a.out}: no such folder")
+        return run(prog, lambda: print(replica.report(a.out, a.log)) or 0)
     try:
-        return run(prog, lambda: _run(a, r))
+        return run(prog, lambda: _run(a, sub["run"]))
     except KeyboardInterrupt:
         print(f"\n{prog}: interrupted: complete tasks are kept, no partial one; run again to resume", file=sys.stderr)
         return 130
@@ -124,7 +135,8 @@ def _run(a, r) -> int:
                 physical_design(np.degrees(pm.retarder_angles(a.k)), (d, d))
             except ValueError as e:
                 r.error(f"--k {a.k}, --retardance {d:g}: {e}")
-    settings = replica.Settings(out=a.out, res=a.res, spp=a.spp, k=a.k, plugin=a.plugin, retardance=retardance)
+    settings = replica.Settings(out=a.out, res=a.res, spp=a.spp, k=a.k, plugin=a.plugin, retardance=retardance,
+                                figures=a.figures)
     todo = replica.tasks(a.material, bands.get, angles, a.mode)
     replica.run_job(todo, settings, workers=a.workers, scheduler=a.scheduler, shard=a.shard,
                     redo_mismatched=a.redo_mismatched)

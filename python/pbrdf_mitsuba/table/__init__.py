@@ -185,6 +185,10 @@ def validate(path, tol: float = 1e-6, worst: int = 10, png=None, progress: bool 
     all bins, as the paper counts, and over measured bins only), the worst
     offenders, the Helmholtz reciprocity of M00 and the directional albedo
     per band; optionally a PNG map of invalid bins over (θh, θd) per band."""
+    if png:
+        from .. import visualize
+
+        visualize.require_matplotlib()
     t = load(path)
     verdict, margin = givens_kostinski(t.m, tol, "validate" if progress else "")
     ok = verdict == 0
@@ -218,7 +222,7 @@ def validate(path, tol: float = 1e-6, worst: int = 10, png=None, progress: bool 
     if png:
         from .figures import invalid_map
 
-        invalid_map(png, t, ok, measured)
+        invalid_map(png, t, ok, measured, out)
         out["png"] = str(png)
     return out
 
@@ -403,6 +407,10 @@ def fit(path, model: str, bands=None, png=None, light: float = 118.0, res: int =
 
     if model not in models.MODELS:
         raise ValueError(f"{model}: not a model that can be fitted; choose {', '.join(models.MODELS)}")
+    if png:
+        from .. import visualize
+
+        visualize.require_matplotlib()
     t = load(path)
     want = list(t.bands) if bands is None else list(bands)
     idx = []
@@ -433,6 +441,8 @@ def fit(path, model: str, bands=None, png=None, light: float = 118.0, res: int =
             measured, g = sphere_mueller(path, res, light, float(t.bands[k]))
             fitted, _ = sphere_mueller(fitted_path, res, light, float(t.bands[k]))
         fit_figure(png, measured, fitted, g["lit"],
-                   f"{model.upper()} FIT, {t.bands[k]:g} NM, LIGHT AT {light:g} DEG, REL. RMSE {rows[0]['relative_rmse']:.3f}")
+                   f"{t.path.name}: {model} fitted at {t.bands[k]:g} nm, seen on a "
+                   f"sphere under unpolarized light at {light:g}° from the camera\nrelative RMSE "
+                   f"{rows[0]['relative_rmse']:.4f} over {rows[0]['bins']} bins", rows[0]["relative_rmse_per_entry"])
         result["png"] = str(png)
     return result

@@ -19,7 +19,7 @@ from __future__ import annotations
 import json
 import sys
 
-from .._cli import Parser, positive_int, run
+from .._cli import Parser, percent, positive_int, run
 
 
 def _number(s: str) -> float:
@@ -67,8 +67,21 @@ def _param(s: str):
         return k.strip(), v.strip()
 
 
-def _pct(x):
-    return "n/a" if x is None else f"{100 * x:.2f} %"
+def _parameters(fit: bool) -> str:
+    """A table of the analytic models' parameters: meaning, range (closed;
+    the box a fit searches) and, for ``tabulate``, default."""
+    from .models import CONDUCTOR_N, DEFAULTS, MEANINGS, MODELS, ranges
+
+    lines = ["parameters (NAME=VALUE) and the ranges (closed) the fit searches:" if fit else
+             "the analytic models' parameters (NAME=VALUE), ranges (closed) and defaults:"]
+    for model, (_, names) in MODELS.items():
+        for i, name in enumerate(names):
+            lo, hi = ranges(model, False)[name]
+            row = f"  {model if i == 0 else '':9s} {name:6s} {MEANINGS[name]:23s} [{lo:g}, {hi:g}]"
+            lines.append(row if fit else f"{row:58s} default {DEFAULTS[model][name]:g}")
+            if name == "n" and "k" in names:
+                lines.append(f"  {'':9s} {'':6s} {'a conductor (k > 0):':23s} [{CONDUCTOR_N[0]:g}, {CONDUCTOR_N[1]:g}]")
+    return "\n".join(lines)
 
 
 def _print_info(r):
@@ -87,12 +100,12 @@ def _print_info(r):
 
 
 def _print_validate(r):
-    print(f"{r['file']}: {_pct(r['valid_all_bins'])} of bins physically valid (Givens–Kostinski, tolerance "
-          f"{r['tolerance']:g}); {_pct(r['valid_measured_bins'])} of the {r['measured_bins']} measured bins; "
+    print(f"{r['file']}: {percent(r['valid_all_bins'])} of bins physically valid (Givens–Kostinski, tolerance "
+          f"{r['tolerance']:g}); {percent(r['valid_measured_bins'])} of the {r['measured_bins']} measured bins; "
           f"{r['missing_bins']} missing")
     for b in r["per_band"]:
         fails = ", ".join(f"{v} {k}" for k, v in b["failures"].items() if v)
-        print(f"  {b['band']:.0f} nm: {_pct(b['valid_all_bins'])} (measured {_pct(b['valid_measured_bins'])}); {fails}")
+        print(f"  {b['band']:.0f} nm: {percent(b['valid_all_bins'])} (measured {percent(b['valid_measured_bins'])}); {fails}")
     for w in r["worst"]:
         print(f"  worst: φd {w['phi_d']:.1f}°, θd {w['theta_d']:.1f}°, θh {w['theta_h']:.1f}°, {w['band']:.0f} nm: "
               f"{w['failure']} (margin {w['margin']:.3g})")
@@ -109,65 +122,74 @@ def _print_validate(r):
         print(f"  map of invalid bins: {r['png']}")
 
 
-def main(argv=None) -> int:
+def parser() -> Parser:
     ap = Parser(prog="python -m pbrdf_mitsuba.table", description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="command", required=True, parser_class=Parser)
 
-    def add(name, help_):
-        p = sub.add_parser(name, help=help_, description=help_)
+    def add(name, help_, epilog=None):
+        p = sub.add_parser(name, help=help_, description=help_, epilog=epilog)
         p.add_argument("--json", action="store_true", help="print one JSON object instead of a summary")
         return p
 
+    table, out = "the table (.pbsdf)", "the table to write (never the input; see --force)"
     p = add("info", "fields, grids, bands, sizes and counts of a table")
-    p.add_argument("file")
+    p.add_argument("file", help=table)
     p = add("validate", "physical validity (Givens–Kostinski), reciprocity and albedo")
-    p.add_argument("file")
+    p.add_argument("file", help=table)
     p.add_argument("--tol", type=_number, default=1e-6, help="tolerance, relative to M00")
     p.add_argument("--worst", type=positive_int, default=10, help="how many of the worst offenders to list")
-    p.add_argument("--png", help="write a map of invalid bins over (θh, θd) per band")
+    p.add_argument("--png", help="write a map of invalid bins over (θh, θd) per band (needs matplotlib)")
     p = add("repair", "replace invalid matrices by their Cloude filtering")
-    p.add_argument("file")
-    p.add_argument("out")
+    p.add_argument("file", help=table)
+    p.add_argument("out", help=out)
     p.add_argument("--tol", type=_number, default=1e-6, help="validity tolerance, relative to M00")
     p.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
     p = add("fill", "fill missing (NaN) bins by the Poisson problem (Gauss–Seidel)")
-    p.add_argument("file")
-    p.add_argument("out")
+    p.add_argument("file", help=table)
+    p.add_argument("out", help=out)
     p.add_argument("--tol", type=_number, default=1e-7, help="stop when the largest update, relative to M00, is below")
-    p.add_argument("--max-sweeps", type=positive_int, default=20000)
+    p.add_argument("--max-sweeps", type=positive_int, default=20000,
+                   help="Gauss–Seidel sweeps at most (an error if the fill has not converged by then)")
     p.add_argument("--remove-theta-d", type=_number, metavar="DEG",
                    help="first mark every bin with θd ≤ DEG as missing (the retro-reflection holes)")
     p.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
-    p = add("tabulate", "write an analytic or Mitsuba pBRDF as a table")
-    p.add_argument("model", help="hyde2009, baek2018, or a Mitsuba BSDF plugin (roughconductor, roughdielectric, pplastic, ...)")
-    p.add_argument("out")
+    p = add("tabulate", "write an analytic or Mitsuba pBRDF as a table", _parameters(fit=False))
+    p.add_argument("model", help="hyde2009, baek2018 (parameters: see --param), or a Mitsuba BSDF plugin "
+                   "(roughconductor, roughdielectric, pplastic, ...)")
+    p.add_argument("out", help=out)
     p.add_argument("--shape", type=_shape, default=(91, 46, 46), help="φd,θd,θh node counts of the KAIST grids")
     p.add_argument("--bands", type=_bands, default=[450.0, 500.0, 550.0, 600.0, 650.0], help="band centres, nm")
     p.add_argument("--param", type=_param, action="append", default=[], metavar="NAME=VALUE",
-                   help="a model or plugin parameter (repeatable), e.g. alpha=0.2, material=Au")
+                   help="a model or plugin parameter (repeatable), e.g. alpha=0.2, material=Au: a Mitsuba plugin's "
+                        "own, or an analytic model's (below)")
     p.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
-    p = add("fit", "fit an analytic model's parameters per band (paper Fig. 13)")
-    p.add_argument("file")
-    p.add_argument("model", help="hyde2009 or baek2018")
-    p.add_argument("--bands", type=_bands, help="the bands to fit (default: all)")
+    p = add("fit", "fit an analytic model's parameters per band (paper Fig. 13)", _parameters(fit=True))
+    p.add_argument("file", help=table)
+    p.add_argument("model", help="hyde2009 or baek2018 (parameters: see --fix)")
+    p.add_argument("--bands", type=_bands, help="the bands to fit, comma-separated nm (default: all the table's)")
     p.add_argument("--fix", type=_param, action="append", default=[], metavar="NAME=VALUE",
-                   help="hold a parameter fixed (repeatable), e.g. n=1.5")
+                   help="hold a parameter fixed (repeatable), e.g. n=1.5; the parameters are below")
     p.add_argument("--conductor", action="store_true",
                    help="hyde2009: fit the extinction coefficient k too (default: a dielectric, k = 0)")
-    p.add_argument("--png", help="write measured against fitted Mueller images on a sphere")
+    p.add_argument("--png", help="write fitted against measured Mueller images on a sphere (needs matplotlib)")
     p.add_argument("--light", type=_number, default=118.0, help="the figure's light angle, degrees")
     p = add("explicit-grids", "write the implicit KAIST grids into the grid fields")
-    p.add_argument("file")
-    p.add_argument("out")
+    p.add_argument("file", help=table)
+    p.add_argument("out", help=out)
     p.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
-    p = add("look", "the table on a sphere under unpolarized light: intensity, AoLP, DoP, CoP, ToP")
-    p.add_argument("file")
+    p = add("look", "the table on a sphere under unpolarized light: intensity, DoP, AoLP, CoP, ToP (needs matplotlib)")
+    p.add_argument("file", help=table)
     p.add_argument("--out", required=True, help="the PNG to write")
     p.add_argument("--light", type=_number, default=118.0, help="light longitude, degrees from the camera")
     p.add_argument("--band", type=_number, default=550.0, help="wavelength, nm")
-    p.add_argument("--res", type=positive_int, default=160)
+    p.add_argument("--res", type=positive_int, default=160, help="the sphere's image width and height in pixels")
     p.add_argument("--filters", action="store_true",
-                   help="add the paper's Fig. 8: horizontal, vertical and right circular polarizers minus ND")
+                   help="add the paper's Fig. 8: horizontal, vertical and right circular polarizers minus ND, signed")
+    return ap
+
+
+def main(argv=None) -> int:
+    ap = parser()
     a = ap.parse_args(argv)
 
     def body():
@@ -220,7 +242,7 @@ def _print_summary(c, r):
     if c == "repair":
         rc = r["relative_change"]
         print(f"repair: wrote {r['out']}: {r['changed']} of {r['finite_bins']} matrices replaced "
-              f"({_pct(r['changed_fraction'])}); change ‖ΔM‖/M00 mean {rc['mean']:.3g}, median {rc['median']:.3g}, "
+              f"({percent(r['changed_fraction'])}); change ‖ΔM‖/M00 mean {rc['mean']:.3g}, median {rc['median']:.3g}, "
               f"max {rc['max']:.3g}")
     elif c == "fill":
         print(f"fill: wrote {r['out']}: {r['filled']} of {r['missing']} missing bins filled ({r['unreachable']} with no "

@@ -37,32 +37,38 @@ FILTERS = {"horizontal": np.array([0.5, 0.5, 0, 0]), "vertical": np.array([0.5, 
 
 
 def filter_differences(s, mask) -> dict:
-    """Per filter: the image seen through it, minus a neutral-density filter
-    of the same mean transmission over the sphere, in absolute value (Fig. 8)."""
+    """Per filter: the image seen through it minus a neutral-density filter
+    of the same mean transmission T over the sphere, signed (Fig. 8: the
+    horizontal and vertical polarizers' differences are opposite), and T."""
     out = {}
     s0 = s[..., 0]
     for name, row in FILTERS.items():
         seen = s @ row
         t = float(seen[mask].sum() / max(s0[mask].sum(), 1e-30))
-        out[name] = (np.abs(seen - t * s0) * mask, t)
+        out[name] = ((seen - t * s0) * mask, t)
     return out
 
 
 def look(path, out_png, light_deg: float = 118.0, band: float = 550.0, res: int = 128, filters: bool = False) -> dict:
     """Writes the figure and returns its statistics."""
+    import pathlib
+
+    from .. import visualize
     from .figures import look_figure
 
+    visualize.require_matplotlib()
     m, g = sphere_mueller(path, res, light_deg, band)
     s = m[..., :, 0]  # unpolarized light: the first column
     mask = g["lit"]
     diffs = filter_differences(s, mask) if filters else None
-    scale = look_figure(out_png, s, mask, light_deg, band, diffs)
+    look_figure(out_png, s, mask, pathlib.Path(path).name, light_deg, band, diffs)
     s0 = s[..., 0][mask]
     dop = np.sqrt((s[..., 1:] ** 2).sum(-1))[mask] / np.maximum(s0, 1e-30)
     stats = {"file": str(path), "png": str(out_png), "light": light_deg, "band": band, "res": res,
-             "lit_pixels": int(mask.sum()), "s0_max": float(s0.max()) if s0.size else 0.0, "intensity_scale": scale,
+             "lit_pixels": int(mask.sum()), "s0_max": float(s0.max()) if s0.size else 0.0,
              "dop_mean": float(dop.mean()) if dop.size else 0.0, "dop_max": float(dop.max()) if dop.size else 0.0,
              "warnings": g["warnings"]}
     if diffs:
-        stats["filters"] = {k: {"transmission": t, "mean_abs_difference": float(d[mask].mean())} for k, (d, t) in diffs.items()}
+        stats["filters"] = {k: {"transmission": t, "mean_abs_difference": float(np.abs(d[mask]).mean())}
+                            for k, (d, t) in diffs.items()}
     return stats

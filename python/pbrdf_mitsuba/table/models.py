@@ -107,6 +107,8 @@ def _s_axis(w, fallback):
 
 MODELS = {"hyde2009": (hyde2009, ("ks", "alpha", "n", "k", "rho_d", "rho_v")),
           "baek2018": (baek2018, ("ks", "alpha", "n", "rho_d"))}
+MEANINGS = {"ks": "specular weight", "alpha": "roughness", "n": "refractive index", "k": "extinction coefficient",
+            "rho_d": "diffuse albedo", "rho_v": "volumetric albedo"}
 DEFAULTS = {"hyde2009": {"ks": 1.0, "alpha": 0.2, "n": 1.5, "k": 0.0, "rho_d": 0.3, "rho_v": 0.0},
             "baek2018": {"ks": 1.0, "alpha": 0.2, "n": 1.5, "rho_d": 0.3}}
 # Each parameter's range, closed: what tabulate and --fix accept and the box
