@@ -89,12 +89,15 @@ file only marshals data in and out of it.
   incident angles (2.0 MiB per table; built in one parallel pass over
   the table, logged on the symbolic path).
 - JIT variants run the symbolic path by default, held to the Rust core in
-  the tests. With ``jit_path="batch"`` they evaluate on the host and require
-  evaluated loops and calls: render with ``pbrdf_mitsuba.render()`` or switch
-  off ``dr.JitFlag.SymbolicLoops`` and ``dr.JitFlag.SymbolicCalls``.
+  the tests; gradients flow through it with respect to the directions
+  (geometry, lights). With ``jit_path="batch"`` they evaluate on the host and
+  require evaluated loops and calls: render with ``pbrdf_mitsuba.render()`` or
+  switch off ``dr.JitFlag.SymbolicLoops`` and ``dr.JitFlag.SymbolicCalls``;
+  no gradient can flow there, so inputs that carry one are an error.
 - ``alpha_sample`` is a scene parameter (``mi.traverse``; with ``"auto"`` it
   holds the fitted value, next to the read-only ``cosine_weight``); changing
-  it does not recompile kernels.
+  it does not recompile kernels. With ``sampling="tabulated"`` neither is
+  exposed (they would have no effect).
 
 .. code-block:: xml
 
