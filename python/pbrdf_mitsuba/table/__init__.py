@@ -358,6 +358,93 @@ def explicit_grids(path, out, force: bool = False) -> dict:
     return {"file": str(path), "out": str(out), "grids_written": written}
 
 
+# ------------------------------------------------------------------ MATLAB
+
+def nan_bins(m: np.ndarray) -> list[int]:
+    """Per band of ``m`` (φd, θd, θh, bands, 4, 4): the bins holding a NaN
+    (holes), counted one φd slice at a time (no full-size mask)."""
+    return [int(x) for x in sum((np.isnan(s).any((-1, -2)).sum((0, 1)) for s in m), np.zeros(m.shape[3], np.int64))]
+
+
+def from_matlab(path, out, raw: bool = False, force: bool = False) -> dict:
+    """Writes ``out``: a MATLAB file of the KAIST pBRDF dataset (v5 or 7.3;
+    ``matlab.read``) as a table with explicit grids: its holes-filled
+    ``pbrdf_T_f``, or with ``raw`` its measured ``pbrdf_T``, NaN holes kept."""
+    from . import matlab
+
+    out = check_output(path, out, force)
+    d = matlab.read(path, "raw" if raw else "filled")
+    m, bands = d["m"], d["bands"]
+    if (np.abs(bands - np.rint(bands)) > 1e-6).any() or bands[-1] > 65535:
+        raise ValueError(f"{path}: a table stores its bands as whole nm (uint16); wvls holds "
+                         f"{', '.join(f'{b:g}' for b in bands)}")
+    for name, g in zip(GRID_FIELDS, d["grids"]):
+        if (np.diff(g.astype(np.float32)) <= 0).any():
+            raise ValueError(f"{path}: {name} has nodes that single precision does not tell apart")
+    big = np.zeros(m.shape[3], bool)
+    for s in m:
+        big |= (np.abs(s) > 1e30).any((0, 1, 3, 4))  # NaN compares False: a hole is not out of range
+    if big.any():
+        raise ValueError(f"{path}: {d['variable']} holds values that are infinite or beyond ±1e30 (in single precision) "
+                         f"at {', '.join(f'{b:g}' for b in bands[big])} nm")
+    holes = nan_bins(m)
+    result = {"variable": d["variable"], "mat_version": d["version"], "class": d["class"], "shape": list(m.shape[:4]),
+              "bands": [float(b) for b in bands], "nan_bins": holes, "bins": int(np.prod(m.shape[:3]))}
+    entry = history_entry("from-matlab", path, {"variable": d["variable"]},
+                          {k: result[k] for k in ("mat_version", "class", "nan_bins")})
+    write_table(out, None, m, entry, grids=d["grids"], bands=np.rint(bands))
+    try:
+        Bsdf(out)  # the core's own checks of what was written
+    except RuntimeError:
+        out.unlink()
+        raise
+    return {"file": str(path), "out": str(out), **result}
+
+
+def to_matlab(path, out, filled=None, version: str = "5", force: bool = False, tol: float = 1e-7,
+              max_sweeps: int = 20000) -> dict:
+    """Writes ``out``: MATLAB file ``version`` ("5" or "7.3") in the KAIST
+    pBRDF dataset's layout, with table ``path`` as ``pbrdf_T`` (NaN holes
+    kept) and table ``filled`` (same grids and bands) as ``pbrdf_T_f``; with
+    no ``filled``, ``path``'s holes Poisson-filled (as ``fill``)."""
+    from . import matlab
+
+    if version not in matlab.VERSIONS:
+        raise ValueError(f"MAT-file version must be 5 or 7.3, got {version!r}")
+    matlab.require(version)
+    out = check_output(path, out, force)
+    if filled is not None:
+        check_output(filled, out, force=True)
+    t = load(path)
+    report = None
+    if filled is not None:
+        f = load(filled)
+        if f.m.shape != t.m.shape:
+            raise ValueError(f"{filled}: its shape {' × '.join(map(str, f.m.shape[:4]))} is not {path}'s "
+                             f"{' × '.join(map(str, t.m.shape[:4]))}")
+        for name, a, b in zip((*GRID_FIELDS, "wvls"), t.grids, f.grids):
+            if not np.allclose(a, b, rtol=1e-6, atol=1e-7):
+                raise ValueError(f"{filled}: its {name} grid differs from {path}'s (largest difference "
+                                 f"{np.abs(a - b).max():.3g}): the two tables must share grids and bands")
+        mf = f.m
+    else:
+        mf = np.ascontiguousarray(t.m, np.float32).copy()
+        empty = [f"{b:g}" for k, b in enumerate(t.bands) if not np.isfinite(mf[..., k, :, :]).any()]
+        if empty:
+            raise ValueError(f"{path}: no measured bin to fill pbrdf_T_f from at {', '.join(empty)} nm")
+        with busy("fill"):
+            report = poisson_fill(mf, t.periodic_phi, tol, max_sweeps)
+        if not report["converged"]:
+            raise RuntimeError(f"{path}: the fill did not converge in {max_sweeps} sweeps (last update "
+                               f"{report['last_update']:.2g}); pass --filled with a filled table")
+    with busy(f"writing {out.name}"):
+        matlab.write(out, t.m, mf, t.grids[:3], t.bands, version)
+    return {"file": str(path), "out": str(out), "filled": str(filled) if filled is not None else None, "fill": report,
+            "mat_version": version, "shape": list(t.m.shape[:4]), "bands": [float(b) for b in t.bands],
+            "bins": int(np.prod(t.m.shape[:3])), "raw_nan_bins": nan_bins(t.m), "filled_nan_bins": nan_bins(mf),
+            "size_on_disk": out.stat().st_size}
+
+
 # ---------------------------------------------------------------- tabulate
 
 MITSUBA_MODELS = ("roughconductor", "roughdielectric", "pplastic", "conductor", "plastic", "diffuse")

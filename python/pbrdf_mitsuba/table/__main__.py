@@ -7,6 +7,10 @@
     tabulate MODEL OUT --shape ...  an analytic or Mitsuba pBRDF written as a table
     fit FILE MODEL [--png FIG]      analytic model parameters fitted per band
     explicit-grids FILE OUT         implicit KAIST grids written into the grid fields
+    from-matlab FILE.mat OUT [--raw]
+                                    a KAIST pBRDF dataset MATLAB file (v5 or v7.3) as a table
+    to-matlab RAW OUT.mat [--filled FILLED] [--mat-version 5|7.3]
+                                    tables as a dataset MATLAB file (pbrdf_T, pbrdf_T_f)
     look FILE --light 118 --band 550 --out FIG [--filters]
 
 Every subcommand prints a summary (``--json``: one JSON object on stdout)
@@ -177,6 +181,21 @@ def parser() -> Parser:
     p.add_argument("file", help=table)
     p.add_argument("out", help=out)
     p.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
+    p = add("from-matlab", "a KAIST pBRDF dataset MATLAB file (v5 or v7.3) as a table (needs scipy and h5py)")
+    p.add_argument("file", help="the MATLAB file (.mat): pbrdf_T, pbrdf_T_f, phi_d, theta_d, theta_h, wvls")
+    p.add_argument("out", help=out)
+    p.add_argument("--raw", action="store_true",
+                   help="convert the measured pbrdf_T, NaN holes kept (default: the holes-filled pbrdf_T_f)")
+    p.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
+    p = add("to-matlab", "tables as a KAIST pBRDF dataset MATLAB file: pbrdf_T, pbrdf_T_f, grids and bands "
+            "(needs scipy and h5py)")
+    p.add_argument("file", metavar="raw", help="the table (.pbsdf) for pbrdf_T, NaN where unmeasured")
+    p.add_argument("out", help="the MATLAB file (.mat) to write (never an input; see --force)")
+    p.add_argument("--filled", metavar="FILLED", help="the table for pbrdf_T_f, on the same grids and bands "
+                   "(default: the raw table's NaN holes filled by the Poisson problem, as fill does)")
+    p.add_argument("--mat-version", choices=("5", "7.3"), default="5",
+                   help="MAT-file version: 5 holds variables below 2 GiB, 7.3 (HDF5) any size")
+    p.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
     p = add("look", "the table on a sphere under unpolarized light: intensity, DoP, AoLP, CoP, ToP (needs matplotlib)")
     p.add_argument("file", help=table)
     p.add_argument("--out", required=True, help="the PNG to write")
@@ -193,7 +212,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
 
     def body():
-        from . import explicit_grids, fill, fit, info, repair, tabulate, validate
+        from . import explicit_grids, fill, fit, from_matlab, info, repair, tabulate, to_matlab, validate
         from .look import look
 
         c = a.command
@@ -211,6 +230,10 @@ def main(argv=None) -> int:
             r = fit(a.file, a.model, a.bands, a.png, a.light, fixed=dict(a.fix), conductor=a.conductor)
         elif c == "explicit-grids":
             r = explicit_grids(a.file, a.out, a.force)
+        elif c == "from-matlab":
+            r = from_matlab(a.file, a.out, a.raw, a.force)
+        elif c == "to-matlab":
+            r = to_matlab(a.file, a.out, a.filled, a.mat_version, a.force)
         else:
             if not 0 <= a.light <= 180:
                 raise ValueError(f"--light must be within 0–180 degrees, got {a.light:g}")
@@ -263,6 +286,26 @@ def _print_summary(c, r):
             print(f"  figure: {r['png']}")
     elif c == "explicit-grids":
         print(f"explicit-grids: wrote {r['out']} (grids written: {', '.join(r['grids_written']) or 'none, all were explicit'})")
+    elif c == "from-matlab":
+        what = "the measured table, NaN holes kept" if r["variable"] == "pbrdf_T" else "holes filled"
+        print(f"from-matlab: wrote {r['out']}: {r['variable']} ({what}) of {r['file']} (MAT-file v{r['mat_version']}, "
+              f"{r['class']}), φd × θd × θh × bands = {' × '.join(map(str, r['shape']))}, bands "
+              f"{', '.join(f'{b:g}' for b in r['bands'])} nm")
+        for b, n in zip(r["bands"], r["nan_bins"]):
+            print(f"  {b:g} nm: {n} NaN (hole) bins of {r['bins']}")
+    elif c == "to-matlab":
+        if r["fill"] is None:
+            how = f"pbrdf_T_f from {r['filled']}"
+        else:
+            f = r["fill"]
+            how = (f"pbrdf_T_f is its NaN holes filled by the Poisson problem ({f['filled']} of {f['missing']} missing "
+                   f"bins filled, {f['unreachable']} unreachable, in {f['iterations']} Gauss–Seidel sweeps)")
+        print(f"to-matlab: wrote {r['out']} (MAT-file v{r['mat_version']}, {r['size_on_disk']:,} bytes): pbrdf_T from "
+              f"{r['file']}, {how}")
+        print(f"  pbrdf_T, pbrdf_T_f: φd × θd × θh × bands × 4 × 4 = {' × '.join(map(str, r['shape']))} × 4 × 4 single; "
+              f"bands {', '.join(f'{b:g}' for b in r['bands'])} nm")
+        for b, n, m in zip(r["bands"], r["raw_nan_bins"], r["filled_nan_bins"]):
+            print(f"  {b:g} nm: NaN (hole) bins of {r['bins']}: pbrdf_T {n}, pbrdf_T_f {m}")
     else:
         print(f"look: wrote {r['png']}: {r['lit_pixels']} lit pixels, s0 up to {r['s0_max']:.4g}, DoP mean "
               f"{r['dop_mean']:.3f}, max {r['dop_max']:.3f}")
