@@ -763,8 +763,20 @@ PbrdfResult pbrdf_design_new(const double *thetas,
                              PbrdfDesign **out);
 
 /**
+ * Builds the least-squares solver for arbitrary optics settings: `rows`
+ * holds K design rows of 16 doubles (row-major), row k's entry 4i + j the
+ * coefficient of M_ij in the k-th intensity (aᵢ·pⱼ, with p the Stokes vector
+ * the light's optics emit and a the first row of the camera's optics'
+ * Mueller matrix). `rcond` as for `pbrdf_design_new`.
+ *
  * # Safety
- * `design` must come from `pbrdf_design_new` and not be used afterwards.
+ * `rows` must hold `16 * k` doubles; `out` must be valid.
+ */
+PbrdfResult pbrdf_design_from_rows(const double *rows, size_t k, double rcond, PbrdfDesign **out);
+
+/**
+ * # Safety
+ * `design` must come from `pbrdf_design_new` or `pbrdf_design_from_rows` and not be used afterwards.
  */
 void pbrdf_design_free(PbrdfDesign *design);
 

@@ -90,7 +90,8 @@ def entry_point(spec: str):
     return module, getattr(importlib.import_module(module), function)
 
 
-@pytest.mark.parametrize("name", ["pbrdf-render", "pbrdf-rig", "pbrdf-table", "pbrdf-testing"])
+@pytest.mark.parametrize("name", ["pbrdf-render", "pbrdf-rig", "pbrdf-table", "pbrdf-acquire", "pbrdf-calibrate",
+                                  "pbrdf-testing"])
 def test_every_command_has_a_console_script_that_answers_help(name, capsys, monkeypatch):
     """What the installed script calls (the package is not reinstalled here,
     so its function is called directly): --help exits 0 with a usage line,
@@ -105,7 +106,8 @@ def test_every_command_has_a_console_script_that_answers_help(name, capsys, monk
 
 
 def test_console_scripts_are_exactly_the_commands():
-    assert sorted(scripts()) == ["pbrdf-render", "pbrdf-rig", "pbrdf-table", "pbrdf-testing"]
+    assert sorted(scripts()) == ["pbrdf-acquire", "pbrdf-calibrate", "pbrdf-render", "pbrdf-rig", "pbrdf-table",
+                                 "pbrdf-testing"]
 
 
 def test_pbrdf_render_is_the_render_subcommand(tmp_path, capsys, monkeypatch):

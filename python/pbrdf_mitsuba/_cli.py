@@ -75,6 +75,17 @@ def positive_int(s: str) -> int:
     return v
 
 
+def shard(s: str) -> tuple[int, int]:
+    """``--shard I/N``: element I of a job array of N."""
+    try:
+        i, n = (int(v) for v in s.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected i/n (e.g. 0/8), got {s!r}") from None
+    if not (n >= 1 and 0 <= i < n):
+        raise argparse.ArgumentTypeError(f"shard {s}: needs 0 ≤ i < n")
+    return i, n
+
+
 def float_list(lo: float, hi: float, what: str):
     """A type: comma-separated numbers, each in the open interval (lo, hi)."""
 

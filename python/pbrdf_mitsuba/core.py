@@ -124,6 +124,7 @@ def library():
         u8, d, n, p = ctypes.POINTER(ctypes.c_uint8), ctypes.c_double, ctypes.c_size_t, ctypes.c_void_p
         pd = ctypes.POINTER(d)
         lib.pbrdf_design_new.argtypes = [pd, n, d, d, d, d, ctypes.POINTER(p)]
+        lib.pbrdf_design_from_rows.argtypes = [pd, n, d, ctypes.POINTER(p)]
         lib.pbrdf_design_info.argtypes = [p, ctypes.POINTER(DesignInfo)]
         lib.pbrdf_design_solve.argtypes = [p, n, _FP, _FP]
         lib.pbrdf_design_free.argtypes = [p]

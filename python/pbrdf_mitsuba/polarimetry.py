@@ -52,13 +52,19 @@ class Design:
     amplifying noise a hundredfold."""
 
     def __init__(self, thetas, ratio: float = 5.0, delta_light: float = np.pi / 2,
-                 delta_camera: float = np.pi / 2, warn: bool = True, rcond: float = 1e-6):
+                 delta_camera: float = np.pi / 2, warn: bool = True, rcond: float = 1e-6, rows=None):
         self.thetas = np.ascontiguousarray(thetas, dtype=np.float64)
         self.ratio, self.delta_light, self.delta_camera = ratio, delta_light, delta_camera
         lib = _core()
         self._h = ctypes.c_void_p()
-        check(lib.pbrdf_design_new(self.thetas.ctypes.data_as(ctypes.POINTER(ctypes.c_double)), len(self.thetas),
-                                    ratio, delta_light, delta_camera, rcond, ctypes.byref(self._h)), "design_new")
+        pd = ctypes.POINTER(ctypes.c_double)
+        if rows is None:
+            check(lib.pbrdf_design_new(self.thetas.ctypes.data_as(pd), len(self.thetas), ratio, delta_light,
+                                        delta_camera, rcond, ctypes.byref(self._h)), "design_new")
+        else:
+            rows = np.ascontiguousarray(rows, dtype=np.float64).reshape(len(self.thetas), 16)
+            check(lib.pbrdf_design_from_rows(rows.ctypes.data_as(pd), len(rows), rcond, ctypes.byref(self._h)),
+                  "design_from_rows")
         info = DesignInfo()
         check(lib.pbrdf_design_info(self._h, ctypes.byref(info)), "design_info")
         self.rank, self.condition = int(info.rank), float(info.condition)
@@ -70,6 +76,15 @@ class Design:
         elif warn and self.condition > 100:
             warnings.warn(f"retarder design with K = {len(self.thetas)} settings is ill-conditioned (condition "
                           f"{self.condition:.0f}): noise is amplified accordingly; consider rcond=1e-2.", stacklevel=2)
+
+    @classmethod
+    def from_rows(cls, rows, rcond: float = 1e-6) -> Design:
+        """The solver of arbitrary settings: ``rows`` (K, 16), row k the
+        coefficients of M's entries (row-major) in the k-th intensity,
+        ``np.outer(a, p).ravel()`` for the light's Stokes vector p and the
+        first row a of the camera optics' Mueller matrix."""
+        rows = np.asarray(rows, np.float64).reshape(-1, 16)
+        return cls(np.full(len(rows), np.nan), warn=False, rcond=rcond, rows=rows)
 
     def __del__(self):
         if getattr(self, "_h", None):

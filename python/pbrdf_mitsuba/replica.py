@@ -45,6 +45,7 @@ file-in/file-out job does not need.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import os
@@ -315,18 +316,9 @@ def run_job(all_tasks, settings: Settings, workers: int = 0, scheduler: str | No
         raise _refusal(*conflicts[0], more=len(conflicts) - 1)
     bar = Progress(len(mine), "tasks", done=len(mine) - len(todo), always=True) if progress else None
     failed = {}
-    if scheduler:
-        _run_dask(todo, settings, scheduler, retries, bar, failed, redo_mismatched)
-    elif workers < 1:
-        for t in todo:
-            try:
-                run_task(t, settings, redo_mismatched)
-            except (RuntimeError, ValueError, OSError) as e:
-                failed[t.key] = e
-            if bar:
-                bar.step()
-    else:
-        _run_pool(todo, settings, workers, retries, bar, failed, redo_mismatched)
+    call = functools.partial(run_task, settings=settings, redo_mismatched=redo_mismatched)
+    run_calls(call, todo, workers, scheduler, retries, bar, failed,
+              cleanup=lambda: _remove_temporaries(settings.out, todo))
     if failed:
         raise RuntimeError(f"{len(failed)} of {len(mine)} tasks failed (run again to retry them): "
                            + "; ".join(f"{k}: {e}" for k, e in list(failed.items())[:5]))
@@ -340,7 +332,31 @@ def _worker_init() -> None:
     os.setpgrp()
 
 
-def _run_pool(todo, settings, workers, retries, bar, failed, redo_mismatched):
+def run_calls(call, todo, workers: int = 0, scheduler: str | None = None, retries: int = 2, bar=None,
+              failed: dict | None = None, cleanup=None) -> dict:
+    """The job engine: ``call(t)`` for every item of ``todo`` (each with a
+    ``key``), in this process (``workers`` 0), in that many supervised worker
+    processes (a worker that dies is retried ``retries`` times; Ctrl-C kills
+    them and runs ``cleanup``) or on the Dask scheduler at ``scheduler``.
+    ``call`` and the items must pickle. Returns (and fills) ``failed``: key →
+    exception."""
+    failed = {} if failed is None else failed
+    if scheduler:
+        _run_dask(call, todo, scheduler, retries, bar, failed)
+    elif workers < 1:
+        for t in todo:
+            try:
+                call(t)
+            except (RuntimeError, ValueError, OSError) as e:
+                failed[t.key] = e
+            if bar:
+                bar.step()
+    else:
+        _run_pool(call, todo, workers, retries, bar, failed, cleanup)
+    return failed
+
+
+def _run_pool(call, todo, workers, retries, bar, failed, cleanup):
     import concurrent.futures as cf
     import multiprocessing as mp
 
@@ -351,7 +367,7 @@ def _run_pool(todo, settings, workers, retries, bar, failed, redo_mismatched):
         # its unfinished tasks go into the next round (up to `retries` times).
         pool = cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_worker_init)
         try:
-            futures = {pool.submit(run_task, t, settings, redo_mismatched): t for t in pending}
+            futures = {pool.submit(call, t): t for t in pending}
             pending = []
             for fut in cf.as_completed(futures):
                 t = futures[fut]
@@ -373,17 +389,18 @@ def _run_pool(todo, settings, workers, retries, bar, failed, redo_mismatched):
             for p in list(pool._processes.values()):
                 p.kill()
                 p.join()
-            _remove_temporaries(settings.out, todo)
+            if cleanup:
+                cleanup()
             raise
         finally:
             pool.shutdown(cancel_futures=True)
 
 
-def _run_dask(todo, settings, scheduler, retries, bar, failed, redo_mismatched):
+def _run_dask(call, todo, scheduler, retries, bar, failed):
     from distributed import Client, as_completed
 
     with Client(scheduler) as client:
-        futures = {client.submit(run_task, t, settings, redo_mismatched, key=f"pbrdf-{t.key}-{uuid.uuid4().hex[:6]}",
+        futures = {client.submit(call, t, key=f"pbrdf-{t.key}-{uuid.uuid4().hex[:6]}",
                                  retries=retries, pure=False): t for t in todo}
         for fut in as_completed(futures):
             t = futures[fut]

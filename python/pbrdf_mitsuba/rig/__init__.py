@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import pathlib
 
 import numpy as np
 
@@ -203,10 +204,14 @@ def acquire_direct(rig: Rig, alpha_deg: float, spp: int = 256, seed: int = 0):
     return outs @ np.linalg.inv(s_in), outs
 
 
-def physical_settings(thetas_deg):
+def physical_settings(thetas_deg, offsets=(0.0, 0.0, 0.0, 0.0)):
     """(light optics, camera optics) of each retarder setting θ: polarizer 0°
-    → QWP θ, and QWP 5θ → polarizer 0°."""
-    return [([("polarizer", 0.0), ("retarder", t)], [("retarder", 5 * t), ("polarizer", 0.0)]) for t in thetas_deg]
+    → QWP θ, and QWP 5θ → polarizer 0°; ``offsets`` (degrees) are added to
+    the light polarizer, light QWP, camera QWP and camera polarizer (a
+    misaligned rig)."""
+    pl, ql, qc, pc = offsets
+    return [([("polarizer", pl), ("retarder", t + ql)], [("retarder", 5 * t + qc), ("polarizer", pc)])
+            for t in thetas_deg]
 
 
 def physical_design(thetas_deg, retardance=(90.0, 90.0), rcond: float = 1e-6) -> pm.Design:
@@ -396,3 +401,70 @@ def _figures(arrays, row, settings) -> dict:
             arrays["rendered"], arrays["recorded"], inner, arrays["image_names"], ("rendered", "recorded"),
             f"{what}\nimages rel. RMSE {error_text(row, 'image_rel_rmse')} (over the {row['pixels']} fully lit pixels)",
             unit, FRAME)}
+
+
+# ------------------------------------------------------------------ captures
+# The direct mode's camera analyzers: (QWP, polarizer) angles, None where
+# absent, giving s0, (s0 + s1)/2, (s0 + s2)/2 and (s0 + s3)/2 from a Stokes image.
+DIRECT_ANALYZERS = ((None, None), (None, 0.0), (None, 45.0), (45.0, 0.0))
+
+
+def capture_camera(rig: Rig):
+    """The rig's camera as a capture describes it (the same rays as Mitsuba's sensor)."""
+    from .. import capture as cap
+
+    return cap.Camera.look_at(rig.res, rig.res, rig.fov, [0.0, 0.0, rig.camera_distance], [0.0, 0.0, 0.0])
+
+
+def write_capture(rig: Rig, folder, angles, mode: str = "physical", thetas_deg=None, bands=None, spp: int = 64,
+                  seed: int = 0, offsets=(0.0, 0.0, 0.0, 0.0), retardance=None, progress: bool = False):
+    """Renders the rig and writes what it photographs as a capture
+    (docs/CAPTURE.md) in ``folder``: per light angle, band and optics
+    setting one EXR. Physical mode: the K retarder settings (``thetas_deg``)
+    through both arms, rendered with ``offsets`` added to the optics' angles
+    while the capture records the nominal ones (a misaligned rig); direct
+    mode: the four light states, each seen through four analyzers computed
+    from the stokes integrator's image. ``retardance``: band → QWP
+    retardance (degrees; default the rig's)."""
+    import dataclasses as dc
+
+    from .. import capture as cap
+    from .._cli import Progress
+
+    use_rig_variant()  # the rig's renders are monochromatic polarized, whatever ran before
+    bands = [float(b) for b in (bands or [rig.band])]
+    retardance = {b: float((retardance or {}).get(b, rig.retardance_light)) for b in bands}
+    lights = {f"alpha{a:g}": rig.light_position(a) for a in angles}
+    images, k_total = [], 0
+    bar = Progress(len(angles) * len(bands), "light angles × bands", label="rig capture") if progress else None
+    for b in bands:
+        r = dc.replace(rig, band=b, retardance_light=retardance[b], retardance_camera=retardance[b])
+        for a, lid in zip(angles, lights):
+            sub = f"{lid}/{b:g}nm"
+            if mode == "physical":
+                for k, (t, (lo, co)) in enumerate(zip(thetas_deg, physical_settings(thetas_deg, offsets))):
+                    f = render_stokes(r.scene(a, lo, co, spp=spp), seed + k_total)[..., 0]
+                    k_total += 1
+                    images.append(({"file": f"{sub}/k{k:02d}.exr", "light": lid, "band": b, "light_polarizer_deg": 0.0,
+                                    "light_qwp_deg": float(t), "camera_qwp_deg": float(5 * t),
+                                    "camera_polarizer_deg": 0.0}, f))
+            else:
+                for k, (p, q) in enumerate(DIRECT_STATES):
+                    st = render_stokes(r.scene(a, [("polarizer", p), ("retarder", q)], spp=spp), seed + k_total)
+                    k_total += 1
+                    for j, (qc, pc) in enumerate(DIRECT_ANALYZERS):
+                        an = np.array([1.0, 0, 0, 0])
+                        if pc is not None:
+                            an = an @ pm.linear_polarizer(np.radians(pc))
+                        if qc is not None:
+                            an = an @ pm.retarder(np.radians(qc), np.radians(retardance[b]))
+                        images.append(({"file": f"{sub}/{STATE_NAMES[k]}_a{j}.exr", "light": lid, "band": b,
+                                        "light_polarizer_deg": p, "light_qwp_deg": q, "camera_qwp_deg": qc,
+                                        "camera_polarizer_deg": pc}, st @ an))
+            if bar:
+                bar.step()
+    return cap.write(folder, capture_camera(rig), {"center": [0.0, 0.0, 0.0], "radius": rig.radius}, bands, lights,
+                     images, {b: (retardance[b], retardance[b]) for b in bands}, {b: rig.light_intensity for b in bands},
+                     material=pathlib.Path(rig.material).stem, units="scene units",
+                     extra={"rendered_by": {"rig": "pbrdf_mitsuba.rig", "mode": mode, "spp": spp, "seed": seed,
+                                            "optics_offsets_deg": list(offsets)}})

@@ -16,18 +16,8 @@ import numpy as np
 
 from .. import polarimetry as pm
 from .. import replica
-from .._cli import Parser, command_name, float_list, positive_int, run, subcommands
+from .._cli import Parser, command_name, float_list, positive_int, run, shard, subcommands
 from . import PAPER_ANGLES, physical_design
-
-
-def _shard(s: str) -> tuple[int, int]:
-    try:
-        i, n = (int(v) for v in s.split("/"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected i/n (e.g. 0/8), got {s!r}") from None
-    if not (n >= 1 and 0 <= i < n):
-        raise argparse.ArgumentTypeError(f"shard {s}: needs 0 ≤ i < n")
-    return i, n
 
 
 def parser() -> Parser:
@@ -60,7 +50,7 @@ def parser() -> Parser:
                    help="local worker processes (this process only supervises them, so that one Ctrl-C stops "
                         "the job at once)")
     r.add_argument("--scheduler", default=None, help="a Dask scheduler's address (e.g. tcp://host:8786): run there")
-    r.add_argument("--shard", type=_shard, default=(0, 1), metavar="I/N",
+    r.add_argument("--shard", type=shard, default=(0, 1), metavar="I/N",
                    help="run only tasks I, I+N, I+2N, … (a job array's element I of N; no engine needed; "
                         "default: 0/1, every task)")
     r.add_argument("--redo-mismatched", action="store_true",

@@ -74,8 +74,38 @@ pub unsafe extern "C" fn pbrdf_design_new(
     })
 }
 
+/// Builds the least-squares solver for arbitrary optics settings: `rows`
+/// holds K design rows of 16 doubles (row-major), row k's entry 4i + j the
+/// coefficient of M_ij in the k-th intensity (aᵢ·pⱼ, with p the Stokes vector
+/// the light's optics emit and a the first row of the camera's optics'
+/// Mueller matrix). `rcond` as for `pbrdf_design_new`.
+///
 /// # Safety
-/// `design` must come from `pbrdf_design_new` and not be used afterwards.
+/// `rows` must hold `16 * k` doubles; `out` must be valid.
+#[no_mangle]
+pub unsafe extern "C" fn pbrdf_design_from_rows(rows: *const f64, k: usize, rcond: f64, out: *mut *mut PbrdfDesign) -> PbrdfResult {
+    guard("pbrdf_design_from_rows", || {
+        let Some(out) = out.as_mut() else { return Err(Fail::null("pbrdf_design_from_rows")) };
+        *out = std::ptr::null_mut();
+        if k == 0 {
+            return Err(Fail::argument("pbrdf_design_from_rows: needs at least one row (k = 0)".to_string()));
+        }
+        let mut a = Arrays::new("pbrdf_design_from_rows");
+        let r = a.input(rows, a.count(k, 16)?)?;
+        if !r.iter().all(|x| x.is_finite()) {
+            return Err(Fail::argument("pbrdf_design_from_rows: rows must be finite".to_string()));
+        }
+        if !(rcond.is_finite() && (0.0..1.0).contains(&rcond)) {
+            return Err(Fail::argument(format!("pbrdf_design_from_rows: rcond must be in [0, 1), got {rcond}")));
+        }
+        let rows = r.chunks_exact(16).map(|c| std::array::from_fn(|i| c[i])).collect();
+        *out = Box::into_raw(Box::new(PbrdfDesign { design: Design::from_rows(rows, rcond) }));
+        Ok(())
+    })
+}
+
+/// # Safety
+/// `design` must come from `pbrdf_design_new` or `pbrdf_design_from_rows` and not be used afterwards.
 #[no_mangle]
 pub unsafe extern "C" fn pbrdf_design_free(design: *mut PbrdfDesign) {
     free_handle("pbrdf_design_free", design)
@@ -158,6 +188,29 @@ mod tests {
             assert_eq!(pbrdf_design_info(d, &mut info), PbrdfResult::Ok);
             assert!(info.settings == 2 && info.rank <= 2);
             pbrdf_design_free(d);
+        }
+    }
+
+    #[test]
+    fn designs_from_rows_match_the_dual_rotating_ones() {
+        let thetas = crate::polarimetry::uniform_angles(36);
+        let rows: Vec<f64> = thetas.iter().flat_map(|&t| Setting::dual_rotating(t, 5.0, 1.5, 1.6).row()).collect();
+        let (mut a, mut b) = (std::ptr::null_mut(), std::ptr::null_mut());
+        unsafe {
+            assert_eq!(pbrdf_design_from_rows(rows.as_ptr(), 0, 0.0, &mut a), PbrdfResult::InvalidArgument);
+            let mut bad = rows.clone();
+            bad[3] = f64::NAN;
+            assert_eq!(pbrdf_design_from_rows(bad.as_ptr(), 36, 0.0, &mut a), PbrdfResult::InvalidArgument);
+            assert!(last_error().contains("finite") && a.is_null());
+            assert_eq!(pbrdf_design_from_rows(rows.as_ptr(), 36, 0.0, &mut a), PbrdfResult::Ok);
+            assert_eq!(pbrdf_design_new(thetas.as_ptr(), 36, 5.0, 1.5, 1.6, 0.0, &mut b), PbrdfResult::Ok);
+            let f: Vec<f32> = (0..36).map(|i| (i as f32 * 0.37).sin() + 2.0).collect();
+            let (mut ma, mut mb) = ([0f32; 16], [0f32; 16]);
+            assert_eq!(pbrdf_design_solve(a, 1, f.as_ptr(), ma.as_mut_ptr()), PbrdfResult::Ok);
+            assert_eq!(pbrdf_design_solve(b, 1, f.as_ptr(), mb.as_mut_ptr()), PbrdfResult::Ok);
+            assert_eq!(ma, mb);
+            pbrdf_design_free(a);
+            pbrdf_design_free(b);
         }
     }
 }

@@ -1,0 +1,86 @@
+"""``python -m pbrdf_mitsuba.acquire CAPTURE --out TABLE`` (``pbrdf-acquire``):
+a pBRDF table from a capture's photographs (docs/CAPTURE.md).
+
+Writes TABLE (holes filled: the one to render), TABLE's ``_raw`` sibling
+(NaN where no photograph sees an entry, with the per-entry lookup counts),
+``_acquisition.json`` (coverage, conditioning, timings) and
+``_coverage.png``. Answers a bad capture with one line naming the file and
+exit status 2."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+from .._cli import Parser, command_name, positive_int, run, shard
+
+
+def _shape(s: str):
+    from ..table.__main__ import _shape as shape
+
+    return shape(s)
+
+
+def parser() -> Parser:
+    ap = Parser(prog=command_name("pbrdf_mitsuba.acquire"), description=__doc__.split("\n\n")[0])
+    ap.add_argument("capture", help="the capture's folder or its capture.json")
+    ap.add_argument("--out", required=True, help="the table to write (.pbsdf); its _raw sibling, report and figure "
+                    "go next to it")
+    ap.add_argument("--grid", type=_shape, default=(361, 91, 91), metavar="NPHI,NTHETAD,NTHETAH",
+                    help="nodes of the KAIST grid to tabulate onto (φd on [-180°, 180°], θd on [0°, 90°], θh "
+                         "quadratic on [0°, 90°])")
+    ap.add_argument("--bands", default=None, help="bands to acquire, nm, comma-separated (default: all of the capture's)")
+    ap.add_argument("--jitter", type=positive_int, default=10,
+                    help="jittered lookups per entry, combined by their median (1: the node itself)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the jitter")
+    ap.add_argument("--calibration", default=None,
+                    help="a calibration file (python -m pbrdf_mitsuba.calibrate): light intensity per band, optics "
+                         "offsets, sphere centre")
+    ap.add_argument("--chunk", type=positive_int, default=1, help="θd nodes per chunk of work")
+    ap.add_argument("--workers", type=int, default=0, help="local worker processes (0: in this process)")
+    ap.add_argument("--scheduler", default=None, help="a Dask scheduler's address: run the chunks there")
+    ap.add_argument("--shard", type=shard, default=(0, 1), metavar="I/N",
+                    help="run only chunks I, I+N, … (a job array's element I of N); run once more without --shard "
+                         "to assemble the table")
+    ap.add_argument("--no-figures", dest="figures", action="store_false", help="no coverage figure (needs matplotlib)")
+    ap.add_argument("--force", action="store_true", help="replace existing outputs")
+    ap.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    return ap
+
+
+def _print(r) -> None:
+    if "shard" in r:
+        print(f"shard {r['shard'][0]}/{r['shard'][1]}: {r['chunks']} chunks done in {r['parts']}; run without --shard "
+              "once every shard is done to assemble the table")
+        return
+    print(f"{r['material']}: {r['lights']} light positions, {r['images']} images, bands "
+          f"{', '.join(f'{b:g}' for b in r['bands'])} nm")
+    seen = r["theta_d_seen_deg"]
+    print(f"grid {' × '.join(map(str, r['grid']))}: {r['measured']} of {r['entries']} feasible entries measured "
+          f"({r['coverage']:.1%}), θd {seen[0]:.1f}°–{seen[1]:.1f}°" if seen else "nothing measured")
+    print(f"wrote {r['out']} (filled), {r['raw']} (raw, NaN holes) in {r['seconds']:.1f} s")
+
+
+def main(argv=None) -> int:
+    ap = parser()
+    a = ap.parse_args(argv)
+    prog = ap.prog
+
+    def body():
+        from . import acquire
+
+        bands = None if a.bands is None else [float(b) for b in a.bands.split(",")]
+        r = acquire(a.capture, a.out, a.grid, bands, a.jitter, a.seed, a.calibration, a.workers, a.scheduler,
+                    a.shard, a.chunk, a.figures, a.force)
+        print(json.dumps(r)) if a.json else _print(r)
+        return 0
+
+    try:
+        return run(prog, body)
+    except KeyboardInterrupt:
+        print(f"\n{prog}: interrupted: finished chunks are kept; run again to resume", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,41 @@
+"""The acquisition's figure: which table entries the photographs measured."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .. import visualize as vz
+from .._cli import percent
+from ..table.figures import _edges
+
+
+def coverage_map(path, s, count, ok, material: str) -> None:
+    """Over (θh, θd): the fraction of the feasible φd entries measured, and
+    the median number of valid lookups of the measured ones (grey: none);
+    ``ok``: the feasible entries."""
+    from matplotlib import cm, colors
+
+    vz.require_matplotlib()
+    measured = (count > 0) & ok
+    n_ok = ok.sum(0)
+    frac = np.where(n_ok > 0, measured.sum(0) / np.maximum(n_ok, 1), np.nan)
+    med = np.full(frac.shape, np.nan)
+    some = measured.any(0)
+    med[some] = [np.median(count[:, i, j][measured[:, i, j]]) for i, j in zip(*np.nonzero(some))]
+    g = vz.Grid([1], 2, panel=3.2, title_lines=2, gap=0.9, panel_title=0.1)
+    axes = g.blocks[0][0][0]
+    x, y = _edges(np.degrees(np.asarray(s.grids[2]))), _edges(np.degrees(np.asarray(s.grids[1])))
+    panels = ((frac, "fraction of the feasible φd entries measured", colors.Normalize(0, 1), vz.colormap("viridis")),
+              (med, f"median valid lookups of the measured ones (of {s.jitter})", colors.Normalize(0, s.jitter),
+               vz.colormap("magma")))
+    for k, (v, label, norm, cmap) in enumerate(panels):
+        ax = axes[k]
+        ax.pcolormesh(x, y, v, cmap=cmap, norm=norm)
+        ax.set_xlabel("θh (°)")
+        ax.set_ylabel("θd (°)")
+        ax.set_aspect("auto")
+        g.bar(0, k, cm.ScalarMappable(norm, cmap), label)
+    g.title(f"{material}: coverage of the acquired table ({measured.sum()} of {ok.sum()} feasible entries, "
+            f"{percent(measured.sum() / max(ok.sum(), 1))})\ngrey: no photograph sees the entry (hole, filled in the "
+            "filled table)")
+    vz.save(g.fig, path)

@@ -1,0 +1,119 @@
+"""``python -m pbrdf_mitsuba.calibrate STEP CAPTURE --out CALIBRATION``
+(``pbrdf-calibrate``): calibration of a capture (paper §6), each step adding
+its result to the calibration file that ``pbrdf-acquire --calibration`` reads.
+
+    sphere CAPTURE --out CAL            the sphere's centre from the capture's silhouette image
+    radiometric CAPTURE --out CAL       the light's intensity per band from a diffuse reference sphere
+    optics CAPTURE --out CAL            the rotational offsets of the polarizers and QWPs
+
+A step keeps what the file already holds from other steps (and uses its
+sphere centre); bad input gets one line naming the file and exit status 2."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import sys
+
+from .._cli import Parser, command_name, run
+
+FORMAT = "pbrdf-calibration"
+
+
+def parser() -> Parser:
+    ap = Parser(prog=command_name("pbrdf_mitsuba.calibrate"), description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="step", required=True, parser_class=Parser)
+    for name, text in (("sphere", "the sphere's centre from the capture's silhouette image and radius"),
+                       ("radiometric", "the light's intensity per band from a capture of a diffuse sphere of known "
+                                       "albedo"),
+                       ("optics", "the rotational offsets of the light and camera polarizers and QWPs, from a capture "
+                                  "of a polarizing sphere with more than 16 settings per light and band")):
+        p = sub.add_parser(name, help=text, description=text[0].upper() + text[1:] + ".")
+        p.add_argument("capture", help="the capture's folder or its capture.json")
+        p.add_argument("--out", required=True, help="the calibration file to write (its other steps' results are kept)")
+        if name == "radiometric":
+            p.add_argument("--albedo", type=float, default=0.99, help="the reference's albedo (99 %% Spectralon: 0.99)")
+            p.add_argument("--max-angle", type=float, default=60.0,
+                           help="use pixels with incidence and exitance below this angle (degrees)")
+        if name == "optics":
+            p.add_argument("--search", type=float, default=5.0, help="largest offset searched (degrees)")
+        p.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    return ap
+
+
+def _existing(path: pathlib.Path) -> dict:
+    if not path.exists():
+        return {"format": FORMAT}
+    try:
+        d = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: not a readable calibration file ({e})") from None
+    if d.get("format") != FORMAT:
+        raise ValueError(f"{path}: exists and is not a calibration file")
+    return d
+
+
+def calibrate(step: str, capture, out, **kw) -> dict:
+    """Runs one step and writes its result into ``out``; returns the result."""
+    import numpy as np
+
+    from .. import capture as cap
+
+    c = cap.load(capture)
+    out = pathlib.Path(out)
+    cal = _existing(out)
+    center = cal.get("sphere_center")
+    if step == "sphere":
+        from .sphere import center_from_silhouette
+
+        if c.silhouette is None:
+            raise cap.CaptureError(f"{c.path}: sphere.silhouette names no image")
+        r = center_from_silhouette(cap.read_exr(c.silhouette, (c.camera.height, c.camera.width), c.path), c.camera,
+                                   c.sphere_radius, str(c.silhouette))
+        result = {"sphere_center": [float(x) for x in r["center"]], "rms_px": float(r["rms_px"]),
+                  "edge_points": int(r["edge_points"])}
+        cal["sphere_center"] = result["sphere_center"]
+    elif step == "radiometric":
+        from .optics import radiometric
+
+        result = radiometric(c, kw.get("albedo", 0.99), center, kw.get("max_angle", 60.0))
+        cal["intensity"] = result["intensity"]
+    else:
+        from .optics import optics_offsets
+
+        result = optics_offsets(c, center, kw.get("search", 5.0))
+        cal["offsets_deg"] = result["offsets_deg"]
+    cal.setdefault("steps", {})[step] = {"capture": str(c.path), **{k: v for k, v in result.items()}}
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(json.dumps(cal, indent=1, default=lambda v: np.asarray(v).tolist()))
+    tmp.replace(out)
+    return result
+
+
+def main(argv=None) -> int:
+    ap = parser()
+    a = ap.parse_args(argv)
+
+    def body():
+        kw = {k: getattr(a, k) for k in ("albedo", "max_angle", "search") if hasattr(a, k)}
+        r = calibrate(a.step, a.capture, a.out, **kw)
+        if a.json:
+            print(json.dumps(r))
+        elif a.step == "sphere":
+            print(f"sphere centre {r['sphere_center']} (edge RMS {r['rms_px']:.2f} px over {r['edge_points']} points)")
+        elif a.step == "radiometric":
+            for b, v in r["intensity"].items():
+                print(f"{b} nm: light intensity {v:.6g} (relative IQR {r['relative_iqr'][b]:.1%}, "
+                      f"{r['pixels'][b]} pixels)")
+        else:
+            print("optics offsets (degrees): " + ", ".join(
+                f"{n.removesuffix('_deg').replace('_', ' ')} {v:+.3f}" for n, v in zip(
+                    ("light_polarizer_deg", "light_qwp_deg", "camera_qwp_deg", "camera_polarizer_deg"), r["offsets_deg"])))
+        print(f"wrote {a.out}")
+        return 0
+
+    return run(f"{ap.prog} {a.step}", body)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,147 @@
+"""Radiometric and polarimetric calibration from captures (paper §6).
+
+- ``radiometric``: the light's intensity per band from a capture of a
+  diffuse reference sphere of known albedo (the paper: 99 % Spectralon):
+  per lit pixel, M₀₀ = (ρ/π)·cos θi·I/d², so I is the median over pixels of
+  M₀₀·π·d²/(ρ·cos θi), with M₀₀ reconstructed at unit intensity.
+- ``optics_offsets``: the rotational offsets of the four optics (light
+  polarizer, light QWP, camera QWP, camera polarizer) from a capture of a
+  polarizing sphere, in two steps. (1) A QWP's offset relative to its arm's
+  polarizer changes the settings' intensities in a way no Mueller matrix
+  reproduces: with K > 16 settings the least-squares residual is smallest
+  at the true relative offsets (minimized over the per-pixel intensity
+  stacks through their K × K scatter matrices, so each trial is one
+  projection). (2) Rotating a whole arm only rotates its Stokes frame,
+  which no residual sees; but where the surface normal lies in the plane of
+  the light, the camera and the sphere's centre, an isotropic material's
+  matrix in the table's frames has no terms coupling (s0, s1) with (s2, s3)
+  (mirror symmetry about the plane of incidence): the arms' rotations are
+  those that make these terms vanish on the pixels along that plane.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .. import acquire as aq
+from .. import capture as cap
+from .. import geometry as geo
+
+
+def _pixels(c: cap.Capture, light_pos, center):
+    """Per pixel centre: the surface point, normal, directions to light and camera (3, H·W), hit mask."""
+    cam = c.camera
+    x = aq._sphere_hit(cam.position, cam.pixel_rays(1), center, c.sphere_radius)
+    hit = np.isfinite(x[0])
+    x = np.where(hit, x, center[:, None])
+    n = (x - center[:, None]) / c.sphere_radius
+    a = geo.normalize(np.asarray(light_pos)[:, None] - x)
+    b = geo.normalize(cam.position[:, None] - x)
+    return x, n, a, b, hit
+
+
+def _center(c: cap.Capture, center):
+    center = c.sphere_center if center is None else np.asarray(center, np.float64)
+    if center is None:
+        raise cap.CaptureError(f"{c.path}: the sphere has no centre: calibrate it first (calibrate sphere)")
+    return center
+
+
+def radiometric(c: cap.Capture, albedo: float = 0.99, center=None, max_angle_deg: float = 60.0) -> dict:
+    """The light's intensity per band from a capture of a diffuse sphere of
+    albedo ``albedo``, over interior pixels with θi and θo below
+    ``max_angle_deg`` (a real reference is least Lambertian at grazing angles)."""
+    if not 0 < albedo <= 1:
+        raise ValueError(f"albedo must be in (0, 1], got {albedo:g}")
+    center = _center(c, center)
+    out, spread, used = {}, {}, {}
+    cmax = np.cos(np.radians(max_angle_deg))
+    for b in c.bands:
+        est = []
+        for lid, pos in c.lights.items():
+            if (lid, b) not in c.groups():
+                continue
+            m, _ = aq.mueller_image(c, lid, b, intensity=1.0)
+            x, n, a, v, hit = _pixels(c, pos, center)
+            ok = aq.interior(c, pos, center).ravel() & (geo.dot(n, a) > cmax) & (geo.dot(n, v) > cmax)
+            d2 = ((pos[:, None] - x[:, ok]) ** 2).sum(0)
+            est.append(m.reshape(-1, 16)[ok, 0] * np.pi * d2 / (albedo * geo.dot(n[:, ok], a[:, ok])))
+        e = np.concatenate(est) if est else np.zeros(0)
+        if e.size < 10:
+            raise cap.CaptureError(f"{c.path}: {e.size} usable pixels at {b:g} nm: too few for a radiometric scale")
+        q1, med, q3 = np.quantile(e, [0.25, 0.5, 0.75])
+        out[format(b, "g")], spread[format(b, "g")], used[format(b, "g")] = float(med), float((q3 - q1) / med), int(e.size)
+    return {"intensity": out, "relative_iqr": spread, "pixels": used, "albedo": albedo}
+
+
+def _search(f, lo: float, hi: float, steps=(1.0, 0.25, 0.05), dims: int = 2):
+    """Minimizes f over a box [lo, hi]^dims by a grid, then a finer grid around the best point."""
+    best = np.zeros(dims)
+    span = hi - lo
+    for k, step in enumerate(steps):
+        half = span / 2 if k == 0 else steps[k - 1] * 1.5
+        axes = [np.arange(c - half, c + half + step / 2, step) for c in (best if k else np.full(dims, (lo + hi) / 2))]
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, dims)
+        vals = np.array([f(p) for p in grid])
+        best = grid[np.argmin(vals)]
+    return best, float(vals.min())
+
+
+def optics_offsets(c: cap.Capture, center=None, search_deg: float = 5.0, band=None) -> dict:
+    """The four optics' rotational offsets (degrees, in the order of
+    ``capture.OPTICS``): what to add to the capture's nominal angles."""
+    center = _center(c, center)
+    groups = [(k, ims) for k, ims in c.groups().items() if band is None or k[1] == band]
+    # (1) The QWPs relative to their polarizers, from the least-squares residual.
+    stats = []
+    for (lid, b), ims in groups:
+        if len(ims) <= 16:
+            continue  # no residual to see anything in
+        inner = aq.interior(c, c.lights[lid], center).ravel()
+        f = np.stack([c.image(im).ravel()[inner] for im in ims])
+        stats.append((ims, c.retardance[b], f @ f.T))
+    if not stats:
+        raise cap.CaptureError(f"{c.path}: the optics offsets need more than 16 settings per light and band")
+    total = sum(np.trace(s) for _, _, s in stats)
+
+    def residual(e):
+        r = 0.0
+        for ims, ret, s in stats:
+            d = np.array([aq.optics_row(im.optics, ret, (0.0, e[0], e[1], 0.0)) for im in ims])
+            q, _ = np.linalg.qr(d)
+            r += np.trace(s) - np.trace(q.T @ s @ q)
+        return r / total
+
+    (el, ec), res = _search(residual, -search_deg, search_deg)
+    # (2) Each arm's rotation, from the mirror symmetry about the plane of incidence.
+    rows = []
+    for (lid, b), ims in groups:
+        pos = c.lights[lid]
+        pn = geo.normalize(np.cross(pos - center, c.camera.position - center)[:, None])[:, 0]
+        x, n, a, v, hit = _pixels(c, pos, center)
+        px = c.sphere_radius * c.camera.fx / np.linalg.norm(c.camera.position - center)  # the radius in pixels
+        near = aq.interior(c, pos, center).ravel() & (np.abs(pn @ n) < 1.0 / px)
+        if near.sum() < 3:
+            continue
+        f = np.stack([c.image(im).ravel()[near] for im in ims])
+        a, v = a[:, near], v[:, near]
+        tx = geo.table_frame_x(a, v)  # the table's frames (Eq. 6), as acquire.to_table
+        ci = np.transpose(geo.rotator(-a, cap.light_stokes_x(-a), tx), (0, 2, 1))
+        co = np.transpose(geo.rotator(v, tx, c.camera.stokes_x(v)), (0, 2, 1))
+        rows.append((ims, c.retardance[b], f, co, ci))
+    if not rows:
+        raise cap.CaptureError(f"{c.path}: no pixels along the plane of incidence to calibrate the polarizers with")
+
+    def coupling(p):
+        num = den = 0.0
+        for ims, ret, f, co, ci in rows:
+            d = np.array([aq.optics_row(im.optics, ret, (p[0], el + p[0], ec + p[1], p[1])) for im in ims])
+            t = co @ (np.linalg.pinv(d) @ f).T.reshape(-1, 4, 4) @ ci
+            num += (t[:, :2, 2:] ** 2).sum() + (t[:, 2:, :2] ** 2).sum()
+            den += (t ** 2).sum()
+        return num / den
+
+    (pl, pc), coup = _search(coupling, -search_deg, search_deg)
+    offsets = [float(pl), float(el + pl), float(ec + pc), float(pc)]
+    return {"offsets_deg": offsets, "residual": res, "coupling": coup,
+            "pixels_in_plane": int(sum(r[2].shape[1] for r in rows))}

@@ -1,0 +1,333 @@
+"""Captures: the photographs of a polarimetric sphere capture and what the
+acquisition needs to know about them (docs/CAPTURE.md is the contract).
+
+A capture is a folder holding ``capture.json`` and single-channel linear EXR
+images. This module reads and checks it (``load``), reads its images
+(``Capture.image``), models its pinhole camera (``Camera``) and writes one
+(``write``, used by the rig replica). Every error names the file and the
+entry at fault.
+
+Conventions (all in the capture's world frame, lengths in its ``units``):
++y is up; a beam's Stokes frame has z along the propagation, and x
+horizontal, ``up × z`` normalized, for the light's optics, or the camera's
+image +x axis projected onto the plane normal to the ray for the camera's;
+y = z × x. Optics angles are measured from x toward y (counter-clockwise
+for an observer looking back along the beam), as in paper Eq. 2.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+
+import numpy as np
+
+FORMAT = "pbrdf-capture"
+VERSION = 1
+UP = np.array([0.0, 1.0, 0.0])
+OPTICS = ("light_polarizer_deg", "light_qwp_deg", "camera_qwp_deg", "camera_polarizer_deg")
+
+
+class CaptureError(ValueError):
+    """A capture that cannot be acquired; the message names the file and the problem."""
+
+
+def _normalize(v):
+    return v / np.linalg.norm(v, axis=0)
+
+
+@dataclasses.dataclass
+class Camera:
+    """A pinhole camera in OpenCV's conventions: ``rotation`` maps world to
+    camera coordinates (x right, y down, z forward), ``position`` is the
+    centre of projection in the world, pixel (column i, row j)'s centre is at
+    (u, v) = (i, j), and ``distortion`` (k1, k2) is radial on normalized
+    coordinates: x_d = x·(1 + k1 r² + k2 r⁴)."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    rotation: np.ndarray
+    position: np.ndarray
+    distortion: tuple = (0.0, 0.0)
+
+    @classmethod
+    def look_at(cls, width, height, fov_x_deg, position, target, up=UP) -> Camera:
+        """A camera at ``position`` looking at ``target`` with ``up`` up and
+        a horizontal field of view, principal point at the image centre."""
+        position = np.asarray(position, np.float64)
+        z = _normalize(np.asarray(target, np.float64) - position)
+        x = _normalize(np.cross(z, up))
+        y = np.cross(z, x)
+        f = 0.5 * width / np.tan(np.radians(fov_x_deg) / 2)
+        return cls(int(width), int(height), f, f, (width - 1) / 2, (height - 1) / 2, np.stack([x, y, z]), position)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Camera:
+        r = np.asarray(d["rotation"], np.float64)
+        if r.shape != (3, 3) or not np.allclose(r @ r.T, np.eye(3), atol=1e-6) or np.linalg.det(r) < 0:
+            raise ValueError("camera.rotation must be a 3 × 3 rotation matrix (world to camera, rows x, y, z)")
+        p = np.asarray(d["position"], np.float64)
+        if p.shape != (3,):
+            raise ValueError("camera.position must be 3 numbers")
+        k = tuple(float(x) for x in d.get("distortion", (0.0, 0.0)))
+        if len(k) != 2:
+            raise ValueError("camera.distortion must be [k1, k2]")
+        cam = cls(int(d["width"]), int(d["height"]), float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]),
+                  r, p, k)
+        if cam.width < 1 or cam.height < 1 or not (cam.fx > 0 and cam.fy > 0):
+            raise ValueError("camera: width, height, fx and fy must be positive")
+        if not np.isfinite([cam.fx, cam.fy, cam.cx, cam.cy, *k, *p, *r.ravel()]).all():
+            raise ValueError("camera: every value must be finite")
+        return cam
+
+    def to_dict(self) -> dict:
+        return {"width": self.width, "height": self.height, "fx": self.fx, "fy": self.fy, "cx": self.cx,
+                "cy": self.cy, "distortion": list(self.distortion), "rotation": self.rotation.tolist(),
+                "position": self.position.tolist()}
+
+    @property
+    def x_axis(self) -> np.ndarray:
+        """The image's +x axis in the world (3,)."""
+        return self.rotation[0]
+
+    def project(self, points):
+        """Pixel coordinates (u, v) of world points (3, n), and their depth."""
+        c = self.rotation @ (np.asarray(points, np.float64) - self.position[:, None])
+        x, y = c[0] / c[2], c[1] / c[2]
+        r2 = x * x + y * y
+        g = 1 + self.distortion[0] * r2 + self.distortion[1] * r2 * r2
+        return self.fx * x * g + self.cx, self.fy * y * g + self.cy, c[2]
+
+    def rays(self, u, v):
+        """Unit world directions (3, n) of the rays through pixel coordinates (u, v)."""
+        xd = (np.asarray(u, np.float64).ravel() - self.cx) / self.fx
+        yd = (np.asarray(v, np.float64).ravel() - self.cy) / self.fy
+        x, y = xd.copy(), yd.copy()
+        for _ in range(20):  # undistort by fixed point (converges for the mild distortion of measurement lenses)
+            r2 = x * x + y * y
+            g = 1 + self.distortion[0] * r2 + self.distortion[1] * r2 * r2
+            x, y = xd / g, yd / g
+        return _normalize(self.rotation.T @ np.stack([x, y, np.ones_like(x)]))
+
+    def pixel_rays(self, supersample: int = 1):
+        """Rays through every pixel's sub-pixel centres, (3, height·width·s²),
+        pixel-major (rows, then columns, then sub-pixel rows and columns)."""
+        s = supersample
+        offs = (np.arange(s) + 0.5) / s - 0.5
+        j, i, b, a = np.meshgrid(np.arange(self.height), np.arange(self.width), offs, offs, indexing="ij")
+        return self.rays((i + a).ravel(), (j + b).ravel())
+
+    def stokes_x(self, to_camera):
+        """x axes (3, n) of the camera optics' Stokes frames for light arriving along ``to_camera``."""
+        xa = self.x_axis[:, None]
+        return _normalize(xa - (xa * to_camera).sum(0) * to_camera)
+
+
+def light_stokes_x(d):
+    """x axes (3, n) of the light optics' Stokes frames for propagation directions d: up × d."""
+    return _normalize(np.cross(UP[:, None], d, axis=0))
+
+
+@dataclasses.dataclass(frozen=True)
+class Image:
+    file: str
+    light: str
+    band: float
+    optics: tuple  # degrees, in the order of OPTICS; None: the element is not in the beam
+    scale: float = 1.0
+
+
+@dataclasses.dataclass
+class Capture:
+    """A loaded capture: paths are absolute; ``lights`` maps a light's id to
+    its position (3,); ``retardance`` maps a band to the (light, camera)
+    QWP retardances in degrees; ``intensity`` a band to the light's
+    radiant intensity (image units × length²)."""
+
+    path: pathlib.Path
+    material: str
+    units: str
+    camera: Camera
+    sphere_radius: float
+    sphere_center: np.ndarray | None
+    silhouette: pathlib.Path | None
+    bands: list
+    retardance: dict
+    intensity: dict
+    lights: dict
+    images: list
+    meta: dict
+
+    @property
+    def folder(self) -> pathlib.Path:
+        return self.path.parent
+
+    def groups(self) -> dict:
+        """Images by (light id, band), in the file's order."""
+        out = {}
+        for im in self.images:
+            out.setdefault((im.light, im.band), []).append(im)
+        return out
+
+    def image(self, im: Image) -> np.ndarray:
+        """An image as float64 (height, width), times its scale."""
+        return read_exr(self.folder / im.file, (self.camera.height, self.camera.width), self.path) * im.scale
+
+
+def read_exr(path, shape=None, capture=None) -> np.ndarray:
+    """A single-channel EXR as float64 (height, width); errors name the file."""
+    import mitsuba as mi
+
+    path = pathlib.Path(path)
+    where = f"{path}" + (f" (listed in {capture})" if capture else "")
+    if not path.is_file():
+        raise CaptureError(f"{where}: no such image")
+    try:
+        a = np.array(mi.Bitmap(str(path)), dtype=np.float64)
+    except Exception as e:  # noqa: BLE001 (Mitsuba raises RuntimeError with its own text)
+        raise CaptureError(f"{where}: not a readable EXR image ({str(e).splitlines()[0]})") from None
+    if a.ndim == 3:
+        if a.shape[2] != 1:
+            raise CaptureError(f"{where}: expected one channel, found {a.shape[2]}")
+        a = a[..., 0]
+    if shape is not None and a.shape != tuple(shape):
+        raise CaptureError(f"{where}: {a.shape[1]} × {a.shape[0]} pixels, the camera has {shape[1]} × {shape[0]}")
+    if not np.isfinite(a).all():
+        raise CaptureError(f"{where}: {int((~np.isfinite(a)).sum())} pixels are not finite")
+    return a
+
+
+def _band_map(d, bands, what, where, default=None) -> dict:
+    out = {}
+    for b in bands:
+        v = d.get(_band_key(b), default) if isinstance(d, dict) else d
+        if v is None:
+            raise CaptureError(f"{where}: {what} has no value for band {_band_key(b)} nm")
+        out[b] = v
+    return out
+
+
+def _band_key(b: float) -> str:
+    return format(float(b), "g")
+
+
+def load(path) -> Capture:
+    """Reads and checks a capture (its folder or its ``capture.json``)."""
+    path = pathlib.Path(path)
+    if path.is_dir():
+        path = path / "capture.json"
+    path = path.resolve()
+    if not path.is_file():
+        raise CaptureError(f"{path}: no such capture file")
+    try:
+        d = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CaptureError(f"{path}: not JSON ({e})") from None
+    if not isinstance(d, dict) or d.get("format") != FORMAT:
+        raise CaptureError(f"{path}: not a capture (expected \"format\": \"{FORMAT}\")")
+    if d.get("version") != VERSION:
+        raise CaptureError(f"{path}: capture version {d.get('version')!r}, this tool reads version {VERSION}")
+    try:
+        return _parse(path, d)
+    except CaptureError:
+        raise
+    except (KeyError, TypeError, ValueError) as e:
+        what = f"missing field {e}" if isinstance(e, KeyError) else str(e)
+        raise CaptureError(f"{path}: {what}") from None
+
+
+def _parse(path, d) -> Capture:
+    camera = Camera.from_dict(d["camera"])
+    sph = d["sphere"]
+    radius = float(sph["radius"])
+    if not radius > 0:
+        raise ValueError("sphere.radius must be positive")
+    center = None if sph.get("center") is None else np.asarray(sph["center"], np.float64)
+    if center is not None and center.shape != (3,):
+        raise ValueError("sphere.center must be 3 numbers")
+    silhouette = None if sph.get("silhouette") is None else path.parent / sph["silhouette"]
+    if center is None and silhouette is None:
+        raise ValueError("sphere needs a center or a silhouette image to estimate it from")
+    bands = [float(b) for b in d["bands"]]
+    if not bands or len(set(bands)) != len(bands):
+        raise ValueError("bands must be a non-empty list of distinct wavelengths (nm)")
+    ret = d.get("retardance", {})
+    retardance = {b: (float(_band_map(ret.get("light", 90.0), [b], "retardance.light", path)[b]),
+                      float(_band_map(ret.get("camera", 90.0), [b], "retardance.camera", path)[b])) for b in bands}
+    light = d.get("light", {})
+    intensity = {b: float(v) for b, v in _band_map(light.get("intensity", 1.0), bands, "light.intensity", path).items()}
+    if not all(v > 0 for v in intensity.values()):
+        raise ValueError("light.intensity must be positive")
+    lights = {}
+    for k, lt in enumerate(d["lights"]):
+        lid = str(lt["id"])
+        if lid in lights:
+            raise ValueError(f"lights[{k}]: id {lid!r} appears twice")
+        if "position" in lt:
+            pos = np.asarray(lt["position"], np.float64)
+        else:  # an arm at longitude α about the sphere's vertical axis, 0° toward the camera
+            if center is None:
+                raise ValueError(f"lights[{k}]: an arm angle needs sphere.center (give positions instead)")
+            to_cam = camera.position - center
+            base = _normalize(to_cam - (to_cam @ UP) * UP)
+            side = np.cross(UP, base)
+            a = np.radians(float(lt["arm_deg"]))
+            pos = center + float(lt["distance"]) * (np.cos(a) * base + np.sin(a) * side)
+        if pos.shape != (3,) or not np.isfinite(pos).all():
+            raise ValueError(f"lights[{k}]: position must be 3 finite numbers")
+        lights[lid] = pos
+    images = []
+    for k, im in enumerate(d["images"]):
+        if im["light"] not in lights:
+            raise ValueError(f"images[{k}] ({im.get('file')}): unknown light {im['light']!r}")
+        band = float(im["band"])
+        if band not in bands:
+            raise ValueError(f"images[{k}] ({im.get('file')}): band {band:g} nm is not in bands")
+        missing = [name for name in OPTICS if name not in im]
+        if missing:
+            raise ValueError(f"images[{k}] ({im.get('file')}): no {', '.join(missing)} (null: not in the beam)")
+        optics = tuple(None if im[name] is None else float(im[name]) for name in OPTICS)
+        scale = float(im.get("scale", 1.0))
+        if not (np.isfinite([x for x in optics if x is not None]).all() and scale > 0 and np.isfinite(scale)):
+            raise ValueError(f"images[{k}] ({im.get('file')}): optics angles must be finite and scale positive")
+        images.append(Image(str(im["file"]), str(im["light"]), band, optics, scale))
+    if not images:
+        raise ValueError("no images")
+    return Capture(path, str(d.get("material", path.parent.name)), str(d.get("units", "")), camera, radius, center,
+                   silhouette, bands, retardance, intensity, lights, images, d)
+
+
+def write(folder, camera: Camera, sphere: dict, bands, lights: dict, images: list, retardance: dict | None = None,
+          intensity: dict | None = None, material: str = "", units: str = "", extra: dict | None = None) -> pathlib.Path:
+    """Writes a capture: ``images`` are (entry, array) pairs, each entry a
+    dict with ``file`` (relative), ``light``, ``band`` and the optics angles;
+    ``lights`` maps ids to positions; ``retardance`` a band to (light,
+    camera) degrees; ``intensity`` a band to the light's intensity."""
+    import mitsuba as mi
+
+    folder = pathlib.Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    entries = []
+    for entry, arr in images:
+        p = folder / entry["file"]
+        p.parent.mkdir(parents=True, exist_ok=True)
+        mi.Bitmap(np.ascontiguousarray(arr, np.float32)[..., None], mi.Bitmap.PixelFormat.Y).write(str(p))
+        entries.append(entry)
+    bands = [float(b) for b in bands]
+    d = {"format": FORMAT, "version": VERSION, "material": material, "units": units, "camera": camera.to_dict(),
+         "sphere": sphere, "bands": bands,
+         "retardance": {"light": {_band_key(b): (retardance or {}).get(b, (90.0, 90.0))[0] for b in bands},
+                        "camera": {_band_key(b): (retardance or {}).get(b, (90.0, 90.0))[1] for b in bands}},
+         "light": {"intensity": {_band_key(b): (intensity or {}).get(b, 1.0) for b in bands}},
+         "lights": [{"id": k, "position": np.asarray(v, np.float64).tolist()} for k, v in lights.items()],
+         "images": entries, **(extra or {})}
+    out = folder / "capture.json"
+    tmp = out.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(d, indent=1))
+    tmp.replace(out)
+    return out

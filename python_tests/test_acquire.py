@@ -1,0 +1,193 @@
+"""The acquisition, proven by round trips: table T → the rig's photographs
+(Mitsuba light transport through the optics, Monte Carlo noise) → capture →
+acquisition → T′, on the real Spectralon table and on a strongly polarizing
+gold conductor; and the calibration steps, each recovering an error injected
+into a rig capture.
+
+The photographs' light angles are α = 2·θd of grid nodes, and the
+acquisitions use one lookup at each node (``jitter=1``), so that T′ is
+compared with T at its own nodes: what remains is the photographs' noise,
+the bilinear interpolation of the pixels and θd's variation over the sphere
+(the camera and light at 400 radii: ±0.07°).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import pbrdf_mitsuba.acquire as A
+from conftest import SPECTRALON, require_variant
+from pbrdf_mitsuba import capture as cap
+from pbrdf_mitsuba import polarimetry as pm
+from pbrdf_mitsuba import rig as R
+from pbrdf_mitsuba import table as T
+from pbrdf_mitsuba import tensor_file
+
+K36 = np.degrees(pm.retarder_angles(36))
+# Gold's injected optics misalignment (light polarizer, light QWP, camera QWP, camera polarizer), degrees.
+OFFSETS = (1.5, -1.0, 1.5, 0.5)
+
+
+def _errors(raw, ref, count, floor: float = 1e-6):
+    """Over measured entries whose M00 is at least ``floor`` of the largest
+    at their θd: |ΔM00|/M00 and max|ΔM|/M00, and their θd node index. (In
+    a specular lobe's tail M00 falls by orders of magnitude per cell, and a
+    pixel, which averages over its footprint, overestimates it there.)"""
+    peak = ref[..., 0, 0].max(axis=(0, 2), keepdims=True)
+    ok = (count > 0) & (ref[..., 0, 0] > floor * peak)
+    d = raw[ok] - ref[ok]
+    m00 = ref[ok][:, 0, 0]
+    return np.abs(d[:, 0, 0]) / m00, np.abs(d).max((1, 2)) / m00, np.nonzero(ok)[1]
+
+
+@pytest.fixture(scope="module")
+def captures(tmp_path_factory):
+    require_variant("llvm_ad_mono_polarized")
+    d = tmp_path_factory.mktemp("acquire")
+    gold = d / "gold.pbsdf"
+    T.tabulate("roughconductor", gold, shape=(37, 19, 19), bands=[550.0], params={"material": "Au", "alpha": 0.3},
+               progress=False)
+    lambert = d / "lambert.pbsdf"
+    grids = tensor_file.kaist_grids(5, 4, 4)
+    m = np.zeros((5, 4, 4, 1, 4, 4), np.float32)
+    m[..., 0, 0] = 0.99 / np.pi
+    tensor_file.write(lambert, {"phi_d": grids[0][None], "theta_d": grids[1][None], "theta_h": grids[2][None],
+                                "wvls": np.array([550], np.uint16), "M": m})
+    out = {"gold_table": gold}
+    # Spectralon: θd nodes of its 22 × 9 × 9 grid are k·11.25°; photographs at θd 11.25°–45°.
+    out["spectralon"] = R.write_capture(R.Rig(str(SPECTRALON), res=40), d / "spectralon", [22.5, 45.0, 67.5, 90.0],
+                                        "physical", K36, bands=[550.0], spp=32, seed=1)
+    out["spectralon_direct"] = R.write_capture(R.Rig(str(SPECTRALON), res=40), d / "spectralon_direct", [45.0, 90.0],
+                                               "direct", bands=[450.0, 650.0], spp=32, seed=2)
+    # Gold on its 37 × 19 × 19 grid (θd nodes k·5°), photographed by a misaligned rig.
+    out["gold"] = R.write_capture(R.Rig(str(gold), res=48), d / "gold", [60.0, 100.0], "physical", K36, spp=32, seed=3,
+                                  offsets=OFFSETS)
+    out["lambert"] = R.write_capture(R.Rig(str(lambert), res=32), d / "lambert", [40.0, 80.0], "direct", spp=32, seed=4)
+    out["dir"] = d
+    return out
+
+
+def test_spectralon_round_trip(captures, tmp_path):
+    """Physical mode (K = 36): T′ equals T at the measured nodes within
+    the photographs' noise (32 spp: median |ΔM00|/M00 measured 1–2 %), the
+    whole matrix too; holes exactly at the θd nodes no photograph has (0°
+    and ≥ 56.25°), zeros below the horizon, and the filled table has none."""
+    r = A.acquire(captures["spectralon"], tmp_path / "t.pbsdf", grid_shape=(22, 9, 9), jitter=1, figures=True)
+    raw = tensor_file.read(tmp_path / "t_raw.pbsdf")
+    count = raw["count"]
+    ref = T.load(SPECTRALON).m[..., 2, :, :]  # 550 nm
+    rel00, rel, td = _errors(raw["M"][..., 0, :, :], ref, count)
+    for j in (1, 2, 3, 4):
+        assert np.median(rel00[td == j]) < 0.04 and np.median(rel[td == j]) < 0.06, j
+    assert np.quantile(rel00, 0.9) < 0.15
+    feas = A.feasible(A.kaist_grids((22, 9, 9)))
+    nan = np.isnan(raw["M"][..., 0, 0, 0])
+    seen = np.isin(np.arange(9), [1, 2, 3, 4])
+    assert nan[:, ~seen][feas[:, ~seen]].all(), "an entry no photograph sees must be a hole"
+    assert (raw["M"][~feas] == 0).all() and (count[~feas] == 0).all()
+    assert (count[:, seen][feas[:, seen]] > 0).mean() > 0.85  # grazing θh is where pixels run out
+    filled = T.load(tmp_path / "t.pbsdf")
+    assert np.isfinite(filled.m).all()
+    assert r["coverage"] < 0.6 and np.allclose(r["theta_d_seen_deg"], [11.25, 45.0])
+    assert (tmp_path / "t_coverage.png").stat().st_size > 1000
+    hist = tensor_file.history(raw)
+    assert hist[-1]["command"] == "acquire" and hist[-1]["parameters"]["jitter"] == 1
+
+
+def test_direct_mode_several_bands(captures, tmp_path):
+    """The direct scheme (4 light states × 4 analyzers) at two bands; a band
+    the capture lacks is refused naming the capture."""
+    A.acquire(captures["spectralon_direct"], tmp_path / "t.pbsdf", grid_shape=(22, 9, 9), jitter=1, figures=False)
+    raw = tensor_file.read(tmp_path / "t_raw.pbsdf")
+    assert list(raw["wvls"]) == [450, 650]
+    ref = T.load(SPECTRALON).m
+    for k, band in ((0, 0), (1, 4)):
+        rel00, rel, td = _errors(raw["M"][..., k, :, :], ref[..., band, :, :], raw["count"])
+        assert np.median(rel00) < 0.04 and np.median(rel) < 0.06, band
+    with pytest.raises(cap.CaptureError, match=r"capture\.json: no images at 550 nm"):
+        A.acquire(captures["spectralon_direct"], tmp_path / "u.pbsdf", grid_shape=(22, 9, 9), bands=[550.0])
+
+
+def test_optics_offsets_are_recovered_and_matter(captures, tmp_path):
+    """Gold photographed through optics rotated by OFFSETS (the capture
+    records the nominal angles): the calibration recovers each offset within
+    0.2°; the table acquired with it matches T in its specular lobe (M00 ≥
+    20 % of the peak at each θd: median max|ΔM|/M00 4.5 % measured), signs included (M23 and M32
+    of gold are large and of opposite signs), and left uncorrected the same
+    offsets raise its error by more than 40 %."""
+    from pbrdf_mitsuba.calibrate.__main__ import calibrate
+
+    cal = tmp_path / "cal.json"
+    r = calibrate("optics", captures["gold"], cal)
+    assert np.abs(np.array(r["offsets_deg"]) - OFFSETS).max() < 0.2, r
+    ref = T.load(captures["gold_table"]).m[..., 0, :, :]
+    errs = {}
+    for name, c in (("corrected", cal), ("uncorrected", None)):
+        A.acquire(captures["gold"], tmp_path / f"{name}.pbsdf", grid_shape=(37, 19, 19), jitter=1, calibration=c,
+                  figures=False)
+        raw = tensor_file.read(tmp_path / f"{name}_raw.pbsdf")
+        rel00, rel, td = _errors(raw["M"][..., 0, :, :], ref, raw["count"], floor=0.2)
+        errs[name] = float(np.median(rel))
+        if name == "corrected":
+            assert np.median(rel) < 0.05 and set(np.unique(td)) == {6, 10}
+            m = raw["M"][..., 0, :, :]
+            ok = (raw["count"] > 0) & (np.abs(ref[..., 2, 3]) > 0.2 * ref[..., 0, 0])
+            assert ok.sum() > 100
+            for i, j in ((2, 3), (3, 2)):
+                assert (np.sign(m[ok][:, i, j]) == np.sign(ref[ok][:, i, j])).mean() > 0.95, (i, j)
+    assert errs["uncorrected"] > 1.4 * errs["corrected"], errs  # measured 7.7 % against 4.5 %
+
+
+def test_radiometric_calibration_recovers_the_light(captures, tmp_path):
+    """A diffuse sphere of albedo 0.99 whose capture misstates the light's
+    intensity by 30 %: the radiometric step recovers the true intensity
+    within 1 %, and a table acquired with it has M00 = 0.99/π within 2 %."""
+    from pbrdf_mitsuba.calibrate.__main__ import calibrate
+
+    src = json.loads(captures["lambert"].read_text())
+    true = src["light"]["intensity"]["550"]
+    src["light"]["intensity"]["550"] = 1.3 * true
+    captures["lambert"].write_text(json.dumps(src))
+    cal = tmp_path / "cal.json"
+    r = calibrate("radiometric", captures["lambert"], cal, albedo=0.99)
+    assert abs(r["intensity"]["550"] / true - 1) < 0.01, r
+    A.acquire(captures["lambert"], tmp_path / "t.pbsdf", grid_shape=(13, 10, 10), jitter=1, calibration=cal,
+              figures=False)
+    raw = tensor_file.read(tmp_path / "t_raw.pbsdf")
+    m00 = raw["M"][..., 0, 0, 0][raw["count"] > 0]
+    assert abs(np.median(m00) * np.pi / 0.99 - 1) < 0.02
+
+
+def test_shards_and_resume_equal_one_run(captures, tmp_path):
+    """Two shards, then the assembly, give the serial run's table; a chunk
+    already done is not redone."""
+    a = tmp_path / "serial.pbsdf"
+    A.acquire(captures["spectralon_direct"], a, grid_shape=(11, 9, 9), jitter=3, figures=False)
+    b = tmp_path / "sharded.pbsdf"
+    for i in range(2):
+        r = A.acquire(captures["spectralon_direct"], b, grid_shape=(11, 9, 9), jitter=3, shard=(i, 2), figures=False)
+    assert "out" in r  # the last shard found every part and assembled
+    np.testing.assert_array_equal(tensor_file.read(a.with_name("serial_raw.pbsdf"))["M"],
+                                  tensor_file.read(b.with_name("sharded_raw.pbsdf"))["M"])
+
+
+def test_command_line(captures, tmp_path):
+    """``python -m pbrdf_mitsuba.acquire``: a summary, refusal to overwrite,
+    and one line naming the file for a bad capture."""
+    run = lambda *a: subprocess.run([sys.executable, "-m", "pbrdf_mitsuba.acquire", *map(str, a)], capture_output=True,
+                                    text=True)
+    p = run(captures["spectralon_direct"].parent, "--out", tmp_path / "t.pbsdf", "--grid", "11,9,9", "--no-figures")
+    assert p.returncode == 0, p.stderr
+    assert "feasible entries measured" in p.stdout
+    p = run(captures["spectralon_direct"].parent, "--out", tmp_path / "t.pbsdf", "--grid", "11,9,9")
+    assert p.returncode == 2 and "exists" in p.stderr
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "capture.json").write_text("{")
+    p = run(bad, "--out", tmp_path / "u.pbsdf")
+    assert p.returncode == 2 and str(bad / "capture.json") in p.stderr and len(p.stderr.strip().splitlines()) == 1
