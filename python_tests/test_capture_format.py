@@ -483,7 +483,11 @@ def test_the_pages_example_is_a_valid_capture(tmp_path):
     from pbrdf_mitsuba import capture
 
     page = (pathlib.Path(__file__).resolve().parent.parent / "docs" / "CAPTURE.md").read_text()
-    (tmp_path / "capture.json").write_text(re.search(r"```json\n(.*?)```", page, re.S).group(1))
+    text = re.search(r"```json\n(.*?)```", page, re.S).group(1)
+    (tmp_path / "capture.json").write_text(text)
+    doc = json.loads(text)
+    for im in doc["images"]:  # the photographs themselves: any of the camera's size
+        write_exr(tmp_path / im["file"], np.full((doc["camera"]["height"], doc["camera"]["width"]), 0.5))
     c = capture.load(tmp_path)
     aq.check_in_view(c, c.sphere_center)
     (ims,) = c.groups().values()

@@ -283,7 +283,7 @@ def _parse(path, d) -> Capture:
         lights[lid] = pos
     images = []
     for k, im in enumerate(d["images"]):
-        if im["light"] not in lights:
+        if str(im["light"]) not in lights:
             raise ValueError(f"images[{k}] ({im.get('file')}): unknown light {im['light']!r}")
         band = float(im["band"])
         if band not in bands:
@@ -295,6 +295,8 @@ def _parse(path, d) -> Capture:
         scale = float(im.get("scale", 1.0))
         if not (np.isfinite([x for x in optics if x is not None]).all() and scale > 0 and np.isfinite(scale)):
             raise ValueError(f"images[{k}] ({im.get('file')}): optics angles must be finite and scale positive")
+        if not (path.parent / str(im["file"])).is_file():
+            raise CaptureError(f"{path.parent / str(im['file'])} (listed in {path}, images[{k}]): no such image")
         images.append(Image(str(im["file"]), str(im["light"]), band, optics, scale))
     if not images:
         raise ValueError("no images")

@@ -420,9 +420,10 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
         for b in bands:
             if (lid, b) not in groups:
                 raise cap.CaptureError(f"{c.path}: light {lid!r} has no images at {b:g} nm")
-    for (lid, b), ims in groups.items():  # refuse a rank-deficient group before any work
+    for (lid, b), ims in groups.items():  # refuse a rank-deficient group, or a first image of the wrong size, before any work
         if b in bands:
             design(ims, c.retardance[b], cal.get("offsets_deg", (0.0,) * 4), f"{c.path}: light {lid!r}, {b:g} nm")
+            c.image(ims[0])
     grids = kaist_grids(grid_shape)
     intensity = tuple(float(cal["intensity"][str(format(b, "g"))]) for b in bands) if "intensity" in cal else ()
     s = Settings(grids, bands, int(jitter), int(seed), tuple(cal.get("offsets_deg", (0.0,) * 4)), intensity,
@@ -436,6 +437,9 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
     todo = [ch for ch in mine if not _part_done(ch, _part_ident(ch, digest))]
     bar = Progress(len(mine), "θd chunks", done=len(mine) - len(todo), label="acquire") if progress else None
     failed = replica.run_calls(run_chunk, todo, workers, scheduler, bar=bar)
+    bad = [e for e in failed.values() if isinstance(e, cap.CaptureError)]
+    if bad:  # the capture's fault (an image read during the work): running again will not help
+        raise bad[0]
     if failed:
         raise RuntimeError(f"{len(failed)} of {len(mine)} chunks failed (run again to retry them): "
                            + "; ".join(f"{k}: {e}" for k, e in list(failed.items())[:3]))

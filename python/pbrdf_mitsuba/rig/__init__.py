@@ -405,7 +405,7 @@ def _figures(arrays, row, settings) -> dict:
 
 # ------------------------------------------------------------------ captures
 # The direct mode's camera analyzers: (QWP, polarizer) angles, None where
-# absent, giving s0, (s0 + s1)/2, (s0 + s2)/2 and (s0 + s3)/2 from a Stokes image.
+# absent, giving s0, (s0 + s1)/2, (s0 + s2)/2 and (s0 − s3)/2 from a Stokes image.
 DIRECT_ANALYZERS = ((None, None), (None, 0.0), (None, 45.0), (45.0, 0.0))
 
 

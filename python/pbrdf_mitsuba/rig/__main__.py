@@ -2,6 +2,7 @@
 as a resumable job of one task per (material, band, light angle, mode).
 
     run --material TABLE... [--angles ...] [--band ...] [--mode ...]   render, reconstruct, compare, report
+    capture --material TABLE --out FOLDER [--angles ...] [--mode ...]  photograph a table: a capture to acquire
     report OUT [--log]                                                  rebuild report.md and errors.svg
 
 Every subcommand answers a bad argument with one line and exit status 2."""
@@ -59,6 +60,24 @@ def parser() -> Parser:
     r.add_argument("--no-figures", dest="figures", action="store_false",
                    help="write each task's EXR images (named channels, settings in the header) and the report, "
                         "but no PNG figures (which need matplotlib)")
+    c = sub.add_parser("capture", help="photograph a table with the rig and write a capture (docs/CAPTURE.md)",
+                       description="Renders the rig for one table and writes its photographs as a capture "
+                       "(docs/CAPTURE.md) that python -m pbrdf_mitsuba.acquire turns back into a table.")
+    c.add_argument("--material", required=True, help="the .pbsdf table photographed")
+    c.add_argument("--angles", default="paper", help="light arm longitudes in degrees, comma-separated; 'paper': the "
+                   "paper's 147 positions")
+    c.add_argument("--band", "--bands", dest="band", default="550", help="band centre(s) in nm, or 'all'")
+    c.add_argument("--mode", choices=["direct", "physical"], default="physical",
+                   help="physical: K retarder settings through both arms; direct: 4 light states × 4 analyzers")
+    c.add_argument("--k", type=positive_int, default=36, help="retarder settings in physical mode (at least 16)")
+    c.add_argument("--res", type=positive_int, default=64, help="image width and height in pixels")
+    c.add_argument("--spp", type=positive_int, default=64, help="samples per pixel")
+    c.add_argument("--retardance", type=float_list(0, 180, "--retardance"), default=[90.0],
+                   help="QWP retardance in degrees, one value or one per band")
+    c.add_argument("--offsets", type=float_list(-180, 180, "--offsets"), default=[0.0, 0.0, 0.0, 0.0],
+                   help="a misaligned rig: degrees added to the light polarizer, light QWP, camera QWP and camera "
+                        "polarizer while the capture records the nominal angles")
+    c.add_argument("--out", required=True, help="the capture's folder")
     rp = sub.add_parser("report", help="rebuild report.md and errors.svg from the manifests",
                         description="Rebuilds report.md and errors.svg of a replica's output folder from its "
                         "manifests.")
@@ -76,6 +95,8 @@ def main(argv=None) -> int:
         if not os.path.isdir(a.out):
             sub["report"].error(f"{a.out}: no such folder")
         return run(prog, lambda: print(replica.report(a.out, a.log)) or 0)
+    if a.command == "capture":
+        return run(prog, lambda: _capture(a, sub["capture"]))
     try:
         return run(prog, lambda: _run(a, sub["run"]))
     except KeyboardInterrupt:
@@ -132,6 +153,38 @@ def _run(a, r) -> int:
                     redo_mismatched=a.redo_mismatched)
     print(f"{replica.report(a.out)}: {len(todo)} tasks"
           + (f" (shard {a.shard[0]}/{a.shard[1]})" if a.shard != (0, 1) else ""), flush=True)
+    return 0
+
+
+def _capture(a, c) -> int:
+    from ..core import Bsdf
+    from . import Rig, use_rig_variant, write_capture
+
+    if not os.path.isfile(a.material):
+        c.error(f"{a.material}: no such table")
+    table_bands = [float(b) for b in Bsdf(a.material).band_centres]
+    try:
+        bands = table_bands if a.band == "all" else float_list(360, 830, "--band")(a.band)
+        angles = PAPER_ANGLES if a.angles == "paper" else float_list(0, 180, "--angles")(a.angles)
+    except argparse.ArgumentTypeError as e:
+        c.error(str(e))
+    lacking = [b for b in bands if b not in table_bands]
+    if lacking:
+        c.error(f"{a.material}: no band {', '.join(f'{b:g}' for b in lacking)} nm (its bands: "
+                f"{', '.join(f'{b:g}' for b in table_bands)})")
+    if len(a.retardance) not in (1, len(bands)) or len(a.offsets) != 4:
+        c.error("--retardance needs one value or one per band, --offsets four values")
+    thetas = np.degrees(pm.retarder_angles(a.k)) if a.mode == "physical" else None
+    if a.mode == "physical":
+        if a.k < 16:
+            c.error(f"--k {a.k}: physical mode needs at least 16 settings")
+        for r in a.retardance:
+            physical_design(thetas, (r, r))
+    ret = dict(zip(bands, a.retardance * len(bands) if len(a.retardance) == 1 else a.retardance))
+    use_rig_variant()
+    path = write_capture(Rig(a.material, res=a.res), a.out, list(angles), a.mode, thetas, bands, a.spp,
+                         offsets=tuple(a.offsets), retardance=ret, progress=True)
+    print(f"wrote {path}: {len(angles)} light angles × {len(bands)} bands, {a.mode} mode")
     return 0
 
 
