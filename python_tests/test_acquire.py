@@ -191,3 +191,65 @@ def test_command_line(captures, tmp_path):
     (bad / "capture.json").write_text("{")
     p = run(bad, "--out", tmp_path / "u.pbsdf")
     assert p.returncode == 2 and str(bad / "capture.json") in p.stderr and len(p.stderr.strip().splitlines()) == 1
+
+
+def test_sphere_centre_from_the_rigs_silhouette(captures, tmp_path):
+    """A sample placed off the arm's axis by (0.12, −0.08, 0.2) radii while
+    the capture says nothing of where: the sphere step finds the centre from
+    the rig's silhouette (laterally within 1 % of the radius: the edge is
+    located to ~0.05 px over ~140 points; along the view only within 0.5
+    radii, since at 400 radii a sphere's distance changes its image by
+    1/400 per radius), and the table acquired with it matches T as well as
+    with the true centre, while the arm's centre, assumed, misplaces every
+    lookup."""
+    from pbrdf_mitsuba.calibrate.__main__ import calibrate
+
+    true = np.array([0.06, -0.04, 0.1])
+    rig = R.Rig(str(SPECTRALON), res=48, center=tuple(true), frame=1.3)
+    p = R.write_capture(rig, tmp_path / "cap", [45.0, 90.0], "direct", spp=32, seed=5, silhouette=True,
+                        recorded_center=None)
+    with pytest.raises(cap.CaptureError, match="no centre"):
+        A.acquire(p, tmp_path / "x.pbsdf", grid_shape=(22, 9, 9), jitter=1)
+    cal = tmp_path / "cal.json"
+    r = calibrate("sphere", p, cal)
+    err = np.array(r["sphere_center"]) - true
+    assert np.hypot(err[0], err[1]) < 0.01 * rig.radius and abs(err[2]) < 0.5 * rig.radius, r
+    ref = T.load(SPECTRALON).m[..., 2, :, :]
+    errs = {}
+    for name, center in (("calibrated", None), ("true", true), ("assumed", np.zeros(3))):
+        c = cal
+        if center is not None:
+            c = tmp_path / f"{name}.json"
+            c.write_text(json.dumps({"format": "pbrdf-calibration", "sphere_center": center.tolist()}))
+        A.acquire(p, tmp_path / f"{name}.pbsdf", grid_shape=(22, 9, 9), jitter=1, calibration=c, figures=False)
+        raw = tensor_file.read(tmp_path / f"{name}_raw.pbsdf")
+        errs[name] = float(np.median(_errors(raw["M"][..., 0, :, :], ref, raw["count"])[1]))
+    assert errs["calibrated"] < 1.2 * errs["true"] + 0.005 and errs["assumed"] > 1.5 * errs["calibrated"], errs
+
+
+def test_coverage_of_the_papers_rig(tmp_path):
+    """The paper's 147 arm angles (9°–173°) on the KAIST θd grid (1°): no
+    photograph has θd below 4.5° or above 86.5°, so θd nodes 0°–3° and
+    88°–90° are holes (the published dataset's θd < 5° hole is this one);
+    every node from 5° to 70° is measured over most of its (φd, θh); above,
+    the lit and visible crescent narrows (180° − α wide) until, at 64 pixels
+    across, fewer than two pixels hold it (θd ≳ 78°): what a rig's images
+    resolve. Coverage depends on geometry alone: flat images suffice."""
+    rig = R.Rig(str(SPECTRALON), res=64)
+    lights = {f"a{a:g}": rig.light_position(a) for a in R.PAPER_ANGLES}
+    images = []
+    for lid in lights:
+        for k, (p, q) in enumerate(R.DIRECT_STATES):
+            for j, (qc, pc) in enumerate(R.DIRECT_ANALYZERS):
+                images.append(({"file": f"{lid}/{k}{j}.exr", "light": lid, "band": 550.0, "light_polarizer_deg": p,
+                                "light_qwp_deg": q, "camera_qwp_deg": qc, "camera_polarizer_deg": pc},
+                               np.full((64, 64), 0.1)))
+    p = cap.write(tmp_path / "cap", R.capture_camera(rig), {"center": [0.0, 0.0, 0.0], "radius": rig.radius}, [550.0],
+                  lights, images)
+    r = A.acquire(p, tmp_path / "t.pbsdf", grid_shape=(13, 91, 10), jitter=3, figures=False)
+    cov = {round(row["theta_d"]): row["coverage"] for row in r["per_theta_d"]}
+    shown = {t: v if v is None else round(v, 2) for t, v in cov.items()}
+    assert all(not cov[t] for t in (0, 1, 2, 3, 88, 89, 90)), shown
+    assert all(cov[t] > 0.7 for t in range(5, 71)), shown
+    assert 0 < cov[75] < cov[65] and not any(cov[t] for t in range(80, 91)), shown
+    assert r["theta_d_seen_deg"][0] >= 4 and r["theta_d_seen_deg"][1] <= 87

@@ -202,6 +202,15 @@ def read_exr(path, shape=None, capture=None) -> np.ndarray:
     return a
 
 
+def write_exr(path, image) -> None:
+    """A single-channel float32 EXR (its folder made)."""
+    import mitsuba as mi
+
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    mi.Bitmap(np.ascontiguousarray(image, np.float32)[..., None], mi.Bitmap.PixelFormat.Y).write(str(path))
+
+
 def _band_map(d, bands, what, where, default=None) -> dict:
     out = {}
     for b in bands:
@@ -310,15 +319,10 @@ def write(folder, camera: Camera, sphere: dict, bands, lights: dict, images: lis
     dict with ``file`` (relative), ``light``, ``band`` and the optics angles;
     ``lights`` maps ids to positions; ``retardance`` a band to (light,
     camera) degrees; ``intensity`` a band to the light's intensity."""
-    import mitsuba as mi
-
     folder = pathlib.Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
     entries = []
     for entry, arr in images:
-        p = folder / entry["file"]
-        p.parent.mkdir(parents=True, exist_ok=True)
-        mi.Bitmap(np.ascontiguousarray(arr, np.float32)[..., None], mi.Bitmap.PixelFormat.Y).write(str(p))
+        write_exr(folder / entry["file"], arr)
         entries.append(entry)
     bands = [float(b) for b in bands]
     d = {"format": FORMAT, "version": VERSION, "material": material, "units": units, "camera": camera.to_dict(),
@@ -328,6 +332,7 @@ def write(folder, camera: Camera, sphere: dict, bands, lights: dict, images: lis
          "light": {"intensity": {_band_key(b): (intensity or {}).get(b, 1.0) for b in bands}},
          "lights": [{"id": k, "position": np.asarray(v, np.float64).tolist()} for k, v in lights.items()],
          "images": entries, **(extra or {})}
+    folder.mkdir(parents=True, exist_ok=True)
     out = folder / "capture.json"
     tmp = out.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(d, indent=1))

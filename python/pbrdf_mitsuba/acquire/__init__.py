@@ -420,9 +420,11 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
         for b in bands:
             if (lid, b) not in groups:
                 raise cap.CaptureError(f"{c.path}: light {lid!r} has no images at {b:g} nm")
+    conditions = []
     for (lid, b), ims in groups.items():  # refuse a rank-deficient group, or a first image of the wrong size, before any work
         if b in bands:
-            design(ims, c.retardance[b], cal.get("offsets_deg", (0.0,) * 4), f"{c.path}: light {lid!r}, {b:g} nm")
+            d = design(ims, c.retardance[b], cal.get("offsets_deg", (0.0,) * 4), f"{c.path}: light {lid!r}, {b:g} nm")
+            conditions.append(d.condition)
             c.image(ims[0])
     grids = kaist_grids(grid_shape)
     intensity = tuple(float(cal["intensity"][str(format(b, "g"))]) for b in bands) if "intensity" in cal else ()
@@ -449,6 +451,12 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
     filled = np.ascontiguousarray(raw).copy()
     fill = tb.poisson_fill(filled, True) if np.isnan(filled).any() else {"converged": True, "sweeps": 0}
     report = summary(c, s, raw, count, time.time() - t0)
+    report["design"] = {"settings_per_light_and_band": sorted({len(v) for v in groups.values()}),
+                        "condition_max": float(max(conditions)), "condition_median": float(np.median(conditions))}
+    measured = (count > 0)[..., None] & np.isfinite(raw[..., 0, 0])
+    verdict, _ = tb.givens_kostinski(raw)
+    report["valid_measured"] = {format(b, "g"): float((verdict[..., k] == 0)[measured[..., k]].mean())
+                                if measured[..., k].any() else None for k, b in enumerate(bands)}
     report["fill"] = {k: (v if isinstance(v, (bool, str)) else float(v)) for k, v in fill.items()}
     params = {"capture": str(c.path), "capture_sha256": digest, **s.ident(), "grids": list(grid_shape),
               "calibration": str(pathlib.Path(calibration).resolve()) if calibration else None}

@@ -58,6 +58,11 @@ def _print(r) -> None:
     seen = r["theta_d_seen_deg"]
     print(f"grid {' × '.join(map(str, r['grid']))}: {r['measured']} of {r['entries']} feasible entries measured "
           f"({r['coverage']:.1%}), θd {seen[0]:.1f}°–{seen[1]:.1f}°" if seen else "nothing measured")
+    d = r["design"]
+    print(f"settings per light and band: {', '.join(map(str, d['settings_per_light_and_band']))}, design condition "
+          f"≤ {d['condition_max']:.1f}; physically valid (Givens–Kostinski): "
+          + ", ".join(f"{b} nm {v:.1%}" for b, v in r["valid_measured"].items() if v is not None)
+          + " of the measured entries")
     print(f"wrote {r['out']} (filled), {r['raw']} (raw, NaN holes) in {r['seconds']:.1f} s")
 
 

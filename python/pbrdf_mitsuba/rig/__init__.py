@@ -54,12 +54,16 @@ class Rig:
     light_intensity: float = 40000.0  # radiance ≈ BSDF·cos
     res: int = 48
     band: float = 550.0
+    # Where the sphere really is (the arm turns about the origin, the camera
+    # aims at it): off the origin, a misplaced sample to calibrate.
+    center: tuple = (0.0, 0.0, 0.0)
+    frame: float = FRAME  # the image's half width at the sphere, in radii
     retardance_light: float = 90.0  # degrees, per band for achromatic QWPs
     retardance_camera: float = 90.0
 
     @property
     def fov(self) -> float:
-        return float(np.degrees(2 * np.arctan(FRAME * self.radius / self.camera_distance)))
+        return float(np.degrees(2 * np.arctan(self.frame * self.radius / self.camera_distance)))
 
     def light_position(self, alpha_deg: float) -> np.ndarray:
         return self.light_distance * geo.arm_direction(alpha_deg)
@@ -108,7 +112,7 @@ class Rig:
                         "sampler": {"type": "independent", "sample_count": spp}},
              "light": {"type": "point", "position": L.tolist(),
                        "intensity": {"type": "uniform", "value": self.light_intensity}},
-             "sample": {"type": "sphere", "radius": self.radius,
+             "sample": {"type": "sphere", "radius": self.radius, "center": list(map(float, self.center)),
                         "bsdf": {"type": self.plugin, "filename": str(self.material), "wavelength": self.band}}}
         # Optics 10 % of the way from the light and from the camera: there the
         # beams are narrower than the unit sheets, which stay out of each
@@ -141,8 +145,27 @@ class Rig:
             d = np.array(ray.d)
         else:
             d = np.stack([np.array(sensor.sample_ray(0, 0.5, p, [0.5, 0.5])[0].d) for p in pos.T], axis=1)
-        geom = geo.sphere_pixels([0.0, 0.0, self.camera_distance], d, self.radius, self.light_position(alpha_deg))
+        c = np.asarray(self.center, np.float64)
+        geom = geo.sphere_pixels(np.array([0.0, 0.0, self.camera_distance]) - c, d, self.radius,
+                                 self.light_position(alpha_deg) - c)
+        geom["x"] = geom["x"] + c[:, None]
         return dict(shape=(self.res, self.res, s, s), **geom)
+
+    def silhouette(self, spp: int = 64, seed: int = 0) -> np.ndarray:
+        """The sphere's coverage of each pixel (res, res): a black sphere
+        before a uniformly bright background, 1 − the rendered radiance."""
+        import mitsuba as mi
+
+        from .. import render
+
+        scene = mi.load_dict({"type": "scene", "integrator": {"type": "path", "max_depth": 2},
+                              "sensor": {**self._sensor(rfilter={"type": "box"}),
+                                         "sampler": {"type": "independent", "sample_count": spp}},
+                              "background": {"type": "constant", "radiance": {"type": "uniform", "value": 1.0}},
+                              "sample": {"type": "sphere", "radius": self.radius, "center": list(map(float, self.center)),
+                                         "bsdf": {"type": "diffuse", "reflectance": {"type": "uniform", "value": 0.0}}}})
+        img = np.array(render(scene, seed=seed), dtype=np.float64)
+        return 1.0 - (img[..., 0] if img.ndim == 3 else img)
 
     def camera_mueller(self, geom, bsdf: Bsdf):
         """Per sample, the Mueller matrix (n, 4, 4) from the light's Stokes
@@ -417,7 +440,8 @@ def capture_camera(rig: Rig):
 
 
 def write_capture(rig: Rig, folder, angles, mode: str = "physical", thetas_deg=None, bands=None, spp: int = 64,
-                  seed: int = 0, offsets=(0.0, 0.0, 0.0, 0.0), retardance=None, progress: bool = False):
+                  seed: int = 0, offsets=(0.0, 0.0, 0.0, 0.0), retardance=None, progress: bool = False,
+                  silhouette: bool = False, recorded_center=(0.0, 0.0, 0.0)):
     """Renders the rig and writes what it photographs as a capture
     (docs/CAPTURE.md) in ``folder``: per light angle, band and optics
     setting one EXR. Physical mode: the K retarder settings (``thetas_deg``)
@@ -425,7 +449,10 @@ def write_capture(rig: Rig, folder, angles, mode: str = "physical", thetas_deg=N
     while the capture records the nominal ones (a misaligned rig); direct
     mode: the four light states, each seen through four analyzers computed
     from the stokes integrator's image. ``retardance``: band → QWP
-    retardance (degrees; default the rig's)."""
+    retardance (degrees; default the rig's). The capture records
+    ``recorded_center`` as the sphere's centre (None: none, to be estimated)
+    wherever ``rig.center`` really puts it; ``silhouette`` adds the
+    silhouette image (``Rig.silhouette``)."""
     import dataclasses as dc
 
     from .. import capture as cap
@@ -463,7 +490,13 @@ def write_capture(rig: Rig, folder, angles, mode: str = "physical", thetas_deg=N
                                         "camera_polarizer_deg": pc}, st @ an))
             if bar:
                 bar.step()
-    return cap.write(folder, capture_camera(rig), {"center": [0.0, 0.0, 0.0], "radius": rig.radius}, bands, lights,
+    sphere = {"radius": rig.radius}
+    if recorded_center is not None:
+        sphere["center"] = [float(x) for x in recorded_center]
+    if silhouette:
+        cap.write_exr(pathlib.Path(folder) / "silhouette.exr", rig.silhouette(spp, seed))
+        sphere["silhouette"] = "silhouette.exr"
+    return cap.write(folder, capture_camera(rig), sphere, bands, lights,
                      images, {b: (retardance[b], retardance[b]) for b in bands}, {b: rig.light_intensity for b in bands},
                      material=pathlib.Path(rig.material).stem, units="scene units",
                      extra={"rendered_by": {"rig": "pbrdf_mitsuba.rig", "mode": mode, "spp": spp, "seed": seed,
