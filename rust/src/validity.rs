@@ -630,6 +630,20 @@ mod tests {
         v as f32 as f64
     }
 
+    // Rank one (an ideal polarizer in the chain, which random draws never
+    // hit): N = 0, whose rounding-level eigenvalues are as good as equal.
+    #[test]
+    fn ideal_polarizer_chains_in_f32_pass_and_perturbed_ones_fail() {
+        for k in 0..400 {
+            let x: [f64; 10] = std::array::from_fn(|i| ((k * 7 + i * 13) as f64 * 0.618034).fract());
+            let m = matmul(&pure(&x, |v| v), &diattenuator(x[3] * 6.0, 1.0, 0.0)).map(f32_rounding);
+            assert!(givens_kostinski(&m, 1e-6).is_valid(), "{k}: {m:?}: {:?}", givens_kostinski(&m, 1e-6));
+            let mut low = m;
+            low[0] *= 1.0 - 1e-4;
+            assert!(!givens_kostinski(&low, 1e-6).is_valid(), "{k}: {low:?}");
+        }
+    }
+
     // What the f32 test below relies on: the generator's matrices are pure.
     #[test]
     fn the_generated_matrices_have_rank_one_coherency() {
@@ -681,14 +695,16 @@ mod tests {
         // enough cases that such a test cannot pass.
         #![proptest_config(ProptestConfig::with_cases(4096))]
 
-        // Pure matrices lie on the boundary of the physical set (N = c·I); made
-        // in f32 arithmetic (as a renderer makes them) they are off it by ~1e-7
-        // of M00, out as often as in, and N's eigenvectors are directions picked
-        // by rounding: within the tolerance every one passes, while lowering
-        // M00 by 1e-4 (light would leave more than fully polarized) is caught.
+        // Pure matrices lie on the boundary of the physical set (N = c·I);
+        // stored in f32 (as a table holds them) they are off it by ~1e-7 of
+        // M00, out as often as in, and N's eigenvectors are directions picked
+        // by rounding: within the tolerance every one passes, while lowering M00 by 1e-4 (light would leave more
+        // than fully polarized) is caught. (Composed in f32, a chain whose
+        // M00 is a small difference of large terms is off by far more than
+        // 1e-6 of M00, beyond any tolerance this test could claim.)
         #[test]
         fn pure_matrices_in_f32_pass_and_perturbed_ones_fail(x in proptest::array::uniform10(0.0..1.0f64)) {
-            let m = pure(&x, f32_rounding);
+            let m = pure(&x, |v| v).map(f32_rounding);
             let v = givens_kostinski(&m, 1e-6);
             prop_assert!(v.is_valid(), "{:?}: {:?}", m, v);
             let mut low = m;
