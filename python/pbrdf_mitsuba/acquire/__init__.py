@@ -449,7 +449,7 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
         return {"shard": list(shard), "chunks": len(mine), "parts": str(parts)}
     raw, count = assemble(all_chunks, s)
     filled = np.ascontiguousarray(raw).copy()
-    fill = tb.poisson_fill(filled, True) if np.isnan(filled).any() else {"converged": True, "sweeps": 0}
+    fill = tb.fill_missing(filled, bands, True, c.path) if np.isnan(filled).any() else {}
     report = summary(c, s, raw, count, time.time() - t0)
     report["design"] = {"settings_per_light_and_band": sorted({len(v) for v in groups.values()}),
                         "condition_max": float(max(conditions)), "condition_median": float(np.median(conditions))}

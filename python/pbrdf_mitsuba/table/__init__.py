@@ -319,6 +319,22 @@ def poisson_fill(m: np.ndarray, periodic_phi: bool, tol: float = 1e-7, max_sweep
     return {name: getattr(r, name) for name, _ in FillReport._fields_}
 
 
+def fill_missing(m: np.ndarray, bands, periodic_phi: bool, where, tol: float = 1e-7, max_sweeps: int = 20000,
+                 advice: str = "raise --max-sweeps or --tol", what: str = "") -> dict:
+    """``poisson_fill`` of ``m``'s NaN bins in place, refusing a band with
+    nothing measured to fill from (it would stay NaN) and a fill that did not
+    converge; ``where`` names the table in the errors."""
+    empty = [f"{b:g}" for k, b in enumerate(bands) if not np.isfinite(m[..., k, :, :]).any()]
+    if empty:
+        raise ValueError(f"{where}: no measured bin to fill {what}from at {', '.join(empty)} nm")
+    with busy("fill"):
+        r = poisson_fill(m, periodic_phi, tol, max_sweeps)
+    if not r["converged"]:
+        raise RuntimeError(f"{where}: the fill did not converge in {max_sweeps} sweeps (last update "
+                           f"{r['last_update']:.2g}); {advice}")
+    return r
+
+
 def fill(path, out, tol: float = 1e-7, max_sweeps: int = 20000, remove_theta_d: float | None = None,
          force: bool = False) -> dict:
     """Writes ``out``: ``path`` with its missing (NaN) bins filled by the
@@ -334,15 +350,7 @@ def fill(path, out, tol: float = 1e-7, max_sweeps: int = 20000, remove_theta_d: 
             raise ValueError(f"{path}: --remove-theta-d must be in [0, {top:g}) degrees (θd ≤ {top:g}° is every bin), "
                              f"got {remove_theta_d:g}")
         m[:, t.grids[1] <= np.radians(remove_theta_d) + 1e-9] = np.nan
-    # A band with nothing measured would stay NaN: nothing to fill it from.
-    empty = [f"{b:g}" for k, b in enumerate(t.bands) if not np.isfinite(m[..., k, :, :]).any()]
-    if empty:
-        raise ValueError(f"{path}: no measured bin to fill from at {', '.join(empty)} nm")
-    with busy("fill"):
-        r = poisson_fill(m, t.periodic_phi, tol, max_sweeps)
-    if not r["converged"]:
-        raise RuntimeError(f"{path}: the fill did not converge in {max_sweeps} sweeps (last update {r['last_update']:.2g}); "
-                           "raise --max-sweeps or --tol")
+    r = fill_missing(m, t.bands, t.periodic_phi, path, tol, max_sweeps)
     params = {"method": "poisson-gauss-seidel", "tolerance": tol, "max_sweeps": max_sweeps, "remove_theta_d": remove_theta_d}
     write_table(out, t, m, history_entry("fill", path, params, r))
     return {"file": str(path), "out": str(out), **r}
@@ -429,14 +437,8 @@ def to_matlab(path, out, filled=None, version: str = "5", force: bool = False, t
         mf = f.m
     else:
         mf = np.ascontiguousarray(t.m, np.float32).copy()
-        empty = [f"{b:g}" for k, b in enumerate(t.bands) if not np.isfinite(mf[..., k, :, :]).any()]
-        if empty:
-            raise ValueError(f"{path}: no measured bin to fill pbrdf_T_f from at {', '.join(empty)} nm")
-        with busy("fill"):
-            report = poisson_fill(mf, t.periodic_phi, tol, max_sweeps)
-        if not report["converged"]:
-            raise RuntimeError(f"{path}: the fill did not converge in {max_sweeps} sweeps (last update "
-                               f"{report['last_update']:.2g}); pass --filled with a filled table")
+        report = fill_missing(mf, t.bands, t.periodic_phi, path, tol, max_sweeps,
+                              "pass --filled with a filled table", "pbrdf_T_f ")
     with busy(f"writing {out.name}"):
         matlab.write(out, t.m, mf, t.grids[:3], t.bands, version)
     return {"file": str(path), "out": str(out), "filled": str(filled) if filled is not None else None, "fill": report,
