@@ -143,6 +143,16 @@ def test_optics_offsets_are_recovered_and_matter(captures, tmp_path):
     assert errs["uncorrected"] > 1.4 * errs["corrected"], errs  # measured 7.7 % against 4.5 %
 
 
+def test_optics_calibration_refuses_a_sample_that_barely_polarizes(captures, tmp_path):
+    """Spectralon polarizes too little for the optics' offsets to show: the
+    step says so instead of writing offsets fitted to noise."""
+    from pbrdf_mitsuba.calibrate.__main__ import calibrate
+
+    with pytest.raises(cap.CaptureError, match="polarizes too little"):
+        calibrate("optics", captures["spectralon"], tmp_path / "cal.json")
+    assert not (tmp_path / "cal.json").exists()
+
+
 def test_radiometric_calibration_recovers_the_light(captures, tmp_path):
     """A diffuse sphere of albedo 0.99 whose capture misstates the light's
     intensity by 30 %: the radiometric step recovers the true intensity
@@ -164,16 +174,32 @@ def test_radiometric_calibration_recovers_the_light(captures, tmp_path):
 
 
 def test_shards_and_resume_equal_one_run(captures, tmp_path):
-    """Two shards, then the assembly, give the serial run's table; a chunk
-    already done is not redone."""
+    """Two shards, then a plain run that assembles, give the serial run's
+    table; parts of a capture rewritten in place since (same sizes and
+    modification times) are not reused."""
+    import os
+    import shutil
+
+    src = tmp_path / "cap"
+    shutil.copytree(captures["spectralon_direct"].parent, src)
     a = tmp_path / "serial.pbsdf"
-    A.acquire(captures["spectralon_direct"], a, grid_shape=(11, 9, 9), jitter=3, figures=False)
+    A.acquire(src, a, grid_shape=(11, 9, 9), jitter=3, figures=False)
     b = tmp_path / "sharded.pbsdf"
     for i in range(2):
-        r = A.acquire(captures["spectralon_direct"], b, grid_shape=(11, 9, 9), jitter=3, shard=(i, 2), figures=False)
-    assert "out" in r  # the last shard found every part and assembled
-    np.testing.assert_array_equal(tensor_file.read(a.with_name("serial_raw.pbsdf"))["M"],
-                                  tensor_file.read(b.with_name("sharded_raw.pbsdf"))["M"])
+        r = A.acquire(src, b, grid_shape=(11, 9, 9), jitter=3, shard=(i, 2), figures=False)
+        assert "shard" in r and not b.exists()
+    A.acquire(src, b, grid_shape=(11, 9, 9), jitter=3, figures=False)
+    serial = tensor_file.read(a.with_name("serial_raw.pbsdf"))["M"]
+    np.testing.assert_array_equal(serial, tensor_file.read(b.with_name("sharded_raw.pbsdf"))["M"])
+    c = tmp_path / "again.pbsdf"
+    A.acquire(src, c, grid_shape=(11, 9, 9), jitter=3, shard=(0, 2), figures=False)
+    for f in src.rglob("*.exr"):  # twice as bright, rewritten in place, times kept
+        st = f.stat()
+        cap.write_exr(f, 2 * cap.read_exr(f))
+        os.utime(f, ns=(st.st_atime_ns, st.st_mtime_ns))
+        assert f.stat().st_size == st.st_size
+    A.acquire(src, c, grid_shape=(11, 9, 9), jitter=3, figures=False)
+    np.testing.assert_allclose(tensor_file.read(c.with_name("again_raw.pbsdf"))["M"], 2 * serial, rtol=1e-5, atol=1e-7)
 
 
 def test_command_line(captures, tmp_path):
@@ -227,6 +253,47 @@ def test_sphere_centre_from_the_rigs_silhouette(captures, tmp_path):
     assert errs["calibrated"] < 1.2 * errs["true"] + 0.005 and errs["assumed"] > 1.5 * errs["calibrated"], errs
 
 
+def _flat_capture(folder, angles, res=24, radius=None, extra_lights=None):
+    """A capture of the rig's geometry with flat images (the direct scheme)."""
+    rig = R.Rig(str(SPECTRALON), res=res)
+    lights = {f"a{a:g}": rig.light_position(a) for a in angles}
+    lights.update(extra_lights or {})
+    images = []
+    for lid in lights:
+        for k, (p, q) in enumerate(R.DIRECT_STATES):
+            for j, (qc, pc) in enumerate(R.DIRECT_ANALYZERS):
+                images.append(({"file": f"{lid}/{k}{j}.exr", "light": lid, "band": 550.0, "light_polarizer_deg": p,
+                                "light_qwp_deg": q, "camera_qwp_deg": qc, "camera_polarizer_deg": pc},
+                               np.full((res, res), 0.1)))
+    return cap.write(folder, R.capture_camera(rig), {"center": [0.0, 0.0, 0.0], "radius": radius or rig.radius},
+                     [550.0], lights, images)
+
+
+def test_what_cannot_be_acquired_is_refused(tmp_path):
+    """A light inside the sphere or straight above it, a capture whose
+    photographs measure nothing (a radius in the wrong unit), a calibration
+    with a negative intensity, a two-number centre, a non-EXR image: one
+    clear error each, and no table written."""
+    def refused(p, match, **kw):
+        with pytest.raises(cap.CaptureError, match=match):
+            A.acquire(p, tmp_path / "t.pbsdf", grid_shape=(7, 5, 5), jitter=1, figures=False, **kw)
+        assert not (tmp_path / "t.pbsdf").exists() and not (tmp_path / "t_raw.pbsdf").exists()
+
+    refused(_flat_capture(tmp_path / "a", [60.0], extra_lights={"inside": np.array([0.1, 0.0, 0.0])}),
+            r"light 'inside' .* not outside the sphere")
+    refused(_flat_capture(tmp_path / "b", [60.0], extra_lights={"up": np.array([0.0, 50.0, 0.0])}),
+            r"light 'up' is within 1° of straight above")
+    refused(_flat_capture(tmp_path / "c", [60.0], radius=0.005), r"no photograph measures any entry")
+    good = _flat_capture(tmp_path / "d", [60.0])
+    for cal, match in (({"intensity": {"550": -3.0}}, "must be positive"), ({"sphere_center": [0, 0]}, "3 finite"),
+                       ({"offsets_deg": [1, 2]}, "4 finite")):
+        f = tmp_path / "cal.json"
+        f.write_text(json.dumps({"format": "pbrdf-calibration", **cal}))
+        refused(good, match, calibration=f)
+    (tmp_path / "d" / "a60" / "00.exr").write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(64))
+    refused(good, r"00\.exr .*not an OpenEXR file")
+
+
 def test_coverage_of_the_papers_rig(tmp_path):
     """The paper's 147 arm angles (9°–173°) on the KAIST θd grid (1°): no
     photograph has θd below 4.5° or above 86.5°, so θd nodes 0°–3° and
@@ -235,17 +302,7 @@ def test_coverage_of_the_papers_rig(tmp_path):
     the lit and visible crescent narrows (180° − α wide) until, at 64 pixels
     across, fewer than two pixels hold it (θd ≳ 78°): what a rig's images
     resolve. Coverage depends on geometry alone: flat images suffice."""
-    rig = R.Rig(str(SPECTRALON), res=64)
-    lights = {f"a{a:g}": rig.light_position(a) for a in R.PAPER_ANGLES}
-    images = []
-    for lid in lights:
-        for k, (p, q) in enumerate(R.DIRECT_STATES):
-            for j, (qc, pc) in enumerate(R.DIRECT_ANALYZERS):
-                images.append(({"file": f"{lid}/{k}{j}.exr", "light": lid, "band": 550.0, "light_polarizer_deg": p,
-                                "light_qwp_deg": q, "camera_qwp_deg": qc, "camera_polarizer_deg": pc},
-                               np.full((64, 64), 0.1)))
-    p = cap.write(tmp_path / "cap", R.capture_camera(rig), {"center": [0.0, 0.0, 0.0], "radius": rig.radius}, [550.0],
-                  lights, images)
+    p = _flat_capture(tmp_path / "cap", R.PAPER_ANGLES, res=64)
     r = A.acquire(p, tmp_path / "t.pbsdf", grid_shape=(13, 91, 10), jitter=3, figures=False)
     cov = {round(row["theta_d"]): row["coverage"] for row in r["per_theta_d"]}
     shown = {t: v if v is None else round(v, 2) for t, v in cov.items()}

@@ -69,7 +69,7 @@ class Camera:
     @classmethod
     def from_dict(cls, d: dict) -> Camera:
         r = np.asarray(d["rotation"], np.float64)
-        if r.shape != (3, 3) or not np.allclose(r @ r.T, np.eye(3), atol=1e-6) or np.linalg.det(r) < 0:
+        if r.shape != (3, 3) or not np.abs(r @ r.T - np.eye(3)).max() <= 1e-6 or np.linalg.det(r) < 0:
             raise ValueError("camera.rotation must be a 3 × 3 rotation matrix (world to camera, rows x, y, z)")
         p = np.asarray(d["position"], np.float64)
         if p.shape != (3,):
@@ -187,6 +187,10 @@ def read_exr(path, shape=None, capture=None) -> np.ndarray:
     where = f"{path}" + (f" (listed in {capture})" if capture else "")
     if not path.is_file():
         raise CaptureError(f"{where}: no such image")
+    with open(path, "rb") as f:
+        magic = f.read(4)
+    if magic != b"\x76\x2f\x31\x01":  # OpenEXR's magic number
+        raise CaptureError(f"{where}: not an OpenEXR file (a capture's images are linear EXR)")
     try:
         a = np.array(mi.Bitmap(str(path)), dtype=np.float64)
     except Exception as e:  # noqa: BLE001 (Mitsuba raises RuntimeError with its own text)
@@ -250,63 +254,87 @@ def load(path) -> Capture:
         raise CaptureError(f"{path}: {what}") from None
 
 
+class _Section:
+    """``with _Section("camera"):`` prefixes a missing field or a bad value with where it is."""
+
+    def __init__(self, where: str):
+        self.where = where
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, kind, e, tb):
+        if kind in (KeyError, TypeError, ValueError) and not isinstance(e, CaptureError):
+            what = f"missing field {e}" if kind is KeyError else str(e)
+            raise ValueError(f"{self.where}: {what}") from None
+        return False
+
+
 def _parse(path, d) -> Capture:
-    camera = Camera.from_dict(d["camera"])
-    sph = d["sphere"]
-    radius = float(sph["radius"])
-    if not radius > 0:
-        raise ValueError("sphere.radius must be positive")
-    center = None if sph.get("center") is None else np.asarray(sph["center"], np.float64)
-    if center is not None and center.shape != (3,):
-        raise ValueError("sphere.center must be 3 numbers")
-    silhouette = None if sph.get("silhouette") is None else path.parent / sph["silhouette"]
-    if center is None and silhouette is None:
-        raise ValueError("sphere needs a center or a silhouette image to estimate it from")
-    bands = [float(b) for b in d["bands"]]
-    if not bands or len(set(bands)) != len(bands):
-        raise ValueError("bands must be a non-empty list of distinct wavelengths (nm)")
-    ret = d.get("retardance", {})
-    retardance = {b: (float(_band_map(ret.get("light", 90.0), [b], "retardance.light", path)[b]),
-                      float(_band_map(ret.get("camera", 90.0), [b], "retardance.camera", path)[b])) for b in bands}
-    light = d.get("light", {})
-    intensity = {b: float(v) for b, v in _band_map(light.get("intensity", 1.0), bands, "light.intensity", path).items()}
-    if not all(v > 0 for v in intensity.values()):
-        raise ValueError("light.intensity must be positive")
+    with _Section("camera"):
+        camera = Camera.from_dict(d["camera"])
+    with _Section("sphere"):
+        sph = d["sphere"]
+        radius = float(sph["radius"])
+        if not radius > 0:
+            raise ValueError("radius must be positive")
+        center = None if sph.get("center") is None else np.asarray(sph["center"], np.float64)
+        if center is not None and (center.shape != (3,) or not np.isfinite(center).all()):
+            raise ValueError("center must be 3 finite numbers")
+        silhouette = None if sph.get("silhouette") is None else path.parent / sph["silhouette"]
+        if center is None and silhouette is None:
+            raise ValueError("needs a center or a silhouette image to estimate it from")
+    with _Section("bands"):
+        bands = [float(b) for b in d["bands"]]
+        if not bands or len(set(bands)) != len(bands):
+            raise ValueError("must be a non-empty list of distinct wavelengths (nm)")
+    with _Section("retardance"):
+        ret = d.get("retardance", {})
+        retardance = {b: (float(_band_map(ret.get("light", 90.0), [b], "retardance.light", path)[b]),
+                          float(_band_map(ret.get("camera", 90.0), [b], "retardance.camera", path)[b])) for b in bands}
+    with _Section("light.intensity"):
+        light = d.get("light", {})
+        intensity = {b: float(v) for b, v in _band_map(light.get("intensity", 1.0), bands, "light.intensity",
+                                                       path).items()}
+        if not all(v > 0 and np.isfinite(v) for v in intensity.values()):
+            raise ValueError("must be positive")
     lights = {}
     for k, lt in enumerate(d["lights"]):
-        lid = str(lt["id"])
-        if lid in lights:
-            raise ValueError(f"lights[{k}]: id {lid!r} appears twice")
-        if "position" in lt:
-            pos = np.asarray(lt["position"], np.float64)
-        else:  # an arm at longitude α about the sphere's vertical axis, 0° toward the camera
-            if center is None:
-                raise ValueError(f"lights[{k}]: an arm angle needs sphere.center (give positions instead)")
-            to_cam = camera.position - center
-            base = _normalize(to_cam - (to_cam @ UP) * UP)
-            side = np.cross(UP, base)
-            a = np.radians(float(lt["arm_deg"]))
-            pos = center + float(lt["distance"]) * (np.cos(a) * base + np.sin(a) * side)
-        if pos.shape != (3,) or not np.isfinite(pos).all():
-            raise ValueError(f"lights[{k}]: position must be 3 finite numbers")
-        lights[lid] = pos
+        with _Section(f"lights[{k}]"):
+            lid = str(lt["id"])
+            if lid in lights:
+                raise ValueError(f"id {lid!r} appears twice")
+            if "position" in lt:
+                pos = np.asarray(lt["position"], np.float64)
+            else:  # an arm at longitude α about the sphere's vertical axis, 0° toward the camera
+                if center is None:
+                    raise ValueError("an arm angle needs sphere.center (give positions instead)")
+                to_cam = camera.position - center
+                base = _normalize(to_cam - (to_cam @ UP) * UP)
+                side = np.cross(UP, base)
+                a = np.radians(float(lt["arm_deg"]))
+                pos = center + float(lt["distance"]) * (np.cos(a) * base + np.sin(a) * side)
+            if pos.shape != (3,) or not np.isfinite(pos).all():
+                raise ValueError("position must be 3 finite numbers")
+            lights[lid] = pos
     images = []
     for k, im in enumerate(d["images"]):
-        if str(im["light"]) not in lights:
-            raise ValueError(f"images[{k}] ({im.get('file')}): unknown light {im['light']!r}")
-        band = float(im["band"])
-        if band not in bands:
-            raise ValueError(f"images[{k}] ({im.get('file')}): band {band:g} nm is not in bands")
-        missing = [name for name in OPTICS if name not in im]
-        if missing:
-            raise ValueError(f"images[{k}] ({im.get('file')}): no {', '.join(missing)} (null: not in the beam)")
-        optics = tuple(None if im[name] is None else float(im[name]) for name in OPTICS)
-        scale = float(im.get("scale", 1.0))
-        if not (np.isfinite([x for x in optics if x is not None]).all() and scale > 0 and np.isfinite(scale)):
-            raise ValueError(f"images[{k}] ({im.get('file')}): optics angles must be finite and scale positive")
-        if not (path.parent / str(im["file"])).is_file():
-            raise CaptureError(f"{path.parent / str(im['file'])} (listed in {path}, images[{k}]): no such image")
-        images.append(Image(str(im["file"]), str(im["light"]), band, optics, scale))
+        with _Section(f"images[{k}] ({im.get('file') if isinstance(im, dict) else repr(im)})"):
+            if str(im["light"]) not in lights:
+                raise ValueError(f"unknown light {im['light']!r}")
+            band = float(im["band"])
+            if band not in bands:
+                raise ValueError(f"band {band:g} nm is not in bands")
+            missing = [name for name in OPTICS if name not in im]
+            if missing:
+                raise ValueError(f"no {', '.join(missing)} (null: not in the beam)")
+            optics = tuple(None if im[name] is None else float(im[name]) for name in OPTICS)
+            scale = float(im.get("scale", 1.0))
+            if not (np.isfinite([x for x in optics if x is not None]).all() and scale > 0 and np.isfinite(scale)):
+                raise ValueError("optics angles must be finite and scale positive")
+            if not (path.parent / str(im["file"])).is_file():
+                raise CaptureError(f"{path.parent / str(im['file'])} (listed in {path}, images[{k}]): no such image")
+            images.append(Image(str(im["file"]), str(im["light"]), band, optics, scale))
     if not images:
         raise ValueError("no images")
     return Capture(path, str(d.get("material", path.parent.name)), str(d.get("units", "")), camera, radius, center,

@@ -21,6 +21,18 @@ def _shape(s: str):
     return shape(s)
 
 
+def _seed(s: str) -> int:
+    import argparse
+
+    try:
+        v = int(s)
+    except ValueError:
+        v = -1
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {s!r}")
+    return v
+
+
 def parser() -> Parser:
     ap = Parser(prog=command_name("pbrdf_mitsuba.acquire"), description=__doc__.split("\n\n")[0])
     ap.add_argument("capture", help="the capture's folder or its capture.json")
@@ -32,7 +44,7 @@ def parser() -> Parser:
     ap.add_argument("--bands", default=None, help="bands to acquire, nm, comma-separated (default: all of the capture's)")
     ap.add_argument("--jitter", type=positive_int, default=10,
                     help="jittered lookups per entry, combined by their median (1: the node itself)")
-    ap.add_argument("--seed", type=int, default=0, help="seed of the jitter")
+    ap.add_argument("--seed", type=_seed, default=0, help="seed of the jitter (a non-negative integer)")
     ap.add_argument("--calibration", default=None,
                     help="a calibration file (python -m pbrdf_mitsuba.calibrate): light intensity per band, optics "
                          "offsets, sphere centre")
@@ -42,7 +54,8 @@ def parser() -> Parser:
     ap.add_argument("--shard", type=shard, default=(0, 1), metavar="I/N",
                     help="run only chunks I, I+N, … (a job array's element I of N); run once more without --shard "
                          "to assemble the table")
-    ap.add_argument("--no-figures", dest="figures", action="store_false", help="no coverage figure (needs matplotlib)")
+    ap.add_argument("--no-figures", dest="figures", action="store_false",
+                    help="leave out the coverage figure (the only output that needs matplotlib)")
     ap.add_argument("--force", action="store_true", help="replace existing outputs")
     ap.add_argument("--json", action="store_true", help="print the report as one JSON object")
     return ap
@@ -63,6 +76,8 @@ def _print(r) -> None:
           f"≤ {d['condition_max']:.1f}; physically valid (Givens–Kostinski): "
           + ", ".join(f"{b} nm {v:.1%}" for b, v in r["valid_measured"].items() if v is not None)
           + " of the measured entries")
+    for w in r["warnings"]:
+        print(f"warning: {w}", file=sys.stderr)
     print(f"wrote {r['out']} (filled), {r['raw']} (raw, NaN holes) in {r['seconds']:.1f} s")
 
 

@@ -36,6 +36,6 @@ def coverage_map(path, s, count, ok, material: str) -> None:
         ax.set_aspect("auto")
         g.bar(0, k, cm.ScalarMappable(norm, cmap), label)
     g.title(f"{material}: coverage of the acquired table ({measured.sum()} of {ok.sum()} feasible entries, "
-            f"{percent(measured.sum() / max(ok.sum(), 1))})\ngrey: no photograph sees the entry (hole, filled in the "
-            "filled table)")
+            f"{percent(measured.sum() / max(ok.sum(), 1))})\nleft, 0: no photograph sees the entry (a hole, filled in "
+            "the filled table); white: no feasible entry (below the horizon)")
     vz.save(g.fig, path)

@@ -76,7 +76,8 @@ def calibrate(step: str, capture, out, **kw) -> dict:
     elif step == "radiometric":
         from .optics import radiometric
 
-        result = radiometric(c, kw.get("albedo", 0.99), center, kw.get("max_angle", 60.0))
+        result = radiometric(c, kw.get("albedo", 0.99), center, kw.get("max_angle", 60.0),
+                             cal.get("offsets_deg", (0.0,) * 4))
         cal["intensity"] = result["intensity"]
     else:
         from .optics import optics_offsets

@@ -47,10 +47,12 @@ def _center(c: cap.Capture, center):
     return center
 
 
-def radiometric(c: cap.Capture, albedo: float = 0.99, center=None, max_angle_deg: float = 60.0) -> dict:
+def radiometric(c: cap.Capture, albedo: float = 0.99, center=None, max_angle_deg: float = 60.0,
+                offsets=(0.0, 0.0, 0.0, 0.0)) -> dict:
     """The light's intensity per band from a capture of a diffuse sphere of
     albedo ``albedo``, over interior pixels with θi and θo below
-    ``max_angle_deg`` (a real reference is least Lambertian at grazing angles)."""
+    ``max_angle_deg`` (a real reference is least Lambertian at grazing
+    angles), with the optics' ``offsets`` (degrees) where calibrated."""
     if not 0 < albedo <= 1:
         raise ValueError(f"albedo must be in (0, 1], got {albedo:g}")
     center = _center(c, center)
@@ -61,7 +63,7 @@ def radiometric(c: cap.Capture, albedo: float = 0.99, center=None, max_angle_deg
         for lid, pos in c.lights.items():
             if (lid, b) not in c.groups():
                 continue
-            m, _ = aq.mueller_image(c, lid, b, intensity=1.0)
+            m, _ = aq.mueller_image(c, lid, b, offsets, intensity=1.0)
             x, n, a, v, hit = _pixels(c, pos, center)
             ok = aq.interior(c, pos, center).ravel() & (geo.dot(n, a) > cmax) & (geo.dot(n, v) > cmax)
             d2 = ((pos[:, None] - x[:, ok]) ** 2).sum(0)
@@ -85,6 +87,21 @@ def _search(f, lo: float, hi: float, steps=(1.0, 0.25, 0.05), dims: int = 2):
         vals = np.array([f(p) for p in grid])
         best = grid[np.argmin(vals)]
     return best, float(vals.min())
+
+
+def _sensitive(c, f, best, search_deg: float, what: str) -> None:
+    """Refuses a minimum on the search box's edge, or one that 1° either way
+    barely changes (a sample that polarizes too little to see the optics
+    by, such as a diffuse reference): an offset no datum determines."""
+    if np.abs(best).max() >= search_deg - 0.05:
+        raise cap.CaptureError(f"{c.path}: calibrating {what}: the best offset ({best[0]:+.2f}°, {best[1]:+.2f}°) lies on "
+                               f"the edge of the ±{search_deg:g}° searched (raise --search, or check the optics angles)")
+    base = f(np.asarray(best))
+    rise = min(f(np.asarray(best) + d) for d in ((1, 0), (-1, 0), (0, 1), (0, -1))) - base
+    if not rise > 0.5 * base:
+        raise cap.CaptureError(f"{c.path}: calibrating {what}: 1° changes the fit by {rise / max(base, 1e-300):.1%} of "
+                               "its misfit only: the sample polarizes too little to calibrate the optics with (use a "
+                               "strongly polarizing one, e.g. a metal sphere)")
 
 
 def optics_offsets(c: cap.Capture, center=None, search_deg: float = 5.0, band=None) -> dict:
@@ -113,6 +130,7 @@ def optics_offsets(c: cap.Capture, center=None, search_deg: float = 5.0, band=No
         return r / total
 
     (el, ec), res = _search(residual, -search_deg, search_deg)
+    _sensitive(c, residual, (el, ec), search_deg, "the QWPs against their polarizers")
     # (2) Each arm's rotation, from the mirror symmetry about the plane of incidence.
     rows = []
     for (lid, b), ims in groups:
@@ -142,6 +160,7 @@ def optics_offsets(c: cap.Capture, center=None, search_deg: float = 5.0, band=No
         return num / den
 
     (pl, pc), coup = _search(coupling, -search_deg, search_deg)
+    _sensitive(c, coupling, (pl, pc), search_deg, "the arms' rotations")
     offsets = [float(pl), float(el + pl), float(ec + pc), float(pc)]
     return {"offsets_deg": offsets, "residual": res, "coupling": coup,
             "pixels_in_plane": int(sum(r[2].shape[1] for r in rows))}

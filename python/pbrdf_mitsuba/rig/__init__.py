@@ -462,6 +462,8 @@ def write_capture(rig: Rig, folder, angles, mode: str = "physical", thetas_deg=N
     bands = [float(b) for b in (bands or [rig.band])]
     retardance = {b: float((retardance or {}).get(b, rig.retardance_light)) for b in bands}
     lights = {f"alpha{a:g}": rig.light_position(a) for a in angles}
+    if len(lights) != len(angles):
+        raise ValueError(f"light angles appear twice: {sorted(angles)}")
     images, k_total = [], 0
     bar = Progress(len(angles) * len(bands), "light angles × bands", label="rig capture") if progress else None
     for b in bands:
