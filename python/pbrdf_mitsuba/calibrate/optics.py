@@ -98,7 +98,7 @@ def _sensitive(c, f, best, search_deg: float, what: str) -> None:
                                f"the edge of the ±{search_deg:g}° searched (raise --search, or check the optics angles)")
     base = f(np.asarray(best))
     rise = min(f(np.asarray(best) + d) for d in ((1, 0), (-1, 0), (0, 1), (0, -1))) - base
-    if not rise > 0.5 * base:
+    if not rise > 0.1 * base:  # measured: Spectralon 0.6–3 %, gold at 16 spp 48–55 %
         raise cap.CaptureError(f"{c.path}: calibrating {what}: 1° changes the fit by {rise / max(base, 1e-300):.1%} of "
                                "its misfit only: the sample polarizes too little to calibrate the optics with (use a "
                                "strongly polarizing one, e.g. a metal sphere)")
