@@ -70,6 +70,7 @@ from pbrdf_mitsuba import table as T
 from pbrdf_mitsuba import tensor_file
 from pbrdf_mitsuba.acquire import acquire
 from pbrdf_mitsuba.capture import CaptureError
+import reference
 from reference import Table
 
 UP = np.array([0.0, 1.0, 0.0])
@@ -177,18 +178,9 @@ def project(p):
 
 # ---------------------------------------------------- Stokes frames
 
-def rotation(fwd, frm, to):
-    """(n, 4, 4): Stokes vectors on frame x axis ``frm`` re-expressed on ``to``,
-    both normal to the propagation ``fwd``; ψ is the angle from frm to to,
-    counter-clockwise looking back along the beam: a linear polarization at
-    angle χ on frm is at χ − ψ on to."""
-    psi = np.arctan2(dot(fwd, cross(frm, to)), dot(frm, to))
-    c, s = np.cos(2 * psi), np.sin(2 * psi)
-    r = np.zeros(psi.shape + (4, 4))
-    r[:, 0, 0] = r[:, 3, 3] = 1
-    r[:, 1, 1] = r[:, 2, 2] = c
-    r[:, 1, 2], r[:, 2, 1] = s, -s
-    return r
+# (n, 4, 4): Stokes vectors on frame x axis ``frm`` re-expressed on ``to``,
+# both normal to the propagation ``fwd`` (the oracle's, from the definition).
+rotation = reference.rotator
 
 
 def light_x(d):
@@ -483,7 +475,7 @@ def test_the_pages_example_is_a_valid_capture(tmp_path):
     from pbrdf_mitsuba import capture
 
     page = (pathlib.Path(__file__).resolve().parent.parent / "docs" / "CAPTURE.md").read_text()
-    text = re.search(r"```json\n(.*?)```", page, re.S).group(1)
+    text = next(b for b in re.findall(r"```json\n(.*?)```", page, re.S) if "\"pbrdf-capture\"" in b)
     (tmp_path / "capture.json").write_text(text)
     doc = json.loads(text)
     for im in doc["images"]:  # the photographs themselves: any of the camera's size
