@@ -73,6 +73,8 @@ fn set_sampling_while_sampling_is_never_a_mix() {
         p.cosine_weight = c;
         p
     };
+    // Before any sampler runs: the handle's own (fitted) proxy is neither.
+    assert_eq!(unsafe { pbrdf_bsdf_set_sampling(h, proxies[0].0, proxies[0].1) }, PbrdfResult::Ok);
     let handle = h as usize;
     let stop = std::sync::atomic::AtomicBool::new(false);
     std::thread::scope(|s| {
@@ -112,16 +114,27 @@ fn set_sampling_while_sampling_is_never_a_mix() {
                             continue;
                         }
                         let d = |v: [f32; 3]| glam::DVec3::new(v[0] as f64, v[1] as f64, v[2] as f64).normalize();
-                        let matches = proxies.iter().any(|&p| ((proxy(p).pdf(d(wi), d(wo)) as f32) - pdf).abs() <= 1e-4 * pdf);
-                        assert!(matches, "pdf {pdf} of {wi:?} -> {wo:?} is neither proxy's");
+                        // The pdf at the f32-rounded direction: within 1e-3 of
+                        // one proxy's (a sharp lobe amplifies the rounding),
+                        // and nearer to it than to either mix of the two.
+                        let [(a0, c0), (a1, c1)] = proxies;
+                        let err = |p| ((proxy(p).pdf(d(wi), d(wo)) as f32) - pdf).abs() / pdf;
+                        let pure = err(proxies[0]).min(err(proxies[1]));
+                        let mixed = err((a0, c1)).min(err((a1, c0)));
+                        assert!(pure <= 1e-3 && pure < mixed, "pdf {pdf} of {wi:?} -> {wo:?}: {pure} from a proxy, {mixed} from a mix");
                     }
                 })
             })
             .collect();
-        for t in samplers {
-            t.join().unwrap();
-        }
+        // Stop the toggling thread before reporting a sampler's failure: a
+        // panic here first would leave the scope waiting for it forever.
+        let results: Vec<_> = samplers.into_iter().map(|t| t.join()).collect();
         stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        for r in results {
+            if let Err(e) = r {
+                std::panic::resume_unwind(e);
+            }
+        }
     });
     unsafe { pbrdf_bsdf_free(h) };
 }
