@@ -71,7 +71,8 @@ QUICK = {
     "sweep": {"spectralon": (45.0, 650.0), "gold": (60.0, 550.0), "res": [16], "spp": [4]},
     "dense": {"spectralon": (2, [41.0, 43.0, 45.0, 47.0, 49.0], 650.0), "gold": (6, [58.0, 59.0, 60.0, 61.0, 62.0], 550.0)},
     "coverage": {"res": [16], "spp": 1, "every": 3, "grid": [13, 91, 10]},
-    "fullres": {"res": None, "spp": None, "chunks": [20, 45, 70], "scaling_res": [64, 256], "assemble_limit_s": 60},  # None: the coverage capture
+    # res/spp None: the coverage capture's
+    "fullres": {"res": None, "spp": None, "chunks": [20, 45, 70], "scaling_res": [64, 256], "assemble_limit_s": 60},
     "render": {"res": 32, "spp": 32},
 }
 
@@ -80,8 +81,8 @@ def code_identity() -> dict:
     """The commit and the sha256 of the acquisition's sources as this run read them (the working tree)."""
     import hashlib
 
-    files = ["python/pbrdf_mitsuba/acquire/__init__.py", "python/pbrdf_mitsuba/capture.py", "python/pbrdf_mitsuba/rig/__init__.py",
-             "python/pbrdf_mitsuba/table/__init__.py"]
+    files = ["python/pbrdf_mitsuba/acquire/__init__.py", "python/pbrdf_mitsuba/capture.py",
+             "python/pbrdf_mitsuba/rig/__init__.py", "python/pbrdf_mitsuba/table/__init__.py"]
     head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
     dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--", *files], capture_output=True,
                            text=True).stdout.split()[1::2]
@@ -843,7 +844,8 @@ def section(out) -> str:
           "photographs that are the rig's recording (`rig.record`: what T predicts per pixel, averaged over 3 × 3 "
           "sub-pixel points) instead of renders: what remains is the pixel footprint, the bilinear interpolation "
           "of the pixels and θd's variation over the sphere.", "",
-          f"| material | θd | band | resolution | spp | {ERR_HEAD} | capture s |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+          f"| material | θd | band | resolution | spp | {ERR_HEAD} | capture s |",
+          "|---|---|---|---|---|---|---|---|---|---|---|"]
     for name in ("spectralon", "gold"):
         s = sw[name]
         for what in ("res", "spp"):
@@ -991,7 +993,7 @@ def section(out) -> str:
                  f"{_pct(v['raw_valid_measured_bins'])} | {fails or 'none'} | {_pct(c['median'], 2)} | "
                  f"{_pct(c['p90'], 2)} | {_pct(v['T_valid_measured_bins'])} |")
     rd = out["renders"]
-    L += ["", f"### 10.7 Renders with T′ against T", "",
+    L += ["", "### 10.7 Renders with T′ against T", "",
           f"The scene of scenes/sphere.xml (the sphere on a diffuse ground, a point light and a uniform environment, "
           f"stokes(path, depth 4)) in {rd['variant']} at one wavelength, {rd['res']}², {rd['spp']} spp, with T and "
           "with the filled T′, the same seed (the BSDF is sampled through its GGX proxy, alpha_sample 0.6, the same "

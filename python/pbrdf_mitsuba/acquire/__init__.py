@@ -535,15 +535,13 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
     fields["wvls"] = np.asarray(bands).astype(np.uint16)
     # The raw table first: what was measured is kept even if the fill fails.
     tensor_file.write(raw_path, tensor_file.with_history({**fields, "M": raw, "count": count}, entry))
-    # Below the horizon is known (zero), not measured: left out of the fill's
-    # data, so that holes near the horizon are not pulled toward it.
+    # Below the horizon the table is zero, and the fill takes it as data: left
+    # out, the full grid's fill does not converge in 20 000 sweeps (with it,
+    # in ~350; bench/results.md, section 10).
     filled = np.ascontiguousarray(raw).copy()
-    filled[~ok] = np.nan
     fill = tb.fill_missing(filled, bands, True, c.path)
-    filled[~ok] = 0.0
     report["fill"] = {k: (v if isinstance(v, (bool, str)) else float(v)) for k, v in fill.items()}
-    entry_f = tb.history_entry("fill", raw_path, {"method": "poisson-gauss-seidel", "data": "measured entries"},
-                               report["fill"])
+    entry_f = tb.history_entry("fill", raw_path, {"method": "poisson-gauss-seidel"}, report["fill"])
     tensor_file.write(out, tensor_file.with_history(tensor_file.with_history({**fields, "M": filled}, entry), entry_f))
     report.update(out=str(out), raw=str(raw_path), seconds=time.time() - t0)
     if figures:
