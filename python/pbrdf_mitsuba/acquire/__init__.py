@@ -115,20 +115,26 @@ def interior(c: cap.Capture, light_pos, center, supersample: int = 3, window=Non
     return ok.reshape(j.shape[0], j.shape[1], s * s).all(-1)
 
 
-def check_in_view(c: cap.Capture, center) -> None:
-    """Refuses a sphere whose silhouette leaves the image (or lies behind the camera)."""
+def _silhouette(c: cap.Capture, center, n: int = 180):
+    """Pixel coordinates and depths of n points of the sphere's silhouette: the cone of rays tangent to it."""
     cam = c.camera
     v = center - cam.position
     dist = np.linalg.norm(v)
-    if dist <= c.sphere_radius:
-        raise cap.CaptureError(f"{c.path}: the camera is inside the sphere")
     v = v / dist
     e1 = geo.normalize(np.cross(v, [0.0, 1.0, 0.0] if abs(v[1]) < 0.9 else [1.0, 0, 0]))
     e2 = np.cross(v, e1)
-    beta = np.arcsin(c.sphere_radius / dist)
-    phi = np.linspace(0, 2 * np.pi, 72, endpoint=False)
+    beta = np.arcsin(min(c.sphere_radius / dist, 1.0))
+    phi = np.linspace(0, 2 * np.pi, n, endpoint=False)
     rays = np.cos(beta) * v[:, None] + np.sin(beta) * (np.cos(phi) * e1[:, None] + np.sin(phi) * e2[:, None])
-    u, w, z = cam.project(cam.position[:, None] + rays)
+    return cam.project(cam.position[:, None] + rays)
+
+
+def check_in_view(c: cap.Capture, center) -> None:
+    """Refuses a sphere whose silhouette leaves the image (or lies behind the camera)."""
+    cam = c.camera
+    if np.linalg.norm(center - cam.position) <= c.sphere_radius:
+        raise cap.CaptureError(f"{c.path}: the camera is inside the sphere")
+    u, w, z = _silhouette(c, center)
     if (z <= 0).any() or (u < -0.5).any() or (u > cam.width - 0.5).any() or (w < -0.5).any() or (w > cam.height - 0.5).any():
         raise cap.CaptureError(f"{c.path}: the sphere (centre {np.round(center, 6).tolist()}, radius {c.sphere_radius:g}) "
                                "is not entirely inside the image")
@@ -298,15 +304,7 @@ def run_chunk(chunk: Chunk) -> str:
 def sphere_window(c: cap.Capture, center, margin: int = 2):
     """The pixel rows and columns (slices) holding the sphere's image, with a margin."""
     cam = c.camera
-    v = center - cam.position
-    dist = np.linalg.norm(v)
-    v = v / dist
-    e1 = geo.normalize(np.cross(v, [0.0, 1.0, 0.0] if abs(v[1]) < 0.9 else [1.0, 0, 0]))
-    e2 = np.cross(v, e1)
-    beta = np.arcsin(min(c.sphere_radius / dist, 1.0))
-    phi = np.linspace(0, 2 * np.pi, 180, endpoint=False)
-    rays = np.cos(beta) * v[:, None] + np.sin(beta) * (np.cos(phi) * e1[:, None] + np.sin(phi) * e2[:, None])
-    u, w, _ = cam.project(cam.position[:, None] + rays)
+    u, w, _ = _silhouette(c, center)
     clip = lambda lo, hi, n: slice(max(int(np.floor(lo)) - margin, 0), min(int(np.ceil(hi)) + margin + 1, n))
     return clip(w.min(), w.max(), cam.height), clip(u.min(), u.max(), cam.width)
 
