@@ -354,7 +354,7 @@ def tabulate_nodes(c: cap.Capture, s: Settings, theta_d_nodes):
     nb, J = len(s.bands), s.jitter
     out = np.full((len(phi_g), len(theta_d_nodes), len(th_g), nb, 4, 4), np.nan, np.float32)
     count = np.zeros((len(phi_g), len(theta_d_nodes), len(th_g)), np.uint16)
-    ok_nodes = feasible(s.grids)
+    ok_nodes = feasible((phi_g, td_g[list(theta_d_nodes)], th_g))  # this chunk's θd columns only
     for col, jd in enumerate(theta_d_nodes):
         rng = np.random.default_rng([s.seed, jd])
         P, H = np.meshgrid(np.arange(len(phi_g)), np.arange(len(th_g)), indexing="ij")
@@ -394,7 +394,7 @@ def tabulate_nodes(c: cap.Capture, s: Settings, theta_d_nodes):
             med[some] = np.nanmedian(vals[some], axis=1)
         med = med.reshape(len(phi_g), len(th_g), nb, 4, 4)
         cnt = cnt.reshape(len(phi_g), len(th_g))
-        below = ~ok_nodes[:, jd, :]
+        below = ~ok_nodes[:, col, :]
         med[below], cnt[below] = 0.0, 0
         out[:, col], count[:, col] = med, cnt
     return out, count
