@@ -2,9 +2,12 @@
 cuda_ad_spectral_polarized and cuda_ad_rgb (``--backend llvm``: the same on
 the LLVM variants, a dry run on any machine),
 
-1. the symbolic path against the Rust core: `python_tests/test_jit_path.py`'s
-   check (1e-6 of each matrix's scale, 10⁵ random, adversarial and degenerate
-   queries, eval / pdf / sample, every layout), run on these variants;
+1. the float32 kernels: against the Rust core (`test_jit_path.py`: within
+   the float32 bound, 10⁵ random, adversarial and degenerate queries, eval /
+   pdf / sample, every layout) and against the float64 reference
+   (`test_stress.py`'s lookup error); gradients against finite differences
+   (`test_gradients.py`: directions and table entries, forward and reverse,
+   and the inverse-rendering recovery), all on this backend's variants;
 2. render parity: scenes/sphere.xml against its stored reference (rendered on
    the CPU), by the package's render check (per-pixel and block tests,
    Šidák-corrected, α = 0.01);
@@ -33,12 +36,11 @@ from run import probe  # noqa: E402
 TABLE = ROOT / "scenes" / "data" / "spectralon_lowres.pbsdf"
 
 
-def jit_parity(variants) -> dict:
+def pytest_check(backend: str, variants, *selection) -> dict:
     t0 = time.time()
-    r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider",
-                        str(ROOT / "python_tests" / "test_jit_path.py"), "-k", "symbolic_path_equals_the_core"],
-                       capture_output=True, text=True, env={**os.environ, "PBRDF_JIT_VARIANTS": ",".join(variants)},
-                       cwd=ROOT / "python_tests")
+    env = {**os.environ, "PBRDF_JIT_VARIANTS": ",".join(variants), "PBRDF_JIT_BACKEND": backend}
+    r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *selection],
+                       capture_output=True, text=True, env=env, cwd=ROOT / "python_tests")
     tail = (r.stdout + r.stderr).strip().splitlines()[-15:]
     return {"ok": r.returncode == 0, "seconds": round(time.time() - t0, 1), "summary": tail[-1] if tail else "",
             "tail": tail}
@@ -72,8 +74,10 @@ def figures(variant: str, pairs: int, res: int, spp: int) -> dict:
 def report(backend: str, results: dict) -> str:
     lines = [f"# Device check ({backend})", "", f"Machine: {results['machine']}", ""]
     j = results["jit_parity"]
-    lines += [f"- Symbolic path against the core ({', '.join(results['variants'])}): "
-              f"{'pass' if j['ok'] else 'FAIL'} ({j['summary']}, {j['seconds']} s)"]
+    g = results["gradients"]
+    lines += [f"- Float32 kernels against the core and the float64 reference ({', '.join(results['variants'])}): "
+              f"{'pass' if j['ok'] else 'FAIL'} ({j['summary']}, {j['seconds']} s)",
+              f"- Gradients against finite differences: {'pass' if g['ok'] else 'FAIL'} ({g['summary']}, {g['seconds']} s)"]
     for v in results["variants"]:
         r = results[v]
         lines.append(f"- Render parity, {v}: {'pass' if r['render_parity']['ok'] else 'FAIL'} "
@@ -103,9 +107,14 @@ def main():
     machine = subprocess.run(["nvidia-smi", "--query-gpu=name,driver_version", "--format=csv,noheader"],
                              capture_output=True, text=True).stdout.strip() if a.backend == "cuda" else ""
     results = {"variants": variants, "machine": machine or f"{os.cpu_count()} CPU cores"}
-    print("symbolic path against the core ...", flush=True)
-    results["jit_parity"] = jit_parity(variants)
+    print("float32 kernels against the core and the float64 reference ...", flush=True)
+    results["jit_parity"] = pytest_check(a.backend, variants,
+                                         "test_jit_path.py::test_symbolic_path_within_the_f32_bound_of_the_core",
+                                         "test_stress.py::test_f32_lookup_error", "-k", "_ad_")
     print(results["jit_parity"]["summary"], flush=True)
+    print("gradients against finite differences ...", flush=True)
+    results["gradients"] = pytest_check(a.backend, variants, "test_gradients.py")
+    print(results["gradients"]["summary"], flush=True)
     for v in variants:
         print(f"{v}: render parity ...", flush=True)
         results[v] = {"render_parity": render_parity(v, pathlib.Path(a.out))}
@@ -118,7 +127,7 @@ def main():
     md = report(a.backend, results)
     (out / "device_check.md").write_text(md)
     print(md)
-    ok = results["jit_parity"]["ok"] and all(results[v]["render_parity"]["ok"] for v in variants)
+    ok = results["jit_parity"]["ok"] and results["gradients"]["ok"] and all(results[v]["render_parity"]["ok"] for v in variants)
     return 0 if ok else 1
 
 

@@ -7,6 +7,7 @@
 
 #include "jit_lookup.h"
 
+#include <algorithm>
 #include <memory>
 #include <mutex>
 #include <unordered_set>
@@ -88,9 +89,18 @@ file only marshals data in and out of it.
   (θh, φh) tabulated from the table's M00 and polarized energy at 32
   incident angles (2.0 MiB per table; built in one parallel pass over
   the table, logged on the symbolic path).
-- JIT variants run the symbolic path by default, held to the Rust core in
-  the tests; gradients flow through it with respect to the directions
-  (geometry, lights). With ``jit_path="batch"`` they evaluate on the host and
+- JIT variants run the symbolic path by default: the lookup in Dr.Jit
+  operations in the variant's float32, fused into Mitsuba's kernels, held in
+  the tests to a float64 reference within float32 error. Gradients flow
+  through it with respect to the directions (geometry, lights) and, in AD
+  variants, the table entries: ``data`` (``mi.traverse``) is the table as
+  held, a tensor of shape [φd, θd, θh, bands, 16] (RGB and mono variants:
+  the bands integrated into the channels; unpolarized variants: M00 alone,
+  1 entry); assigning it keeps the shape and does not recompile. Not
+  differentiable: the grids, half-precision tables (``data`` is not exposed),
+  the scalar variants and the batch path; a change of ``data`` leaves the
+  sampling distributions as they were (still valid, maybe less efficient).
+  With ``jit_path="batch"`` they evaluate on the host and
   require evaluated loops and calls: render with ``pbrdf_mitsuba.render()`` or
   switch off ``dr.JitFlag.SymbolicLoops`` and ``dr.JitFlag.SymbolicCalls``;
   no gradient can flow there, so inputs that carry one are an error.
@@ -178,6 +188,8 @@ public:
                 m_jit = std::make_unique<Jit>(view, m_info.alpha_sample, m_info.cosine_weight,
                                               opts.fixed_wavelength ? opts.wavelength : -1.f);
                 check(pbrdf_bsdf_release_table(m_handle.get()), "release_table"); // the JIT backend holds a copy
+                for (size_t k = 0; k < 5 && m_jit->data.size(); ++k)
+                    m_data_shape[k] = m_jit->data.shape(k);
                 if (opts.sampling == PBRDF_SAMPLING_TABULATED) {
                     PbrdfTabulatedView tab;
                     check(pbrdf_bsdf_tabulated(m_handle.get(), &tab), "tabulated");
@@ -191,6 +203,10 @@ public:
     }
 
     void traverse(TraversalCallback *cb) override {
+        if constexpr (dr::is_jit_v<Float>) {
+            if (m_jit && m_jit->data.size())
+                cb->put("data", m_jit->data, +ParamFlags::Differentiable);
+        }
         if (m_info.sampling == PBRDF_SAMPLING_TABULATED)
             return; // the proxy's parameters would have no effect
         cb->put("alpha_sample", m_alpha_sample, ParamFlags::NonDifferentiable);
@@ -198,7 +214,16 @@ public:
         cb->put("cosine_weight", m_info.cosine_weight, ParamFlags::NonDifferentiable | ParamFlags::ReadOnly);
     }
 
-    void parameters_changed(const std::vector<std::string> &) override {
+    void parameters_changed(const std::vector<std::string> &keys) override {
+        if constexpr (dr::is_jit_v<Float>) {
+            if (m_jit && (keys.empty() || std::find(keys.begin(), keys.end(), "data") != keys.end())) {
+                const auto &shape = m_jit->data.shape();
+                if (shape.size() != 5 || !std::equal(shape.begin(), shape.end(), m_data_shape))
+                    Throw("pbrdf: %s: \"data\" must keep the table's shape [%zu, %zu, %zu, %zu, %zu]", m_filename,
+                          m_data_shape[0], m_data_shape[1], m_data_shape[2], m_data_shape[3], m_data_shape[4]);
+                dr::make_opaque(m_jit->data); // a kernel input, not a recorded expression
+            }
+        }
         if (!(m_alpha_sample > 0.f))
             Throw("pbrdf: alpha_sample must be positive, got %f", m_alpha_sample);
         check(pbrdf_bsdf_set_sampling(m_handle.get(), m_alpha_sample, m_info.cosine_weight), "set_sampling");
@@ -492,6 +517,7 @@ private:
     PbrdfInfo m_info{};
     ScalarFloat m_alpha_sample;
     std::unique_ptr<Jit> m_jit;
+    size_t m_data_shape[5] = {};
 };
 
 MI_EXPORT_PLUGIN(Pbrdf)

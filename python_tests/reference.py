@@ -139,6 +139,39 @@ def proxy_pdf(wi, wo, alpha, normalize_inputs=True):
     return np.where((wi[2] > 0) & (wo[2] > 0), 0.1 * wo[2] / np.pi + 0.9 * ggx, 0.0)
 
 
+def conditioning(table, wi, wo):
+    """Per transport mode and query: the largest |node| of its cell (all
+    bands and entries), and whether the query is well-conditioned: finite,
+    no subnormal component, both directions more than 1e-5 above the horizon
+    and more than 1e-3 rad from the sets where the lookup is discontinuous
+    (h = n, where φd is undefined; a = b, where d is; φd = ±π, the periodic
+    axis's seam), and θd < 84°, where h becomes ill-conditioned. Off that set float32 and float64 inputs pick the same cell;
+    on it an ulp may move a query across a discontinuity of a measured table,
+    which no precision fixes. Also the largest |node| of the table."""
+    ref = Table(table)
+    tiny = np.finfo(np.float32).tiny
+    cell, good = {}, {}
+    with np.errstate(all="ignore"):
+        i, o = normalize(wi.astype(np.float64)), normalize(wo.astype(np.float64))
+        ok = np.isfinite(i).all(0) & np.isfinite(o).all(0) & (i[2] > 1e-5) & (o[2] > 1e-5)
+        # Subnormal components: the core flushes them, a GPU's float32 often does.
+        ok &= ~(((wi != 0) & (np.abs(wi) < tiny)).any(0) | ((wo != 0) & (np.abs(wo) < tiny)).any(0))
+        i, o = np.where(ok, i, [[0], [0], [1]]), np.where(ok, o, [[0], [0], [1]])
+        for mode, (x, y) in {"radiance": (i, o), "importance": (o, i)}.items():
+            # reference.py's radiance-mode (wi, wo); in importance mode the two swap.
+            h = normalize(x + y)
+            theta_h = np.arctan2(np.hypot(h[0], h[1]), h[2])
+            theta_d = np.arctan2(np.linalg.norm(x - y, axis=0), np.linalg.norm(x + y, axis=0))
+            phi = np.mod(np.arctan2(x[1], x[0]), 2 * np.pi)
+            phi_d = ref.coords(rotate_z(y, -phi), rotate_z(x, -phi))[0]
+            # |a + b| = 2 cos θd: h = (a + b) / |a + b| amplifies a float32
+            # normalization's 1-ulp length error of a or b by tan θd.
+            good[mode] = ok & (theta_h > 1e-3) & (theta_d > 1e-3) & (np.abs(phi_d) < np.pi - 1e-3) & (
+                np.linalg.norm(x + y, axis=0) > 0.2)
+            cell[mode] = np.abs(ref.cell_nodes(x, y)).max(axis=(1, 2, 3))
+    return cell, good, np.abs(ref.m[np.isfinite(ref.m)]).max()
+
+
 def random_queries(n: int, seed: int):
     """Random direction pairs over the upper hemisphere (a fifth of them near
     the mirror direction, where specular tables peak) and random wavelengths

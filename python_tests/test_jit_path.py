@@ -1,9 +1,11 @@
 """The JIT variants' symbolic path (cpp_plugin/jit_lookup.h, Dr.Jit
-operations fused into Mitsuba's kernels) is held to the Rust core (the batch
-path, which calls it on the host) to 1e-6 of each matrix's scale (max of 1
-and |M00|) on the same queries: random,
-degenerate and adversarial ones, every layout and colour mode. Parameters are
-kernel inputs: changing them does not recompile."""
+operations in the variant's float32, fused into Mitsuba's kernels) against
+the Rust core (the batch path, which calls it on the host) on the same
+queries: random, degenerate and adversarial ones, every layout and colour
+mode. The two are independent float32 implementations, each held to the
+float64 reference (test_stress.py), so here they are held to each other
+within twice that error bound, not bit for bit. Parameters are kernel
+inputs: changing them does not recompile."""
 
 import os
 
@@ -14,7 +16,7 @@ import drjit as dr
 import mitsuba as mi
 from adversarial import queries
 from conftest import jit_interaction, require_variant
-from reference import random_queries
+from reference import conditioning, random_queries
 
 CONFIGS = {
     "spectralon": ("spectralon", {"alpha_sample": 0.3}),
@@ -61,16 +63,20 @@ JIT_VARIANTS = os.environ.get("PBRDF_JIT_VARIANTS", "llvm_ad_spectral_polarized,
                               "llvm_ad_spectral").split(",")
 
 
+F32_BOUND = 1e-5  # the float32 lookup's error, relative to the largest node of its cell (test_stress.py)
+
+
 @pytest.mark.parametrize("variant", JIT_VARIANTS)
 @pytest.mark.parametrize("config", list(CONFIGS))
-def test_symbolic_path_equals_the_core(variant, config, tables):
-    """eval and pdf agree to 1e-6 everywhere (seams, degenerate and invalid
-    input included). Sampling maps the random numbers through sin/cos, whose
-    last-ulp differences between Dr.Jit and libm are amplified where the map
-    is ill-conditioned (the disk's rim at grazing wi): there the two paths may
-    pick different, equally valid directions. So: the same direction, pdf and
-    weight for all but a few adversarial queries, and for every query the
-    symbolic sample's pdf and weight equal the core's at the direction it chose."""
+def test_symbolic_path_within_the_f32_bound_of_the_core(variant, config, tables):
+    """eval within 2·1e-5 of its cell's largest node (× cosθo; × 3, the
+    colour matching weights' largest sum of magnitudes, in RGB and mono),
+    plus the core's own change when the directions move by 4 ulp, on every
+    well-conditioned query, and within the table's range elsewhere; pdf
+    within 1e-4 relative. Sampling: the symbolic sample's pdf and weight are
+    the core's at the direction it chose (its distribution is chi-square
+    tested in test_chi2.py); the proxy draws with Mitsuba's own GGX
+    visible-normal routine, so the directions are not the core's."""
     require_variant(variant)
     table, params = CONFIGS[config]
     wi, wo, wl, s1, s2 = _all_queries(50_000)
@@ -79,37 +85,67 @@ def test_symbolic_path_equals_the_core(variant, config, tables):
     assert "jit_path = symbolic" in str(bsdfs["symbolic"]) and "jit_path = batch" in str(bsdfs["batch"])
     sym = _evaluate(bsdfs["symbolic"], wi, wo, wl, s1, s2, True)
     core = _evaluate(bsdfs["batch"], wi, wo, wl, s1, s2, False)
+    cell, good, table_max = conditioning(tables[table], wi, wo)
+    colour = 1.0 if mi.is_spectral or "wavelength" in params else 3.0
+    with np.errstate(all="ignore"):
+        cos_o = np.nan_to_num(np.clip(wo[2] / np.linalg.norm(wo.astype(np.float64), axis=0), 0, 1))
 
-    def close(a, b, name, where=None, tol=1e-6):
-        assert a.shape == b.shape and np.isfinite(a).all(), name
-        # Relative to the matrix's scale (its M00, per channel and query):
-        # RGB and mono tables integrate the bands at load, in f32, and round
-        # once where the core rounds per band.
-        scale = np.abs(b[0, 0]) if b.ndim == 4 else np.abs(b)
-        err = np.abs(a - b) / np.maximum(1.0, np.maximum(np.abs(b), scale))
-        if where is not None:
-            err = np.where(where, err, 0.0)
-        assert err.max() <= tol, (name, float(err.max()), np.unravel_index(err.argmax(), err.shape))
+    # The kernels normalize the directions and compute the angles in float32:
+    # the exact answer for directions a few ulp off (a backward error the size
+    # of the directions' own rounding). The core's change under such a
+    # perturbation measures what that costs where a lookup is steep.
+    sensitivity = {k: np.zeros(wi.shape[1]) for k in (0, 5)}
+    rng = np.random.default_rng(34)
+    def nudge(v, on):
+        return np.ascontiguousarray(v * (1 + on * rng.choice([-4, 4], v.shape) * 2.0 ** -24), np.float32)
 
-    for k, name in [(0, "eval"), (1, "pdf"), (5, "eval (importance)")]:
-        close(sym[k], core[k], name)
+    for on_i, on_o in [(1, 0), (0, 1), (1, 1)]:
+        moved = _evaluate(bsdfs["batch"], nudge(wi, on_i), nudge(wo, on_o), wl, s1, s2, False)
+        for k in (0, 5):
+            change = np.abs(moved[k] - core[k]).reshape(-1, wi.shape[1]).max(axis=0)
+            sensitivity[k] = np.maximum(sensitivity[k], np.nan_to_num(change))
+
+    def check_eval(a, b, mode):
+        assert a.shape == b.shape and np.isfinite(a).all() and np.isfinite(b).all(), mode
+        err = np.abs(a - b).reshape(-1, a.shape[-1]).max(axis=0)
+        bound = np.where(good[mode], 2 * F32_BOUND * cell[mode], 2 * table_max) * cos_o * colour + 1e-7
+        bound += sensitivity[0 if mode == "radiance" else 5]
+        worst = np.argmax(err / bound)
+        assert (err <= bound).all(), (mode, float((err / bound).max()), int(worst), int(good[mode][worst]))
+        print(f"{variant} {config} {mode}: |symbolic − core| at most {float((err / bound)[good[mode]].max()):.3g} "
+              f"of the bound on {good[mode].mean():.1%} well-conditioned queries")
+
+    check_eval(sym[0], core[0], "radiance")
+    check_eval(sym[5], core[5], "importance")
     assert np.abs(core[0]).max() > 0
-    same = (np.abs(sym[2] - core[2]) <= 1e-6).all(axis=0) & (np.abs(sym[3] - core[3]) <= 1e-6 * np.abs(core[3]))
-    # Only where the map is ill-conditioned: sample2 on the square's edge (the
-    # disk's rim) or a grazing wi; never for the random queries.
-    edge = ((s2 <= 0) | (s2 >= np.float32(1) - 2 ** -23)).any(axis=0)
-    grazing = np.abs(wi[2]) < 1e-3 * np.abs(wi).max(axis=0)
-    assert same[:50_000].all() and (same | edge | grazing).all(), np.flatnonzero(~(same | edge | grazing))[:10]
-    close(sym[2], core[2], "sampled wo", same)
-    close(sym[3], core[3], "sampled pdf", same)
-    close(sym[4], core[4], "sample weight", same)
-    # Where they differ, the symbolic sample is consistent with the core at its
-    # own direction, rounded to float32: that moves the pdf by up to ~1e-5 at
-    # near-grazing wi (hence 1e-4), and arbitrarily at grazing wi (left out).
+
+    def rel(a, b):
+        return np.abs(a - b) / np.maximum(np.abs(b), 1e-30)
+
+    pdf_ok = good["radiance"] & (core[1] > 1e-6)
+    tabulated = params.get("sampling") == "tabulated"
+    # A tabulated pdf is piecewise constant: an ulp moves a query on a bin edge to the neighbour bin.
+    frac = np.mean(rel(sym[1], core[1])[pdf_ok] > 1e-4)
+    print(f"pdf: {frac:.2%} beyond 1e-4, worst {rel(sym[1], core[1])[pdf_ok].max():.3g}")
+    assert np.isfinite(sym[1]).all() and (sym[1] >= 0).all()
+    assert frac <= (1e-3 if tabulated else 0), frac
+
+    # Sampling: consistent with the core at the symbolic direction.
+    assert np.isfinite(sym[2]).all() and np.isfinite(sym[3]).all() and np.isfinite(sym[4]).all()
+    drawn = sym[3] > 0
+    assert drawn[:50_000].mean() > 0.5
+    norm = np.linalg.norm(sym[2].astype(np.float64), axis=0)
+    assert np.all(np.abs(norm[drawn] - 1) < 1e-5) and (sym[2][2][drawn] > 0).all()
     at = _evaluate(bsdfs["batch"], wi, sym[2], wl, s1, s2, False)
-    ok = (sym[3] > 0) & ~grazing & ~same
-    close(sym[3], at[1], "sampled pdf at the symbolic direction", ok, 1e-4)
-    close(sym[4], at[0] / np.where(ok, at[1], 1.0), "sample weight at the symbolic direction", ok, 1e-4)
+    cell_at, good_at, _ = conditioning(tables[table], wi, sym[2])
+    ok = drawn & good_at["radiance"] & (at[1] > 1e-6)
+    pdf_rel = rel(sym[3], at[1])[ok]
+    assert np.mean(pdf_rel > 1e-4) <= (1e-3 if tabulated else 0), np.sort(pdf_rel)[-5:]
+    weight = sym[4] * sym[3]  # the sample's eval: its weight times its pdf
+    err = np.abs(weight - at[0]).reshape(-1, weight.shape[-1]).max(axis=0)
+    bound = 2 * F32_BOUND * cell_at["radiance"] * np.clip(sym[2][2], 0, 1) * colour + 1e-7 + 1e-4 * np.abs(at[0]).reshape(
+        -1, weight.shape[-1]).max(axis=0)
+    assert (err[ok] <= bound[ok]).all(), float((err[ok] / bound[ok]).max())
 
 
 def test_parameters_are_kernel_inputs(tables):
@@ -145,6 +181,12 @@ def test_parameters_are_kernel_inputs(tables):
         p.update()
     sym, after = (_evaluate(bsdfs[p], wi, wo, wl, s1, s2, p == "symbolic") for p in ("symbolic", "batch"))
     assert not np.allclose(before[1], after[1])  # the pdf changed with alpha
-    for a, b in zip(sym, after):
-        assert np.abs(a - b).max() <= 1e-6 * max(1.0, np.abs(b).max())
+    # Both paths use the new roughness: their pdfs agree (θd < 84°, where the
+    # half vector is well-conditioned), and so do the symbolic samples' pdfs
+    # with the core's at the symbolic directions.
+    ok = (np.linalg.norm(wi + wo, axis=0) > 0.2) & (after[1] > 1e-6)
+    assert np.abs(sym[1] / np.where(ok, after[1], 1) - 1)[ok].max() < 1e-4
+    at = _evaluate(bsdfs["batch"], wi, sym[2], wl, s1, s2, False)
+    drawn = (sym[3] > 1e-6) & (np.linalg.norm(wi + sym[2], axis=0) > 0.2)
+    assert drawn.mean() > 0.5 and np.abs(sym[3] / np.where(drawn, at[1], 1) - 1)[drawn].max() < 1e-4
     assert "alpha_sample = 0.4" in str(bsdfs["symbolic"])

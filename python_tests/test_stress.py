@@ -23,7 +23,7 @@ import mitsuba as mi
 import pbrdf_mitsuba
 from adversarial import failures, queries, write
 from conftest import jit_interaction, require_variant
-from reference import Table, dot, normalize, random_queries
+from reference import Table, conditioning, dot, normalize, random_queries
 
 N = int(os.environ.get("PBRDF_STRESS_N", 10_000_000))
 
@@ -139,7 +139,8 @@ def test_seams_are_continuous(variant, table, seam, tables):
     assert var.max() > 1e-4
 
 
-@pytest.mark.parametrize("variant", ["scalar_spectral_polarized", "llvm_ad_spectral_polarized"])
+@pytest.mark.parametrize("variant", ["scalar_spectral_polarized",
+                                     os.environ.get("PBRDF_JIT_BACKEND", "llvm") + "_ad_spectral_polarized"])
 @pytest.mark.parametrize("table", ["spectralon", "specular", "sharp"])
 def test_f32_lookup_error(variant, table, tables):
     """The core computes angles and frames in float64 from the float32
@@ -148,7 +149,8 @@ def test_f32_lookup_error(variant, table, tables):
     corners, the band interpolation, the rotation and cosθo: some 40 float32
     operations per entry, each relative to at most the cell's largest node.
     Measured: ≤ 4e-6 of the largest node of the cells reached (times cosθo);
-    asserted: 1e-5 (+1e-7 absolute). An angle computed in float32 (the
+    asserted: 1e-5 (+1e-7 absolute). The JIT kernels compute angles and
+    frames in float32 too, with a looser bound (below). An angle computed in float32 (the
     built-in's acos) already errs by 5e-4 near the Matusik grid's first
     cells, so the bound separates the two. Relative to the interpolated
     matrix the error can be larger where a sharp lobe's value is much smaller
@@ -169,5 +171,16 @@ def test_f32_lookup_error(variant, table, tables):
     print(f"{variant} {table}: error relative to the matrix's largest entry: 50% {q[0]:.2e}, 99% {q[1]:.2e}, "
           f"99.99% {q[2]:.2e}, max {q[3]:.2e}")
     node = np.abs(ref_table.cell_nodes(wi32, wo32)).max(axis=(1, 2, 3)) * wo32[2]
-    bound = 1e-5 * node[:, None, None, None] + 1e-7
+    if variant.startswith("scalar"):
+        bound = 1e-5 * node + 1e-7
+    else:
+        # The JIT kernels work in float32 throughout: 2e-5 where the query is
+        # well-conditioned; elsewhere (θd > 84°, θh or θd < 1e-3 rad, φd at
+        # ±π) a float32 normalization's 1-ulp length error is amplified (by
+        # tan θd at grazing), measured ≤ 3e-4 of the cell.
+        good = conditioning(tables[table], wi32, wo32)[1]["radiance"]
+        off = (err.max(axis=(1, 2, 3)) / (node + 1e-30))[~good]
+        print(f"  {good.mean():.1%} well-conditioned; elsewhere at most {off.max() if off.size else 0:.2e} of the cell")
+        bound = np.where(good, 2e-5, 1e-3) * node + 1e-7
+    bound = bound[:, None, None, None]
     assert (err <= bound).all(), float((err / bound).max())

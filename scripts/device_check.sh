@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# The checks that need a GPU (bench/device_check.py): the symbolic path
-# against the core, render parity with the CPU reference, and throughput, in
+# The checks that need a GPU (bench/device_check.py): the float32 kernels
+# against the core and the float64 reference, gradients against finite
+# differences, render parity with the CPU reference, and throughput, in
 # cuda_ad_spectral_polarized and cuda_ad_rgb. At most 8 minutes.
 #
 # On the GPU machine (device tool; prepare the bundle here first with
