@@ -363,8 +363,8 @@ private:
     /// flows through them; where the frame is degenerate (h = n or a = b, a
     /// set of measure zero, where no gradient is defined) the value is the
     /// mean over approach directions, a loop over those lanes alone on
-    /// detached directions and a detached table (AD through a symbolic loop
-    /// would lose every lane's gradient).
+    /// detached directions and a detached table, with its state in non-AD
+    /// types (AD through a symbolic loop would lose every lane's gradient).
     Mats eval_unit(const Vector3f &wi, const Vector3f &wo, const Wavelength &wl, bool radiance, Mask active) const {
         Vector3f a = radiance ? wo : wi, b = radiance ? wi : wo;
         const Float &table = data.array();
@@ -375,19 +375,22 @@ private:
         Vector3f da = dr::detach(a), db = dr::detach(b);
         Wavelength dwl = dr::detach(wl);
         Float dtable = dr::detach(table);
+        // The state in non-AD types: a plain loop, which AD never enters.
+        using DMats = dr::detached_t<Mats>;
+        using DUInt32 = dr::detached_t<UInt32>;
         auto [j, acc] = dr::while_loop(
-            dr::make_tuple(UInt32(0), dr::zeros<Mats>()),
-            [&](UInt32 &j, Mats &) { return degenerate && j < k; },
-            [&](UInt32 &j, Mats &acc) {
-                auto [sp, cp] = dr::sincos(Float(j) * (2.f * dr::Pi<float> / (float) k));
-                acc += matrices(dtable, da, db, frame(da, db, sp, cp), dwl, degenerate);
+            dr::make_tuple(DUInt32(0), dr::zeros<DMats>()),
+            [&](DUInt32 &j, DMats &) { return dr::detach<false>(degenerate) && j < k; },
+            [&](DUInt32 &j, DMats &acc) {
+                auto [sp, cp] = dr::sincos(Float(UInt32(j)) * (2.f * dr::Pi<float> / (float) k));
+                acc += dr::detach<false>(matrices(dtable, da, db, frame(da, db, sp, cp), dwl, degenerate));
                 j += 1u;
             },
             "pbrdf::degenerate_mean");
         Float cos_o = wo.z();
         Mats out;
         for (size_t ch = 0; ch < Channels; ++ch)
-            out[ch] = dr::select(active, dr::select(degenerate, acc[ch] * (1.f / (float) k), value[ch]) * cos_o, 0.f);
+            out[ch] = dr::select(active, dr::select(degenerate, Matrix(acc[ch]) * (1.f / (float) k), value[ch]) * cos_o, 0.f);
         return out;
     }
 

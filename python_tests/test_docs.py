@@ -1,5 +1,5 @@
 """The documentation works as written, from any folder: the README's
-commands and Python example run from a temporary folder outside the
+commands and Python examples run from a temporary folder outside the
 repository, with the repository's paths made absolute as the README tells
 users to; the render command's --res/--spp work on any scene; the shipped
 scenes name their parameters; and docs/POLARIZATION.md's Stokes conventions
@@ -117,16 +117,28 @@ def test_the_readme_leaves_out_only_what_it_cannot_run():
 
 
 def test_readme_python_example_runs_from_another_folder(tmp_path):
-    """The README's Python example (the first Python block; the other is a
+    """The README's Python example (the first Python block; the third is a
     test-file template that needs the reader's scene) finds the example
     table and scene from any working directory and reads a parameter by
     the name the scene's ids give it."""
     example = blocks(README, "python")[0]
-    assert "render_check" in blocks(README, "python")[1]
+    assert "render_check" in blocks(README, "python")[2]
     r = subprocess.run([str(PYTHON), "-c", example], cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
     channels, alpha = r.stdout.strip().rsplit(" ", 1)
     assert channels.endswith("'S3.B']") and float(alpha) == pytest.approx(0.6), r.stdout
+
+
+def test_readme_gradient_example_fits_the_table(tmp_path):
+    """The README's inverse-rendering example (the second Python block)
+    runs from another folder, and its loss falls at least fivefold."""
+    require_variant("llvm_ad_rgb")
+    example = blocks(README, "python")[1]
+    assert "ball.bsdf.data" in example
+    r = subprocess.run([str(PYTHON), "-c", example], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    (first, start), (last, end) = [line.split() for line in r.stdout.strip().splitlines()[-2:]]
+    assert (first, last) == ("0", "19") and float(end) < float(start) / 5, r.stdout
 
 
 def test_render_sets_res_and_spp_on_a_scene_that_does_not_declare_them(tmp_path):

@@ -7,6 +7,9 @@ import json, sys, time
 import numpy as np
 import mitsuba as mi, drjit as dr
 mi.set_variant(sys.argv[1])
+import os
+if os.environ.get('PBRDF_PLUGIN_DIR'):  # another build of the plugin first (bench/jit.py)
+    mi.file_resolver().prepend(os.environ['PBRDF_PLUGIN_DIR'])
 import pbrdf_mitsuba
 bsdf, res, spp = json.loads(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
 def scene(b):

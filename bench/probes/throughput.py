@@ -7,6 +7,9 @@ import json, sys, time
 import numpy as np
 import mitsuba as mi, drjit as dr
 mi.set_variant(sys.argv[5] if len(sys.argv) > 5 else 'llvm_ad_spectral_polarized')
+import os
+if os.environ.get('PBRDF_PLUGIN_DIR'):  # another build of the plugin first (bench/jit.py)
+    mi.file_resolver().prepend(os.environ['PBRDF_PLUGIN_DIR'])
 import pbrdf_mitsuba
 plugin, table, n, params = sys.argv[1], sys.argv[2], int(sys.argv[3]), json.loads(sys.argv[4])
 b = mi.load_dict({'type': plugin, 'filename': table, **params})

@@ -1,0 +1,96 @@
+"""The JIT variants' symbolic path in one run: its float32 kernels against
+the float64 kernels they replaced, the built-in `measured_polarized` and
+Mitsuba's analytic `pplastic`. LLVM eval throughput (2^20 pairs, warm
+kernels, evaluated inputs, best of 5; `bench/probes/throughput.py`) and
+whole-render time against a diffuse sphere (256², 64 spp, stokes(path) or
+path, warm, and the first render, which compiles; `bench/probes/render.py`).
+
+    .venv/bin/python bench/jit.py [--float64-plugin DIR] [--pairs N]
+
+DIR holds plugins/pbrdf.so built from the float64 kernels (commit 93a4def:
+check out its cpp_plugin/, build, copy the plugin to
+bench/data/float64_kernels/plugins/, the default); without it that column
+is left out. Writes section 3d of bench/results.md (replacing it if
+present)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import sys
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "bench"))
+from run import full_resolution_table, probe, replace_section  # noqa: E402
+
+LOWRES = ROOT / "scenes" / "data" / "spectralon_lowres.pbsdf"
+VARIANTS = ("llvm_ad_spectral_polarized", "llvm_ad_rgb", "llvm_ad_mono_polarized")
+
+
+def with_plugin(directory, name, *args):
+    """A probe run with another build of the plugin first on Mitsuba's path (None: the installed one)."""
+    env = os.environ.pop("PBRDF_PLUGIN_DIR", None)
+    if directory:
+        os.environ["PBRDF_PLUGIN_DIR"] = str(directory)
+    try:
+        return probe(name, *args)
+    finally:
+        os.environ.pop("PBRDF_PLUGIN_DIR", None)
+        if env:
+            os.environ["PBRDF_PLUGIN_DIR"] = env
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--float64-plugin", default=str(ROOT / "bench" / "data" / "float64_kernels"))
+    ap.add_argument("--pairs", type=int, default=1 << 20)
+    ap.add_argument("--res", type=int, default=256)
+    ap.add_argument("--spp", type=int, default=64)
+    a = ap.parse_args()
+    f64 = pathlib.Path(a.float64_plugin) if (pathlib.Path(a.float64_plugin) / "plugins" / "pbrdf.so").exists() else None
+    full = full_resolution_table(ROOT / "bench" / "data" / "spectralon_full.pbsdf")
+    lines = ["## 3d. JIT kernels in float32 (the variant's Float) against the float64 ones they replaced", "",
+             f"One run: eval {a.pairs} pairs, warm, best of 5 (M/s); renders {a.res}², {a.spp} spp, stokes(path) or "
+             "path, the Spectralon low-res table, warm (first: the render that compiles). float64: the plugin "
+             "as built before (its kernels computed angles, frames and sampling in double to mirror the core "
+             "bit for bit).", "",
+             "| variant | table | pbrdf float32 | pbrdf float64 | built-in | float32 / float64 | float32 / built-in |",
+             "|---|---|---|---|---|---|---|"]
+    results = {}
+    for variant in VARIANTS:
+        for name, table in (("low-res", LOWRES), ("full", full)):
+            if name == "full" and variant != VARIANTS[0]:
+                continue
+            r = {"f32": with_plugin(None, "throughput", "pbrdf", table, a.pairs, "{}", variant)["eval"]["per_second"]}
+            if f64:
+                r["f64"] = with_plugin(f64, "throughput", "pbrdf", table, a.pairs, "{}", variant)["eval"]["per_second"]
+            if "spectral_polarized" in variant:
+                r["builtin"] = probe("throughput", "measured_polarized", table, a.pairs, "{}", variant)["eval"]["per_second"]
+            results[(variant, name)] = r
+            f = {k: f"{v / 1e6:.2f}" for k, v in r.items()}
+            lines.append(f"| {variant} | {name} | {f['f32']} | {f.get('f64', '–')} | {f.get('builtin', '–')} | "
+                         + (f"{r['f32'] / r['f64']:.2f}× | " if f64 else "– | ")
+                         + (f"{r['f32'] / r['builtin']:.2f}× |" if "builtin" in r else "– |"))
+            print(lines[-1], flush=True)
+    lines += ["", "| variant | BSDF | first s | warm s | vs diffuse |", "|---|---|---|---|---|"]
+    table = str(LOWRES)
+    for variant in VARIANTS:
+        bsdfs = [("diffuse", None, {"type": "diffuse"}), ("pplastic", None, {"type": "pplastic"})]
+        if "spectral_polarized" in variant:
+            bsdfs.append(("measured_polarized (built-in)", None, {"type": "measured_polarized", "filename": table}))
+        bsdfs.append(("pbrdf float32", None, {"type": "pbrdf", "filename": table}))
+        if f64:
+            bsdfs.append(("pbrdf float64", f64, {"type": "pbrdf", "filename": table}))
+        diffuse = None
+        for label, plugin, b in bsdfs:
+            r = with_plugin(plugin, "render", variant, json.dumps(b), a.res, a.spp)
+            diffuse = diffuse or r["warm"]
+            lines.append(f"| {variant} | {label} | {r['first']:.2f} | {r['warm']:.2f} | {r['warm'] / diffuse:.2f}× |")
+            print(lines[-1], flush=True)
+    replace_section("## 3d.", "\n".join(lines) + "\n", before="## 4.")
+
+
+if __name__ == "__main__":
+    main()
