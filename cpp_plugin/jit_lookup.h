@@ -23,6 +23,7 @@
 
 #include <pbrdf.h>
 
+#include <limits>
 #include <vector>
 
 NAMESPACE_BEGIN(mitsuba)
@@ -121,11 +122,9 @@ public:
         Vector3f wo;
         Float pdf;
         if (m_tabulated) {
-            // A tabulated sample's pdf is its cell's; a cosine sample's the full mixture's.
-            auto [t_wo, t_pdf] = tab_sample(wi, s1, s2, go);
-            Mask cosine_lane = s1 < m_tab.cosine_weight;
-            wo = dr::select(cosine_lane, cosine, t_wo);
-            pdf = dr::select(cosine_lane, tab_pdf(wi, wo), t_pdf);
+            // The pdf is pdf()'s at the sampled direction, so that MIS weights agree with it.
+            wo = dr::select(s1 < m_tab.cosine_weight, cosine, tab_sample(wi, s1, s2, go));
+            pdf = tab_pdf(wi, wo);
         } else {
             Normal3f m = proxy().sample(wi, s2).first;
             wo = dr::select(s1 < m_cosine_weight, cosine, reflect(wi, Vector3f(m)));
@@ -181,12 +180,14 @@ private:
 
     /// A unit direction; false for NaN, ±Inf and zero input, which become
     /// the normal: every later index (a table cell, a sampling bin) is then
-    /// in range even where the lane's result is masked. Any finite length
-    /// works: an exact power-of-two scale keeps the squared norm in range,
-    /// its smaller terms clear of float32 underflow (which kernels may flush).
+    /// in range even where the lane's result is masked. Subnormal components
+    /// count as zero, as in the core and on GPUs (which flush them). Any
+    /// other finite length works: an exact power-of-two scale keeps the
+    /// squared norm in range, its smaller terms clear of float32 underflow.
     static std::pair<Vector3f, Mask> unit(const Vector3f &v_) {
-        Float big = dr::max(dr::abs(v_));
-        Vector3f v = v_ * dr::select(big < 0x1p-50f, 0x1p100f, dr::select(big > 0x1p60f, 0x1p-100f, 1.f));
+        Vector3f w = dr::select(dr::abs(v_) < std::numeric_limits<float>::min(), 0.f, v_);
+        Float big = dr::max(dr::abs(w));
+        Vector3f v = w * dr::select(big < 0x1p-50f, 0x1p100f, dr::select(big > 0x1p60f, 0x1p-100f, 1.f));
         Float l2 = dr::squared_norm(v);
         Mask ok = dr::isfinite(l2) && l2 > 0.f;
         Vector3f u = v * dr::rsqrt(dr::select(ok, l2, 1.f));
@@ -199,16 +200,19 @@ private:
     struct Frame { Vector3f h, b, t, d; Mask degenerate; };
 
     /// rusinkiewicz.rs `frame`, with (sin ψ, cos ψ) choosing degenerate frames.
+    /// Where a branch is not taken its input is made safe: a zero vector's
+    /// normalization would give AD an infinite derivative (times 0: NaN).
     static Frame frame(const Vector3f &i, const Vector3f &o, const Float &sp, const Float &cp) {
         const float eps2 = (float) PBRDF_DEGENERATE_LENGTH2;
+        const Vector3f safe(1.f, 0.f, 0.f);
         Vector3f h = dr::normalize(i + o);
         Vector3f nxh(-h.y(), h.x(), 0.f);
         Mask deg_h = dr::squared_norm(nxh) <= eps2;
-        Vector3f b = dr::select(deg_h, Vector3f(-sp, cp, 0.f), dr::normalize(nxh));
+        Vector3f b = dr::select(deg_h, Vector3f(-sp, cp, 0.f), dr::normalize(dr::select(deg_h, safe, nxh)));
         Vector3f t = dr::normalize(dr::cross(b, h));
         Vector3f diff = i - o;
         Mask deg_d = dr::squared_norm(diff) <= eps2;
-        Vector3f d = dr::select(deg_d, t * cp + b * sp, dr::normalize(diff));
+        Vector3f d = dr::select(deg_d, t * cp + b * sp, dr::normalize(dr::select(deg_d, safe, diff)));
         return { h, b, t, d, deg_h || deg_d };
     }
 
@@ -280,8 +284,9 @@ private:
     /// Stokes bases when polarized.
     Mats matrices(const Float &table, const Vector3f &a, const Vector3f &b, const Frame &f, const Wavelength &wl,
                   Mask active) const {
-        Float theta_h = dr::atan2(dr::sqrt(dr::square(f.h.x()) + dr::square(f.h.y())), f.h.z());
-        Float theta_d = dr::atan2(dr::norm(a - b), dr::norm(a + b));
+        // Square roots kept off 0 (by 1e-15 rad at most), where their derivative is infinite.
+        Float theta_h = dr::atan2(dr::sqrt(dr::maximum(dr::square(f.h.x()) + dr::square(f.h.y()), 1e-30f)), f.h.z());
+        Float theta_d = dr::atan2(dr::sqrt(dr::maximum(dr::squared_norm(a - b), 1e-30f)), dr::norm(a + b));
         Float phi_d = dr::atan2(dr::dot(f.b, f.d), dr::dot(f.t, f.d));
         Corners c = corners(phi_d, theta_d, theta_h);
         Mats mats;
@@ -340,7 +345,7 @@ private:
         Float c = dr::dot(cur, tgt), s = dr::dot(fwd, dr::cross(cur, tgt));
         Float r2 = dr::square(c) + dr::square(s);
         Mask degenerate = (r2 == 0.f) || !dr::isfinite(r2);
-        Float inv = dr::rcp(r2);
+        Float inv = dr::rcp(dr::select(degenerate, 1.f, r2));
         return { dr::select(degenerate, 1.f, (c * c - s * s) * inv), dr::select(degenerate, 0.f, 2.f * c * s * inv) };
     }
 
@@ -423,13 +428,16 @@ private:
     };
 
     /// 1 − cos θ, exact near the normal: sin²θ / (1 + cos θ).
-    static Float vers_of(const Vector3f &v) { return (dr::square(v.x()) + dr::square(v.y())) / (1.f + v.z()); }
+    /// (Kept off 0 by 1e-30: its square roots' derivatives are infinite there.)
+    static Float vers_of(const Vector3f &v) {
+        return dr::maximum((dr::square(v.x()) + dr::square(v.y())) / (1.f + v.z()), 1e-30f);
+    }
 
     /// (cos, sin) of wi's azimuth, (1, 0) at the normal.
     static std::pair<Float, Float> azimuth(const Vector3f &wi) {
-        Float r = dr::sqrt(dr::square(wi.x()) + dr::square(wi.y()));
-        Mask on = r > 0.f;
-        Float inv = dr::rcp(r);
+        Float r2 = dr::square(wi.x()) + dr::square(wi.y());
+        Mask on = r2 > 0.f;
+        Float inv = dr::rsqrt(dr::select(on, r2, 1.f));
         return { dr::select(on, wi.x() * inv, 1.f), dr::select(on, wi.y() * inv, 0.f) };
     }
 
@@ -486,9 +494,8 @@ private:
         return dr::select(hi > lo, dr::clip((u - lo) / (hi - lo), m, 1.f - m), m);
     }
 
-    /// tabulated.rs `sample`, past the cosine lobe's choice: the direction
-    /// and its cell's pdf (0 below the horizon).
-    std::pair<Vector3f, Float> tab_sample(const Vector3f &wi, const Float &s1, const Point2f &s2, Mask active) const {
+    /// tabulated.rs `sample`, past the cosine lobe's choice: the direction.
+    Vector3f tab_sample(const Vector3f &wi, const Float &s1, const Point2f &s2, Mask active) const {
         const Tabulated &T = m_tab;
         auto [lo, f] = tab_slices(wi);
         UInt32 s = dr::select((s1 - T.cosine_weight) / (1.f - T.cosine_weight) < f, lo + 1u, lo);
@@ -505,8 +512,7 @@ private:
         auto [c, sn] = azimuth(wi);
         Float x = sin_t * cp, y = sin_t * sp;
         Vector3f h(x * c - y * sn, x * sn + y * c, cos_t);
-        Vector3f wo = reflect(wi, h);
-        return { wo, dr::select(wo.z() > 0.f, tab_mixture(wo, h, tab_density(lo, f, k, j, active)), 0.f) };
+        return reflect(wi, h);
     }
 
     /// The mirror direction of wi about m.

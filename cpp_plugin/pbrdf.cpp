@@ -216,7 +216,7 @@ public:
 
     void parameters_changed(const std::vector<std::string> &keys) override {
         if constexpr (dr::is_jit_v<Float>) {
-            if (m_jit && (keys.empty() || std::find(keys.begin(), keys.end(), "data") != keys.end())) {
+            if (m_jit && m_jit->data.size() && (keys.empty() || std::find(keys.begin(), keys.end(), "data") != keys.end())) {
                 const auto &shape = m_jit->data.shape();
                 if (shape.size() != 5 || !std::equal(shape.begin(), shape.end(), m_data_shape))
                     Throw("pbrdf: %s: \"data\" must keep the table's shape [%zu, %zu, %zu, %zu, %zu]", m_filename,

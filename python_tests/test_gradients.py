@@ -97,8 +97,10 @@ def _table_key(params) -> str:
     return key
 
 
-@pytest.mark.parametrize("variant,mode", [(AD + "spectral_polarized", "reverse"), (AD + "spectral_polarized", "forward"),
-                                          (AD + "rgb", "forward"), (AD + "mono_polarized", "reverse")])
+# Forward mode over the whole spectral polarized table makes a kernel that LLVM takes minutes to compile;
+# forward mode is checked in RGB and mono polarized (and in spectral polarized for the light, above).
+@pytest.mark.parametrize("variant,mode", [(AD + "spectral_polarized", "reverse"), (AD + "rgb", "forward"),
+                                          (AD + "mono_polarized", "forward"), (AD + "mono_polarized", "reverse")])
 def test_table_entries_gradients_match_finite_differences(variant, mode, tables):
     """`data` (the table as held) is a differentiable scene parameter: the
     gradient of a render with respect to its entries equals the central

@@ -109,6 +109,8 @@ def test_symbolic_path_within_the_f32_bound_of_the_core(variant, config, tables)
         assert a.shape == b.shape and np.isfinite(a).all() and np.isfinite(b).all(), mode
         err = np.abs(a - b).reshape(-1, a.shape[-1]).max(axis=0)
         bound = np.where(good[mode], 2 * F32_BOUND * cell[mode], 2 * table_max) * cos_o * colour + 1e-7
+        # The exactly degenerate pairs (the last five): both average the same approach directions.
+        bound[-5:] = 1e-4 * table_max * colour
         bound += sensitivity[0 if mode == "radiance" else 5]
         worst = np.argmax(err / bound)
         assert (err <= bound).all(), (mode, float((err / bound).max()), int(worst), int(good[mode][worst]))
