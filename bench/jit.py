@@ -4,6 +4,8 @@ Mitsuba's analytic `pplastic`. LLVM eval throughput (2^20 pairs, warm
 kernels, evaluated inputs, best of 5; `bench/probes/throughput.py`) and
 whole-render time against a diffuse sphere (256², 64 spp, stokes(path) or
 path, warm, and the first render, which compiles; `bench/probes/render.py`).
+The built-in's eval is measured on the low-res table only (it takes minutes
+per call at full resolution).
 
     .venv/bin/python bench/jit.py [--float64-plugin DIR] [--pairs N]
 
@@ -48,6 +50,7 @@ def main():
     ap.add_argument("--pairs", type=int, default=1 << 20)
     ap.add_argument("--res", type=int, default=256)
     ap.add_argument("--spp", type=int, default=64)
+    ap.add_argument("--skip-builtin", action="store_true", help="leave out the built-in (slow in LLVM variants)")
     a = ap.parse_args()
     f64 = pathlib.Path(a.float64_plugin) if (pathlib.Path(a.float64_plugin) / "plugins" / "pbrdf.so").exists() else None
     full = full_resolution_table(ROOT / "bench" / "data" / "spectralon_full.pbsdf")
@@ -66,7 +69,7 @@ def main():
             r = {"f32": with_plugin(None, "throughput", "pbrdf", table, a.pairs, "{}", variant)["eval"]["per_second"]}
             if f64:
                 r["f64"] = with_plugin(f64, "throughput", "pbrdf", table, a.pairs, "{}", variant)["eval"]["per_second"]
-            if "spectral_polarized" in variant:
+            if "spectral_polarized" in variant and name == "low-res" and not a.skip_builtin:
                 r["builtin"] = probe("throughput", "measured_polarized", table, a.pairs, "{}", variant)["eval"]["per_second"]
             results[(variant, name)] = r
             f = {k: f"{v / 1e6:.2f}" for k, v in r.items()}
@@ -78,7 +81,7 @@ def main():
     table = str(LOWRES)
     for variant in VARIANTS:
         bsdfs = [("diffuse", None, {"type": "diffuse"}), ("pplastic", None, {"type": "pplastic"})]
-        if "spectral_polarized" in variant:
+        if "spectral_polarized" in variant and not a.skip_builtin:
             bsdfs.append(("measured_polarized (built-in)", None, {"type": "measured_polarized", "filename": table}))
         bsdfs.append(("pbrdf float32", None, {"type": "pbrdf", "filename": table}))
         if f64:
