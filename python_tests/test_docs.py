@@ -137,7 +137,8 @@ def test_readme_gradient_example_fits_the_table(tmp_path):
     assert "ball.bsdf.data" in example
     r = subprocess.run([str(PYTHON), "-c", example], cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
-    (first, start), (last, end) = [line.split() for line in r.stdout.strip().splitlines()[-2:]]
+    # Mitsuba's log may leave colour codes before a line.
+    (first, start), (last, end) = re.findall(r"^(?:\x1b\[[0-9;]*m)*(\d+) ([-+.e\d]+)$", r.stdout, re.M)[-2:]
     assert (first, last) == ("0", "19") and float(end) < float(start) / 5, r.stdout
 
 
