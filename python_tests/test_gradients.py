@@ -221,3 +221,20 @@ def test_inverse_rendering_recovers_a_perturbed_table(tmp_path):
           f"image error {img_before:.3f} -> {img_after:.3f} (the true table's, i.e. noise: {noise:.3f})")
     assert seen.sum() > 100 and after < before / 2, (before, after)
     assert img_after < img_before / 5, (img_before, img_after)
+
+
+def test_data_is_exposed_where_it_can_be_differentiated_and_keeps_its_shape(tables):
+    """`data` is there in AD variants on the symbolic path, with the table's
+    shape; a tensor of another shape is refused naming the file; half
+    precision and the batch path do not expose it."""
+    import drjit as dr
+
+    require_variant(AD + "rgb")
+    name = str(tables["specular"])
+    params = mi.traverse(mi.load_dict({"type": "pbrdf", "filename": name}))
+    assert params["data"].shape[:3] == (24, 16, 32) and params["data"].shape[3:] == (3, 1)
+    params["data"] = dr.zeros(mi.TensorXf, (2, 2))
+    with pytest.raises(Exception, match="must keep the table's shape"):
+        params.update()
+    for extra in ({"precision": "half"}, {"jit_path": "batch"}):
+        assert "data" not in mi.traverse(mi.load_dict({"type": "pbrdf", "filename": name, **extra})).keys()
