@@ -13,7 +13,8 @@ The pdf is compared the same way. pbrdf normalizes its input directions;
 the built-in uses the float32 vectors as given (|v| = 1 ± 6e-8), which
 matters only in ill-conditioned grazing configurations (wi ≈ −wo
 mirrored, θd → 90°): there pbrdf must match the float64 pdf of the
-normalized directions and the built-in that of the raw ones."""
+normalized directions and the built-in that of the raw ones (the JIT
+variants' float32 kernels within 1e-3 there)."""
 
 import numpy as np
 import pytest
@@ -100,7 +101,9 @@ def test_parity_with_builtin(variant, table, tables, record_property):
             raw = proxy_pdf(wi[:, bad], wo[:, bad], 0.2, normalize_inputs=False)
             print(f"{mode}: pdf differs at {len(bad)} configurations by up to {rel.max():.3g} (relative)")
             assert len(bad) < 1e-2 * n
-            np.testing.assert_allclose(a[1][bad], exact, rtol=1e-5)
+            # The JIT kernels compute in float32: at these ill-conditioned
+            # configurations their pdf is within 1e-3 of the float64 one (measured 6.6e-4).
+            np.testing.assert_allclose(a[1][bad], exact, rtol=1e-5 if variant.startswith("scalar") else 1e-3)
             np.testing.assert_allclose(b[1][bad], raw, rtol=1e-5)
         # sample: the same direction for the same random numbers (up to the
         # float32 rounding of the reference's visible-normal warp, which grows
