@@ -71,13 +71,16 @@ set_property(TARGET pbrdf APPEND PROPERTY BUILD_RPATH "${CARGO_TARGET_DIR}/relea
 # --- Scalar C++ harness for benchmarks and the stress suite (<pkg>/bin)
 add_executable(pbrdf_harness bench/harness.cpp)
 pbrdf_against_wheel(pbrdf_harness)
+# The JIT lookup's gather limit (bench/jit.py)
+add_executable(pbrdf_gathers bench/gathers.cpp)
+pbrdf_against_wheel(pbrdf_gathers)
 
 if(SKBUILD)
   install(TARGETS pbrdf LIBRARY DESTINATION pbrdf_mitsuba/plugins)
   # The same plugin under the built-in's name, for register(replace_builtin=True):
   # Mitsuba loads a plugin by file name, and the loader must see a distinct file.
   install(FILES "$<TARGET_FILE:pbrdf>" DESTINATION pbrdf_mitsuba/replace/plugins RENAME measured_polarized.so)
-  install(TARGETS pbrdf_harness RUNTIME DESTINATION pbrdf_mitsuba/bin)
+  install(TARGETS pbrdf_harness pbrdf_gathers RUNTIME DESTINATION pbrdf_mitsuba/bin)
   install(FILES "${PBRDF_SHARED}" DESTINATION pbrdf_mitsuba/lib)
   install(FILES "${CMAKE_SOURCE_DIR}/include/pbrdf.h" DESTINATION pbrdf_mitsuba/include)
 endif()

@@ -3,9 +3,13 @@ the float64 kernels they replaced, the built-in `measured_polarized` and
 Mitsuba's analytic `pplastic`. LLVM eval throughput (2^20 pairs, warm
 kernels, evaluated inputs, best of 5; `bench/probes/throughput.py`) and
 whole-render time against a diffuse sphere (256², 64 spp, stokes(path) or
-path, warm, and the first render, which compiles; `bench/probes/render.py`).
-The built-in's eval is measured on the low-res table only (it takes minutes
-per call at full resolution).
+path, warm, and the first render, which compiles every kernel: each
+configuration starts with an empty Dr.Jit kernel cache; `bench/probes/render.py`).
+Beside them the gather limit of the table layout (`bench/probes/gathers.py`:
+a kernel doing only the lookup's packet gathers on the same directions) and,
+to show where a render's time goes, the same table cut to one band (8
+gathers per query instead of 40). The built-in's eval is measured on the
+low-res table only (it takes minutes per call at full resolution).
 
     .venv/bin/python bench/jit.py [--float64-plugin DIR] [--pairs N]
 
@@ -21,7 +25,11 @@ import argparse
 import json
 import os
 import pathlib
+import subprocess
 import sys
+import tempfile
+
+import numpy as np
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "bench"))
@@ -31,17 +39,29 @@ LOWRES = ROOT / "scenes" / "data" / "spectralon_lowres.pbsdf"
 VARIANTS = ("llvm_ad_spectral_polarized", "llvm_ad_rgb", "llvm_ad_mono_polarized")
 
 
-def with_plugin(directory, name, *args):
+def with_plugin(directory, name, *args, timeout=3600):
     """A probe run with another build of the plugin first on Mitsuba's path (None: the installed one)."""
     env = os.environ.pop("PBRDF_PLUGIN_DIR", None)
     if directory:
         os.environ["PBRDF_PLUGIN_DIR"] = str(directory)
     try:
-        return probe(name, *args)
+        return probe(name, *args, timeout=timeout)
     finally:
         os.environ.pop("PBRDF_PLUGIN_DIR", None)
         if env:
             os.environ["PBRDF_PLUGIN_DIR"] = env
+
+
+def single_band(path, out):
+    """The table cut to its band nearest 550 nm (a render with 8 gathers per lookup instead of 8 per band)."""
+    from pbrdf_mitsuba import tensor_file
+
+    fields = tensor_file.read(path)
+    k = int(abs(fields["wvls"].astype(float) - 550).argmin())
+    fields["wvls"] = fields["wvls"][k:k + 1]
+    fields["M"] = np.ascontiguousarray(fields["M"][:, :, :, k:k + 1])
+    tensor_file.write(out, fields)
+    return out
 
 
 def main():
@@ -50,32 +70,36 @@ def main():
     ap.add_argument("--pairs", type=int, default=1 << 20)
     ap.add_argument("--res", type=int, default=256)
     ap.add_argument("--spp", type=int, default=64)
+    ap.add_argument("--render-timeout", type=int, default=300, help="seconds for one configuration's three renders")
     ap.add_argument("--skip-builtin", action="store_true", help="leave out the built-in (slow in LLVM variants)")
     a = ap.parse_args()
     f64 = pathlib.Path(a.float64_plugin) if (pathlib.Path(a.float64_plugin) / "plugins" / "pbrdf.so").exists() else None
     full = full_resolution_table(ROOT / "bench" / "data" / "spectralon_full.pbsdf")
+    one_band = single_band(LOWRES, ROOT / "bench" / "data" / "spectralon_lowres_550nm.pbsdf")
     lines = ["## 3d. JIT kernels in float32 (the variant's Float) against the float64 ones they replaced", "",
              f"One run: eval {a.pairs} pairs, warm, best of 5 (M/s); renders {a.res}², {a.spp} spp, stokes(path) or "
              "path, the Spectralon low-res table, warm (first: the render that compiles). float64: the plugin "
              "as built before (its kernels computed angles, frames and sampling in double to mirror the core "
              "bit for bit).", "",
-             "| variant | table | pbrdf float32 | pbrdf float64 | built-in | float32 / float64 | float32 / built-in |",
-             "|---|---|---|---|---|---|---|"]
-    results = {}
+             "| variant | table | pbrdf float32 | pbrdf float64 | built-in | gather limit | float32 / float64 "
+             "| float32 / built-in | float32 / gather limit |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for variant in VARIANTS:
-        for name, table in (("low-res", LOWRES), ("full", full)):
-            if name == "full" and variant != VARIANTS[0]:
+        for name, table in (("low-res", LOWRES), ("full", full), ("low-res, one band (550 nm)", one_band)):
+            if name != "low-res" and variant != VARIANTS[0]:
                 continue
             r = {"f32": with_plugin(None, "throughput", "pbrdf", table, a.pairs, "{}", variant)["eval"]["per_second"]}
-            if f64:
+            if f64 and name != "low-res, one band (550 nm)":
                 r["f64"] = with_plugin(f64, "throughput", "pbrdf", table, a.pairs, "{}", variant)["eval"]["per_second"]
-            if "spectral_polarized" in variant and name == "low-res" and not a.skip_builtin:
-                r["builtin"] = probe("throughput", "measured_polarized", table, a.pairs, "{}", variant)["eval"]["per_second"]
-            results[(variant, name)] = r
+            if "spectral_polarized" in variant:
+                r["limit"] = probe("gathers", table, a.pairs)["per_second"]
+                if name == "low-res" and not a.skip_builtin:
+                    r["builtin"] = probe("throughput", "measured_polarized", table, a.pairs, "{}", variant)["eval"]["per_second"]
             f = {k: f"{v / 1e6:.2f}" for k, v in r.items()}
+            ratio = {k: f"{r['f32'] / v:.2f}×" for k, v in r.items()}
             lines.append(f"| {variant} | {name} | {f['f32']} | {f.get('f64', '–')} | {f.get('builtin', '–')} | "
-                         + (f"{r['f32'] / r['f64']:.2f}× | " if f64 else "– | ")
-                         + (f"{r['f32'] / r['builtin']:.2f}× |" if "builtin" in r else "– |"))
+                         f"{f.get('limit', '–')} | {ratio.get('f64', '–')} | {ratio.get('builtin', '–')} | "
+                         f"{ratio.get('limit', '–')} |")
             print(lines[-1], flush=True)
     lines += ["", "| variant | BSDF | first s | warm s | vs diffuse |", "|---|---|---|---|---|"]
     table = str(LOWRES)
@@ -84,11 +108,23 @@ def main():
         if "spectral_polarized" in variant and not a.skip_builtin:
             bsdfs.append(("measured_polarized (built-in)", None, {"type": "measured_polarized", "filename": table}))
         bsdfs.append(("pbrdf float32", None, {"type": "pbrdf", "filename": table}))
+        if "spectral_polarized" in variant:
+            bsdfs.append(("pbrdf float32, one band (550 nm)", None, {"type": "pbrdf", "filename": str(one_band)}))
         if f64:
             bsdfs.append(("pbrdf float64", f64, {"type": "pbrdf", "filename": table}))
         diffuse = None
         for label, plugin, b in bsdfs:
-            r = with_plugin(plugin, "render", variant, json.dumps(b), a.res, a.spp)
+            try:
+                # An empty kernel cache: the first render compiles every kernel it runs.
+                with tempfile.TemporaryDirectory() as cache:
+                    os.environ["DRJIT_CACHE_DIR"] = cache
+                    r = with_plugin(plugin, "render", variant, json.dumps(b), a.res, a.spp, timeout=a.render_timeout)
+            except subprocess.TimeoutExpired:
+                lines.append(f"| {variant} | {label} | > {a.render_timeout} (three renders did not finish) | – | – |")
+                print(lines[-1], flush=True)
+                continue
+            finally:
+                os.environ.pop("DRJIT_CACHE_DIR", None)
             diffuse = diffuse or r["warm"]
             lines.append(f"| {variant} | {label} | {r['first']:.2f} | {r['warm']:.2f} | {r['warm'] / diffuse:.2f}× |")
             print(lines[-1], flush=True)

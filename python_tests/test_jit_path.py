@@ -60,7 +60,7 @@ def _evaluate(bsdf, wi, wo, wl, s1, s2, symbolic):
 
 # PBRDF_JIT_VARIANTS overrides the list (scripts/device_check.sh runs the CUDA variants on a GPU).
 JIT_VARIANTS = os.environ.get("PBRDF_JIT_VARIANTS", "llvm_ad_spectral_polarized,llvm_ad_rgb,llvm_ad_mono_polarized,"
-                              "llvm_ad_spectral").split(",")
+                              "llvm_ad_spectral,llvm_ad_mono").split(",")
 
 
 F32_BOUND = 1e-5  # the float32 lookup's error, relative to the largest node of its cell (test_stress.py)

@@ -8,8 +8,8 @@
 //! 1 − cos θh = (k/Nh)⁴, i.e. sin(θh/2) ∝ k², the KAIST grid's spacing), so a
 //! lobe of roughness 0.02 spans a dozen of them; φh bins are uniform. Within
 //! a cell the density is constant over h's solid angle. Bins and slices are
-//! found from 1 − cos θ = sin²θ/(1 + cos θ) and square roots, with one atan2
-//! (φh) per query.
+//! found from 1 − cos θ = sin²θ/(1 + cos θ) and square roots; the φh bin by
+//! comparing h with the bin edges' directions (no atan2, no normalization).
 //!
 //! Each of `N_THETA_I` slices (centres uniform in √(1 − cos θi), which is
 //! nearly uniform in θi) holds a piecewise-
@@ -30,8 +30,9 @@
 //!
 //! Sampling compares the f32 CDFs with the f32 random numbers, and the
 //! densities are those of the f32 CDFs: pdf and sampling agree (to the
-//! 2·10⁻⁶ of `MARGIN`), and so do the core and the JIT mirror (`cpp_plugin/jit_lookup.h`, held to
-//! this code by `python_tests/test_jit_path.py`: change both).
+//! 2·10⁻⁶ of `MARGIN`). The JIT mirror (`cpp_plugin/jit_lookup.h`) samples
+//! the same distributions in float32, held to this code within its rounding
+//! by `python_tests/test_jit_path.py`: change both.
 
 use crate::error::Result;
 use crate::grid::Axis;
@@ -41,6 +42,7 @@ use crate::table::Table;
 use glam::DVec3;
 use rayon::prelude::*;
 use std::f64::consts::{FRAC_1_PI, PI};
+use std::sync::LazyLock;
 
 /// θi slices (centres at √(1 − cos θi) = (s + ½)/N).
 pub const N_THETA_I: usize = 32;
@@ -115,9 +117,53 @@ fn search(cdf: &[f32], u: f32) -> usize {
     base
 }
 
-/// How far inside its cell a sample stays (a fraction of the cell): the
-/// cell of the direction it gives is then the same whatever the rounding of
-/// the implementation (the core's, the JIT mirror's), so the pdf is too.
+/// (cos, sin) of the φh bin edges inside (0, π): m·2π/N_PHI, m = 1 … N_PHI/2 − 1,
+/// from angles ≤ π/4 by symmetry, so that the edge at π/2 is exactly (0, 1).
+static PHI_EDGES: LazyLock<[(f64, f64); N_PHI / 2 - 1]> = LazyLock::new(|| {
+    let step = 2.0 * PI / N_PHI as f64;
+    let quarter = N_PHI / 4;
+    let first = |m: usize| match m {
+        m if 2 * m <= quarter => ((m as f64 * step).cos(), (m as f64 * step).sin()),
+        m => (((quarter - m) as f64 * step).sin(), ((quarter - m) as f64 * step).cos()),
+    };
+    std::array::from_fn(|i| match i + 1 {
+        m if m <= quarter => first(m),
+        m => {
+            let (c, s) = first(N_PHI / 2 - m);
+            (-c, s)
+        }
+    })
+});
+
+/// The φh bin of the direction (x, y) at any positive scale:
+/// ⌊(atan2(y, x) + π)·N_PHI/2π⌋ (the last bin for φ = π), without the
+/// atan2. The angle θ of (x, |y|) in [0, π] passes an edge at β where the
+/// cross product of the edge's direction with (x, |y|), |v|·sin(θ − β), is
+/// ≥ 0. For y > 0 the bin is N/2 + #{β ≤ θ}; for y < 0 (φ = −θ) it is
+/// N/2 − 1 − #{β < θ}. Signed zeros count as +0, as in the JIT mirror.
+#[inline]
+fn phi_bin(x: f64, y: f64) -> usize {
+    let half = N_PHI / 2;
+    if y == 0.0 {
+        return if x < 0.0 { N_PHI - 1 } else { half };
+    }
+    let (ay, up) = (y.abs(), y > 0.0);
+    let passed = PHI_EDGES
+        .iter()
+        .filter(|&&(c, s)| {
+            let d = c * ay - s * x;
+            d > 0.0 || (up && d == 0.0)
+        })
+        .count();
+    if up {
+        half + passed
+    } else {
+        half - 1 - passed
+    }
+}
+
+/// How far inside its cell a sample stays (a fraction of the cell), far
+/// beyond the rounding of the direction it gives: `pdf` finds that cell.
 pub const MARGIN: f64 = 1e-6;
 
 /// Where `u` falls in the bin `k` of `cdf`, in [MARGIN, 1 − MARGIN].
@@ -365,13 +411,10 @@ impl Tabulated {
     #[inline]
     fn bin(wi: DVec3, h: DVec3) -> (usize, usize) {
         let k = (vers_of(h).sqrt().sqrt() * N_THETA_H as f64).floor() as usize;
-        let (c, s) = azimuth(wi);
-        // Signed zeros made +0: atan2 then agrees on every implementation
-        // (h = n exactly, or wo in wi's plane of incidence).
-        let plus = |x: f64| if x == 0.0 { 0.0 } else { x };
-        let phi = plus(h.y * c - h.x * s).atan2(plus(h.x * c + h.y * s));
-        let j = ((phi + PI) * (N_PHI as f64 / (2.0 * PI))).floor() as usize;
-        (k.min(N_THETA_H - 1), j.min(N_PHI - 1))
+        // h's components along wi's azimuth and across it, scaled by
+        // |wi.xy|: the bin needs only their angle, so wi's azimuth is not normalized.
+        let (c, s) = if wi.x == 0.0 && wi.y == 0.0 { (1.0, 0.0) } else { (wi.x, wi.y) };
+        (k.min(N_THETA_H - 1), phi_bin(h.x * c + h.y * s, h.y * c - h.x * s))
     }
 
     /// Density (solid angle) of `sample` choosing `wo` given unit `wi`
@@ -545,7 +588,26 @@ mod tests {
         assert_eq!([0.0f32, 0.1, 0.25, 0.3, 0.5, 0.99].map(|u| search(&c, u)), [0, 0, 2, 2, 3, 3]);
     }
 
+    #[test]
+    fn phi_bin_of_the_axes_and_signed_zeros_is_atan2s() {
+        let atan2_bin = |x: f64, y: f64| (((y.atan2(x) + PI) * (N_PHI as f64 / (2.0 * PI))).floor() as usize).min(N_PHI - 1);
+        for (x, y) in [(1.0, 0.0), (1.0, -0.0), (-1.0, 0.0), (-1.0, -0.0), (0.0, 0.0), (-0.0, 0.0), (0.0, 1.0), (0.0, -1.0)] {
+            let plus = |v: f64| if v == 0.0 { 0.0 } else { v };
+            assert_eq!(phi_bin(x, y), atan2_bin(plus(x), plus(y)), "({x}, {y})");
+        }
+    }
+
     proptest! {
+        /// The φh bin without atan2 is atan2's bin away from the edges
+        /// (within 1e-12 rad of one either is right), at any scale.
+        #[test]
+        fn phi_bin_is_atan2s_bin(phi in -PI..PI, scale in -300.0f64..300.0) {
+            let pos = (phi + PI) * (N_PHI as f64 / (2.0 * PI));
+            prop_assume!((pos - pos.round()).abs() > 1e-12 * N_PHI as f64);
+            let r = 10f64.powf(scale);
+            prop_assert_eq!(phi_bin(r * phi.cos(), r * phi.sin()), (pos.floor() as usize).min(N_PHI - 1));
+        }
+
         /// Every sample above the horizon has a positive pdf, the one `pdf`
         /// gives at its direction.
         #[test]
