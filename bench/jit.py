@@ -53,7 +53,7 @@ def with_plugin(directory, name, *args, timeout=3600):
 
 
 def single_band(path, out):
-    """The table cut to its band nearest 550 nm (a render with 8 gathers per lookup instead of 8 per band)."""
+    """The table cut to its band nearest 550 nm: 8 packet gathers per lookup instead of 8 per band."""
     from pbrdf_mitsuba import tensor_file
 
     fields = tensor_file.read(path)
@@ -78,9 +78,12 @@ def main():
     one_band = single_band(LOWRES, ROOT / "bench" / "data" / "spectralon_lowres_550nm.pbsdf")
     lines = ["## 3d. JIT kernels in float32 (the variant's Float) against the float64 ones they replaced", "",
              f"One run: eval {a.pairs} pairs, warm, best of 5 (M/s); renders {a.res}², {a.spp} spp, stokes(path) or "
-             "path, the Spectralon low-res table, warm (first: the render that compiles). float64: the plugin "
-             "as built before (its kernels computed angles, frames and sampling in double to mirror the core "
-             "bit for bit).", "",
+             "path, the Spectralon low-res table, warm (first: the render that compiles, from an empty kernel "
+             "cache). float64: the plugin as built before (its kernels computed angles, frames and sampling in "
+             "double to mirror the core bit for bit). Gather limit: `bench/gathers.cpp`, a kernel doing only the "
+             "lookup's packet gathers (every band at the cell's 8 corners, 16 floats each) on the same directions, "
+             "with as many threads. One band: the table cut to its 550 nm band (8 gathers per query instead of 40).",
+             "",
              "| variant | table | pbrdf float32 | pbrdf float64 | built-in | gather limit | float32 / float64 "
              "| float32 / built-in | float32 / gather limit |",
              "|---|---|---|---|---|---|---|---|---|"]

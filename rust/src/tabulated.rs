@@ -140,7 +140,8 @@ static PHI_EDGES: LazyLock<[(f64, f64); N_PHI / 2 - 1]> = LazyLock::new(|| {
 /// atan2. The angle θ of (x, |y|) in [0, π] passes an edge at β where the
 /// cross product of the edge's direction with (x, |y|), |v|·sin(θ − β), is
 /// ≥ 0. For y > 0 the bin is N/2 + #{β ≤ θ}; for y < 0 (φ = −θ) it is
-/// N/2 − 1 − #{β < θ}. Signed zeros count as +0, as in the JIT mirror.
+/// N/2 − 1 − #{β < θ}. Signed zeros count as +0 (atan2 of +0: y = ±0
+/// with x < 0 is φ = π, the last bin).
 #[inline]
 fn phi_bin(x: f64, y: f64) -> usize {
     let half = N_PHI / 2;
