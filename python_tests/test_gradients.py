@@ -3,7 +3,8 @@
 and calls) against central finite differences with the same samples, with
 `pplastic` held to the same check as the anchor (it shows the check itself
 is sound). The light's position moves only the shading, never a visible
-edge, so the image is smooth in it and no edge term is missing."""
+edge, and the sphere is moved under a camera that sees only its interior:
+the image is smooth in both, so no edge term is missing."""
 
 import os
 
@@ -16,12 +17,12 @@ H = 0.02  # the light's displacement for the finite difference (scene units)
 SPP = 8
 
 
-def scene_dict(bsdf: dict, polarized: bool) -> dict:
+def scene_dict(bsdf: dict, polarized: bool, fov: float = 30) -> dict:
     inner = {"type": "direct", "emitter_samples": 1, "bsdf_samples": 0}
     return {
         "type": "scene",
         "integrator": {"type": "stokes", "integrator": inner} if polarized else inner,
-        "sensor": {"type": "perspective", "fov": 30,
+        "sensor": {"type": "perspective", "fov": fov,
                    "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0, 4], target=[0, 0, 0], up=[0, 1, 0]),
                    "film": {"type": "hdrfilm", "width": 16, "height": 16, "pixel_format": "rgb"},
                    "sampler": {"type": "independent", "sample_count": 8}},
@@ -30,22 +31,27 @@ def scene_dict(bsdf: dict, polarized: bool) -> dict:
     }
 
 
-def light_gradient(scene, modes) -> tuple[dict, float]:
-    """d(image intensity)/d(light x) in each of ``modes`` ("forward",
-    "reverse"), and the central difference. Mitsuba renders the gradient
-    pass with ``seed_grad``, so the difference uses that seed: the same
-    samples, hence the same estimator differentiated."""
+def light_gradient(scene, modes, key: str = "light.position") -> tuple[dict, float]:
+    """d(image intensity)/d(x) in each of ``modes`` ("forward", "reverse"),
+    and the central difference, where x moves the light (or, with ``key``
+    "ball.to_world", the sphere) along x. Mitsuba renders the gradient pass
+    with ``seed_grad``, so the difference uses that seed: the same samples,
+    hence the same estimator differentiated."""
     import drjit as dr
 
     params = mi.traverse(scene)
-    key = "light.position"
-    p0 = mi.Point3f(params[key])
+    p0 = type(params[key])(params[key])
+
+    def moved(x):
+        if key.endswith("to_world"):
+            return mi.Transform4f().translate(mi.Vector3f(x, 0, 0)) @ p0
+        return p0 + mi.Vector3f(x, 0, 0)
 
     def total(img):  # the intensity (R, G, B or Y: the first channels)
         return dr.sum(img[..., :3].array if img.shape[2] >= 3 else img.array)
 
     def render_at(x):
-        params[key] = p0 + mi.Vector3f(x, 0, 0)
+        params[key] = moved(x)
         params.update()
         return total(mi.render(scene, params, seed=7, seed_grad=8, spp=SPP, spp_grad=SPP))
 
@@ -62,7 +68,7 @@ def light_gradient(scene, modes) -> tuple[dict, float]:
             ad[mode] = float(dr.grad(x)[0])
     vals = []
     for s in (+1, -1):
-        params[key] = p0 + mi.Vector3f(s * H, 0, 0)
+        params[key] = moved(s * H)
         params.update()
         with dr.suspend_grad():
             vals.append(float(total(mi.render(scene, params, seed=8, spp=SPP))[0]))
@@ -90,6 +96,20 @@ def test_light_gradients_match_finite_differences(variant, material, modes, tabl
     assert abs(fd) > 0, "the light's position must change the image"
     for mode, g in ad.items():
         assert g == pytest.approx(fd, rel=0.03), f"{material}: {mode} mode {g:.5g}, finite difference {fd:.5g}"
+
+
+@pytest.mark.parametrize("variant,material", [(AD + "spectral_polarized", "pbrdf"), (AD + "rgb", "pbrdf"),
+                                              (AD + "spectral_polarized", "pplastic")])
+def test_geometry_gradients_match_finite_differences(variant, material, tables):
+    """d(image)/d(sphere position), reverse mode: moving the sphere turns
+    its normals, so both directions of every lookup change (the measured
+    Spectralon table). The camera sees only the sphere's interior (fov 8°),
+    so no silhouette edge moves and no edge term is missing."""
+    require_variant(variant)
+    bsdf = {"pplastic": {"type": "pplastic"}, "pbrdf": {"type": "pbrdf", "filename": str(tables["spectralon"])}}[material]
+    ad, fd = light_gradient(mi.load_dict(scene_dict(bsdf, "polarized" in variant, fov=8)), ("reverse",), "ball.to_world")
+    assert abs(fd) > 0, "the sphere's position must change the image"
+    assert ad["reverse"] == pytest.approx(fd, rel=0.03), f"{material}: reverse {ad['reverse']:.5g}, difference {fd:.5g}"
 
 
 def _table_key(params) -> str:
