@@ -7,7 +7,8 @@
 //
 //   pbrdf_gathers INPUT THREADS
 //       THREADS: Dr.Jit's LLVM thread count (a Mitsuba process's, so that the
-//       limit is measured with as many cores as the lookup). INPUT: uint64 n, uint64 bands, uint64 size, float32 data[size],
+//       limit is measured with as many cores as the lookup).
+//       INPUT: uint64 n, uint64 bands, uint64 size, float32 data[size],
 //       uint32 node[8][n] (the corners' node indices), float32 weight[8][n].
 //       Prints {"per_second": lanes/s (warm, best of 5), "first_call_s",
 //       "gathers": packets per lane, "threads"}.

@@ -380,9 +380,13 @@ private:
         Vector3f da = dr::detach(a), db = dr::detach(b);
         Wavelength dwl = dr::detach(wl);
         Float dtable = dr::detach(table);
-        // The state in non-AD types: a plain loop, which AD never enters.
+        // The state in non-AD types: the loop carries no derivative.
         using DMats = dr::detached_t<Mats>;
         using DUInt32 = dr::detached_t<UInt32>;
+        // Symbolic even where the caller turned symbolic loops off (Mitsuba's
+        // C++ integrators do in their gradient passes): inside a symbolic
+        // call Dr.Jit would force it anyway, and log that at every render.
+        dr::scoped_set_flag symbolic(JitFlag::SymbolicLoops, true);
         auto [j, acc] = dr::while_loop(
             dr::make_tuple(DUInt32(0), dr::zeros<DMats>()),
             [&](DUInt32 &j, DMats &) { return dr::detach<false>(degenerate) && j < k; },

@@ -87,7 +87,11 @@ CASES = [(AD + "spectral_polarized", "pbrdf", BOTH), (AD + "rgb", "pbrdf", ("rev
 
 
 @pytest.mark.parametrize("variant,material,modes", CASES)
-def test_light_gradients_match_finite_differences(variant, material, modes, tables):
+def test_light_gradients_match_finite_differences(variant, material, modes, tables, capfd):
+    """…and the gradient pass logs nothing about the degenerate mean's loop:
+    Mitsuba's C++ integrators turn symbolic loops off there, and Dr.Jit logs
+    an `ad_loop` line at every render for a loop it must then force back to
+    symbolic mode inside a symbolic call."""
     require_variant(variant)
     bsdf = {"pplastic": {"type": "pplastic"},
             "pbrdf": {"type": "pbrdf", "filename": str(tables["specular"])},
@@ -96,6 +100,8 @@ def test_light_gradients_match_finite_differences(variant, material, modes, tabl
     assert abs(fd) > 0, "the light's position must change the image"
     for mode, g in ad.items():
         assert g == pytest.approx(fd, rel=0.03), f"{material}: {mode} mode {g:.5g}, finite difference {fd:.5g}"
+    log = "".join(capfd.readouterr())
+    assert "ad_loop" not in log, log[-2000:]
 
 
 @pytest.mark.parametrize("variant,material", [(AD + "spectral_polarized", "pbrdf"), (AD + "rgb", "pbrdf"),

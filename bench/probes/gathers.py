@@ -15,7 +15,7 @@ from pbrdf_mitsuba import tensor_file
 table, n = sys.argv[1], int(sys.argv[2])
 m = tensor_file.read(table)['M'].astype(np.float32)  # [φd, θd, θh, bands, 4, 4]
 shape = m.shape[:4]
-grids = tensor_file.kaist_grids(*shape[:3])
+grids = tensor_file.kaist_grids(*shape[:3])  # the bench's tables are on KAIST grids
 rng = np.random.default_rng(0)  # the same directions as throughput.py
 def hemi():
     v = rng.normal(size=(3, n)); v[2] = np.abs(v[2]); return v / np.linalg.norm(v, axis=0)
