@@ -295,6 +295,26 @@ def at_equal_time(c, ref_c, key):
     return np.exp(np.interp(grid, lt, lr) - np.interp(grid, rt, rr))
 
 
+def reference_render(scene, table, params, res, spp, out):
+    """A pbrdf render of ``scene`` with ``table`` at ``spp`` (tabulated sampling), cached in ``out``."""
+    if not out.exists():
+        probe("convergence", scene, "pbrdf", table, "tabulated", res, spp, 1, out, json.dumps(params))
+    return np.load(out)[0]
+
+
+def convergence_curve(scene, bsdf, table, sampling, params, res, spps, repeats, ref):
+    """Mean render time and RMSE of s0 and s1..s3 against ``ref`` at each of
+    ``spps`` (the squared error averaged over ``repeats`` renders)."""
+    tmp = DATA / "conv.npy"
+    r = probe("convergence", scene, bsdf, table, sampling, res, ",".join(map(str, spps)), repeats, tmp,
+              json.dumps(params))
+    imgs = np.load(tmp).reshape((len(spps), repeats) + ref.shape)
+    times = np.array(r["times"]).reshape(len(spps), repeats).mean(1)
+    mse = ((imgs - ref) ** 2).mean(axis=1)  # over the renders, per pixel
+    return {"time": times.tolist(), "s0": np.sqrt(mse[..., :3].mean(axis=(1, 2, 3))).tolist(),
+            "s123": np.sqrt(mse[..., 3:].mean(axis=(1, 2, 3))).tolist(), "warmup": float(np.mean(r["warmup"]))}
+
+
 def convergence_section(t, lines, quick, plots):
     res, repeats = (48, 2) if quick else (64, 4)
     spps = [1, 4, 16, 64, 256]
@@ -315,25 +335,16 @@ def convergence_section(t, lines, quick, plots):
         for name in ("low-res", "rough", "sharp", "layered"):
             stamp = int(t[name].stat().st_mtime)
             tag = scene_name.replace(" ", "_")
-            out = DATA / f"ref_{name}_{tag}_{res}_{ref_spp}_{stamp}.npy"
-            if not out.exists():
-                probe("convergence", scene, "pbrdf", t[name], "tabulated", res, ref_spp, 1, out, json.dumps(params))
-            ref = np.load(out)[0]
+            ref = reference_render(scene, t[name], params, res, ref_spp,
+                                   DATA / f"ref_{name}_{tag}_{res}_{ref_spp}_{stamp}.npy")
             c = curves.setdefault(scene_name, {}).setdefault(name, {})
             runs = [(f"built-in, alpha_sample {a}", "measured_polarized", str(a)) for a in SWEEP]
             runs += [("pbrdf, alpha_sample 0.1", "pbrdf", "0.1"), ("pbrdf, alpha_sample auto", "pbrdf", "auto"),
                      ("pbrdf, tabulated", "pbrdf", "tabulated")]
             for label, bsdf, sampling in runs:
-                tmp = DATA / "conv.npy"
-                r = probe("convergence", scene, bsdf, t[name], sampling, res, ",".join(map(str, spps)), repeats, tmp,
-                          json.dumps(params))
-                imgs = np.load(tmp).reshape((len(spps), repeats) + ref.shape)
-                times = np.array(r["times"]).reshape(len(spps), repeats).mean(1)
-                mse = ((imgs - ref) ** 2).mean(axis=1)  # over the renders, per pixel
-                c[label] = {"time": times.tolist(), "s0": np.sqrt(mse[..., :3].mean(axis=(1, 2, 3))).tolist(),
-                            "s123": np.sqrt(mse[..., 3:].mean(axis=(1, 2, 3))).tolist(),
-                            "warmup": float(np.mean(r["warmup"]))}
-                print(scene_name, name, label, [f"{a:.2f}s:{b:.4f}" for a, b in zip(times, c[label]["s0"])], flush=True)
+                c[label] = convergence_curve(scene, bsdf, t[name], sampling, params, res, spps, repeats, ref)
+                print(scene_name, name, label, [f"{a:.2f}s:{b:.4f}" for a, b in zip(c[label]["time"], c[label]["s0"])],
+                      flush=True)
 
     lines += ["| scene | material | sampling | vs built-in default: s0 | s1..s3 | vs built-in tuned: s0 | s1..s3 |",
               "|---|---|---|---|---|---|---|"]

@@ -24,7 +24,8 @@ import numpy as np
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "bench"))
-from run import CONV_SCENES, DATA, NAMES, at_equal_time, probe, replace_section, tables  # noqa: E402
+from run import (CONV_SCENES, DATA, NAMES, at_equal_time, convergence_curve, reference_render,  # noqa: E402
+                 replace_section, tables)
 
 SPPS, REPEATS, RES, REF_SPP = [4, 16, 64, 256], 3, 64, 4096
 WORKBENCH = {"gold": ("roughconductor", {"material": "Au", "alpha": 0.05},
@@ -62,20 +63,10 @@ def main():
     for scene_name, params in CONV_SCENES.items():
         for name in ("low-res", "rough", "sharp", "layered", "gold", "plastic"):
             tag = scene_name.replace(" ", "_")
-            ref_path = DATA / f"ref6c_{name}_{tag}_{RES}_{REF_SPP}_{int(t[name].stat().st_mtime)}.npy"
-            if not ref_path.exists():
-                probe("convergence", scene, "pbrdf", t[name], "tabulated", RES, REF_SPP, 1, ref_path, json.dumps(params))
-            ref = np.load(ref_path)[0]
-            c = {}
-            for label, sampling in SAMPLERS.items():
-                tmp = DATA / "conv6c.npy"
-                r = probe("convergence", scene, "pbrdf", t[name], sampling, RES, ",".join(map(str, SPPS)), REPEATS, tmp,
-                          json.dumps(params))
-                imgs = np.load(tmp).reshape((len(SPPS), REPEATS) + ref.shape)
-                times = np.array(r["times"]).reshape(len(SPPS), REPEATS).mean(1)
-                mse = ((imgs - ref) ** 2).mean(axis=1)
-                c[label] = {"time": times.tolist(), "s0": np.sqrt(mse[..., :3].mean(axis=(1, 2, 3))).tolist(),
-                            "s123": np.sqrt(mse[..., 3:].mean(axis=(1, 2, 3))).tolist()}
+            stamp = int(t[name].stat().st_mtime)
+            ref = reference_render(scene, t[name], params, RES, REF_SPP, DATA / f"ref6c_{name}_{tag}_{RES}_{REF_SPP}_{stamp}.npy")
+            c = {label: convergence_curve(scene, "pbrdf", t[name], sampling, params, RES, SPPS, REPEATS, ref)
+                 for label, sampling in SAMPLERS.items()}
             ratio = {k: at_equal_time(c["tabulated"], c["proxy"], k) for k in ("s0", "s123")}
             per_spp = np.sum(c["tabulated"]["time"]) / np.sum(c["proxy"]["time"])
             results[(scene_name, name)] = {k: float(np.median(v)) for k, v in ratio.items()}

@@ -60,14 +60,19 @@ class Table:
             self.grids = [f[k].astype(np.float64).ravel() for k in ("phi_d", "theta_d", "theta_h")]
         self.grids.append(f["wvls"].astype(np.float64))
 
-    def interpolate(self, coords):
-        """Multilinear interpolation with clamping; coords: 4 arrays (φd, θd, θh, λ)."""
+    def locate(self, coords):
+        """Per axis of ``coords`` (φd, θd, θh[, λ]): the cell's lower node and
+        the clamped weight of its upper one."""
         idx, wts = [], []
         for g, x in zip(self.grids, coords):
             i = np.clip(np.searchsorted(g, x, side="left") - 1, 0, len(g) - 2)
-            t = np.clip((x - g[i]) / (g[i + 1] - g[i]), 0, 1)
             idx.append(i)
-            wts.append(t)
+            wts.append(np.clip((x - g[i]) / (g[i + 1] - g[i]), 0, 1))
+        return idx, wts
+
+    def interpolate(self, coords):
+        """Multilinear interpolation with clamping; coords: 4 arrays (φd, θd, θh, λ)."""
+        idx, wts = self.locate(coords)
         out = 0
         for corner in range(16):
             bits = [(corner >> k) & 1 for k in range(4)]
@@ -94,12 +99,15 @@ class Table:
         phi_d = np.arctan2(dot(bb, ip), dot(t, ip))
         return phi_d, theta_d, theta_h
 
+    def cell(self, wi, wo):
+        """The (φd, θd, θh) cell of each radiance-mode query (`locate`)."""
+        phi = np.mod(np.arctan2(wi[1], wi[0]), 2 * np.pi)
+        return self.locate(self.coords(rotate_z(wo, -phi), rotate_z(wi, -phi)))
+
     def cell_nodes(self, wi, wo):
         """The table's nodes (all bands) at the 8 corners of the cell of each
         radiance-mode query: (n, 8·bands, 4, 4)."""
-        phi = np.mod(np.arctan2(wi[1], wi[0]), 2 * np.pi)
-        coords = self.coords(rotate_z(wo, -phi), rotate_z(wi, -phi))
-        idx = [np.clip(np.searchsorted(g, x, side="left") - 1, 0, len(g) - 2) for g, x in zip(self.grids, coords)]
+        idx, _ = self.cell(wi, wo)
         nodes = [self.m[idx[0] + (c >> 2 & 1), idx[1] + (c >> 1 & 1), idx[2] + (c & 1)] for c in range(8)]
         return np.concatenate(nodes, axis=1)
 

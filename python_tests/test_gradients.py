@@ -31,7 +31,7 @@ def scene_dict(bsdf: dict, polarized: bool, fov: float = 30) -> dict:
     }
 
 
-def light_gradient(scene, modes, key: str = "light.position") -> tuple[dict, float]:
+def position_gradient(scene, modes, key: str = "light.position") -> tuple[dict, float]:
     """d(image intensity)/d(x) in each of ``modes`` ("forward", "reverse"),
     and the central difference, where x moves the light (or, with ``key``
     "ball.to_world", the sphere) along x. Mitsuba renders the gradient pass
@@ -96,7 +96,7 @@ def test_light_gradients_match_finite_differences(variant, material, modes, tabl
     bsdf = {"pplastic": {"type": "pplastic"},
             "pbrdf": {"type": "pbrdf", "filename": str(tables["specular"])},
             "pbrdf tabulated": {"type": "pbrdf", "filename": str(tables["specular"]), "sampling": "tabulated"}}[material]
-    ad, fd = light_gradient(mi.load_dict(scene_dict(bsdf, "polarized" in variant)), modes)
+    ad, fd = position_gradient(mi.load_dict(scene_dict(bsdf, "polarized" in variant)), modes)
     assert abs(fd) > 0, "the light's position must change the image"
     for mode, g in ad.items():
         assert g == pytest.approx(fd, rel=0.03), f"{material}: {mode} mode {g:.5g}, finite difference {fd:.5g}"
@@ -113,7 +113,7 @@ def test_geometry_gradients_match_finite_differences(variant, material, tables):
     so no silhouette edge moves and no edge term is missing."""
     require_variant(variant)
     bsdf = {"pplastic": {"type": "pplastic"}, "pbrdf": {"type": "pbrdf", "filename": str(tables["spectralon"])}}[material]
-    ad, fd = light_gradient(mi.load_dict(scene_dict(bsdf, "polarized" in variant, fov=8)), ("reverse",), "ball.to_world")
+    ad, fd = position_gradient(mi.load_dict(scene_dict(bsdf, "polarized" in variant, fov=8)), ("reverse",), "ball.to_world")
     assert abs(fd) > 0, "the sphere's position must change the image"
     assert ad["reverse"] == pytest.approx(fd, rel=0.03), f"{material}: reverse {ad['reverse']:.5g}, difference {fd:.5g}"
 
