@@ -446,6 +446,7 @@ def child(capture, out, chunk_ids):
     import pbrdf_mitsuba.acquire as A
     from pbrdf_mitsuba import capture as cap
     from pbrdf_mitsuba import rig as R
+    from pbrdf_mitsuba.acquire import backward, photos
 
     R.use_rig_variant()
     rss0 = _rss_mib("VmRSS")
@@ -461,8 +462,9 @@ def child(capture, out, chunk_ids):
                 spent["photos"] += name == "interior"  # once per photograph a chunk uses
         return g
 
-    A.mueller_image, A.interior, A.feasible = (timed("mueller", A.mueller_image), timed("interior", A.interior),
-                                               timed("feasible", A.feasible))
+    # Patched where the chunk's work looks them up.
+    photos.mueller_image, photos.interior, backward.feasible = (
+        timed("mueller", photos.mueller_image), timed("interior", photos.interior), timed("feasible", backward.feasible))
     c = cap.load(capture)
     out = pathlib.Path(out)
     bands = tuple(float(b) for b in c.bands)
@@ -605,12 +607,12 @@ def sphere_scene(table, band, res, spp):
 
 def ball_mask(res):
     """Pixels whose 3 × 3 sub-pixel rays all hit the sphere."""
-    from pbrdf_mitsuba import acquire as A
     from pbrdf_mitsuba import capture as cap
+    from pbrdf_mitsuba import geometry as geo
 
     cam = cap.Camera.look_at(res, res, CAMERA[2], CAMERA[0], CAMERA[1])
-    x = A._sphere_hit(cam.position, cam.pixel_rays(3), BALL[0], BALL[1])
-    return np.isfinite(x[0]).reshape(res, res, 9).all(-1)
+    _, hit = geo.sphere_hit(cam.position, cam.pixel_rays(3), BALL[0], BALL[1])
+    return hit.reshape(res, res, 9).all(-1)
 
 
 def render_errors(a, b, mask):
@@ -655,10 +657,10 @@ def renders(cfg, caps, out):
 # ----------------------------------------------------------------- 6. Fig. 6
 
 def fig6(cfg, work, caps, out):
-    from pbrdf_mitsuba import acquire as A
     from pbrdf_mitsuba import capture as cap
     from pbrdf_mitsuba import rig as R
     from pbrdf_mitsuba import visualize as vz
+    from pbrdf_mitsuba.acquire import photos
 
     out["fig6"] = {}
     for name, suffix in (("gold", ""), ("spectralon", "_spectralon")):
@@ -668,8 +670,8 @@ def fig6(cfg, work, caps, out):
         k = cfg[name]
         path, t = write_capture(work / f"{name}_rerender", c["filled"], [alpha], [band], k["res"], k["spp"], seed=11)
         shots = [cap.load(c["capture"]), cap.load(path)]
-        s = [A.mueller_image(x, lid, band)[0][..., :, 0] for x in shots]
-        mask = A.interior(shots[0], shots[0].lights[lid], shots[0].sphere_center)
+        s = [photos.mueller_image(x, lid, band)[0][..., :, 0] for x in shots]
+        mask = photos.interior(shots[0], shots[0].lights[lid], shots[0].sphere_center)
         bright = mask & (s[0][..., 0] >= 0.1 * s[0][..., 0][mask].max())
         # Noiseless: what T and T′ predict per pixel (rig.record: the core's lookup over 3 × 3 sub-pixel points).
         rec = [R.record(R.Rig(str(tab), res=k["res"], band=band), alpha)["mueller"][..., :, 0]

@@ -35,7 +35,7 @@
  * array calls (`rig`, `workbench`), what the Python tools use. Bumped on
  * their incompatible changes, independently of `PBRDF_ABI_VERSION`.
  */
-#define PBRDF_TOOLS_ABI_VERSION 1
+#define PBRDF_TOOLS_ABI_VERSION 2
 
 /**
  * Below this squared length a cross product or difference is treated as
@@ -509,6 +509,22 @@ typedef struct {
 } PbrdfFillShape;
 
 /**
+ * A band's progress while `pbrdf_table_fill` runs, written by the core
+ * after every sweep (as relaxed atomic stores) for a caller that watches
+ * from another thread.
+ */
+typedef struct {
+  /**
+   * Gauss–Seidel sweeps done.
+   */
+  uint64_t sweeps;
+  /**
+   * The last sweep's largest update, relative to the band's largest |M00|.
+   */
+  double last_update;
+} PbrdfFillProgress;
+
+/**
  * What `pbrdf_table_fill` did.
  */
 typedef struct {
@@ -902,15 +918,19 @@ PbrdfResult pbrdf_mueller_repair(const float *m,
  * Gauss–Seidel sweeps per band and Mueller entry (never mixing them)
  * until the largest update is below `tol` (relative to the band's largest
  * |M00|) or `max_sweeps` sweeps have run. Bands run in parallel.
+ * `progress` is null or holds one `PbrdfFillProgress` per band, which the
+ * core updates during the call.
  *
  * # Safety
  * `values` must hold the product of `shape.nodes` times `shape.entries`
- * floats; `shape` and `report` must be valid.
+ * floats; `shape` and `report` must be valid; `progress`, where not null,
+ * must hold `shape.nodes[3]` entries that stay valid during the call.
  */
 PbrdfResult pbrdf_table_fill(float *values,
                              const PbrdfFillShape *shape,
                              double tol,
                              size_t max_sweeps,
+                             PbrdfFillProgress *progress,
                              PbrdfFillReport *report);
 
 #ifdef __cplusplus

@@ -471,8 +471,9 @@ def test_a_capture_written_from_the_page_acquires_the_table(which, gold, tmp_pat
 def test_the_pages_example_is_a_valid_capture(tmp_path):
     """The page's minimal capture.json loads, its sphere is in view, its sixteen settings have rank 16 and its
     light is at θd = 45°."""
-    from pbrdf_mitsuba import acquire as aq
     from pbrdf_mitsuba import capture
+    from pbrdf_mitsuba import polarimetry as pm
+    from pbrdf_mitsuba.acquire import photos
 
     page = (pathlib.Path(__file__).resolve().parent.parent / "docs" / "CAPTURE.md").read_text()
     text = next(b for b in re.findall(r"```json\n(.*?)```", page, re.S) if "\"pbrdf-capture\"" in b)
@@ -481,10 +482,10 @@ def test_the_pages_example_is_a_valid_capture(tmp_path):
     for im in doc["images"]:  # the photographs themselves: any of the camera's size
         write_exr(tmp_path / im["file"], np.full((doc["camera"]["height"], doc["camera"]["width"]), 0.5))
     c = capture.load(tmp_path)
-    aq.check_in_view(c, c.sphere_center)
+    photos.check_in_view(c, c.sphere_center)
     (ims,) = c.groups().values()
-    assert aq.design(ims, c.retardance[550.0]).rank == 16 and len(ims) == 16
-    assert np.degrees(aq.photo_theta_d(c, c.sphere_center)["L090"]) == pytest.approx(45.0)
+    assert pm.optics_design([im.optics for im in ims], c.retardance[550.0]).rank == 16 and len(ims) == 16
+    assert np.degrees(photos.photo_theta_d(c, c.sphere_center)["L090"]) == pytest.approx(45.0)
 
 
 def small_capture(folder):

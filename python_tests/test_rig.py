@@ -166,7 +166,7 @@ def test_a_rank_deficient_design_is_refused_before_anything_renders(tmp_path):
     """A design that leaves Mueller entries undetermined is an error, not a
     warning: uniform K = 16 (rank 14) in the API; on the command line a
     nearly zero retardance (rank 8), one line and exit status 2."""
-    with pytest.raises(ValueError, match=r"rank 14 of 16: .* leave Mueller entries undetermined"):
+    with pytest.raises(ValueError, match=r"determine only 14 of the 16 Mueller entries \(rank 14 of 16\)"):
         R.physical_design(np.degrees(pm.uniform_angles(16)))
     r = subprocess.run([sys.executable, "-m", "pbrdf_mitsuba.rig", "run", "--material", str(SPECTRALON), "--angles", "60",
                         "--mode", "physical", "--k", "16", "--retardance", "1", "--res", "8", "--spp", "2",

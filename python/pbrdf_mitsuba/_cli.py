@@ -30,7 +30,7 @@ class HelpFormatter(argparse.HelpFormatter):
                 or action.nargs == 0 or not (action.option_strings or action.nargs in ("?", "*"))):
             return text
         shown = lambda v: f"{v:g}" if isinstance(v, float) else str(v)  # noqa: E731
-        value = ",".join(map(shown, d)) if isinstance(d, (list, tuple)) else shown(d)
+        value = ",".join(map(shown, d)) if isinstance(d, (list, tuple)) and not isinstance(d, Shard) else shown(d)
         return f"{text} (default: {value.replace('%', '%%')})"
 
     def _fill_text(self, text, width, indent):
@@ -75,6 +75,24 @@ def positive_int(s: str) -> int:
     return v
 
 
+def grid_shape(s: str) -> tuple[int, int, int]:
+    """``--grid``/``--shape NPHI,NTHETAD,NTHETAH``: node counts of the KAIST grids."""
+    try:
+        v = tuple(int(x) for x in s.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected NPHI,NTHETAD,NTHETAH, got {s!r}") from None
+    if len(v) != 3 or min(v) < 2:
+        raise argparse.ArgumentTypeError(f"expected three node counts ≥ 2 (φd, θd, θh), got {s!r}")
+    return v
+
+
+class Shard(tuple):
+    """An ``I/N`` shard, shown in --help as the option takes it."""
+
+    def __str__(self) -> str:
+        return f"{self[0]}/{self[1]}"
+
+
 def shard(s: str) -> tuple[int, int]:
     """``--shard I/N``: element I of a job array of N."""
     try:
@@ -83,7 +101,7 @@ def shard(s: str) -> tuple[int, int]:
         raise argparse.ArgumentTypeError(f"expected i/n (e.g. 0/8), got {s!r}") from None
     if not (n >= 1 and 0 <= i < n):
         raise argparse.ArgumentTypeError(f"shard {s}: needs 0 ≤ i < n")
-    return i, n
+    return Shard((i, n))
 
 
 def float_list(lo: float, hi: float, what: str):
@@ -120,15 +138,41 @@ def run(prog: str, body) -> int:
         return 2
 
 
+#: Seconds between progress lines when standard error is not a terminal (a log file).
+LOG_INTERVAL = 10.0
+
+
+class StatusLine:
+    """A status line on stderr: rewritten in place on a terminal; where
+    stderr is not one (a log file, a pipe), a line of its own at most every
+    ``LOG_INTERVAL`` seconds, and the final one."""
+
+    def __init__(self):
+        try:
+            self.tty = sys.stderr.isatty()
+        except (AttributeError, ValueError):
+            self.tty = False
+        self.last = -float("inf")
+
+    def show(self, text: str, final: bool = False) -> None:
+        if self.tty:
+            print(f"\r{text}  ", end="\n" if final else "", file=sys.stderr, flush=True)
+        elif final or time.time() - self.last >= LOG_INTERVAL:
+            print(text, file=sys.stderr, flush=True)
+            self.last = time.time()
+
+
 class Progress:
-    """A one-line progress bar on stderr (done/total, elapsed, ETA), shown
-    once the work has run for a second (from the start with ``always``)."""
+    """A progress bar on stderr (done/total, elapsed, ETA), shown once the
+    work has run for a second (from the start with ``always``); a line per
+    ``LOG_INTERVAL`` seconds where stderr is not a terminal."""
 
     def __init__(self, total: int, unit: str, done: int = 0, label: str = "", always: bool = False):
         self.total, self.unit, self.label = total, unit, label
         self.done, self.first, self.t0 = done, done, time.time()
         self.shown = False
         self.always = always
+        self.line = StatusLine()
         self.show()
 
     def step(self, n: int = 1):
@@ -142,34 +186,36 @@ class Progress:
         self.shown = True
         ran = self.done - self.first
         eta = el / ran * (self.total - self.done) if ran else float("nan")
-        bar = "#" * int(30 * self.done / max(self.total, 1))
-        end = "\n" if self.done >= self.total else ""
         label = f"{self.label}: " if self.label else ""
-        print(f"\r{label}[{bar:<30}] {self.done}/{self.total} {self.unit}, {el:.0f} s, ETA {eta:.0f} s  ", end=end,
-              file=sys.stderr, flush=True)
+        counts = f"{self.done}/{self.total} {self.unit}, {el:.0f} s, ETA {eta:.0f} s"
+        bar = f"[{'#' * int(30 * self.done / max(self.total, 1)):<30}] " if self.line.tty else ""
+        self.line.show(f"{label}{bar}{counts}", final=self.done >= self.total)
 
 
 class busy:
     """``with busy("fill"):`` — for one long call with no steps to count
-    (into the core): after a second, a line on stderr with the elapsed time,
-    updated each second until the call returns."""
+    (into the core): after a second, a status line on stderr with the
+    elapsed time and ``status()``'s text, if given, updated each second
+    until the call returns."""
 
-    def __init__(self, label: str):
-        self.label = label
+    def __init__(self, label: str, status=None):
+        self.label, self.status = label, status
 
     def __enter__(self):
         import threading
 
         self.stop = threading.Event()
         self.t0 = time.time()
+        line = StatusLine()
 
         def tick():
             shown = False
             while not self.stop.wait(1.0):
                 shown = True
-                print(f"\r{self.label}: running, {time.time() - self.t0:.0f} s  ", end="", file=sys.stderr, flush=True)
+                extra = f", {self.status()}" if self.status else ""
+                line.show(f"{self.label}: running, {time.time() - self.t0:.0f} s{extra}")
             if shown:
-                print(f"\r{self.label}: done in {time.time() - self.t0:.1f} s  ", file=sys.stderr, flush=True)
+                line.show(f"{self.label}: done in {time.time() - self.t0:.1f} s", final=True)
 
         self.thread = threading.Thread(target=tick, daemon=True)
         self.thread.start()

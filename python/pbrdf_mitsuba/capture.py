@@ -9,9 +9,10 @@ entry at fault.
 
 Conventions (all in the capture's world frame, lengths in its ``units``):
 +y is up; a beam's Stokes frame has z along the propagation, and x
-horizontal, ``up × z`` normalized, for the light's optics, or the camera's
-image +x axis projected onto the plane normal to the ray for the camera's;
-y = z × x. Optics angles are measured from x toward y (counter-clockwise
+horizontal, ``up × z`` normalized, for the light's optics
+(``geometry.horizontal_frame_x``), or the camera's image +x axis projected
+onto the plane normal to the ray for the camera's (``Camera.stokes_x``: the
+two differ by the camera's roll); y = z × x. Optics angles are measured from x toward y (counter-clockwise
 for an observer looking back along the beam), as in paper Eq. 2.
 """
 
@@ -23,18 +24,20 @@ import pathlib
 
 import numpy as np
 
+from .geometry import UP
+from .geometry import normalize as _normalize
+
 FORMAT = "pbrdf-capture"
 VERSION = 1
-UP = np.array([0.0, 1.0, 0.0])
+#: The retardances (degrees) a capture may state: near 0° or 180° a
+#: retarder barely converts linear to circular polarization, and the design
+#: cannot tell M's circular entries apart (a value in radians lands there).
+RETARDANCE_RANGE = (10.0, 170.0)
 OPTICS = ("light_polarizer_deg", "light_qwp_deg", "camera_qwp_deg", "camera_polarizer_deg")
 
 
 class CaptureError(ValueError):
     """A capture that cannot be acquired; the message names the file and the problem."""
-
-
-def _normalize(v):
-    return v / np.linalg.norm(v, axis=0)
 
 
 @dataclasses.dataclass
@@ -126,11 +129,6 @@ class Camera:
         """x axes (3, n) of the camera optics' Stokes frames for light arriving along ``to_camera``."""
         xa = self.x_axis[:, None]
         return _normalize(xa - (xa * to_camera).sum(0) * to_camera)
-
-
-def light_stokes_x(d):
-    """x axes (3, n) of the light optics' Stokes frames for propagation directions d: up × d."""
-    return _normalize(np.cross(UP[:, None], d, axis=0))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -292,6 +290,13 @@ def _parse(path, d) -> Capture:
         ret = d.get("retardance", {})
         retardance = {b: (float(_band_map(ret.get("light", 90.0), [b], "retardance.light", path)[b]),
                           float(_band_map(ret.get("camera", 90.0), [b], "retardance.camera", path)[b])) for b in bands}
+        for b, pair in retardance.items():
+            for arm, v in zip(("light", "camera"), pair):
+                if not RETARDANCE_RANGE[0] <= v <= RETARDANCE_RANGE[1]:
+                    hint = f" (in radians? {v:g} rad is {np.degrees(v):.4g}°)" if 0 < v <= np.pi else ""
+                    raise ValueError(f"{arm} at {_band_key(b)} nm is {v:g}°, outside the "
+                                     f"{RETARDANCE_RANGE[0]:g}°–{RETARDANCE_RANGE[1]:g}° of a retarder that "
+                                     f"polarimetry can use (a quarter-wave plate's is near 90°){hint}")
     with _Section("light.intensity"):
         light = d.get("light", {})
         intensity = {b: float(v) for b, v in _band_map(light.get("intensity", 1.0), bands, "light.intensity",

@@ -64,6 +64,10 @@ class FillReport(ctypes.Structure):
                 ("residual", ctypes.c_double)]
 
 
+class FillProgress(ctypes.Structure):
+    _fields_ = [("sweeps", ctypes.c_uint64), ("last_update", ctypes.c_double)]
+
+
 class DesignInfo(ctypes.Structure):
     _fields_ = [("settings", ctypes.c_size_t), ("rank", ctypes.c_size_t), ("condition", ctypes.c_double),
                 ("singular_values", ctypes.c_double * 16)]
@@ -73,12 +77,12 @@ class DesignInfo(ctypes.Structure):
 #: (python_tests/test_abi.py checks them against the compiled header).
 STRUCTS = {"PbrdfOptions": _Options, "PbrdfInfo": _Info, "PbrdfBatch": _Batch, "PbrdfAxis": _Axis,
            "PbrdfTableView": _TableView, "PbrdfTabulatedView": _TabulatedView, "PbrdfFillShape": FillShape,
-           "PbrdfFillReport": FillReport, "PbrdfDesignInfo": DesignInfo}
+           "PbrdfFillReport": FillReport, "PbrdfFillProgress": FillProgress, "PbrdfDesignInfo": DesignInfo}
 
 SPACINGS = ("uniform", "square", "irregular")
 SAMPLINGS = ("proxy", "tabulated")
 #: The versions of the core's two C interfaces these bindings are written for.
-ABI_VERSION, TOOLS_ABI_VERSION = 5, 1
+ABI_VERSION, TOOLS_ABI_VERSION = 5, 2
 _lib = None
 
 
@@ -131,7 +135,8 @@ def library():
         lib.pbrdf_azzam_solve.argtypes = [pd, n, d, d, d, n, _FP, _FP]
         lib.pbrdf_mueller_validate.argtypes = [_FP, n, d, u8, _FP]
         lib.pbrdf_mueller_repair.argtypes = [_FP, n, d, _FP, u8]
-        lib.pbrdf_table_fill.argtypes = [_FP, ctypes.POINTER(FillShape), d, n, ctypes.POINTER(FillReport)]
+        lib.pbrdf_table_fill.argtypes = [_FP, ctypes.POINTER(FillShape), d, n, ctypes.POINTER(FillProgress),
+                                         ctypes.POINTER(FillReport)]
         _lib = lib
     return _lib
 

@@ -1,17 +1,20 @@
-"""The geometry the package's tools share (the rig, the workbench's models and
-``look``): Stokes frames and the Mueller rotations between them, table nodes
-as direction pairs, and a sphere's pixels under a camera and a light. Vectors
-are (3, n) arrays.
+"""The geometry the package's tools share (the rig, the captures and their
+acquisition and calibration, the workbench's models and ``look``): Stokes
+frames and the Mueller rotations between them, table nodes as direction
+pairs, and a sphere seen by camera rays under a light. Vectors are (3, n)
+arrays.
 
 Three kinds of Stokes frame meet here (docs/ARCHITECTURE.md, "Conventions"):
 
 - Mitsuba's implicit basis of a propagation direction (``stokes_basis``),
   on which a BSDF's ``eval`` returns its Mueller matrix;
-- the camera frames: y the rig's up (+y), x = y × z horizontal
-  (``camera_frame_x``), in which the optics' angles are measured (paper Eq. 2)
-  and the rig's and ``look``'s images are expressed;
-- the table's frames (paper §4), whose x axis is perpendicular to the plane
-  of the two directions (``table_frame_x``).
+- the horizontal frames: y the rig's up (+y), x = y × z horizontal
+  (``horizontal_frame_x``), in which a light's optics measure their angles
+  (paper Eq. 2) and in which the rig's camera (never rolled) and ``look``'s
+  images are expressed. A capture's camera may be rolled: its optics'
+  frames follow the image's x axis (``capture.Camera.stokes_x``) instead;
+- the table's frames (paper §4, Eq. 6), whose x axis is perpendicular to the
+  plane of the two directions (``table_frame_x``, ``table_rotations``).
 
 The float64 oracle the tests hold all this to (python_tests/reference.py) is
 written separately, so that it stays independent of this module.
@@ -56,8 +59,8 @@ def rotator(fwd, cur, tgt):
     return r
 
 
-def camera_frame_x(d):
-    """x axis of the camera frame of propagation directions d: UP × d."""
+def horizontal_frame_x(d):
+    """x axis (3, n) of the horizontal Stokes frames of propagation directions d: UP × d."""
     return normalize(cross(UP[:, None], d))
 
 
@@ -69,6 +72,16 @@ def table_frame_x(a, b):
     x = cross(a, b)
     same = np.linalg.norm(x, axis=0) < 1e-9
     return normalize(np.where(same, cross(np.array([[1.0], [0.0], [0.0]]), a), x))
+
+
+def table_rotations(a, b, in_x, out_x):
+    """Eq. 6's rotations for light arriving along −a and leaving along b:
+    C_in from the incident beam's frame (x axis ``in_x``) to the table's
+    incident frame, and C_out from the table's outgoing frame to the
+    outgoing beam's frame (x axis ``out_x``); each (n, 4, 4). A measured
+    matrix M (in frame → out frame) is C_out·T·C_in for the table's T."""
+    tx = table_frame_x(a, b)
+    return rotator(-a, in_x, tx), rotator(b, tx, out_x)
 
 
 def rusinkiewicz_directions(phi_d, theta_d, theta_h):
@@ -101,6 +114,21 @@ def orthographic_rays(res: int):
     return o, np.repeat(np.array([[0.0], [0.0], [-1.0]]), x.size, 1)
 
 
+def sphere_hit(origins, directions, center, radius: float):
+    """First intersections x (3, n) of rays (origins (3,) or (3, n), unit
+    directions (3, n)) with the sphere, and whether they hit; where a ray
+    misses, x is its point of closest approach to the centre."""
+    d = np.asarray(directions, np.float64)
+    oc = np.broadcast_to(np.asarray(origins, np.float64).reshape(3, -1), d.shape) \
+        - np.asarray(center, np.float64).reshape(3, 1)
+    # Closest approach first: a distant camera (|o| ≫ r) makes the textbook quadratic cancel.
+    t_c = -dot(oc, d)
+    p = oc + t_c * d
+    h2 = radius ** 2 - dot(p, p)
+    hit = h2 > 0
+    return np.asarray(center, np.float64).reshape(3, 1) + oc + (t_c - np.sqrt(np.maximum(h2, 0))) * d, hit
+
+
 def sphere_pixels(origins, directions, radius: float, light, distant: bool = False) -> dict:
     """What camera rays (origins and unit directions, (3, n)) see of a sphere
     of ``radius`` at the origin: ``hit``; the point ``x`` and normal ``n``
@@ -109,14 +137,8 @@ def sphere_pixels(origins, directions, radius: float, light, distant: bool = Fal
     ``dist2``; and ``lit``: hit, facing the light and the camera. ``light``
     is a point light's position (3,) or, with ``distant``, the direction
     toward a distant light (unit irradiance: dist2 = 1)."""
-    o, d = np.asarray(origins, np.float64), normalize(np.asarray(directions, np.float64))
-    o = np.broadcast_to(o.reshape(3, -1), d.shape)
-    # Closest approach first: a distant camera (|o| ≫ r) makes the textbook quadratic cancel.
-    t_c = -dot(o, d)
-    p = o + t_c * d
-    h2 = radius ** 2 - dot(p, p)
-    hit = h2 > 0
-    x = o + (t_c - np.sqrt(np.maximum(h2, 0))) * d
+    d = normalize(np.asarray(directions, np.float64))
+    x, hit = sphere_hit(origins, d, np.zeros(3), radius)
     n = normalize(x)
     light = np.asarray(light, np.float64)[:, None]
     if distant:
@@ -148,6 +170,6 @@ def camera_mueller(geom, bsdf, intensity: float = 1.0):
     m = np.nan_to_num(bsdf.eval(wi_l, wo_l)[..., 0].astype(np.float64))
     d_in, d_out = -wi_w, wo_w
     b_in, b_out = to_world(stokes_basis(-wo_l)), to_world(stokes_basis(wi_l))
-    r_in = rotator(d_in, camera_frame_x(d_in), b_in)  # light frame → BSDF input basis
-    r_out = rotator(d_out, b_out, camera_frame_x(d_out))  # BSDF output basis → camera frame
+    r_in = rotator(d_in, horizontal_frame_x(d_in), b_in)  # light frame → BSDF input basis
+    r_out = rotator(d_out, b_out, horizontal_frame_x(d_out))  # BSDF output basis → camera frame
     return r_out @ m @ r_in * (intensity / geom["dist2"] * geom["lit"])[:, None, None]

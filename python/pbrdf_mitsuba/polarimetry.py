@@ -1,8 +1,10 @@
 """Mueller polarimetry of the dual-rotating-retarder rig (paper §3, Eq. 2–4)
 through the Rust core (ctypes): least-squares reconstruction with a
-precomputed pseudo-inverse, and Azzam's Fourier method for comparison; and
-in numpy, the Mueller matrices of the rig's optics and of Fresnel reflection
-(the workbench's analytic models)."""
+precomputed pseudo-inverse, and Azzam's Fourier method for comparison; the
+design rows of arbitrary optics settings (a capture's images) and the check
+that a design determines all 16 entries; and in numpy, the Mueller matrices
+of the rig's optics and of Fresnel reflection (the workbench's analytic
+models)."""
 
 from __future__ import annotations
 
@@ -100,6 +102,43 @@ class Design:
         fp = ctypes.POINTER(ctypes.c_float)
         check(_core().pbrdf_design_solve(self._h, n, f.ctypes.data_as(fp), out.ctypes.data_as(fp)), "design_solve")
         return out
+
+
+def require_full_rank(design: Design, what: str, error=ValueError) -> Design:
+    """``design``, refused (``error`` naming ``what``) where it does not
+    determine all 16 entries: a solve would report the others as 0."""
+    if design.rank < 16:
+        raise error(f"{what}: the {len(design.thetas)} optics settings determine only {design.rank} of the 16 Mueller "
+                    f"entries (rank {design.rank} of 16): add settings or jitter the retarder angles")
+    return design
+
+
+def optics_row(optics, retardance, offsets=(0.0, 0.0, 0.0, 0.0)) -> np.ndarray:
+    """The design row (16,) of one image: a ⊗ p with p the Stokes vector the
+    light's optics emit from unit unpolarized light and a the first row of the
+    camera optics' Mueller matrix. ``optics``: the four angles (degrees, None
+    where absent: light polarizer, light QWP, camera QWP, camera polarizer);
+    ``retardance``: (light, camera) QWP retardances in degrees; ``offsets``:
+    added to present angles (calibration)."""
+    pl, ql, qc, pc = (None if x is None else np.radians(x + o) for x, o in zip(optics, offsets))
+    dl, dc = np.radians(retardance[0]), np.radians(retardance[1])
+    p = np.array([1.0, 0, 0, 0])
+    if pl is not None:
+        p = linear_polarizer(pl) @ p
+    if ql is not None:
+        p = retarder(ql, dl) @ p
+    a = np.array([1.0, 0, 0, 0])
+    if pc is not None:
+        a = a @ linear_polarizer(pc)
+    if qc is not None:
+        a = a @ retarder(qc, dc)
+    return np.outer(a, p).ravel()
+
+
+def optics_design(optics, retardance, offsets=(0.0, 0.0, 0.0, 0.0), what: str = "", error=ValueError) -> Design:
+    """The least-squares solver of images with the optics settings
+    ``optics`` (``optics_row``'s), refused where rank-deficient."""
+    return require_full_rank(Design.from_rows([optics_row(o, retardance, offsets) for o in optics]), what, error)
 
 
 def azzam(thetas, f, ratio: float = 5.0, delta_light: float = np.pi / 2, delta_camera: float = np.pi / 2):

@@ -20,26 +20,15 @@ plain job array, or in this process, resumable and safe against faults.
   the number of workers or the order: equal to a serial run's up to the
   order of Dr.Jit's parallel float32 accumulation into the film (relative
   differences ~1e-6; tested at 1e-4).
-- Local workers run in their own process group and the calling process only
-  supervises: Ctrl-C reaches it alone, and it kills the workers and removes
-  their temporary folders at once. (In a process that renders, Mitsuba's
-  SIGINT handler cancels the render and Dr.Jit hands the interrupt on as a
-  RuntimeError, which ``pbrdf_mitsuba.render`` retries: one Ctrl-C there
-  rarely stops anything.)
+- The tasks run on the job engine (``jobs.run_calls``: supervised worker
+  processes that end with the job however it ends, Dask, or in this
+  process); Ctrl-C also removes the running tasks' temporary folders.
 - Workers set the Mitsuba variant once and keep their compiled kernels for
   all their tasks (a process pool's and a Dask worker's processes live for
   the whole run). Each renders with Dr.Jit's default thread count: fewer
   threads per worker (``dr.set_thread_count(1)``) deadlocked the rig's
   renders in drjit 1.5.
 - ``report(out)`` rebuilds the aggregated report from the manifests alone.
-
-Dask distributed is the engine for many machines: it is pure Python (pip
-installs it wherever Mitsuba runs), its scheduler needs no daemon beyond
-``dask scheduler``/``dask worker`` on each host, and dask-jobqueue starts
-those workers as Slurm/PBS/SGE/LSF jobs (``SLURMCluster(...).scale(64)``,
-then pass its ``scheduler_address``). Ray would serve too, but brings a
-cluster runtime (object store, raylet) that this embarrassingly parallel,
-file-in/file-out job does not need.
 """
 
 from __future__ import annotations
@@ -57,6 +46,7 @@ import uuid
 import numpy as np
 
 from ._cli import Progress
+from .jobs import run_calls
 from .polarimetry import retarder_angles
 
 MANIFEST = "manifest.json"
@@ -323,93 +313,6 @@ def run_job(all_tasks, settings: Settings, workers: int = 0, scheduler: str | No
         raise RuntimeError(f"{len(failed)} of {len(mine)} tasks failed (run again to retry them): "
                            + "; ".join(f"{k}: {e}" for k, e in list(failed.items())[:5]))
     return [complete(pathlib.Path(settings.out) / t.key, identity(t, settings)) for t in mine]
-
-
-def _worker_init() -> None:
-    # Out of the terminal's process group: Ctrl-C reaches the supervisor
-    # alone, which kills the workers; in a worker, Mitsuba's SIGINT handler
-    # would cancel the render under way and the task would go on.
-    os.setpgrp()
-
-
-def run_calls(call, todo, workers: int = 0, scheduler: str | None = None, retries: int = 2, bar=None,
-              failed: dict | None = None, cleanup=None) -> dict:
-    """The job engine: ``call(t)`` for every item of ``todo`` (each with a
-    ``key``), in this process (``workers`` 0), in that many supervised worker
-    processes (a worker that dies is retried ``retries`` times; Ctrl-C kills
-    them and runs ``cleanup``) or on the Dask scheduler at ``scheduler``.
-    ``call`` and the items must pickle. Returns (and fills) ``failed``: key →
-    exception."""
-    failed = {} if failed is None else failed
-    if scheduler:
-        _run_dask(call, todo, scheduler, retries, bar, failed)
-    elif workers < 1:
-        for t in todo:
-            try:
-                call(t)
-            except (RuntimeError, ValueError, OSError) as e:
-                failed[t.key] = e
-            if bar:
-                bar.step()
-    else:
-        _run_pool(call, todo, workers, retries, bar, failed, cleanup)
-    return failed
-
-
-def _run_pool(call, todo, workers, retries, bar, failed, cleanup):
-    import concurrent.futures as cf
-    import multiprocessing as mp
-
-    attempts = {t.key: 0 for t in todo}
-    pending = list(todo)
-    while pending:
-        # A fresh pool per round: a worker killed mid-task breaks the pool;
-        # its unfinished tasks go into the next round (up to `retries` times).
-        pool = cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_worker_init)
-        try:
-            futures = {pool.submit(call, t): t for t in pending}
-            pending = []
-            for fut in cf.as_completed(futures):
-                t = futures[fut]
-                try:
-                    fut.result()
-                except cf.process.BrokenProcessPool as e:
-                    attempts[t.key] += 1
-                    if attempts[t.key] <= retries:
-                        pending.append(t)
-                        continue
-                    failed[t.key] = RuntimeError(f"its worker died {attempts[t.key]} times ({e})")
-                except Exception as e:  # noqa: BLE001 (reported with the task)
-                    failed[t.key] = e
-                if bar:
-                    bar.step()
-        except BaseException:
-            # Ctrl-C: shutdown() would wait for the running tasks. The pool
-            # has no public way to end its workers before Python 3.14.
-            for p in list(pool._processes.values()):
-                p.kill()
-                p.join()
-            if cleanup:
-                cleanup()
-            raise
-        finally:
-            pool.shutdown(cancel_futures=True)
-
-
-def _run_dask(call, todo, scheduler, retries, bar, failed):
-    from distributed import Client, as_completed
-
-    with Client(scheduler) as client:
-        futures = {client.submit(call, t, key=f"pbrdf-{t.key}-{uuid.uuid4().hex[:6]}",
-                                 retries=retries, pure=False): t for t in todo}
-        for fut in as_completed(futures):
-            t = futures[fut]
-            try:
-                fut.result()
-            except Exception as e:  # noqa: BLE001 (reported with the task)
-                failed[t.key] = e
-            if bar:
-                bar.step()
 
 
 def _mode(m) -> str:

@@ -60,6 +60,12 @@ def signed_norm(limit: float, gamma: float = 1.0):
                             lambda t: np.sign(t) * np.abs(t) ** (1 / gamma) * limit), vmin=-limit, vmax=limit)
 
 
+def cell_edges(nodes_deg):
+    """Cell edges around grid nodes (degrees): midpoints, the ends at the first and last node."""
+    mid = (nodes_deg[1:] + nodes_deg[:-1]) / 2
+    return np.concatenate([[nodes_deg[0]], mid, [nodes_deg[-1]]])
+
+
 def _peak(v) -> float:
     """The largest |v|, at least 1e-30: a scale to divide by."""
     v = np.abs(np.asarray(v))

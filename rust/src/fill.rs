@@ -11,6 +11,17 @@
 //! left out (zero normal derivative).
 
 use rayon::prelude::*;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+/// Where a running band's fill reports its progress, for a caller watching
+/// from another thread: sweeps done, and the largest update of the last
+/// sweep (relative, as `FillReport::last_update`) as `f64` bits.
+pub struct Progress<'a> {
+    /// Sweeps done so far.
+    pub sweeps: &'a AtomicU64,
+    /// `f64::to_bits` of the last sweep's largest relative update.
+    pub update: &'a AtomicU64,
+}
 
 /// What a fill did, over all bands.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -102,9 +113,11 @@ struct Band {
 
 /// Fills the NaN bins of `values` in place, sweeping until the largest
 /// update falls below `tol` (relative to the band's largest |M00|) or
-/// `max_sweeps` is reached. Bands run in parallel.
-pub fn fill(values: &mut [f32], shape: Shape, tol: f64, max_sweeps: usize) -> FillReport {
-    let bands: Vec<Band> = (0..shape.nodes[3]).into_par_iter().map(|b| fill_band(values, shape, b, tol, max_sweeps)).collect();
+/// `max_sweeps` is reached. Bands run in parallel; `progress` is empty or
+/// holds one slot per band, updated after every sweep.
+pub fn fill(values: &mut [f32], shape: Shape, tol: f64, max_sweeps: usize, progress: &[Progress]) -> FillReport {
+    let bands: Vec<Band> =
+        (0..shape.nodes[3]).into_par_iter().map(|b| fill_band(values, shape, b, tol, max_sweeps, progress.get(b))).collect();
     let mut r = FillReport { converged: true, ..Default::default() };
     let e = shape.entries;
     for band in bands {
@@ -124,7 +137,7 @@ pub fn fill(values: &mut [f32], shape: Shape, tol: f64, max_sweeps: usize) -> Fi
     r
 }
 
-fn fill_band(values: &[f32], shape: Shape, band: usize, tol: f64, max_sweeps: usize) -> Band {
+fn fill_band(values: &[f32], shape: Shape, band: usize, tol: f64, max_sweeps: usize, progress: Option<&Progress>) -> Band {
     let (e, nb) = (shape.entries, shape.nodes[3]);
     let offset = |cell: usize| (cell * nb + band) * e;
     let missing_at = |cell: usize| values[offset(cell)..offset(cell) + e].iter().any(|x| x.is_nan());
@@ -197,6 +210,10 @@ fn fill_band(values: &[f32], shape: Shape, band: usize, tol: f64, max_sweeps: us
         }
         last_update /= scale;
         converged = last_update <= tol;
+        if let Some(p) = progress {
+            p.update.store(last_update.to_bits(), Ordering::Relaxed);
+            p.sweeps.store(sweeps as u64, Ordering::Relaxed);
+        }
     }
     let residual = active
         .iter()
@@ -255,7 +272,7 @@ mod tests {
                 }
             }
         }
-        let r = fill(&mut v, s, 1e-9, 10_000);
+        let r = fill(&mut v, s, 1e-9, 10_000, &[]);
         assert_eq!((r.missing, r.filled, r.unreachable), (9 * 2 * 4 * 2, 9 * 2 * 4 * 2, 0), "{r:?}");
         assert!(r.converged && r.residual < 1e-6, "{r:?}");
         let err = v.iter().zip(&truth).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
@@ -263,15 +280,32 @@ mod tests {
     }
 
     #[test]
+    fn progress_reports_each_bands_sweeps_and_last_update() {
+        let s = shape([9, 8, 10, 2], 1);
+        let mut v: Vec<f32> = (0..9 * 8 * 10 * 2).map(|i| (i % 7) as f32).collect();
+        for i in (0..v.len()).filter(|i| i % 3 == 0) {
+            v[i] = f32::NAN;
+        }
+        let slots: Vec<(AtomicU64, AtomicU64)> = (0..2).map(|_| (AtomicU64::new(0), AtomicU64::new(0))).collect();
+        let watch: Vec<Progress> = slots.iter().map(|(a, b)| Progress { sweeps: a, update: b }).collect();
+        let r = fill(&mut v, s, 1e-6, 10_000, &watch);
+        let sweeps: Vec<u64> = slots.iter().map(|(a, _)| a.load(Ordering::Relaxed)).collect();
+        let update = slots.iter().map(|(_, b)| f64::from_bits(b.load(Ordering::Relaxed))).fold(0.0, f64::max);
+        assert!(r.converged && sweeps.iter().all(|&n| n > 1), "{r:?} {sweeps:?}");
+        assert_eq!(*sweeps.iter().max().unwrap() as usize, r.iterations);
+        assert_eq!(update, r.last_update);
+    }
+
+    #[test]
     fn holes_without_measured_neighbours_stay_missing() {
         let s = shape([3, 3, 3, 1], 1);
         let mut v = vec![f32::NAN; 27];
-        let r = fill(&mut v, s, 1e-9, 100);
+        let r = fill(&mut v, s, 1e-9, 100, &[]);
         assert_eq!((r.missing, r.filled, r.unreachable), (27, 0, 27));
         assert!(v.iter().all(|x| x.is_nan()));
         // Nothing missing: nothing to do.
         let mut w = vec![1.0f32; 27];
-        assert_eq!(fill(&mut w, s, 1e-9, 100).missing, 0);
+        assert_eq!(fill(&mut w, s, 1e-9, 100, &[]).missing, 0);
     }
 
     #[test]
@@ -280,10 +314,10 @@ mod tests {
         // Nodes 0 and 4 are the same angle; node 0 is missing: its
         // neighbours are nodes 1 and 3 (not 4, its own duplicate).
         let mut v = vec![f32::NAN, 2.0, 7.0, 4.0, 9.0];
-        fill(&mut v, s, 1e-12, 100);
+        fill(&mut v, s, 1e-12, 100, &[]);
         assert!((v[0] - 3.0).abs() < 1e-6, "{v:?}");
         let mut w = vec![f32::NAN, 2.0, 7.0, 4.0, 9.0];
-        fill(&mut w, Shape { periodic_phi: false, ..s }, 1e-12, 100);
+        fill(&mut w, Shape { periodic_phi: false, ..s }, 1e-12, 100, &[]);
         assert!((w[0] - 2.0).abs() < 1e-6, "{w:?}");
     }
 }

@@ -1,10 +1,10 @@
 """``python -m pbrdf_mitsuba.acquire CAPTURE --out TABLE`` (``pbrdf-acquire``):
 a pBRDF table from a capture's photographs (docs/CAPTURE.md).
 
-Writes TABLE (holes filled: the one to render), TABLE's ``_raw`` sibling
-(NaN where no photograph sees an entry, with the per-entry lookup counts),
-``_acquisition.json`` (coverage, conditioning, timings) and
-``_coverage.png``. Answers a bad capture with one line naming the file and
+Writes TABLE's ``_raw`` sibling (NaN where no photograph sees an entry,
+with the per-entry lookup counts), then TABLE (holes filled: the one to
+render; not with ``--no-fill``), ``_acquisition.json`` (coverage,
+conditioning, the fill, timings) and ``_coverage.png``. Answers a bad capture with one line naming the file and
 exit status 2."""
 
 from __future__ import annotations
@@ -12,13 +12,7 @@ from __future__ import annotations
 import json
 import sys
 
-from .._cli import Parser, command_name, positive_int, run, shard
-
-
-def _shape(s: str):
-    from ..table.__main__ import _shape as shape
-
-    return shape(s)
+from .._cli import Parser, Shard, command_name, grid_shape, positive_int, run, shard
 
 
 def _seed(s: str) -> int:
@@ -38,7 +32,7 @@ def parser() -> Parser:
     ap.add_argument("capture", help="the capture's folder or its capture.json")
     ap.add_argument("--out", required=True, help="the table to write (.pbsdf); its _raw sibling, report and figure "
                     "go next to it")
-    ap.add_argument("--grid", type=_shape, default=(361, 91, 91), metavar="NPHI,NTHETAD,NTHETAH",
+    ap.add_argument("--grid", type=grid_shape, default=(361, 91, 91), metavar="NPHI,NTHETAD,NTHETAH",
                     help="nodes of the KAIST grid to tabulate onto (φd on [-180°, 180°], θd on [0°, 90°], θh "
                          "quadratic on [0°, 90°])")
     ap.add_argument("--bands", default=None, help="bands to acquire, nm, comma-separated (default: all of the capture's)")
@@ -51,9 +45,12 @@ def parser() -> Parser:
     ap.add_argument("--chunk", type=positive_int, default=1, help="θd nodes per chunk of work")
     ap.add_argument("--workers", type=int, default=0, help="local worker processes (0: in this process)")
     ap.add_argument("--scheduler", default=None, help="a Dask scheduler's address: run the chunks there")
-    ap.add_argument("--shard", type=shard, default=(0, 1), metavar="I/N",
+    ap.add_argument("--shard", type=shard, default=Shard((0, 1)), metavar="I/N",
                     help="run only chunks I, I+N, … (a job array's element I of N); run once more without --shard "
                          "to assemble the table")
+    ap.add_argument("--no-fill", dest="fill", action="store_false",
+                    help="write the raw table (NaN holes) and the report only, without filling the holes (python -m "
+                         "pbrdf_mitsuba.table fill fills it later)")
     ap.add_argument("--no-figures", dest="figures", action="store_false",
                     help="leave out the coverage figure (the only output that needs matplotlib)")
     ap.add_argument("--force", action="store_true", help="replace existing outputs")
@@ -78,7 +75,12 @@ def _print(r) -> None:
           + " of the measured entries")
     for w in r["warnings"]:
         print(f"warning: {w}", file=sys.stderr)
-    print(f"wrote {r['out']} (filled), {r['raw']} (raw, NaN holes) in {r['seconds']:.1f} s")
+    if r["out"]:
+        f = r["fill"]
+        print(f"fill: {f['filled']:.0f} holes in {f['iterations']:.0f} sweeps, residual {f['residual']:.2g}")
+        print(f"wrote {r['out']} (filled), {r['raw']} (raw, NaN holes) in {r['seconds']:.1f} s")
+    else:
+        print(f"wrote {r['raw']} (raw, NaN holes; not filled) in {r['seconds']:.1f} s")
 
 
 def main(argv=None) -> int:
@@ -91,7 +93,7 @@ def main(argv=None) -> int:
 
         bands = None if a.bands is None else [float(b) for b in a.bands.split(",")]
         r = acquire(a.capture, a.out, a.grid, bands, a.jitter, a.seed, a.calibration, a.workers, a.scheduler,
-                    a.shard, a.chunk, a.figures, a.force)
+                    a.shard, a.chunk, a.figures, a.force, fill=a.fill)
         print(json.dumps(r)) if a.json else _print(r)
         return 0
 

@@ -6,7 +6,7 @@ import numpy as np
 
 from .. import visualize as vz
 from .._cli import percent
-from ..table.figures import _edges
+from ..visualize import cell_edges
 
 
 def coverage_map(path, s, count, ok, material: str) -> None:
@@ -24,7 +24,7 @@ def coverage_map(path, s, count, ok, material: str) -> None:
     med[some] = [np.median(count[:, i, j][measured[:, i, j]]) for i, j in zip(*np.nonzero(some))]
     g = vz.Grid([1], 2, panel=3.2, title_lines=2, gap=0.9, panel_title=0.1)
     axes = g.blocks[0][0][0]
-    x, y = _edges(np.degrees(np.asarray(s.grids[2]))), _edges(np.degrees(np.asarray(s.grids[1])))
+    x, y = cell_edges(np.degrees(np.asarray(s.grids[2]))), cell_edges(np.degrees(np.asarray(s.grids[1])))
     panels = ((frac, "fraction of the feasible φd entries measured", colors.Normalize(0, 1), vz.colormap("viridis")),
               (med, f"median valid lookups of the measured ones (of {s.jitter})", colors.Normalize(0, s.jitter),
                vz.colormap("magma")))

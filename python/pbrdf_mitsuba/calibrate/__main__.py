@@ -12,12 +12,9 @@ sphere centre); bad input gets one line naming the file and exit status 2."""
 from __future__ import annotations
 
 import json
-import pathlib
 import sys
 
 from .._cli import Parser, command_name, run
-
-FORMAT = "pbrdf-calibration"
 
 
 def parser() -> Parser:
@@ -41,27 +38,13 @@ def parser() -> Parser:
     return ap
 
 
-def _existing(path: pathlib.Path) -> dict:
-    if not path.exists():
-        return {"format": FORMAT}
-    try:
-        d = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise ValueError(f"{path}: not a readable calibration file ({e})") from None
-    if d.get("format") != FORMAT:
-        raise ValueError(f"{path}: exists and is not a calibration file")
-    return d
-
-
 def calibrate(step: str, capture, out, **kw) -> dict:
     """Runs one step and writes its result into ``out``; returns the result."""
-    import numpy as np
-
+    from .. import calibration
     from .. import capture as cap
 
     c = cap.load(capture)
-    out = pathlib.Path(out)
-    cal = _existing(out)
+    cal = calibration.load_or_new(out)
     center = cal.get("sphere_center")
     if step == "sphere":
         from .sphere import center_from_silhouette
@@ -74,7 +57,7 @@ def calibrate(step: str, capture, out, **kw) -> dict:
                   "edge_points": int(r["edge_points"])}
         cal["sphere_center"] = result["sphere_center"]
     elif step == "radiometric":
-        from .optics import radiometric
+        from .radiometric import radiometric
 
         result = radiometric(c, kw.get("albedo", 0.99), center, kw.get("max_angle", 60.0),
                              cal.get("offsets_deg", (0.0,) * 4))
@@ -84,10 +67,8 @@ def calibrate(step: str, capture, out, **kw) -> dict:
 
         result = optics_offsets(c, center, kw.get("search", 5.0))
         cal["offsets_deg"] = result["offsets_deg"]
-    cal.setdefault("steps", {})[step] = {"capture": str(c.path), **{k: v for k, v in result.items()}}
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(json.dumps(cal, indent=1, default=lambda v: np.asarray(v).tolist()))
-    tmp.replace(out)
+    cal.setdefault("steps", {})[step] = {"capture": str(c.path), **result}
+    calibration.write(out, cal)
     return result
 
 

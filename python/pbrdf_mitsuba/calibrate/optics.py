@@ -1,12 +1,7 @@
-"""Radiometric and polarimetric calibration from captures (paper §6).
-
-- ``radiometric``: the light's intensity per band from a capture of a
-  diffuse reference sphere of known albedo (the paper: 99 % Spectralon):
-  per lit pixel, M₀₀ = (ρ/π)·cos θi·I/d², so I is the median over pixels of
-  M₀₀·π·d²/(ρ·cos θi), with M₀₀ reconstructed at unit intensity.
-- ``optics_offsets``: the rotational offsets of the four optics (light
-  polarizer, light QWP, camera QWP, camera polarizer) from a capture of a
-  polarizing sphere, in two steps. (1) A QWP's offset relative to its arm's
+"""Polarimetric calibration from a capture (paper §6): ``optics_offsets``,
+the rotational offsets of the four optics (light polarizer, light QWP,
+camera QWP, camera polarizer) from a capture of a polarizing sphere, in two
+steps. (1) A QWP's offset relative to its arm's
   polarizer changes the settings' intensities in a way no Mueller matrix
   reproduces: with K > 16 settings the least-squares residual is smallest
   at the true relative offsets (minimized over the per-pixel intensity
@@ -23,57 +18,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import acquire as aq
 from .. import capture as cap
 from .. import geometry as geo
-
-
-def _pixels(c: cap.Capture, light_pos, center):
-    """Per pixel centre: the surface point, normal, directions to light and camera (3, H·W), hit mask."""
-    cam = c.camera
-    x = aq._sphere_hit(cam.position, cam.pixel_rays(1), center, c.sphere_radius)
-    hit = np.isfinite(x[0])
-    x = np.where(hit, x, center[:, None])
-    n = (x - center[:, None]) / c.sphere_radius
-    a = geo.normalize(np.asarray(light_pos)[:, None] - x)
-    b = geo.normalize(cam.position[:, None] - x)
-    return x, n, a, b, hit
-
-
-def _center(c: cap.Capture, center):
-    center = c.sphere_center if center is None else np.asarray(center, np.float64)
-    if center is None:
-        raise cap.CaptureError(f"{c.path}: the sphere has no centre: calibrate it first (calibrate sphere)")
-    return center
-
-
-def radiometric(c: cap.Capture, albedo: float = 0.99, center=None, max_angle_deg: float = 60.0,
-                offsets=(0.0, 0.0, 0.0, 0.0)) -> dict:
-    """The light's intensity per band from a capture of a diffuse sphere of
-    albedo ``albedo``, over interior pixels with θi and θo below
-    ``max_angle_deg`` (a real reference is least Lambertian at grazing
-    angles), with the optics' ``offsets`` (degrees) where calibrated."""
-    if not 0 < albedo <= 1:
-        raise ValueError(f"albedo must be in (0, 1], got {albedo:g}")
-    center = _center(c, center)
-    out, spread, used = {}, {}, {}
-    cmax = np.cos(np.radians(max_angle_deg))
-    for b in c.bands:
-        est = []
-        for lid, pos in c.lights.items():
-            if (lid, b) not in c.groups():
-                continue
-            m, _ = aq.mueller_image(c, lid, b, offsets, intensity=1.0)
-            x, n, a, v, hit = _pixels(c, pos, center)
-            ok = aq.interior(c, pos, center).ravel() & (geo.dot(n, a) > cmax) & (geo.dot(n, v) > cmax)
-            d2 = ((pos[:, None] - x[:, ok]) ** 2).sum(0)
-            est.append(m.reshape(-1, 16)[ok, 0] * np.pi * d2 / (albedo * geo.dot(n[:, ok], a[:, ok])))
-        e = np.concatenate(est) if est else np.zeros(0)
-        if e.size < 10:
-            raise cap.CaptureError(f"{c.path}: {e.size} usable pixels at {b:g} nm: too few for a radiometric scale")
-        q1, med, q3 = np.quantile(e, [0.25, 0.5, 0.75])
-        out[format(b, "g")], spread[format(b, "g")], used[format(b, "g")] = float(med), float((q3 - q1) / med), int(e.size)
-    return {"intensity": out, "relative_iqr": spread, "pixels": used, "albedo": albedo}
+from .. import polarimetry as pm
+from ..acquire.photos import interior, pixel_geometry, require_center
 
 
 def _search(f, lo: float, hi: float, steps=(1.0, 0.25, 0.05), dims: int = 2):
@@ -98,7 +46,7 @@ def _sensitive(c, f, best, search_deg: float, what: str) -> None:
                                f"the edge of the ±{search_deg:g}° searched (raise --search, or check the optics angles)")
     base = f(np.asarray(best))
     rise = min(f(np.asarray(best) + d) for d in ((1, 0), (-1, 0), (0, 1), (0, -1))) - base
-    if not rise > 0.1 * base:  # measured: Spectralon 0.6–3 %, gold at 16 spp 48–55 %
+    if not rise > 0.1 * base:  # a diffuse reference rises by a few percent, a metal by tens (bench/results.md)
         raise cap.CaptureError(f"{c.path}: calibrating {what}: 1° changes the fit by {rise / max(base, 1e-300):.1%} of "
                                "its misfit only: the sample polarizes too little to calibrate the optics with (use a "
                                "strongly polarizing one, e.g. a metal sphere)")
@@ -107,14 +55,14 @@ def _sensitive(c, f, best, search_deg: float, what: str) -> None:
 def optics_offsets(c: cap.Capture, center=None, search_deg: float = 5.0, band=None) -> dict:
     """The four optics' rotational offsets (degrees, in the order of
     ``capture.OPTICS``): what to add to the capture's nominal angles."""
-    center = _center(c, center)
+    center = require_center(c, center)
     groups = [(k, ims) for k, ims in c.groups().items() if band is None or k[1] == band]
     # (1) The QWPs relative to their polarizers, from the least-squares residual.
     stats = []
     for (lid, b), ims in groups:
         if len(ims) <= 16:
             continue  # no residual to see anything in
-        inner = aq.interior(c, c.lights[lid], center).ravel()
+        inner = interior(c, c.lights[lid], center).ravel()
         f = np.stack([c.image(im).ravel()[inner] for im in ims])
         stats.append((ims, c.retardance[b], f @ f.T))
     if not stats:
@@ -124,7 +72,7 @@ def optics_offsets(c: cap.Capture, center=None, search_deg: float = 5.0, band=No
     def residual(e):
         r = 0.0
         for ims, ret, s in stats:
-            d = np.array([aq.optics_row(im.optics, ret, (0.0, e[0], e[1], 0.0)) for im in ims])
+            d = np.array([pm.optics_row(im.optics, ret, (0.0, e[0], e[1], 0.0)) for im in ims])
             q, _ = np.linalg.qr(d)
             r += np.trace(s) - np.trace(q.T @ s @ q)
         return r / total
@@ -136,16 +84,15 @@ def optics_offsets(c: cap.Capture, center=None, search_deg: float = 5.0, band=No
     for (lid, b), ims in groups:
         pos = c.lights[lid]
         pn = geo.normalize(np.cross(pos - center, c.camera.position - center)[:, None])[:, 0]
-        x, n, a, v, hit = _pixels(c, pos, center)
+        x, n, a, v, _ = pixel_geometry(c, pos, center)
         px = c.sphere_radius * c.camera.fx / np.linalg.norm(c.camera.position - center)  # the radius in pixels
-        near = aq.interior(c, pos, center).ravel() & (np.abs(pn @ n) < 1.0 / px)
+        near = interior(c, pos, center).ravel() & (np.abs(pn @ n) < 1.0 / px)
         if near.sum() < 3:
             continue
         f = np.stack([c.image(im).ravel()[near] for im in ims])
         a, v = a[:, near], v[:, near]
-        tx = geo.table_frame_x(a, v)  # the table's frames (Eq. 6), as acquire.to_table
-        ci = np.transpose(geo.rotator(-a, cap.light_stokes_x(-a), tx), (0, 2, 1))
-        co = np.transpose(geo.rotator(v, tx, c.camera.stokes_x(v)), (0, 2, 1))
+        c_in, c_out = geo.table_rotations(a, v, geo.horizontal_frame_x(-a), c.camera.stokes_x(v))  # Eq. 6
+        ci, co = np.transpose(c_in, (0, 2, 1)), np.transpose(c_out, (0, 2, 1))
         rows.append((ims, c.retardance[b], f, co, ci))
     if not rows:
         raise cap.CaptureError(f"{c.path}: no pixels along the plane of incidence to calibrate the polarizers with")
@@ -153,7 +100,7 @@ def optics_offsets(c: cap.Capture, center=None, search_deg: float = 5.0, band=No
     def coupling(p):
         num = den = 0.0
         for ims, ret, f, co, ci in rows:
-            d = np.array([aq.optics_row(im.optics, ret, (p[0], el + p[0], ec + p[1], p[1])) for im in ims])
+            d = np.array([pm.optics_row(im.optics, ret, (p[0], el + p[0], ec + p[1], p[1])) for im in ims])
             t = co @ (np.linalg.pinv(d) @ f).T.reshape(-1, 4, 4) @ ci
             num += (t[:, :2, 2:] ** 2).sum() + (t[:, 2:, :2] ** 2).sum()
             den += (t ** 2).sum()

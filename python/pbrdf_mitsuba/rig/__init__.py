@@ -84,7 +84,7 @@ class Rig:
         import mitsuba as mi
 
         d = -normal  # propagation direction through a sheet facing the light
-        x = geo.camera_frame_x(d[:, None])[:, 0]
+        x = geo.horizontal_frame_x(d[:, None])[:, 0]
         y = np.cross(normal, x)
         m = np.eye(4)
         m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = x, y, normal, center
@@ -176,8 +176,7 @@ class Rig:
         """Eq. 6: rotations C_in (light frame → the table's incident frame)
         and C_out (table's outgoing frame → camera frame), per sample."""
         a, b = geom["to_light"], geom["to_camera"]
-        x = geo.table_frame_x(a, b)
-        return geo.rotator(-a, geo.camera_frame_x(-a), x), geo.rotator(b, x, geo.camera_frame_x(b))
+        return geo.table_rotations(a, b, geo.horizontal_frame_x(-a), geo.horizontal_frame_x(b))
 
 
 def average_pixels(values, shape):
@@ -239,13 +238,9 @@ def physical_settings(thetas_deg, offsets=(0.0, 0.0, 0.0, 0.0)):
 
 def physical_design(thetas_deg, retardance=(90.0, 90.0), rcond: float = 1e-6) -> pm.Design:
     """The least-squares design of retarder settings θ (degrees) with the
-    (light, camera) QWP retardances; refuses one that does not determine all
-    16 Mueller entries (a solve would report the missing ones as 0)."""
+    (light, camera) QWP retardances, refused where rank-deficient."""
     design = pm.Design(np.radians(thetas_deg), 5.0, *np.radians(retardance), warn=False, rcond=rcond)
-    if design.rank < 16:
-        raise ValueError(f"rank {design.rank} of 16: these {len(design.thetas)} retarder settings (retardance "
-                         f"{retardance[0]:g}°/{retardance[1]:g}°) leave Mueller entries undetermined")
-    return design
+    return pm.require_full_rank(design, f"retarder settings with retardance {retardance[0]:g}°/{retardance[1]:g}°")
 
 
 def acquire_physical(rig: Rig, alpha_deg: float, thetas_deg, spp: int = 256, seed: int = 0, rcond: float = 1e-6):
@@ -441,24 +436,28 @@ def capture_camera(rig: Rig):
 
 def write_capture(rig: Rig, folder, angles, mode: str = "physical", thetas_deg=None, bands=None, spp: int = 64,
                   seed: int = 0, offsets=(0.0, 0.0, 0.0, 0.0), retardance=None, progress: bool = False,
-                  silhouette: bool = False, recorded_center=(0.0, 0.0, 0.0)):
+                  silhouette: bool = False, recorded_center=(0.0, 0.0, 0.0), recorded_intensity=None):
     """Renders the rig and writes what it photographs as a capture
     (docs/CAPTURE.md) in ``folder``: per light angle, band and optics
     setting one EXR. Physical mode: the K retarder settings (``thetas_deg``)
     through both arms, rendered with ``offsets`` added to the optics' angles
     while the capture records the nominal ones (a misaligned rig); direct
     mode: the four light states, each seen through four analyzers computed
-    from the stokes integrator's image. ``retardance``: band → QWP
+    from the stokes integrator's image. ``thetas_deg``: default the K = 36
+    design (``polarimetry.retarder_angles``). ``retardance``: band → QWP
     retardance (degrees; default the rig's). The capture records
     ``recorded_center`` as the sphere's centre (None: none, to be estimated)
-    wherever ``rig.center`` really puts it; ``silhouette`` adds the
-    silhouette image (``Rig.silhouette``)."""
+    wherever ``rig.center`` really puts it, and ``recorded_intensity`` as
+    the light's intensity (default: the rig's, which it renders with);
+    ``silhouette`` adds the silhouette image (``Rig.silhouette``)."""
     import dataclasses as dc
 
     from .. import capture as cap
     from .._cli import Progress
 
     use_rig_variant()  # the rig's renders are monochromatic polarized, whatever ran before
+    if mode == "physical" and thetas_deg is None:
+        thetas_deg = np.degrees(pm.retarder_angles(36))
     bands = [float(b) for b in (bands or [rig.band])]
     retardance = {b: float((retardance or {}).get(b, rig.retardance_light)) for b in bands}
     lights = {f"alpha{a:g}": rig.light_position(a) for a in angles}
@@ -499,7 +498,8 @@ def write_capture(rig: Rig, folder, angles, mode: str = "physical", thetas_deg=N
         cap.write_exr(pathlib.Path(folder) / "silhouette.exr", rig.silhouette(spp, seed))
         sphere["silhouette"] = "silhouette.exr"
     return cap.write(folder, capture_camera(rig), sphere, bands, lights,
-                     images, {b: (retardance[b], retardance[b]) for b in bands}, {b: rig.light_intensity for b in bands},
+                     images, {b: (retardance[b], retardance[b]) for b in bands},
+                     {b: rig.light_intensity if recorded_intensity is None else recorded_intensity for b in bands},
                      material=pathlib.Path(rig.material).stem, units="scene units",
                      extra={"rendered_by": {"rig": "pbrdf_mitsuba.rig", "mode": mode, "spp": spp, "seed": seed,
                                             "optics_offsets_deg": list(offsets)}})

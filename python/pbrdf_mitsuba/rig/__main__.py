@@ -17,7 +17,7 @@ import numpy as np
 
 from .. import polarimetry as pm
 from .. import replica
-from .._cli import Parser, command_name, float_list, positive_int, run, shard, subcommands
+from .._cli import Parser, Shard, command_name, float_list, positive_int, run, shard, subcommands
 from . import PAPER_ANGLES, physical_design
 
 
@@ -51,7 +51,7 @@ def parser() -> Parser:
                    help="local worker processes (this process only supervises them, so that one Ctrl-C stops "
                         "the job at once)")
     r.add_argument("--scheduler", default=None, help="a Dask scheduler's address (e.g. tcp://host:8786): run there")
-    r.add_argument("--shard", type=shard, default=(0, 1), metavar="I/N",
+    r.add_argument("--shard", type=shard, default=Shard((0, 1)), metavar="I/N",
                    help="run only tasks I, I+N, I+2N, … (a job array's element I of N; no engine needed; "
                         "default: 0/1, every task)")
     r.add_argument("--redo-mismatched", action="store_true",
@@ -77,6 +77,19 @@ def parser() -> Parser:
     c.add_argument("--offsets", type=float_list(-180, 180, "--offsets"), default=[0.0, 0.0, 0.0, 0.0],
                    help="a misaligned rig: degrees added to the light polarizer, light QWP, camera QWP and camera "
                         "polarizer while the capture records the nominal angles")
+    c.add_argument("--intensity", type=float_list(0, float("inf"), "--intensity"), default=None,
+                   help="the light's radiant intensity the rig renders with (default: the rig's, 40000)")
+    c.add_argument("--recorded-intensity", type=float_list(0, float("inf"), "--recorded-intensity"), default=None,
+                   help="the intensity the capture records (default: the rendered one; another value is a capture "
+                        "for calibrate radiometric to correct)")
+    c.add_argument("--sphere-center", type=float_list(-float("inf"), float("inf"), "--sphere-center"),
+                   default=[0.0, 0.0, 0.0], metavar="X,Y,Z",
+                   help="where the sphere really is (the camera aims at and the arm turns about 0,0,0)")
+    c.add_argument("--recorded-center", default=None, metavar="X,Y,Z|none",
+                   help="the centre the capture records: none for none (calibrate sphere estimates it from the "
+                        "silhouette; needs --silhouette); default: the real one")
+    c.add_argument("--silhouette", action="store_true",
+                   help="also write the sphere's silhouette image (for calibrate sphere)")
     c.add_argument("--out", required=True, help="the capture's folder")
     rp = sub.add_parser("report", help="rebuild report.md and errors.svg from the manifests",
                         description="Rebuilds report.md and errors.svg of a replica's output folder from its "
@@ -174,6 +187,23 @@ def _capture(a, c) -> int:
                 f"{', '.join(f'{b:g}' for b in table_bands)})")
     if len(a.retardance) not in (1, len(bands)) or len(a.offsets) != 4:
         c.error("--retardance needs one value or one per band, --offsets four values")
+    one = lambda v, name: None if v is None else v[0] if len(v) == 1 else c.error(f"{name}: expected one value")  # noqa: E731
+    intensity, recorded_intensity = one(a.intensity, "--intensity"), one(a.recorded_intensity, "--recorded-intensity")
+    if len(a.sphere_center) != 3:
+        c.error("--sphere-center: expected three numbers X,Y,Z")
+    recorded = a.sphere_center
+    if a.recorded_center is not None:
+        if a.recorded_center.strip() == "none":
+            recorded = None
+            if not a.silhouette:
+                c.error("--recorded-center none: a capture without a centre needs --silhouette to estimate it from")
+        else:
+            try:
+                recorded = float_list(-float("inf"), float("inf"), "--recorded-center")(a.recorded_center)
+            except argparse.ArgumentTypeError as e:
+                c.error(str(e))
+            if len(recorded) != 3:
+                c.error("--recorded-center: expected three numbers X,Y,Z, or none")
     thetas = np.degrees(pm.retarder_angles(a.k)) if a.mode == "physical" else None
     if a.mode == "physical":
         if a.k < 16:
@@ -182,8 +212,12 @@ def _capture(a, c) -> int:
             physical_design(thetas, (r, r))
     ret = dict(zip(bands, a.retardance * len(bands) if len(a.retardance) == 1 else a.retardance))
     use_rig_variant()
-    path = write_capture(Rig(a.material, res=a.res), a.out, list(angles), a.mode, thetas, bands, a.spp,
-                         offsets=tuple(a.offsets), retardance=ret, progress=True)
+    rig = Rig(a.material, res=a.res, center=tuple(a.sphere_center))
+    if intensity is not None:
+        rig.light_intensity = intensity
+    path = write_capture(rig, a.out, list(angles), a.mode, thetas, bands, a.spp, offsets=tuple(a.offsets),
+                         retardance=ret, progress=True, silhouette=a.silhouette, recorded_center=recorded,
+                         recorded_intensity=recorded_intensity)
     print(f"wrote {path}: {len(angles)} light angles × {len(bands)} bands, {a.mode} mode")
     return 0
 

@@ -13,12 +13,13 @@ import dataclasses
 import datetime
 import os
 import pathlib
+import time
 
 import numpy as np
 
 from .. import tensor_file
 from .._cli import Progress, busy
-from ..core import Bsdf, FillReport, FillShape, check, library
+from ..core import Bsdf, FillProgress, FillReport, FillShape, check, library
 
 FAILURES = ("valid", "not finite", "complex eigenvalues", "space-like eigenvector", "negative intensity")
 GRID_FIELDS = ("phi_d", "theta_d", "theta_h")
@@ -305,9 +306,36 @@ def repair(path, out, tol: float = 1e-6, force: bool = False, progress: bool = T
 
 # --------------------------------------------------------------------- fill
 
-def poisson_fill(m: np.ndarray, periodic_phi: bool, tol: float = 1e-7, max_sweeps: int = 20000) -> dict:
+class FillWatch:
+    """The core's per-band progress slots of a running fill, and the status
+    line made from them: sweeps of the slowest band, its last update
+    against the tolerance, and the sweeps and seconds left at the rate the
+    update has been falling (Gauss–Seidel's error falls geometrically)."""
+
+    def __init__(self, bands: int, tol: float, max_sweeps: int):
+        self.slots = (FillProgress * bands)()
+        self.tol, self.max_sweeps, self.t0 = tol, max_sweeps, time.time()
+        self.seen = []  # (seconds, sweeps, update) samples
+
+    def status(self) -> str:
+        n = max(s.sweeps for s in self.slots)
+        u = max(s.last_update for s in self.slots)
+        if n == 0:
+            return "preparing"
+        self.seen.append((time.time() - self.t0, n, u))
+        text = f"sweep {n} of at most {self.max_sweeps}, largest update {u:.2g} (tolerance {self.tol:g})"
+        old = next((s for s in self.seen if s[1] <= n / 2), None)  # the rate over the last half of the sweeps
+        if old and old[2] > u > 0 and n > old[1]:
+            per_sweep = np.log(u / old[2]) / (n - old[1])
+            left = min(np.log(self.tol / u) / per_sweep, self.max_sweeps - n) if u > self.tol else 0.0
+            text += f", about {left:.0f} sweeps ({left * (self.seen[-1][0] - old[0]) / (n - old[1]):.0f} s) left"
+        return text
+
+
+def poisson_fill(m: np.ndarray, periodic_phi: bool, tol: float = 1e-7, max_sweeps: int = 20000,
+                 watch: FillWatch | None = None) -> dict:
     """Fills the NaN bins of ``m`` (φd, θd, θh, bands, 4, 4), in place, in the
-    core; returns its report."""
+    core; returns its report. ``watch``: progress slots the core updates."""
     lib = library()
     if not (m.flags.c_contiguous and m.dtype == np.float32):
         raise ValueError("poisson_fill: needs a C-contiguous float32 array")
@@ -315,20 +343,26 @@ def poisson_fill(m: np.ndarray, periodic_phi: bool, tol: float = 1e-7, max_sweep
     s.nodes[:] = m.shape[:4]
     s.entries, s.periodic_phi = 16, int(bool(periodic_phi))
     r = FillReport()
-    check(lib.pbrdf_table_fill(_ptr(m), ctypes.byref(s), tol, max_sweeps, ctypes.byref(r)), "pbrdf_table_fill")
+    slots = None if watch is None else watch.slots
+    check(lib.pbrdf_table_fill(_ptr(m), ctypes.byref(s), tol, max_sweeps, slots, ctypes.byref(r)), "pbrdf_table_fill")
     return {name: getattr(r, name) for name, _ in FillReport._fields_}
 
 
 def fill_missing(m: np.ndarray, bands, periodic_phi: bool, where, tol: float = 1e-7, max_sweeps: int = 20000,
-                 advice: str = "raise --max-sweeps or --tol", what: str = "") -> dict:
+                 advice: str = "raise --max-sweeps or --tol", what: str = "", progress: bool = True) -> dict:
     """``poisson_fill`` of ``m``'s NaN bins in place, refusing a band with
     nothing measured to fill from (it would stay NaN) and a fill that did not
-    converge; ``where`` names the table in the errors."""
+    converge; ``where`` names the table in the errors; with ``progress``, a
+    status line (sweeps, update, an estimate of what is left) on stderr."""
     empty = [f"{b:g}" for k, b in enumerate(bands) if not np.isfinite(m[..., k, :, :]).any()]
     if empty:
         raise ValueError(f"{where}: no measured bin to fill {what}from at {', '.join(empty)} nm")
-    with busy("fill"):
-        r = poisson_fill(m, periodic_phi, tol, max_sweeps)
+    watch = FillWatch(m.shape[3], tol, max_sweeps)
+    if progress:
+        with busy("fill", watch.status):
+            r = poisson_fill(m, periodic_phi, tol, max_sweeps, watch)
+    else:
+        r = poisson_fill(m, periodic_phi, tol, max_sweeps, watch)
     if not r["converged"]:
         raise RuntimeError(f"{where}: the fill did not converge in {max_sweeps} sweeps (last update "
                            f"{r['last_update']:.2g}); {advice}")
@@ -414,7 +448,10 @@ def to_matlab(path, out, filled=None, version: str = "5", force: bool = False, t
     """Writes ``out``: MATLAB file ``version`` ("5" or "7.3") in the KAIST
     pBRDF dataset's layout, with table ``path`` as ``pbrdf_T`` (NaN holes
     kept) and table ``filled`` (same grids and bands) as ``pbrdf_T_f``; with
-    no ``filled``, ``path``'s holes Poisson-filled (as ``fill``)."""
+    no ``filled``, ``path``'s holes Poisson-filled (as ``fill``). Besides the
+    dataset's variables, ``path``'s per-entry lookup counts (an acquired raw
+    table's ``count``, uint16 φd × θd × θh) and its history with this step
+    (``history``, UTF-8 JSON lines as uint8: ``native2unicode(history)``)."""
     from . import matlab
 
     if version not in matlab.VERSIONS:
@@ -439,8 +476,13 @@ def to_matlab(path, out, filled=None, version: str = "5", force: bool = False, t
         mf = np.ascontiguousarray(t.m, np.float32).copy()
         report = fill_missing(mf, t.bands, t.periodic_phi, path, tol, max_sweeps,
                               "pass --filled with a filled table", "pbrdf_T_f ")
+    fields = tensor_file.read(path, mmap=True)
+    extra = {"count": np.asarray(fields["count"], np.uint16)} if "count" in fields else {}
+    entry = history_entry("to-matlab", path, {"filled": str(filled) if filled is not None else None,
+                                              "version": version}, {})
+    extra["history"] = tensor_file.with_history(fields, entry)["history"][None]
     with busy(f"writing {out.name}"):
-        matlab.write(out, t.m, mf, t.grids[:3], t.bands, version)
+        matlab.write(out, t.m, mf, t.grids[:3], t.bands, version, extra)
     return {"file": str(path), "out": str(out), "filled": str(filled) if filled is not None else None, "fill": report,
             "mat_version": version, "shape": list(t.m.shape[:4]), "bands": [float(b) for b in t.bands],
             "bins": int(np.prod(t.m.shape[:3])), "raw_nan_bins": nan_bins(t.m), "filled_nan_bins": nan_bins(mf),

@@ -23,7 +23,7 @@ from __future__ import annotations
 import json
 import sys
 
-from .._cli import Parser, percent, positive_int, run
+from .._cli import Parser, grid_shape, percent, positive_int, run
 
 
 def _number(s: str) -> float:
@@ -33,18 +33,6 @@ def _number(s: str) -> float:
         import argparse
 
         raise argparse.ArgumentTypeError(f"expected a number, got {s!r}") from None
-
-
-def _shape(s: str):
-    import argparse
-
-    try:
-        v = tuple(int(x) for x in s.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected NPHI,NTHETAD,NTHETAH, got {s!r}") from None
-    if len(v) != 3 or min(v) < 2:
-        raise argparse.ArgumentTypeError(f"expected three node counts ≥ 2 (φd, θd, θh), got {s!r}")
-    return v
 
 
 def _bands(s: str):
@@ -161,7 +149,7 @@ def parser() -> Parser:
     p.add_argument("model", help="hyde2009, baek2018 (parameters: see --param), or a Mitsuba BSDF plugin "
                    "(roughconductor, roughdielectric, pplastic, ...)")
     p.add_argument("out", help=out)
-    p.add_argument("--shape", type=_shape, default=(91, 46, 46), help="φd,θd,θh node counts of the KAIST grids")
+    p.add_argument("--shape", type=grid_shape, default=(91, 46, 46), help="φd,θd,θh node counts of the KAIST grids")
     p.add_argument("--bands", type=_bands, default=[450.0, 500.0, 550.0, 600.0, 650.0], help="band centres, nm")
     p.add_argument("--param", type=_param, action="append", default=[], metavar="NAME=VALUE",
                    help="a model or plugin parameter (repeatable), e.g. alpha=0.2, material=Au: a Mitsuba plugin's "

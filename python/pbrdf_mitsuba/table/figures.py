@@ -9,12 +9,6 @@ from .. import visualize as vz
 from .._cli import percent
 
 
-def _edges(nodes_deg):
-    """Cell edges around grid nodes (degrees): midpoints, the ends at the first and last node."""
-    mid = (nodes_deg[1:] + nodes_deg[:-1]) / 2
-    return np.concatenate([[nodes_deg[0]], mid, [nodes_deg[-1]]])
-
-
 def invalid_map(path, t, ok, measured, summary) -> None:
     """Per band, the fraction of the measured φd bins that are invalid at
     each (θh, θd) node, grey where nothing was measured; titled with the
@@ -24,7 +18,7 @@ def invalid_map(path, t, ok, measured, summary) -> None:
 
     g = vz.Grid([1], len(t.bands), panel=2.6, title_lines=2, gap=0.25, panel_title=0.55)
     axes = g.blocks[0][0][0]
-    x, y = _edges(np.degrees(t.grids[2])), _edges(np.degrees(t.grids[1]))
+    x, y = vz.cell_edges(np.degrees(t.grids[2])), vz.cell_edges(np.degrees(t.grids[1]))
     norm, cmap = colors.Normalize(0, 1), vz.colormap("magma")
     for k, (ax, band) in enumerate(zip(axes, summary["per_band"])):
         meas = measured[..., k].sum(0)

@@ -144,6 +144,10 @@ def read(path, which: str = "filled") -> dict:
             raise ValueError(f"{path}: {var} is of class {cls}; expected single or double")
         small = get(want[1:])
         grids = [_vector(path, n, small[n], dims[i], present[n], var) for i, n in enumerate(GRIDS)]
+        for n, g, (lo, hi, what) in zip(GRIDS, grids, RANGES):
+            if g[0] < lo - 1e-4 or g[-1] > hi + 1e-4:
+                raise ValueError(f"{path}: {n} spans {g[0]:g} to {g[-1]:g}, outside {what} (radians): "
+                                 + ("in degrees?" if g[-1] > 2 * np.pi + 1e-4 else "not a pBRDF grid"))
         bands = _vector(path, "wvls", small["wvls"], dims[3], present["wvls"], var)
         if not (bands > 0).all():
             raise ValueError(f"{path}: wvls must be positive (nm), got {', '.join(f'{b:g}' for b in bands)}")
@@ -154,6 +158,10 @@ def read(path, which: str = "filled") -> dict:
     finally:
         close()
     return {"grids": grids, "bands": bands, "m": m, "version": ver, "variable": var, "class": cls}
+
+
+#: The grids' ranges in radians: φd on [−π, π], θd and θh on [0, π/2].
+RANGES = ((-np.pi, np.pi, "[-π, π]"), (0.0, np.pi / 2, "[0, π/2]"), (0.0, np.pi / 2, "[0, π/2]"))
 
 
 def _dims(dims) -> str:
@@ -180,12 +188,14 @@ def _vector(path, name, a, n, info, table) -> np.ndarray:
 
 # ------------------------------------------------------------------ writing
 
-def write(path, raw, filled, grids, bands, version: str = "5") -> None:
+def write(path, raw, filled, grids, bands, version: str = "5", extra: dict | None = None) -> None:
     """Writes a dataset file: ``raw`` as ``pbrdf_T`` and ``filled`` as
     ``pbrdf_T_f`` (single precision, (φd, θd, θh, bands, 4, 4)), ``grids``
     (φd, θd, θh, radians) as [1, n] double and ``bands`` (whole nm) as
-    [1, n] uint16, as MAT-file ``version`` "5" or "7.3"; atomically (a
-    temporary file beside ``path``, renamed over it when complete)."""
+    [1, n] uint16, and ``extra`` variables (uint8, uint16, single or double
+    arrays, such as an acquisition's ``count`` and a table's ``history``),
+    as MAT-file ``version`` "5" or "7.3"; atomically (a temporary file
+    beside ``path``, renamed over it when complete)."""
     path = os.fspath(path)
     if version not in VERSIONS:
         raise ValueError(f"{path}: MAT-file version must be 5 or 7.3, got {version!r}")
@@ -201,6 +211,10 @@ def write(path, raw, filled, grids, bands, version: str = "5") -> None:
         raise ValueError(f"{path}: wvls is stored as uint16: band centres must be whole nm, got {', '.join(f'{x:g}' for x in b)}")
     vectors = {n: v[None] for n, v in vectors.items()}
     vectors["wvls"] = np.rint(b).astype(np.uint16)[None]
+    for name, a in (extra or {}).items():
+        if name in vectors or name in ("pbrdf_T", "pbrdf_T_f") or np.asarray(a).dtype not in _CLASSES:
+            raise ValueError(f"{path}: cannot write the extra variable {name!r} ({np.asarray(a).dtype})")
+        vectors[name] = np.ascontiguousarray(a)
     if version == "5" and raw.nbytes >= V5_LIMIT:
         raise ValueError(f"{path}: pbrdf_T is {raw.nbytes / 2 ** 30:.2f} GiB in single precision; a version 5 MAT-file "
                          "holds variables below 2 GiB: write version 7.3")
@@ -219,7 +233,8 @@ def write(path, raw, filled, grids, bands, version: str = "5") -> None:
             os.unlink(tmp)
 
 
-_CLASSES = {np.dtype(np.float64): "double", np.dtype(np.float32): "single", np.dtype(np.uint16): "uint16"}
+_CLASSES = {np.dtype(np.float64): "double", np.dtype(np.float32): "single", np.dtype(np.uint16): "uint16",
+            np.dtype(np.uint8): "uint8"}
 
 
 def _write_v73(path, arrays: dict) -> None:

@@ -34,7 +34,7 @@ pub const PBRDF_ABI_VERSION: u32 = 5;
 /// Version of the tools interface: the rig's solvers and the workbench's
 /// array calls (`rig`, `workbench`), what the Python tools use. Bumped on
 /// their incompatible changes, independently of `PBRDF_ABI_VERSION`.
-pub const PBRDF_TOOLS_ABI_VERSION: u32 = 1;
+pub const PBRDF_TOOLS_ABI_VERSION: u32 = 2;
 
 #[cfg(test)]
 pub(crate) mod test_util {

@@ -3,9 +3,10 @@
 
 use super::arrays::Arrays;
 use super::result::{guard, Fail, PbrdfResult};
-use crate::fill::{fill, FillReport, Shape};
+use crate::fill::{fill, FillReport, Progress, Shape};
 use crate::validity::{cloude_filter, givens_kostinski, Failure};
 use rayon::prelude::*;
+use std::sync::atomic::AtomicU64;
 
 /// Why a matrix failed the validity criterion (`pbrdf_mueller_validate`).
 #[repr(C)]
@@ -140,22 +141,38 @@ pub struct PbrdfFillReport {
     pub residual: f64,
 }
 
+/// A band's progress while `pbrdf_table_fill` runs, written by the core
+/// after every sweep (as relaxed atomic stores) for a caller that watches
+/// from another thread.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct PbrdfFillProgress {
+    /// Gauss–Seidel sweeps done.
+    pub sweeps: u64,
+    /// The last sweep's largest update, relative to the band's largest |M00|.
+    pub last_update: f64,
+}
+
 /// Fills the missing (NaN) bins of a table in place with the smoothest
 /// interpolant: Laplace's equation over the angular dimensions (in grid
 /// index space), the measured bins as boundary values, solved by
 /// Gauss–Seidel sweeps per band and Mueller entry (never mixing them)
 /// until the largest update is below `tol` (relative to the band's largest
 /// |M00|) or `max_sweeps` sweeps have run. Bands run in parallel.
+/// `progress` is null or holds one `PbrdfFillProgress` per band, which the
+/// core updates during the call.
 ///
 /// # Safety
 /// `values` must hold the product of `shape.nodes` times `shape.entries`
-/// floats; `shape` and `report` must be valid.
+/// floats; `shape` and `report` must be valid; `progress`, where not null,
+/// must hold `shape.nodes[3]` entries that stay valid during the call.
 #[no_mangle]
 pub unsafe extern "C" fn pbrdf_table_fill(
     values: *mut f32,
     shape: *const PbrdfFillShape,
     tol: f64,
     max_sweeps: usize,
+    progress: *mut PbrdfFillProgress,
     report: *mut PbrdfFillReport,
 ) -> PbrdfResult {
     guard("pbrdf_table_fill", || {
@@ -166,11 +183,27 @@ pub unsafe extern "C" fn pbrdf_table_fill(
             return Err(Fail::argument(format!("pbrdf_table_fill: bad shape {:?} × {}", s.nodes, s.entries)));
         };
         let values = Arrays::new("pbrdf_table_fill").output(values, n)?;
+        // SAFETY: the caller holds `nodes[3]` slots valid for the call; u64
+        // and f64 fields are 8-aligned in a repr(C) struct, as AtomicU64 needs.
+        let watch: Vec<Progress> = if progress.is_null() {
+            Vec::new()
+        } else {
+            (0..s.nodes[3])
+                .map(|b| {
+                    let slot = progress.add(b);
+                    Progress {
+                        sweeps: AtomicU64::from_ptr(std::ptr::addr_of_mut!((*slot).sweeps)),
+                        update: AtomicU64::from_ptr(std::ptr::addr_of_mut!((*slot).last_update).cast::<u64>()),
+                    }
+                })
+                .collect()
+        };
         let r: FillReport = fill(
             values,
             Shape { nodes: s.nodes, entries: s.entries, periodic_phi: super::handle::flag("periodic_phi", s.periodic_phi)? },
             tol,
             max_sweeps,
+            &watch,
         );
         *report = PbrdfFillReport {
             missing: r.missing,
@@ -201,7 +234,7 @@ mod tests {
             let shape = PbrdfFillShape { nodes: [0, 1, 1, 1], entries: 16, periodic_phi: 0 };
             let mut r = PbrdfFillReport::default();
             let mut x = [0f32; 16];
-            assert_eq!(pbrdf_table_fill(x.as_mut_ptr(), &shape, 1e-6, 10, &mut r), PbrdfResult::InvalidArgument);
+            assert_eq!(pbrdf_table_fill(x.as_mut_ptr(), &shape, 1e-6, 10, std::ptr::null_mut(), &mut r), PbrdfResult::InvalidArgument);
             assert!(last_error().contains("bad shape"));
         }
     }

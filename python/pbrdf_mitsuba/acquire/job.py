@@ -1,0 +1,117 @@
+"""The acquisition as a job: its settings, its independent chunks (θd nodes,
+each needing only the photographs near its θd), the capture's identity, and
+the parts each chunk writes atomically under ``OUT.parts/`` so that a run
+resumes where a killed one stopped (``jobs.run_calls`` runs the chunks:
+worker processes, Dask, or one shard of a job array).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import pathlib
+
+import numpy as np
+
+from .. import capture as cap
+from .backward import tabulate_nodes
+
+PARTS_VERSION = 1
+
+
+@dataclasses.dataclass(frozen=True)
+class Settings:
+    """What a tabulation's result depends on besides the capture."""
+
+    grids: tuple  # (φd, θd, θh) node arrays in radians, as tuples
+    bands: tuple
+    jitter: int = 10  # lookups per entry; 1: the node itself
+    seed: int = 0
+    offsets: tuple = (0.0, 0.0, 0.0, 0.0)  # optics angle offsets, degrees (calibration)
+    intensity: tuple = ()  # per band light intensity (calibration); () = the capture's
+    center: tuple = ()  # sphere centre (calibration); () = the capture's
+
+    def ident(self) -> dict:
+        return {k: (list(map(list, v)) if k == "grids" else list(v) if isinstance(v, tuple) else v)
+                for k, v in dataclasses.asdict(self).items()}
+
+
+@dataclasses.dataclass(frozen=True)
+class Chunk:
+    capture: str
+    settings: Settings
+    theta_d: tuple  # node indices
+    parts: str  # folder of the parts
+    digest: str  # the capture's identity when the acquisition started
+
+    @property
+    def key(self) -> str:
+        return f"theta_d{self.theta_d[0]:03d}-{self.theta_d[-1]:03d}"
+
+    @property
+    def path(self) -> pathlib.Path:
+        return pathlib.Path(self.parts) / f"{self.key}.npz"
+
+    @property
+    def ident(self) -> str:
+        return json.dumps({"version": PARTS_VERSION, "capture": self.digest, "settings": self.settings.ident(),
+                           "theta_d": list(self.theta_d)}, sort_keys=True)
+
+
+def capture_digest(c: cap.Capture) -> str:
+    """The capture's identity: its file's bytes and every image's size,
+    modification and status-change times and inode. The status-change time
+    moves with any write to a file and no tool can set it back, so an image
+    rewritten in place (even with its size and modification time kept)
+    changes the identity; a copied capture is a new one."""
+    h = hashlib.sha256(c.path.read_bytes())
+    for im in c.images:
+        st = os.stat(c.folder / im.file)
+        h.update(f"{im.file}:{st.st_size}:{st.st_mtime_ns}:{st.st_ctime_ns}:{st.st_ino}".encode())
+    return h.hexdigest()
+
+
+def part_done(chunk: Chunk) -> bool:
+    try:
+        with np.load(chunk.path) as z:
+            return str(z["ident"]) == chunk.ident
+    except (OSError, KeyError, ValueError, EOFError):
+        return False
+
+
+def run_chunk(chunk: Chunk) -> str:
+    """Tabulates one chunk of θd nodes and writes its part (raw medians and
+    counts) atomically; skips a part already written with the same identity."""
+    if part_done(chunk):
+        return str(chunk.path)
+    c = cap.load(chunk.capture)
+    if capture_digest(c) != chunk.digest:
+        raise cap.CaptureError(f"{c.path}: the capture changed while it was being acquired; run again")
+    m, count = tabulate_nodes(c, chunk.settings, chunk.theta_d)
+    tmp = chunk.path.with_name(f".tmp-{chunk.path.stem}-{os.getpid()}.npz")
+    np.savez(tmp, m=m, count=count, ident=np.array(chunk.ident))
+    os.replace(tmp, chunk.path)
+    return str(chunk.path)
+
+
+def chunks(capture_path, settings: Settings, parts, per_chunk: int, digest: str) -> list[Chunk]:
+    """The tabulation's independent chunks: ``per_chunk`` θd nodes each."""
+    n = len(settings.grids[1])
+    return [Chunk(str(pathlib.Path(capture_path).resolve()), settings, tuple(range(i, min(i + per_chunk, n))),
+                  str(pathlib.Path(parts).resolve()), digest) for i in range(0, n, per_chunk)]
+
+
+def assemble(all_chunks, settings: Settings):
+    """The raw table (Nφ, Nθd, Nθh, bands, 4, 4) and counts from the chunks' parts."""
+    shape = tuple(len(g) for g in settings.grids)
+    m = np.full(shape + (len(settings.bands), 4, 4), np.nan, np.float32)
+    count = np.zeros(shape, np.uint16)
+    for ch in all_chunks:
+        if not part_done(ch):
+            raise RuntimeError(f"{ch.path}: missing or made from another capture or settings; run again")
+        with np.load(ch.path) as z:
+            m[:, list(ch.theta_d)] = z["m"]
+            count[:, list(ch.theta_d)] = z["count"]
+    return m, count

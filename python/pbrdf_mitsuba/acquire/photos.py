@@ -1,0 +1,150 @@
+"""The photographs of a capture as the acquisition and the calibration
+steps use them: per light position and band, the per-pixel Mueller matrices
+(least squares over the images' optics settings, paper Eq. 4, in the core),
+cropped to the sphere; the pixels a lookup may interpolate; the geometry of
+each pixel's view of the sphere; and the checks that the sphere and the
+lights are where a photograph can see them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .. import capture as cap
+from .. import geometry as geo
+from .. import polarimetry as pm
+
+
+def require_center(c: cap.Capture, center=None) -> np.ndarray:
+    """``center`` (a calibrated sphere centre) or the capture's own; refused where neither is known."""
+    center = c.sphere_center if center is None else np.asarray(center, np.float64)
+    if center is None:
+        raise cap.CaptureError(f"{c.path}: the sphere has no centre: estimate it from the silhouette "
+                               "(python -m pbrdf_mitsuba.calibrate sphere) and pass --calibration")
+    return center
+
+
+def design(c: cap.Capture, light: str, band: float, offsets=(0.0, 0.0, 0.0, 0.0)) -> pm.Design:
+    """The least-squares solver of the images of ``light`` at ``band``, refused where rank-deficient."""
+    ims = c.groups()[(light, band)]
+    return pm.optics_design([im.optics for im in ims], c.retardance[band], offsets,
+                            f"{c.path}: light {light!r}, {band:g} nm", cap.CaptureError)
+
+
+def mueller_image(c: cap.Capture, light: str, band: float, offsets=(0.0, 0.0, 0.0, 0.0), intensity=None,
+                  window=None):
+    """Per pixel (of the rows and columns ``window``), the Mueller matrix
+    (height, width, 4, 4) from the light's optics frame to the camera's, per
+    unit light intensity (the capture's, or ``intensity``), and the design."""
+    d = design(c, light, band, offsets)
+    window = window or (slice(None), slice(None))
+    f = np.stack([c.image(im)[window].astype(np.float32) for im in c.groups()[(light, band)]], axis=-1)
+    return d.solve(f) / np.float32(c.intensity[band] if intensity is None else intensity), d
+
+
+def interior(c: cap.Capture, light_pos, center, supersample: int = 3, window=None) -> np.ndarray:
+    """Pixels (height, width; or of the rows and columns ``window``) whose
+    every sub-pixel sample sees the sphere lit (away from silhouette and
+    terminator): those a lookup may interpolate."""
+    cam = c.camera
+    rows, cols = window or (slice(0, cam.height), slice(0, cam.width))
+    s = supersample
+    offs = (np.arange(s) + 0.5) / s - 0.5
+    j, i, b, a = np.meshgrid(np.arange(rows.start, rows.stop), np.arange(cols.start, cols.stop), offs, offs,
+                             indexing="ij")
+    x, ok = geo.sphere_hit(cam.position, cam.rays((i + a).ravel(), (j + b).ravel()), center, c.sphere_radius)
+    n = (x - center[:, None]) / c.sphere_radius
+    to_l = geo.normalize(np.asarray(light_pos)[:, None] - x)
+    to_c = geo.normalize(cam.position[:, None] - x)
+    ok &= (geo.dot(n, to_l) > 0) & (geo.dot(n, to_c) > 0)
+    return ok.reshape(j.shape[0], j.shape[1], s * s).all(-1)
+
+
+def pixel_geometry(c: cap.Capture, light_pos, center):
+    """Per pixel centre (3, height·width): the surface point seen, its
+    normal, the directions to the light and the camera, and whether the
+    pixel's ray hits the sphere (where it misses, the closest approach)."""
+    cam = c.camera
+    x, hit = geo.sphere_hit(cam.position, cam.pixel_rays(1), center, c.sphere_radius)
+    n = (x - center[:, None]) / c.sphere_radius
+    a = geo.normalize(np.asarray(light_pos)[:, None] - x)
+    v = geo.normalize(cam.position[:, None] - x)
+    return x, n, a, v, hit
+
+
+def silhouette_points(c: cap.Capture, center, n: int = 180):
+    """Pixel coordinates and depths of n points of the sphere's silhouette: the cone of rays tangent to it."""
+    cam = c.camera
+    v = center - cam.position
+    dist = np.linalg.norm(v)
+    v = v / dist
+    e1 = geo.normalize(np.cross(v, geo.UP if abs(v[1]) < 0.9 else [1.0, 0, 0]))
+    e2 = np.cross(v, e1)
+    beta = np.arcsin(min(c.sphere_radius / dist, 1.0))
+    phi = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    rays = np.cos(beta) * v[:, None] + np.sin(beta) * (np.cos(phi) * e1[:, None] + np.sin(phi) * e2[:, None])
+    return cam.project(cam.position[:, None] + rays)
+
+
+def sphere_window(c: cap.Capture, center, margin: int = 2):
+    """The pixel rows and columns (slices) holding the sphere's image, with a margin."""
+    cam = c.camera
+    u, w, _ = silhouette_points(c, center)
+    clip = lambda lo, hi, n: slice(max(int(np.floor(lo)) - margin, 0), min(int(np.ceil(hi)) + margin + 1, n))
+    return clip(w.min(), w.max(), cam.height), clip(u.min(), u.max(), cam.width)
+
+
+def check_in_view(c: cap.Capture, center) -> None:
+    """Refuses a sphere whose silhouette leaves the image (or lies behind the camera)."""
+    cam = c.camera
+    if np.linalg.norm(center - cam.position) <= c.sphere_radius:
+        raise cap.CaptureError(f"{c.path}: the camera is inside the sphere")
+    u, w, z = silhouette_points(c, center)
+    if (z <= 0).any() or (u < -0.5).any() or (u > cam.width - 0.5).any() or (w < -0.5).any() or (w > cam.height - 0.5).any():
+        raise cap.CaptureError(f"{c.path}: the sphere (centre {np.round(center, 6).tolist()}, radius {c.sphere_radius:g}) "
+                               "is not entirely inside the image")
+
+
+def check_lights(c: cap.Capture, center) -> None:
+    """Refuses a light at or inside the sphere, or straight above or below
+    it (where the light optics' horizontal reference axis is undefined)."""
+    for lid, pos in c.lights.items():
+        v = pos - center
+        dist = np.linalg.norm(v)
+        if not dist > c.sphere_radius * (1 + 1e-6):
+            raise cap.CaptureError(f"{c.path}: light {lid!r} at {np.round(pos, 6).tolist()} is {dist:g} from the sphere's "
+                                   f"centre, not outside the sphere (radius {c.sphere_radius:g})")
+        if abs(v @ geo.UP) > dist * np.cos(np.radians(1.0)):
+            raise cap.CaptureError(f"{c.path}: light {lid!r} is within 1° of straight above or below the sphere, where "
+                                   "its optics' reference axis (up × direction) is undefined")
+
+
+def photo_theta_d(c: cap.Capture, center) -> dict:
+    """θd (radians) at the sphere's centre of each light position: half the light–camera angle."""
+    b = geo.normalize((c.camera.position - center)[:, None])[:, 0]
+    return {k: 0.5 * np.arccos(np.clip(geo.normalize((p - center)[:, None])[:, 0] @ b, -1, 1)) for k, p in c.lights.items()}
+
+
+class Photos:
+    """The Mueller images (float32, cropped to the sphere) and interior masks
+    of the photographs a chunk needs, each made once, the last few kept."""
+
+    KEEP = 4
+
+    def __init__(self, c: cap.Capture, s, center):  # s: the acquisition's job.Settings
+        self.c, self.s, self.center, self.cache = c, s, center, {}
+        self.intensity = dict(zip(s.bands, s.intensity)) if s.intensity else {}
+        self.window = sphere_window(c, center)
+
+    def get(self, light: str):
+        if light not in self.cache:
+            if len(self.cache) >= self.KEEP:
+                self.cache.pop(next(iter(self.cache)))
+            rows, cols = self.window
+            ms = np.empty((rows.stop - rows.start, cols.stop - cols.start, 16 * len(self.s.bands)), np.float32)
+            for k, b in enumerate(self.s.bands):
+                m, _ = mueller_image(self.c, light, b, self.s.offsets, self.intensity.get(b), self.window)
+                ms[..., 16 * k:16 * (k + 1)] = m.reshape(m.shape[:2] + (16,))
+            mask = interior(self.c, self.c.lights[light], self.center, window=self.window)
+            self.cache[light] = (ms, mask)
+        return self.cache[light]

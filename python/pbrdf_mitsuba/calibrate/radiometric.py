@@ -1,0 +1,43 @@
+"""Radiometric calibration from a capture (paper §6): the light's intensity
+per band from a capture of a diffuse reference sphere of known albedo (the
+paper: 99 % Spectralon). Per lit pixel, M₀₀ = (ρ/π)·cos θi·I/d², so I is
+the median over pixels of M₀₀·π·d²/(ρ·cos θi), with M₀₀ reconstructed at
+unit intensity.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .. import capture as cap
+from .. import geometry as geo
+from ..acquire.photos import interior, mueller_image, pixel_geometry, require_center
+
+
+def radiometric(c: cap.Capture, albedo: float = 0.99, center=None, max_angle_deg: float = 60.0,
+                offsets=(0.0, 0.0, 0.0, 0.0)) -> dict:
+    """The light's intensity per band from a capture of a diffuse sphere of
+    albedo ``albedo``, over interior pixels with θi and θo below
+    ``max_angle_deg`` (a real reference is least Lambertian at grazing
+    angles), with the optics' ``offsets`` (degrees) where calibrated."""
+    if not 0 < albedo <= 1:
+        raise ValueError(f"albedo must be in (0, 1], got {albedo:g}")
+    center = require_center(c, center)
+    out, spread, used = {}, {}, {}
+    cmax = np.cos(np.radians(max_angle_deg))
+    for b in c.bands:
+        est = []
+        for lid, pos in c.lights.items():
+            if (lid, b) not in c.groups():
+                continue
+            m, _ = mueller_image(c, lid, b, offsets, intensity=1.0)
+            x, n, a, v, _ = pixel_geometry(c, pos, center)
+            ok = interior(c, pos, center).ravel() & (geo.dot(n, a) > cmax) & (geo.dot(n, v) > cmax)
+            d2 = ((pos[:, None] - x[:, ok]) ** 2).sum(0)
+            est.append(m.reshape(-1, 16)[ok, 0] * np.pi * d2 / (albedo * geo.dot(n[:, ok], a[:, ok])))
+        e = np.concatenate(est) if est else np.zeros(0)
+        if e.size < 10:
+            raise cap.CaptureError(f"{c.path}: {e.size} usable pixels at {b:g} nm: too few for a radiometric scale")
+        q1, med, q3 = np.quantile(e, [0.25, 0.5, 0.75])
+        out[format(b, "g")], spread[format(b, "g")], used[format(b, "g")] = float(med), float((q3 - q1) / med), int(e.size)
+    return {"intensity": out, "relative_iqr": spread, "pixels": used, "albedo": albedo}
