@@ -253,7 +253,7 @@ def test_sphere_centre_from_the_rigs_silhouette(captures, tmp_path):
     assert errs["calibrated"] < 1.2 * errs["true"] + 0.005 and errs["assumed"] > 1.5 * errs["calibrated"], errs
 
 
-def _flat_capture(folder, angles, res=24, radius=None, extra_lights=None):
+def flat_capture(folder, angles, res=24, radius=None, extra_lights=None):
     """A capture of the rig's geometry with flat images (the direct scheme)."""
     rig = R.Rig(str(SPECTRALON), res=res)
     lights = {f"a{a:g}": rig.light_position(a) for a in angles}
@@ -279,12 +279,12 @@ def test_what_cannot_be_acquired_is_refused(tmp_path):
             A.acquire(p, tmp_path / "t.pbsdf", grid_shape=(7, 5, 5), jitter=1, figures=False, **kw)
         assert not (tmp_path / "t.pbsdf").exists() and not (tmp_path / "t_raw.pbsdf").exists()
 
-    refused(_flat_capture(tmp_path / "a", [60.0], extra_lights={"inside": np.array([0.1, 0.0, 0.0])}),
+    refused(flat_capture(tmp_path / "a", [60.0], extra_lights={"inside": np.array([0.1, 0.0, 0.0])}),
             r"light 'inside' .* not outside the sphere")
-    refused(_flat_capture(tmp_path / "b", [60.0], extra_lights={"up": np.array([0.0, 50.0, 0.0])}),
+    refused(flat_capture(tmp_path / "b", [60.0], extra_lights={"up": np.array([0.0, 50.0, 0.0])}),
             r"light 'up' is within 1° of straight above")
-    refused(_flat_capture(tmp_path / "c", [60.0], radius=0.005), r"no photograph measures any entry")
-    good = _flat_capture(tmp_path / "d", [60.0])
+    refused(flat_capture(tmp_path / "c", [60.0], radius=0.005), r"no photograph measures any entry")
+    good = flat_capture(tmp_path / "d", [60.0])
     for cal, match in (({"intensity": {"550": -3.0}}, "must be positive"), ({"sphere_center": [0, 0]}, "3 finite"),
                        ({"offsets_deg": [1, 2]}, "4 finite")):
         f = tmp_path / "cal.json"
@@ -302,7 +302,7 @@ def test_coverage_of_the_papers_rig(tmp_path):
     the lit and visible crescent narrows (180° − α wide) until, at 64 pixels
     across, fewer than two pixels hold it (θd ≳ 78°): what a rig's images
     resolve. Coverage depends on geometry alone: flat images suffice."""
-    p = _flat_capture(tmp_path / "cap", R.PAPER_ANGLES, res=64)
+    p = flat_capture(tmp_path / "cap", R.PAPER_ANGLES, res=64)
     r = A.acquire(p, tmp_path / "t.pbsdf", grid_shape=(13, 91, 10), jitter=3, figures=False)
     cov = {round(row["theta_d"]): row["coverage"] for row in r["per_theta_d"]}
     shown = {t: v if v is None else round(v, 2) for t, v in cov.items()}

@@ -108,6 +108,7 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
         raise cap.CaptureError(f"{c.path}: no photograph measures any entry of the table: check the sphere's radius "
                                f"({c.sphere_radius:g} {c.units}), its centre and the lights against the images")
     report = summary(c, s, raw, count, time.time() - t0)
+    report["chunks"] = {"total": len(all_chunks), "resumed": len(mine) - len(todo)}
     report["design"] = {"settings_per_light_and_band": sorted({len(v) for v in groups.values()}),
                         "condition_max": float(max(conditions)), "condition_median": float(np.median(conditions))}
     report["warnings"] = []
