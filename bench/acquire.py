@@ -178,6 +178,7 @@ def error_report(raw, ref, count, floor, td_grid_deg, nodes=None):
 # ------------------------------------------------------------- 1. round trips
 
 def round_trips(cfg, work, gold_table, out):
+    from pbrdf_mitsuba import geometry as geo
     from pbrdf_mitsuba import table as tb
 
     mats = {"spectralon": (SPECTRALON, (22, 9, 9), 1e-6), "gold": (gold_table, (37, 19, 19), 0.2)}
@@ -196,7 +197,7 @@ def round_trips(cfg, work, gold_table, out):
         # The filled T′ everywhere above the horizon, holes (unmeasured θd nodes, grazing θh) included.
         from pbrdf_mitsuba import acquire as A
 
-        filled, feas = tb.load(r["out"]).m, A.feasible(A.kaist_grids(grid)).astype(np.uint16)
+        filled, feas = tb.load(r["out"]).m, geo.above_horizon(A.kaist_grids(grid)).astype(np.uint16)
         filled_band = {f"{b:g}": error_report(filled[..., k, :, :], T.m[..., bidx[b], :, :], feas, floor, td_deg)
                        for k, b in enumerate(c["bands"])}
         out["round_trip"][name] = {"angles": c["angles"], "bands": c["bands"], "res": c["res"], "spp": c["spp"],
@@ -272,10 +273,11 @@ def coverage(cfg, work, out):
 def coverage_summary(report, count):
     """Holes (θd nodes with no measured entry), and per θd the fraction of
     feasible (φd, θh) entries measured and the largest θh measured."""
+    from pbrdf_mitsuba import geometry as geo
     from pbrdf_mitsuba import acquire as A
 
     grids = A.kaist_grids(tuple(count.shape))
-    ok = A.feasible(grids)
+    ok = geo.above_horizon(grids)
     td, th = np.degrees(grids[1]), np.degrees(grids[2])
     measured = (count > 0) & ok
     per = []
@@ -412,6 +414,7 @@ def child_fill_check(capture, out, sweeps=300):
     below-horizon entries left out of the fill's data (NaN: what ``acquire``
     does since commit 8b3ccc5), for ``sweeps`` sweeps; and as zeros (data:
     before it), to convergence. Time per sweep and how far each got."""
+    from pbrdf_mitsuba import geometry as geo
     import pbrdf_mitsuba.acquire as A
     from pbrdf_mitsuba import capture as cap
     from pbrdf_mitsuba import table as tb
@@ -422,7 +425,7 @@ def child_fill_check(capture, out, sweeps=300):
                    tuple(float(x) for x in np.asarray(c.sphere_center, np.float64)))
     extra = [A.capture_digest(c)] if "digest" in __import__("inspect").signature(A.chunks).parameters else []
     raw, _ = A.assemble(A.chunks(c.path, s, out.with_name(out.name + ".parts"), 1, *extra), s)
-    ok = A.feasible(s.grids)
+    ok = geo.above_horizon(s.grids)
     r = {"tol": 1e-7}
     for key, below, limit in (("below_horizon_nan", np.nan, sweeps), ("below_horizon_zero", 0.0, 20000)):
         m = np.ascontiguousarray(raw, np.float32).copy()
@@ -441,6 +444,7 @@ def child(capture, out, chunk_ids):
     timed apart), then, where every chunk ran, ``acquire`` itself, which
     finds the parts done and assembles, fills and writes; peak RSS after the
     chunks and at the end."""
+    from pbrdf_mitsuba import geometry as geo
     import inspect
 
     import pbrdf_mitsuba.acquire as A
@@ -495,7 +499,7 @@ def child(capture, out, chunk_ids):
         rep = A.summary(c, s, raw, count, 0.0)
         r.update(coverage_summary(rep, count))
         png = out.with_name(out.stem + "_coverage_parts.png")
-        coverage_map(png, s, count, A.feasible(s.grids), c.material)
+        coverage_map(png, s, count, geo.above_horizon(s.grids), c.material)
         r["counts_png"] = str(png)
     r["peak_rss_mib"] = _rss_mib()
     r["wall_s"] = time.perf_counter() - t_all

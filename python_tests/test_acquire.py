@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 import pbrdf_mitsuba.acquire as A
+from pbrdf_mitsuba import geometry as geo
 from conftest import SPECTRALON, require_variant
 from pbrdf_mitsuba import capture as cap
 from pbrdf_mitsuba import polarimetry as pm
@@ -85,7 +86,7 @@ def test_spectralon_round_trip(captures, tmp_path):
     for j in (1, 2, 3, 4):
         assert np.median(rel00[td == j]) < 0.04 and np.median(rel[td == j]) < 0.06, j
     assert np.quantile(rel00, 0.9) < 0.15
-    feas = A.feasible(A.kaist_grids((22, 9, 9)))
+    feas = geo.above_horizon(A.kaist_grids((22, 9, 9)))
     nan = np.isnan(raw["M"][..., 0, 0, 0])
     seen = np.isin(np.arange(9), [1, 2, 3, 4])
     assert nan[:, ~seen][feas[:, ~seen]].all(), "an entry no photograph sees must be a hole"

@@ -223,3 +223,56 @@ def test_without_matplotlib_figure_commands_say_how_to_install_it(tmp_path):
     (tmp_path / "empty").mkdir()
     assert run("pbrdf_mitsuba.rig.__main__", "report", tmp_path / "empty").returncode == 0
     assert (tmp_path / "empty" / "errors.svg").exists()
+
+
+def outside(fig) -> bool:
+    """Whether anything drawn (texts included) reaches outside the figure: clipped in the file."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    b = fig.get_tightbbox(FigureCanvasAgg(fig).get_renderer())  # inches, drawn artists only
+    w, h = fig.get_size_inches()
+    return b.x0 < -0.01 or b.y0 < -0.01 or b.x1 > w + 0.01 or b.y1 > h + 0.01
+
+
+def shade(path, fig, ax, theta_h, theta_d):
+    """The RGB colour the saved PNG has at data point (θh, θd) of ``ax``."""
+    import matplotlib.image
+
+    img = matplotlib.image.imread(path)
+    x, y = ax.transData.transform((theta_h, theta_d))
+    return img[int(round(img.shape[0] - y)), int(round(x)), :3]
+
+
+def test_acquisition_and_validity_figures_tell_measured_filled_holes_and_horizon_apart(tmp_path, saved):
+    """An acquisition whose photographs see θd 15°–60° only: its coverage
+    figure and the validity maps of its raw and filled tables keep every text
+    inside the figure; below the horizon is white, a hole grey, and in the
+    filled table's map a filled node blue (not counted as measured); the
+    titles say which shade is which."""
+    import pbrdf_mitsuba.acquire as A
+    from pbrdf_mitsuba import table as T
+    from test_acquire import flat_capture
+
+    p = flat_capture(tmp_path / "cap", np.linspace(30, 120, 4), res=32)
+    r = A.acquire(p, tmp_path / "t.pbsdf", grid_shape=(37, 19, 19), jitter=1, progress=False)
+    cov = saved["t_coverage.png"]
+    raw = T.validate(tmp_path / "t_raw.pbsdf", png=tmp_path / "raw.png", progress=False)
+    filled = T.validate(tmp_path / "t.pbsdf", png=tmp_path / "filled.png", progress=False)
+    for name in ("t_coverage.png", "raw.png", "filled.png"):
+        assert not outside(saved[name]), name
+    white, grey, blue = np.ones(3), np.full(3, 0.8), np.array([0x5E, 0x8F, 0xB8]) / 255
+    close = lambda a, b: np.abs(a - b).max() < 0.02  # noqa: E731
+    # θd 85°, θh 88.9°: below the horizon; θd 5°: a hole (no photograph there); θd 45°, θh 10°: measured.
+    assert close(shade(r["coverage_png"], cov, cov.axes[1], 88.9, 85), white)
+    assert close(shade(r["coverage_png"], cov, cov.axes[1], 10, 5), grey)
+    assert "white: no feasible entry" in texts(cov)[0] + " ".join(texts(cov))
+    fm, rm = saved["filled.png"].axes[0], saved["raw.png"].axes[0]
+    assert close(shade(tmp_path / "filled.png", None, fm, 10, 5), blue)
+    assert close(shade(tmp_path / "raw.png", None, rm, 10, 5), grey)
+    assert close(shade(tmp_path / "raw.png", None, rm, 88.9, 85), white)
+    assert not close(shade(tmp_path / "raw.png", None, rm, 10, 45), grey)
+    assert raw["filled_bins"] is None and filled["filled_bins"] == r["fill"]["filled"] > 0
+    assert filled["measured_bins"] == raw["measured_bins"] == r["measured"]
+    assert filled["below_horizon_bins"] == raw["below_horizon_bins"] > 0
+    shown = " ".join(texts(saved["filled.png"]))
+    assert "filled bins (blue)" in shown and "holes grey" in shown and "below the horizon white" in shown

@@ -97,6 +97,15 @@ def rusinkiewicz_directions(phi_d, theta_d, theta_h):
     return a, 2 * dot(a, h) * h - a
 
 
+def above_horizon(grids) -> np.ndarray:
+    """(φd, θd, θh) nodes (boolean, the grids' shape) whose light and view
+    directions are both above the horizon: the entries a measurement can
+    hold (the others are zero)."""
+    p, d, h = np.meshgrid(*[np.asarray(g) for g in grids], indexing="ij")
+    a, b = rusinkiewicz_directions(p, d, h)
+    return ((a[2] > 1e-9) & (b[2] > 1e-9)).reshape(p.shape)
+
+
 def arm_direction(alpha_deg: float) -> np.ndarray:
     """Unit direction (3,) of a light arm at longitude α in the camera's
     horizontal plane, 0° toward the camera on +z."""

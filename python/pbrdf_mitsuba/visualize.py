@@ -124,7 +124,10 @@ class Grid:
             cb.locator = MaxNLocator(nbins=max(2, int((x1 - x0) / 1.2)), symmetric=mappable.norm.vmin == -mappable.norm.vmax)
 
     def title(self, text) -> None:
-        self.fig.suptitle(text, y=1 - 0.12 / self.h, va="top", fontsize=12)
+        """The figure's title, its font made smaller where a line would not fit the figure's width."""
+        longest = max(len(line) for line in text.splitlines())
+        size = min(12.0, 0.95 * self.w * 72 / (0.52 * max(longest, 1)))  # ~0.5 em per character of this font
+        self.fig.suptitle(text, y=1 - 0.12 / self.h, va="top", fontsize=size)
 
 
 def _sphere_axes(axes, extent, names=None) -> tuple:

@@ -26,12 +26,12 @@ import numpy as np
 
 from .. import calibration as calib
 from .. import capture as cap
-from .backward import feasible, kaist_grids
+from ..geometry import above_horizon
+from .backward import kaist_grids
 from .job import Settings, assemble, capture_digest, chunks, part_done, run_chunk
 from .photos import check_in_view, check_lights, design, photo_theta_d, require_center
 
-__all__ = ["Settings", "acquire", "assemble", "capture_digest", "chunks", "feasible", "kaist_grids", "run_chunk",
-           "summary"]
+__all__ = ["Settings", "acquire", "assemble", "capture_digest", "chunks", "kaist_grids", "run_chunk", "summary"]
 
 
 def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int = 10, seed: int = 0,
@@ -103,7 +103,7 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
     if nsh > 1:
         return {"shard": list(shard), "chunks": len(mine), "parts": str(parts)}
     raw, count = assemble(all_chunks, s)
-    ok = feasible(s.grids)
+    ok = above_horizon(s.grids)
     if not (count[ok] > 0).any():
         raise cap.CaptureError(f"{c.path}: no photograph measures any entry of the table: check the sphere's radius "
                                f"({c.sphere_radius:g} {c.units}), its centre and the lights against the images")
@@ -148,8 +148,9 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
                                    "python -m pbrdf_mitsuba.table fill and a higher --max-sweeps")
         report["fill"] = {k: (v if isinstance(v, (bool, str)) else float(v)) for k, v in r.items()}
         entry_f = tb.history_entry("fill", raw_path, {"method": "poisson-gauss-seidel"}, report["fill"])
-        tensor_file.write(out, tensor_file.with_history(tensor_file.with_history({**fields, "M": filled}, entry),
-                                                        entry_f))
+        mask = tb.filled_mask(np.isnan(raw).any((-1, -2)), filled)
+        tensor_file.write(out, tensor_file.with_history(tensor_file.with_history(
+            {**fields, "M": filled, "filled": mask}, entry), entry_f))
         report["out"] = str(out)
     report["seconds"] = time.time() - t0
     report_path.write_text(json.dumps(report, indent=1))
@@ -159,7 +160,7 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
 
 def summary(c: cap.Capture, s: Settings, raw, count, seconds) -> dict:
     """Coverage and conditioning of an acquisition."""
-    ok = feasible(s.grids)
+    ok = above_horizon(s.grids)
     measured = count > 0
     td = np.degrees(np.asarray(s.grids[1]))
     per_td = [{"theta_d": float(td[j]), "coverage": float(measured[:, j][ok[:, j]].mean()) if ok[:, j].any() else None}

@@ -40,13 +40,6 @@ def jittered(g, nodes, rng, count: int):
     return rng.uniform(lo[:, None], hi[:, None], (len(nodes), count))
 
 
-def feasible(grids) -> np.ndarray:
-    """(φd, θd, θh) nodes whose light and view directions are both above the horizon."""
-    p, d, h = np.meshgrid(*[np.asarray(g) for g in grids], indexing="ij")
-    a, b = geo.rusinkiewicz_directions(p, d, h)
-    return ((a[2] > 1e-9) & (b[2] > 1e-9)).reshape(p.shape)
-
-
 def solve_points(phi_d, theta_h, light_pos, cam_pos, center, radius, iterations: int = 8):
     """The sphere's points whose normal sees (θh, φd) between the light and
     the camera (the inverse of the Rusinkiewicz coordinates about the normal,
@@ -117,7 +110,7 @@ def tabulate_nodes(c: cap.Capture, s, theta_d_nodes):
     nb, J = len(s.bands), s.jitter
     out = np.full((len(phi_g), len(theta_d_nodes), len(th_g), nb, 4, 4), np.nan, np.float32)
     count = np.zeros((len(phi_g), len(theta_d_nodes), len(th_g)), np.uint16)
-    ok_nodes = feasible((phi_g, td_g[list(theta_d_nodes)], th_g))  # this chunk's θd columns only
+    ok_nodes = geo.above_horizon((phi_g, td_g[list(theta_d_nodes)], th_g))  # this chunk's θd columns only
     for col, jd in enumerate(theta_d_nodes):
         rng = np.random.default_rng([s.seed, jd])
         P, H = np.meshgrid(np.arange(len(phi_g)), np.arange(len(th_g)), indexing="ij")

@@ -86,10 +86,23 @@ def history_entry(command: str, inp, parameters: dict, result: dict) -> dict:
             "input": str(pathlib.Path(inp).resolve()) if inp else None, "parameters": parameters, "result": result}
 
 
-def write_table(out, t: Table | None, m: np.ndarray, entry: dict, grids=None, bands=None, explicit: bool = False):
+def filled_mask(holes, m, t: Table | None = None) -> np.ndarray:
+    """The ``filled`` field (uint8, φd × θd × θh × bands): 1 where a fill
+    supplied the bin (a hole before, ``holes``, and finite in ``m`` now),
+    and where ``t``'s own ``filled`` field already said so."""
+    mask = holes & np.isfinite(m).all((-1, -2))
+    if t is not None:
+        src = tensor_file.read(t.path, mmap=True)
+        if "filled" in src and tuple(src["filled"].shape) == mask.shape:
+            mask |= np.asarray(src["filled"]) != 0
+    return mask.astype(np.uint8)
+
+
+def write_table(out, t: Table | None, m: np.ndarray, entry: dict, grids=None, bands=None, explicit: bool = False,
+                extra: dict | None = None):
     """Writes matrices ``m`` with ``t``'s grid fields (or ``grids``/``bands``;
-    ``explicit`` writes implicit grids into their fields), the input's history
-    and ``entry``."""
+    ``explicit`` writes implicit grids into their fields) and other fields,
+    ``extra`` fields, the input's history and ``entry``."""
     if t is not None:
         src = tensor_file.read(t.path, mmap=True)
         fields = {k: np.asarray(v) for k, v in src.items() if k not in ("M", "history")}
@@ -100,6 +113,7 @@ def write_table(out, t: Table | None, m: np.ndarray, entry: dict, grids=None, ba
     else:
         fields = {name: np.asarray(g, np.float32)[None] for name, g in zip(GRID_FIELDS, grids)}
         fields["wvls"] = np.asarray(bands).astype(np.uint16)
+    fields.update(extra or {})
     fields["M"] = np.ascontiguousarray(m, np.float32)
     tensor_file.write(out, tensor_file.with_history(fields, entry))
 
@@ -176,9 +190,22 @@ def cloude_repair(m, tol: float = 1e-6, progress: str = ""):
     return out.reshape(np.shape(m)), changed.reshape(np.shape(m)[:-2]).astype(bool)
 
 
-def _measured(m):
-    """Bins that hold a measurement: finite and not all zero (below the horizon)."""
-    return np.isfinite(m).all((-1, -2)) & ~(m == 0).all((-1, -2))
+def bin_kinds(t: Table) -> dict:
+    """Per bin (φd, θd, θh, bands), what it holds: ``below`` the horizon (no
+    measurement can see it: its directions' geometry), ``missing`` (NaN),
+    ``filled`` (supplied by a fill, where the table records it in its
+    ``filled`` field, as ``fill`` and the acquisition write it) and
+    ``measured`` (the rest: finite, above the horizon, not all zero, not
+    filled)."""
+    from ..geometry import above_horizon
+
+    below = np.broadcast_to(~above_horizon(t.grids[:3])[..., None], t.m.shape[:4])
+    finite = np.isfinite(t.m).all((-1, -2))
+    fields = tensor_file.read(t.path, mmap=True)
+    recorded = "filled" in fields and tuple(fields["filled"].shape) == t.m.shape[:4]
+    filled = (np.asarray(fields["filled"]) != 0) & ~below if recorded else np.zeros(t.m.shape[:4], bool)
+    measured = finite & ~(t.m == 0).all((-1, -2)) & ~below & ~filled
+    return {"below": below, "missing": ~finite, "filled": filled, "measured": measured, "fill_recorded": recorded}
 
 
 def validate(path, tol: float = 1e-6, worst: int = 10, png=None, progress: bool = True) -> dict:
@@ -193,7 +220,8 @@ def validate(path, tol: float = 1e-6, worst: int = 10, png=None, progress: bool 
     t = load(path)
     verdict, margin = givens_kostinski(t.m, tol, "validate" if progress else "")
     ok = verdict == 0
-    measured = _measured(t.m)
+    kinds = bin_kinds(t)
+    measured = kinds["measured"]
     missing = verdict == 1
     bands = []
     for k, b in enumerate(t.bands):
@@ -217,13 +245,15 @@ def validate(path, tol: float = 1e-6, worst: int = 10, png=None, progress: bool 
            "valid_all_bins": float(ok[~missing].mean()) if (~missing).any() else None,
            "valid_measured_bins": float(ok[measured].mean()) if measured.any() else None,
            "bins": int(ok.size), "measured_bins": int(measured.sum()), "missing_bins": int(missing.sum()),
+           "filled_bins": int(kinds["filled"].sum()) if kinds["fill_recorded"] else None,
+           "below_horizon_bins": int(kinds["below"].sum()),
            "per_band": bands, "worst": offenders, "reciprocity": reciprocity(t)}
     with busy("albedo"):
         out["albedo"] = albedo(t)
     if png:
         from .figures import invalid_map
 
-        invalid_map(png, t, ok, measured, out)
+        invalid_map(png, t, ok, kinds, out)
         out["png"] = str(png)
     return out
 
@@ -384,9 +414,10 @@ def fill(path, out, tol: float = 1e-7, max_sweeps: int = 20000, remove_theta_d: 
             raise ValueError(f"{path}: --remove-theta-d must be in [0, {top:g}) degrees (θd ≤ {top:g}° is every bin), "
                              f"got {remove_theta_d:g}")
         m[:, t.grids[1] <= np.radians(remove_theta_d) + 1e-9] = np.nan
+    holes = np.isnan(m).any((-1, -2))
     r = fill_missing(m, t.bands, t.periodic_phi, path, tol, max_sweeps)
     params = {"method": "poisson-gauss-seidel", "tolerance": tol, "max_sweeps": max_sweeps, "remove_theta_d": remove_theta_d}
-    write_table(out, t, m, history_entry("fill", path, params, r))
+    write_table(out, t, m, history_entry("fill", path, params, r), extra={"filled": filled_mask(holes, m, t)})
     return {"file": str(path), "out": str(out), **r}
 
 
