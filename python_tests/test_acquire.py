@@ -210,7 +210,16 @@ def test_command_line(captures, tmp_path):
                                     text=True)
     p = run(captures["spectralon_direct"].parent, "--out", tmp_path / "t.pbsdf", "--grid", "11,9,9", "--no-figures")
     assert p.returncode == 0, p.stderr
-    assert "feasible entries measured" in p.stdout
+    assert "feasible entries measured" in p.stdout and "fill: " in p.stdout and "\r" not in p.stderr
+    # --no-fill: the raw table and the report, no filled table.
+    p = run(captures["spectralon_direct"].parent, "--out", tmp_path / "n.pbsdf", "--grid", "11,9,9", "--no-figures",
+            "--no-fill", "--json")
+    assert p.returncode == 0, p.stderr
+    r = json.loads(p.stdout)
+    assert r["out"] is None and r["fill"] is None and not (tmp_path / "n.pbsdf").exists()
+    assert np.isnan(tensor_file.read(tmp_path / "n_raw.pbsdf")["M"]).any()
+    assert json.loads((tmp_path / "n_acquisition.json").read_text())["measured"] == r["measured"]
+    assert "(default: 0/1)" in " ".join(run("--help").stdout.split())
     p = run(captures["spectralon_direct"].parent, "--out", tmp_path / "t.pbsdf", "--grid", "11,9,9")
     assert p.returncode == 2 and "exists" in p.stderr
     bad = tmp_path / "bad"
@@ -311,3 +320,32 @@ def test_coverage_of_the_papers_rig(tmp_path):
     assert all(cov[t] > 0.7 for t in range(5, 71)), shown
     assert 0 < cov[75] < cov[65] and not any(cov[t] for t in range(80, 91)), shown
     assert r["theta_d_seen_deg"][0] >= 4 and r["theta_d_seen_deg"][1] <= 87
+
+
+def test_rig_captures_for_the_calibration_steps(tmp_path):
+    """``rig capture`` writes what the calibration steps need: an off-axis
+    sphere whose capture records no centre, with its silhouette (calibrate
+    sphere finds where it really is), and a light intensity other than the
+    one recorded; the API's physical mode without retarder angles uses the
+    K = 36 design (it raised a TypeError)."""
+    from pbrdf_mitsuba.calibrate.__main__ import calibrate
+
+    true = np.array([0.05, -0.03, 0.0])
+    p = subprocess.run([sys.executable, "-m", "pbrdf_mitsuba.rig", "capture", "--material", str(SPECTRALON),
+                        "--angles", "60", "--mode", "direct", "--res", "40", "--spp", "8", "--sphere-center",
+                        ",".join(map(str, true)), "--recorded-center", "none", "--silhouette", "--intensity", "20000",
+                        "--recorded-intensity", "26000", "--frame", "1.3", "--out", str(tmp_path / "cap")],
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    c = cap.load(tmp_path / "cap")
+    assert c.sphere_center is None and c.silhouette.is_file() and c.intensity[550.0] == 26000
+    r = calibrate("sphere", tmp_path / "cap", tmp_path / "cal.json")
+    assert np.abs(np.array(r["sphere_center"])[:2] - true[:2]).max() < 0.02 * R.Rig("x").radius, r
+    s = cap.read_exr(c.folder / c.images[0].file)
+    plain = R.write_capture(R.Rig(str(SPECTRALON), res=40, center=tuple(true), frame=1.3), tmp_path / "plain", [60.0],
+                            "direct", spp=8)
+    brighter = cap.read_exr(cap.load(plain).folder / c.images[0].file)  # 40000, the rig's default
+    inner = (s > 0.05 * s.max()) & (brighter > 0.05 * brighter.max())
+    assert abs(np.median(brighter[inner]) / np.median(s[inner]) - 2) < 0.3
+    k36 = R.write_capture(R.Rig(str(SPECTRALON), res=8), tmp_path / "k36", [60.0], spp=1)
+    assert len(cap.load(k36).images) == 36

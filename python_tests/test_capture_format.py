@@ -572,3 +572,16 @@ def test_a_capture_file_that_is_not_json_is_refused(tmp_path):
     (tmp_path / "capture.json").write_text('{"format": "pbrdf-capture", "version": 1,')
     with pytest.raises(CaptureError, match=r"capture\.json: not JSON"):
         go(tmp_path / "capture.json")
+
+
+def test_a_retardance_in_radians_is_refused(tmp_path):
+    """π/2 written for a quarter-wave plate (radians): the capture is
+    refused, saying so, and no table is written (it used to warn of a poor
+    condition and write a table whose circular entries are noise)."""
+    def change(f, d):
+        d["retardance"] = {"light": 1.5708, "camera": 90.0}
+
+    with pytest.raises(CaptureError, match=r"capture\.json: retardance: light at 550 nm is 1\.5708°.*in radians\? "
+                                           r"1\.5708 rad is 90°"):
+        go(bad(tmp_path, change))
+    assert not list(tmp_path.glob("out/*.pbsdf"))

@@ -221,3 +221,40 @@ def test_v5_refuses_a_variable_of_2_gib_and_missing_modules_name_the_extra(tmp_p
     one_line_error(capsys, "to-matlab", raw, tmp_path / "y.mat", "--mat-version", "7.3",
                    words=("h5py is not installed", "pip install 'pbrdf-mitsuba[matlab]'"))
     assert not (tmp_path / "y.mat").exists()
+
+
+def test_grids_in_degrees_are_refused_naming_the_variable(tmp_path, capsys):
+    """A dataset file whose θd grid is in degrees (0–90, the table would read
+    θd up to 5157° and render 45 % too bright) is refused, naming theta_d."""
+    t = T.load(SPECTRALON)
+    grids = [t.grids[0], np.degrees(t.grids[1]), t.grids[2]]
+    sio.savemat(tmp_path / "deg.mat", {"pbrdf_T": t.m, "pbrdf_T_f": t.m, "phi_d": grids[0][None],
+                                       "theta_d": grids[1][None], "theta_h": grids[2][None],
+                                       "wvls": t.bands.astype(np.uint16)[None]})
+    one_line_error(capsys, "from-matlab", tmp_path / "deg.mat", tmp_path / "x.pbsdf",
+                   words=("deg.mat", "theta_d", "in degrees?"))
+    assert not (tmp_path / "x.pbsdf").exists()
+
+
+def test_to_matlab_keeps_an_acquisitions_counts_and_the_history(tmp_path):
+    """A raw table's per-entry lookup counts and its history travel into the
+    MAT-file (``count``, and ``history`` with the to-matlab step), in v5 and
+    v7.3."""
+    from pbrdf_mitsuba import tensor_file
+
+    src = tensor_file.read(SPECTRALON)
+    count = np.arange(np.prod(src["M"].shape[:3]), dtype=np.uint16).reshape(src["M"].shape[:3])
+    tensor_file.write(tmp_path / "raw.pbsdf", tensor_file.with_history({**src, "count": count}, {"command": "acquire"}))
+    for version in ("5", "7.3"):
+        out = tmp_path / f"t{version}.mat"
+        cli("to-matlab", tmp_path / "raw.pbsdf", out, "--mat-version", version)
+        if version == "5":
+            d = sio.loadmat(out)
+            got, hist = d["count"], d["history"].ravel()
+        else:
+            with h5py.File(out, "r") as f:
+                got, hist = f["count"][()].transpose(), f["history"][()].ravel()
+                assert f["count"].attrs["MATLAB_class"] == b"uint16" and f["history"].attrs["MATLAB_class"] == b"uint8"
+        np.testing.assert_array_equal(got, count)
+        steps = [json.loads(line)["command"] for line in bytes(hist.astype(np.uint8)).decode().splitlines()]
+        assert steps[-2:] == ["acquire", "to-matlab"], steps

@@ -147,7 +147,8 @@ def test_repair_and_fill_keep_the_kaist_format_that_mitsubas_builtin_reads(tmp_p
     """The shipped file's grid fields are empty with shape (0, N), the KAIST
     format, which Mitsuba's measured_polarized requires (empty fields of
     shape (0,) are "Invalid file structure" to it): the outputs of repair and
-    fill keep every field's shape, add only their history, and load there."""
+    fill keep every field's shape, add only their history (and fill the
+    mask of the bins it filled), and load there."""
     require_variant("scalar_spectral_polarized")
     import mitsuba as mi
 
@@ -158,7 +159,8 @@ def test_repair_and_fill_keep_the_kaist_format_that_mitsubas_builtin_reads(tmp_p
     T.fill(SPECTRALON, filled, remove_theta_d=3)
     for out in (repaired, filled):
         got = {f["name"]: f["shape"] for f in tensor_file.header(out)}
-        assert {k: got.pop(k) for k in shapes} == shapes and list(got) == ["history"]
+        assert {k: got.pop(k) for k in shapes} == shapes
+        assert sorted(got) == (["filled", "history"] if out == filled else ["history"])
         mi.load_dict({"type": "measured_polarized", "filename": str(out)})
 
 
@@ -550,3 +552,29 @@ def test_look_shows_diffuse_polarization_parallel_to_the_exit_plane(tmp_path):
     assert "warning" in out and "650 nm band is used" in out
     png = (tmp_path / "s.png").read_bytes()
     assert png.startswith(b"\x89PNG")
+
+
+def test_a_long_fill_says_how_far_it_is_in_a_log(tmp_path):
+    """A fill of large holes, its standard error a log file (not a
+    terminal): lines of their own (no carriage returns) with the sweeps, the
+    largest update against the tolerance and an estimate of what is left,
+    then the time it took (it used to print one growing line of "running,
+    N s" only)."""
+    g = tensor_file.kaist_grids(61, 31, 31)
+    m = np.zeros((61, 31, 31, 1, 4, 4), np.float32)
+    m[..., 0, 0] = 1.0
+    m[:, 1:25] = np.nan
+    tensor_file.write(tmp_path / "holes.pbsdf", {"phi_d": g[0][None], "theta_d": g[1][None], "theta_h": g[2][None],
+                                                 "wvls": np.array([550], np.uint16), "M": m})
+    import os
+
+    r = subprocess.run([sys.executable, "-m", "pbrdf_mitsuba.table", "fill", str(tmp_path / "holes.pbsdf"),
+                        str(tmp_path / "f.pbsdf"), "--tol", "1e-6"], capture_output=True, text=True, timeout=600,
+                       env={**os.environ, "PBRDF_PROGRESS_INTERVAL": "0.5"})
+    assert r.returncode == 0, r.stderr
+    lines = r.stderr.splitlines()
+    assert "\r" not in r.stderr and lines[-1].startswith("fill: done in"), r.stderr
+    sweeps = [line for line in lines if "sweep " in line]
+    assert len(sweeps) >= 2 and all("largest update" in line and "(tolerance 1e-06)" in line for line in sweeps)
+    assert any("sweeps (" in line and "s) left" in line for line in sweeps), r.stderr
+    assert np.isfinite(tensor_file.read(tmp_path / "f.pbsdf")["M"]).all()

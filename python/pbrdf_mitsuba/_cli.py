@@ -138,8 +138,9 @@ def run(prog: str, body) -> int:
         return 2
 
 
-#: Seconds between progress lines when standard error is not a terminal (a log file).
-LOG_INTERVAL = 10.0
+#: Seconds between progress lines when standard error is not a terminal (a log file;
+#: ``PBRDF_PROGRESS_INTERVAL`` sets it).
+LOG_INTERVAL = float(os.environ.get("PBRDF_PROGRESS_INTERVAL", "10"))
 
 
 class StatusLine:

@@ -88,6 +88,9 @@ def parser() -> Parser:
     c.add_argument("--recorded-center", default=None, metavar="X,Y,Z|none",
                    help="the centre the capture records: none for none (calibrate sphere estimates it from the "
                         "silhouette; needs --silhouette); default: the real one")
+    c.add_argument("--frame", type=float_list(0, float("inf"), "--frame"), default=[1.08],
+                   help="the image's half width at the sphere's distance, in sphere radii (an off-axis sphere needs "
+                        "more than 1 + its offset)")
     c.add_argument("--silhouette", action="store_true",
                    help="also write the sphere's silhouette image (for calibrate sphere)")
     c.add_argument("--out", required=True, help="the capture's folder")
@@ -212,7 +215,7 @@ def _capture(a, c) -> int:
             physical_design(thetas, (r, r))
     ret = dict(zip(bands, a.retardance * len(bands) if len(a.retardance) == 1 else a.retardance))
     use_rig_variant()
-    rig = Rig(a.material, res=a.res, center=tuple(a.sphere_center))
+    rig = Rig(a.material, res=a.res, center=tuple(a.sphere_center), frame=one(a.frame, "--frame"))
     if intensity is not None:
         rig.light_intensity = intensity
     path = write_capture(rig, a.out, list(angles), a.mode, thetas, bands, a.spp, offsets=tuple(a.offsets),
