@@ -12,8 +12,9 @@ Conventions (all in the capture's world frame, lengths in its ``units``):
 horizontal, ``up × z`` normalized, for the light's optics
 (``geometry.horizontal_frame_x``), or the camera's image +x axis projected
 onto the plane normal to the ray for the camera's (``Camera.stokes_x``: the
-two differ by the camera's roll); y = z × x. Optics angles are measured from x toward y (counter-clockwise
-for an observer looking back along the beam), as in paper Eq. 2.
+two differ by the camera's roll); y = z × x. Optics angles are measured
+from x toward y (counter-clockwise for an observer looking back along the
+beam), as in paper Eq. 2.
 """
 
 from __future__ import annotations
