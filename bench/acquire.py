@@ -424,7 +424,7 @@ def child_fill_check(capture, out, sweeps=300):
     s = A.Settings(A.kaist_grids(FULL_GRID), tuple(float(b) for b in c.bands), 10, 0, (0.0,) * 4, (),
                    tuple(float(x) for x in np.asarray(c.sphere_center, np.float64)))
     extra = [A.capture_digest(c)] if "digest" in __import__("inspect").signature(A.chunks).parameters else []
-    raw, _ = A.assemble(A.chunks(c.path, s, out.with_name(out.name + ".parts"), 1, *extra), s)
+    raw, *_ = A.assemble(A.chunks(c.path, s, out.with_name(out.name + ".parts"), 1, *extra), s)
     ok = geo.above_horizon(s.grids)
     r = {"tol": 1e-7}
     for key, below, limit in (("below_horizon_nan", np.nan, sweeps), ("below_horizon_zero", 0.0, 20000)):
@@ -450,7 +450,7 @@ def child(capture, out, chunk_ids):
     import pbrdf_mitsuba.acquire as A
     from pbrdf_mitsuba import capture as cap
     from pbrdf_mitsuba import rig as R
-    from pbrdf_mitsuba.acquire import backward, photos
+    from pbrdf_mitsuba.acquire import photos
 
     R.use_rig_variant()
     rss0 = _rss_mib("VmRSS")
@@ -467,8 +467,8 @@ def child(capture, out, chunk_ids):
         return g
 
     # Patched where the chunk's work looks them up.
-    photos.mueller_image, photos.interior, backward.feasible = (
-        timed("mueller", photos.mueller_image), timed("interior", photos.interior), timed("feasible", backward.feasible))
+    photos.mueller_image, photos.interior, geo.above_horizon = (
+        timed("mueller", photos.mueller_image), timed("interior", photos.interior), timed("feasible", geo.above_horizon))
     c = cap.load(capture)
     out = pathlib.Path(out)
     bands = tuple(float(b) for b in c.bands)
@@ -495,8 +495,8 @@ def child(capture, out, chunk_ids):
     if not chunk_ids:  # the coverage of the whole grid, from the parts
         from pbrdf_mitsuba.acquire.figures import coverage_map
 
-        raw, count = A.assemble(all_chunks, s)
-        rep = A.summary(c, s, raw, count, 0.0)
+        raw, count, seen, rejected = A.assemble(all_chunks, s)
+        rep = A.summary(c, s, raw, count, 0.0, seen, rejected)
         r.update(coverage_summary(rep, count))
         png = out.with_name(out.stem + "_coverage_parts.png")
         coverage_map(png, s, count, geo.above_horizon(s.grids), c.material)
@@ -563,7 +563,7 @@ def validity(caps, out):
         # Same bins: T's verdict restricted to the bins T′ measured.
         ver_t, _ = tb.givens_kostinski(np.ascontiguousarray(T.m[..., bidx, :, :]))
         ver_r, _ = tb.givens_kostinski(np.ascontiguousarray(raw.m))
-        meas = tb._measured(raw.m)
+        meas = tb.bin_kinds(raw)["measured"]
         rep_m, changed = tb.cloude_repair(np.ascontiguousarray(raw.m))
         rel = np.linalg.norm((rep_m - raw.m)[changed], axis=(-1, -2)) / np.abs(raw.m[changed][:, 0, 0])
         out["validity"][name] = {
@@ -1013,7 +1013,7 @@ def section(out) -> str:
                      f"{_pct(r['noise_T_vs_T']['s0'], 2)} | {_pct(r['noise_T_vs_T']['s123'], 2)} |")
     L += ["", "![renders, gold](acquire_renders_gold.png)", "", "![renders, Spectralon](acquire_renders_spectralon.png)",
           "", "### 10.8 The paper's Fig. 6: photograph against re-render", "",
-          "One light angle: the capture's per-pixel Mueller matrices (`acquire.mueller_image`), first column (the "
+          "One light angle: the capture's per-pixel Mueller matrices (`acquire.photos.mueller_image`), first column (the "
           "reflected Stokes vector under unpolarized light), against the same from a second capture of the rig with "
           "the filled T′ at the same angle, resolution and spp (another seed), as s0, DoP, AoLP, CoP and ToP "
           "(`visualize.polarization_rows`).", "",

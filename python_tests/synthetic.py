@@ -1,8 +1,9 @@
-"""Synthetic pBRDF tables from analytic Mueller matrices, for the tests and
-the benchmarks (bench/ puts this folder on its path): a microfacet specular
-lobe with the Fresnel Mueller matrix of a conductor (strong diattenuation
-and retardance, so linear light turns circular), plus a depolarizing
-diffuse term."""
+"""Synthetic data for the tests and the benchmarks (bench/ puts this folder
+on its path): pBRDF tables from analytic Mueller matrices (a microfacet
+specular lobe with the Fresnel Mueller matrix of a conductor: strong
+diattenuation and retardance, so linear light turns circular; plus a
+depolarizing diffuse term), and captures of the rig's geometry with flat
+photographs, for what depends on geometry alone (coverage, the job)."""
 
 from __future__ import annotations
 
@@ -46,3 +47,34 @@ def layered_table(path, shape=(24, 32, 48)) -> None:
     lobe (α 0.03, 60 %) over a broad one (α 0.3, 40 %), plus a
     retro-reflective lobe (θd width 0.1 rad) and a weak diffuse term."""
     specular_table(path, kd=0.02, shape=shape, lobes=[(0.03, 0.6), (0.3, 0.4)], retro=0.3)
+
+
+def flat_capture(folder, angles, res: int = 24, radius=None, extra_lights=None, camera_radii: float | None = None,
+                 light_radii: float | None = None):
+    """A capture of the rig's geometry with flat images (the direct scheme):
+    lights on the arm at ``angles`` (degrees), the camera and the arm at
+    ``camera_radii`` and ``light_radii`` sphere radii (default the rig's
+    400), ``extra_lights`` (id → position) besides."""
+    from pbrdf_mitsuba import capture as cap
+    from pbrdf_mitsuba import rig as R
+
+    rig = R.Rig("", res=res)  # its geometry only: nothing is rendered
+    if camera_radii:
+        rig.camera_distance = camera_radii * rig.radius
+    if light_radii:
+        rig.light_distance = light_radii * rig.radius
+    lights = {f"a{a:g}": rig.light_position(a) for a in angles}
+    lights.update(extra_lights or {})
+    images = [({"file": f"{lid}/{k}{j}.exr", "light": lid, "band": 550.0, "light_polarizer_deg": p, "light_qwp_deg": q,
+                "camera_qwp_deg": qc, "camera_polarizer_deg": pc}, np.full((res, res), 0.1))
+              for lid in lights for k, (p, q) in enumerate(R.DIRECT_STATES)
+              for j, (qc, pc) in enumerate(R.DIRECT_ANALYZERS)]
+    return cap.write(folder, R.capture_camera(rig), {"center": [0.0, 0.0, 0.0], "radius": radius or rig.radius},
+                     [550.0], lights, images)
+
+
+def lab_capture(folder, radii: float, res: int = 64):
+    """A lab's geometry with flat images: the camera at ``radii`` sphere
+    radii, the light's arm at 0.8 of that, a light every 1° of arm angle
+    from 80° to 100° (a photograph every ~0.5° of θd)."""
+    return flat_capture(folder, np.arange(80.0, 100.5, 1.0), res, camera_radii=radii, light_radii=0.8 * radii)

@@ -23,6 +23,7 @@ import pytest
 import pbrdf_mitsuba.acquire as A
 from pbrdf_mitsuba import geometry as geo
 from conftest import SPECTRALON, require_variant
+from synthetic import flat_capture, lab_capture
 from pbrdf_mitsuba import capture as cap
 from pbrdf_mitsuba import polarimetry as pm
 from pbrdf_mitsuba import rig as R
@@ -263,22 +264,6 @@ def test_sphere_centre_from_the_rigs_silhouette(captures, tmp_path):
     assert errs["calibrated"] < 1.2 * errs["true"] + 0.005 and errs["assumed"] > 1.5 * errs["calibrated"], errs
 
 
-def flat_capture(folder, angles, res=24, radius=None, extra_lights=None):
-    """A capture of the rig's geometry with flat images (the direct scheme)."""
-    rig = R.Rig(str(SPECTRALON), res=res)
-    lights = {f"a{a:g}": rig.light_position(a) for a in angles}
-    lights.update(extra_lights or {})
-    images = []
-    for lid in lights:
-        for k, (p, q) in enumerate(R.DIRECT_STATES):
-            for j, (qc, pc) in enumerate(R.DIRECT_ANALYZERS):
-                images.append(({"file": f"{lid}/{k}{j}.exr", "light": lid, "band": 550.0, "light_polarizer_deg": p,
-                                "light_qwp_deg": q, "camera_qwp_deg": qc, "camera_polarizer_deg": pc},
-                               np.full((res, res), 0.1)))
-    return cap.write(folder, R.capture_camera(rig), {"center": [0.0, 0.0, 0.0], "radius": radius or rig.radius},
-                     [550.0], lights, images)
-
-
 def test_what_cannot_be_acquired_is_refused(tmp_path):
     """A light inside the sphere or straight above it, a capture whose
     photographs measure nothing (a radius in the wrong unit), a calibration
@@ -349,3 +334,70 @@ def test_rig_captures_for_the_calibration_steps(tmp_path):
     assert abs(np.median(brighter[inner]) / np.median(s[inner]) - 2) < 0.3
     k36 = R.write_capture(R.Rig(str(SPECTRALON), res=8), tmp_path / "k36", [60.0], spp=1)
     assert len(cap.load(k36).images) == 36
+
+
+@pytest.mark.parametrize("radii", [10, 20, 50, 400])
+def test_lab_distances_measure_what_the_photographs_see_on_the_default_grid(tmp_path, radii):
+    """At lab distances a photograph's θd varies over the sphere by more than
+    the default grid's 1° θd cells (±1.3° at 40 radii): every θd node the
+    photographs see is measured over ~90 % of its feasible entries at 10, 20,
+    50 and 400 radii alike (at 40 radii nodes 41°–49° used to be 0–1 %
+    measured, the fill making up the rest), and what the usable pixels see
+    (found forward, pixel → entry) is nearly all measured."""
+    p = lab_capture(tmp_path / "cap", radii)
+    r = A.acquire(p, tmp_path / "t.pbsdf", jitter=1, figures=False, progress=False, fill=False)
+    rows = [x for x in r["per_theta_d"] if (x["seen"] or 0) >= 0.03]
+    shown = {round(x["theta_d"]): tuple(None if x[k] is None else round(x[k], 3)
+                                        for k in ("coverage", "seen", "seen_unmeasured"))
+             for x in r["per_theta_d"] if x["coverage"]}
+    assert sum(x["coverage"] > 0.85 for x in rows) >= 8, shown  # the nodes inside the photographs' θd range
+    assert all(x["seen_unmeasured"] < 0.1 for x in rows), shown
+    assert r["rejected_lookups"] == 0 and not r["warnings"], r["warnings"]
+
+
+@pytest.mark.parametrize("radii", [10, 20])
+def test_solved_points_see_their_entry_or_are_rejected(radii):
+    """The sphere point that sees (φd, θh) at finite distances, iterated to
+    convergence: where it converges its own angles are the target's within
+    1e-7° (8 fixed iterations left 0.03° at 20 radii and 110° at 10, light
+    at α = 160°); where it does not it is flagged, never returned as the
+    entry's."""
+    from pbrdf_mitsuba.acquire.backward import solve_points
+
+    rng = np.random.default_rng(radii)
+    phi, th = rng.uniform(-np.pi, np.pi, 20000), rng.uniform(0, np.pi / 2, 20000)
+    for alpha in (20.0, 90.0, 160.0):
+        light = 0.8 * radii * geo.arm_direction(alpha)
+        x, n, a, b, td, converged = solve_points(phi, th, light, np.array([0.0, 0.0, radii]), np.zeros(3), 1.0)
+        ok = converged & (geo.dot(n, a) > 1e-3) & (geo.dot(n, b) > 1e-3)
+        p2, d2, h2 = geo.rusinkiewicz_angles(n, a, b)
+        err = np.maximum(np.abs(h2 - th), np.abs(np.angle(np.exp(1j * (p2 - phi)))) * np.sin(th))
+        assert ok.sum() > 100 and np.degrees(err[ok].max()) < 1e-7, (alpha, ok.sum(), np.degrees(err[ok].max()))
+        np.testing.assert_allclose(d2[ok], td[ok], atol=1e-12)
+
+
+def test_what_the_photographs_see_but_the_lookups_lose_is_not_made_up(tmp_path, monkeypatch):
+    """Lookups lost where the pixels see the entries (simulated: 70 % of the
+    valid lookups dropped at random): each θd node so affected is a warning
+    naming it, and nodes the photographs cover but that came out mostly
+    unmeasured stop the acquisition before the fill (the raw table and the
+    report written, no filled table), instead of a table the fill made up."""
+    from pbrdf_mitsuba.acquire import backward
+
+    real, rng = backward.bilinear, np.random.default_rng(0)
+
+    def lossy(*a):
+        m, ok = real(*a)
+        return m, ok & (rng.random(ok.shape) > 0.7)
+
+    monkeypatch.setattr(backward, "bilinear", lossy)
+    p = flat_capture(tmp_path / "cap", np.linspace(20.0, 160.0, 8), res=32)
+    with pytest.raises(RuntimeError, match=r"at θd .* the photographs see .* most of those were not measured"):
+        A.acquire(p, tmp_path / "t.pbsdf", grid_shape=(37, 19, 19), jitter=1, figures=False, progress=False)
+    assert (tmp_path / "t_raw.pbsdf").exists() and not (tmp_path / "t.pbsdf").exists()
+    report = json.loads((tmp_path / "t_acquisition.json").read_text())
+    assert any("not measured: the fill supplies them" in w for w in report["warnings"]), report["warnings"]
+    assert report["seen_unmeasured"] > 0.5 * report["seen"]
+    monkeypatch.setattr(backward, "bilinear", real)  # the same capture, nothing lost: no warning, a filled table
+    r = A.acquire(p, tmp_path / "u.pbsdf", grid_shape=(37, 19, 19), jitter=1, figures=False, progress=False)
+    assert r["out"] and not [w for w in r["warnings"] if "fill supplies" in w], r["warnings"]

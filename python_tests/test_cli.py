@@ -188,3 +188,19 @@ def test_the_preview_reads_channels_by_name():
 def test_the_render_command_shows_progress(tmp_path):
     r = run("pbrdf_mitsuba", "render", SCENE, "--out", str(tmp_path / "x"), "--res", "8", "--spp", "600")
     assert r.returncode == 0 and "pass 1/3" in r.stdout and "pass 3/3" in r.stdout, r.stdout + r.stderr
+
+
+def test_progress_in_a_log_is_lines_not_a_redrawn_bar(capsys, monkeypatch):
+    """Where stderr is not a terminal (a log file, a batch scheduler's
+    output), a progress bar writes whole lines, at most one per interval
+    and the last, instead of one line redrawn with carriage returns (20 KB
+    on one line in a log)."""
+    from pbrdf_mitsuba import _cli
+
+    monkeypatch.setattr(_cli, "LOG_INTERVAL", 3600.0)
+    bar = _cli.Progress(100, "chunks", label="acquire", always=True)
+    for _ in range(100):
+        bar.step()
+    err = capsys.readouterr().err
+    assert "\r" not in err and "#" not in err, err
+    assert err.splitlines() == [err.splitlines()[0], err.splitlines()[-1]] and "100/100 chunks" in err.splitlines()[-1]

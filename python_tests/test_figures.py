@@ -251,7 +251,7 @@ def test_acquisition_and_validity_figures_tell_measured_filled_holes_and_horizon
     titles say which shade is which."""
     import pbrdf_mitsuba.acquire as A
     from pbrdf_mitsuba import table as T
-    from test_acquire import flat_capture
+    from synthetic import flat_capture
 
     p = flat_capture(tmp_path / "cap", np.linspace(30, 120, 4), res=32)
     r = A.acquire(p, tmp_path / "t.pbsdf", grid_shape=(37, 19, 19), jitter=1, progress=False)

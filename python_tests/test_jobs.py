@@ -92,7 +92,7 @@ def test_a_killed_acquisition_leaves_no_workers_and_resumes(tmp_path):
     written: no worker outlives it, and the same command run again resumes
     (reuses the written parts) and gives the table an uninterrupted run
     gives."""
-    from test_acquire import flat_capture
+    from synthetic import flat_capture
 
     capture = flat_capture(tmp_path / "cap", np.linspace(20.0, 160.0, 15), res=32)
     args = [sys.executable, "-m", "pbrdf_mitsuba.acquire", str(capture), "--grid", "91,91,46", "--jitter", "4",
@@ -102,12 +102,13 @@ def test_a_killed_acquisition_leaves_no_workers_and_resumes(tmp_path):
     proc = subprocess.Popen(args + ["--out", str(out), "--workers", "2"], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE)
     try:
-        wait_for(lambda: len(list(parts.glob("*.npz"))) >= 2 or proc.poll() is not None, 300, "two chunks written")
+        wait_for(lambda: len(list(parts.glob("theta_d*.npz"))) >= 2 or proc.poll() is not None, 300,
+                 "two chunks written")
         assert proc.poll() is None, "the acquisition ended before it could be killed: give it more work"
         kill_and_check(proc, signal.SIGKILL, descendants(proc.pid))
     finally:
         proc.kill()
-    done = len(list(parts.glob("*.npz")))
+    done = len(list(parts.glob("theta_d*.npz")))  # not a temporary .tmp-… part a kill interrupted
     assert 2 <= done < 91
     again = subprocess.run(args + ["--out", str(out)], capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr

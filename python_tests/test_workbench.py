@@ -569,12 +569,12 @@ def test_a_long_fill_says_how_far_it_is_in_a_log(tmp_path):
     import os
 
     r = subprocess.run([sys.executable, "-m", "pbrdf_mitsuba.table", "fill", str(tmp_path / "holes.pbsdf"),
-                        str(tmp_path / "f.pbsdf"), "--tol", "1e-6"], capture_output=True, text=True, timeout=600,
+                        str(tmp_path / "f.pbsdf"), "--tol", "1e-7"], capture_output=True, text=True, timeout=600,
                        env={**os.environ, "PBRDF_PROGRESS_INTERVAL": "0.5"})
     assert r.returncode == 0, r.stderr
     lines = r.stderr.splitlines()
     assert "\r" not in r.stderr and lines[-1].startswith("fill: done in"), r.stderr
     sweeps = [line for line in lines if "sweep " in line]
-    assert len(sweeps) >= 2 and all("largest update" in line and "(tolerance 1e-06)" in line for line in sweeps)
+    assert len(sweeps) >= 2 and all("largest update" in line and "(tolerance 1e-07)" in line for line in sweeps)
     assert any("sweeps (" in line and "s) left" in line for line in sweeps), r.stderr
     assert np.isfinite(tensor_file.read(tmp_path / "f.pbsdf")["M"]).all()

@@ -140,7 +140,15 @@ def run(prog: str, body) -> int:
 
 #: Seconds between progress lines when standard error is not a terminal (a log file;
 #: ``PBRDF_PROGRESS_INTERVAL`` sets it).
-LOG_INTERVAL = float(os.environ.get("PBRDF_PROGRESS_INTERVAL", "10"))
+def _interval(default: float = 10.0) -> float:
+    try:
+        v = float(os.environ.get("PBRDF_PROGRESS_INTERVAL", default))
+    except ValueError:
+        return default
+    return v if v >= 0 else default
+
+
+LOG_INTERVAL = _interval()
 
 
 class StatusLine:

@@ -97,13 +97,31 @@ def rusinkiewicz_directions(phi_d, theta_d, theta_h):
     return a, 2 * dot(a, h) * h - a
 
 
-def above_horizon(grids) -> np.ndarray:
+def rusinkiewicz_angles(n, a, b):
+    """(φd, θd, θh), each (n,), of the pair (a toward the light, b toward
+    the viewer) about the normal n, in ``rusinkiewicz_directions``'
+    convention (its inverse): h the half vector, θh its angle from n, θd
+    a's from h, φd a's azimuth about h from t = b̂ × h, b̂ = n × h."""
+    h = normalize(a + b)
+    cos_h = np.clip(dot(n, h), -1, 1)
+    bb = cross(n, h)
+    s = np.linalg.norm(bb, axis=0)
+    # At θh = 0 any b̂ ⊥ h serves (isotropy): take one perpendicular to h.
+    alt = cross(np.where(np.abs(h[0:1]) < 0.9, np.array([[1.0], [0], [0]]), np.array([[0.0], [1], [0]])), h)
+    bb = np.where(s > 1e-12, bb / np.maximum(s, 1e-300), normalize(alt))
+    t = cross(bb, h)
+    theta_d = np.arctan2(np.linalg.norm(cross(a, h), axis=0), dot(a, h))
+    return np.arctan2(dot(a, bb), dot(a, t)), theta_d, np.arctan2(s, cos_h)
+
+
+def above_horizon(grids, margin: float = 1e-9) -> np.ndarray:
     """(φd, θd, θh) nodes (boolean, the grids' shape) whose light and view
-    directions are both above the horizon: the entries a measurement can
-    hold (the others are zero)."""
+    directions both have a cosine above ``margin`` to the normal: the
+    entries a measurement can hold (the others are zero). A negative
+    margin keeps the nodes exactly on the horizon."""
     p, d, h = np.meshgrid(*[np.asarray(g) for g in grids], indexing="ij")
     a, b = rusinkiewicz_directions(p, d, h)
-    return ((a[2] > 1e-9) & (b[2] > 1e-9)).reshape(p.shape)
+    return ((a[2] > margin) & (b[2] > margin)).reshape(p.shape)
 
 
 def arm_direction(alpha_deg: float) -> np.ndarray:

@@ -54,7 +54,7 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
     raw_path = out.with_name(out.stem + "_raw" + out.suffix)
     i, nsh = shard
     if not force and nsh == 1:
-        for p in (out, raw_path):
+        for p in (out, raw_path) if fill else (raw_path,):
             if p.exists():
                 raise FileExistsError(f"{p}: exists (--force replaces it)")
     if not (isinstance(seed, (int, np.integer)) and seed >= 0 and int(jitter) >= 1):
@@ -81,7 +81,7 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
     conditions = []
     for (lid, b), ims in groups.items():  # refuse a rank-deficient group, or a first image of the wrong size, before any work
         if b in bands:
-            conditions.append(design(c, lid, b, offsets).condition)
+            conditions.append(design(c, lid, b, offsets, ims).condition)
             c.image(ims[0])
     grids = kaist_grids(grid_shape)
     intensity = tuple(cal["intensity"][format(b, "g")] for b in bands) if "intensity" in cal else ()
@@ -102,12 +102,12 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
                            + "; ".join(f"{k}: {e}" for k, e in list(failed.items())[:3]))
     if nsh > 1:
         return {"shard": list(shard), "chunks": len(mine), "parts": str(parts)}
-    raw, count = assemble(all_chunks, s)
+    raw, count, seen, rejected = assemble(all_chunks, s)
     ok = above_horizon(s.grids)
     if not (count[ok] > 0).any():
         raise cap.CaptureError(f"{c.path}: no photograph measures any entry of the table: check the sphere's radius "
                                f"({c.sphere_radius:g} {c.units}), its centre and the lights against the images")
-    report = summary(c, s, raw, count, time.time() - t0)
+    report = summary(c, s, raw, count, time.time() - t0, seen, rejected)
     report["chunks"] = {"total": len(all_chunks), "resumed": len(mine) - len(todo)}
     report["design"] = {"settings_per_light_and_band": sorted({len(v) for v in groups.values()}),
                         "condition_max": float(max(conditions)), "condition_median": float(np.median(conditions))}
@@ -118,6 +118,13 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
     if report["coverage"] < 0.05:
         report["warnings"].append(f"only {report['coverage']:.1%} of the feasible entries measured: check the sphere's "
                                   "radius and units, its centre and the lights against the images")
+    short = [r for r in report["per_theta_d"] if (r["seen"] or 0) >= 0.01 and r["seen_unmeasured"] > SHORT]
+    for r in short:
+        report["warnings"].append(f"θd {r['theta_d']:g}°: the photographs see {r['seen']:.1%} of the feasible entries, "
+                                  f"{r['seen_unmeasured']:.1%} of those not measured: the fill supplies them")
+    if rejected:
+        report["warnings"].append(f"{rejected} lookups rejected: the sphere point seeing their (φd, θh) did not "
+                                  "converge (a light or the camera close to the sphere)")
     measured = (count > 0)[..., None] & np.isfinite(raw[..., 0, 0])
     verdict, _ = tb.givens_kostinski(raw)
     report["valid_measured"] = {format(b, "g"): float((verdict[..., k] == 0)[measured[..., k]].mean())
@@ -138,6 +145,17 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
         coverage_map(png, s, count, ok, c.material)
         report["coverage_png"] = str(png)
     report_path = out.with_name(out.stem + "_acquisition.json")
+    if not fill and out.exists():
+        report["warnings"].append(f"{out} is from an earlier run (--no-fill wrote the raw table only)")
+    lost = [r for r in short if r["seen"] >= 0.25 and r["seen_unmeasured"] > 0.5]
+    if fill and lost:  # the photographs cover these nodes, and the fill would make most of it up
+        report_path.write_text(json.dumps({**report, "seconds": time.time() - t0}, indent=1))
+        shutil.rmtree(parts, ignore_errors=True)
+        nodes = ", ".join(format(r["theta_d"], "g") + "°" for r in lost[:5])
+        raise RuntimeError(f"{c.path}: at θd {nodes} the photographs see {lost[0]['seen']:.0%} of the feasible "
+                           "entries but most of those were not measured, and the fill would make them up: a fault "
+                           f"of the acquisition (please report it); the raw table {raw_path} and the report "
+                           f"{report_path} are written, the filled table is not")
     if fill:
         report_path.write_text(json.dumps({**report, "seconds": time.time() - t0}, indent=1))  # in case the fill is stopped
         # Below the horizon the table is zero, and the fill takes it as data
@@ -158,19 +176,36 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
     return report
 
 
-def summary(c: cap.Capture, s: Settings, raw, count, seconds) -> dict:
-    """Coverage and conditioning of an acquisition."""
+#: The fraction of the entries the photographs see that may go unmeasured
+#: before the report warns of a θd node (the 2 × 2 pixels a lookup needs
+#: lose a rim of the lit crescent that pixel centres still see).
+SHORT = 0.2
+
+
+def summary(c: cap.Capture, s: Settings, raw, count, seconds, seen=None, rejected: int = 0) -> dict:
+    """Coverage and conditioning of an acquisition; per θd node, the
+    fraction of the feasible entries measured, of those the photographs'
+    usable pixels see (``seen``, found forward, pixel → entry), and of the
+    seen ones not measured (which the fill makes up)."""
     ok = above_horizon(s.grids)
     measured = count > 0
+    seen = np.zeros_like(measured) if seen is None else seen & ok
     td = np.degrees(np.asarray(s.grids[1]))
-    per_td = [{"theta_d": float(td[j]), "coverage": float(measured[:, j][ok[:, j]].mean()) if ok[:, j].any() else None}
-              for j in range(len(td))]
-    seen = [r["theta_d"] for r in per_td if r["coverage"]]
+    per_td = []
+    for j in range(len(td)):
+        n = ok[:, j].sum()
+        row = {"theta_d": float(td[j]), "coverage": float(measured[:, j][ok[:, j]].mean()) if n else None,
+               "seen": float(seen[:, j].sum() / n) if n else None, "seen_unmeasured": None}
+        if seen[:, j].any():
+            row["seen_unmeasured"] = float((seen[:, j] & ~measured[:, j]).sum() / seen[:, j].sum())
+        per_td.append(row)
+    measured_td = [r["theta_d"] for r in per_td if r["coverage"]]
     ptd = list(photo_theta_d(c, np.asarray(s.center)).values())
     return {"capture": str(c.path), "material": c.material, "bands": list(s.bands), "grid": [len(g) for g in s.grids],
             "jitter": s.jitter, "entries": int(ok.sum()), "measured": int((measured & ok).sum()),
             "coverage": float((measured & ok).sum() / max(ok.sum(), 1)),
-            "theta_d_seen_deg": [min(seen), max(seen)] if seen else None,
+            "seen": int(seen.sum()), "seen_unmeasured": int((seen & ~measured).sum()), "rejected_lookups": rejected,
+            "theta_d_seen_deg": [min(measured_td), max(measured_td)] if measured_td else None,
             "photographs_theta_d_deg": [float(np.degrees(min(ptd))), float(np.degrees(max(ptd)))],
             "median_lookups": float(np.median(count[measured])) if measured.any() else 0.0,
             "per_theta_d": per_td, "lights": len(c.lights), "images": len(c.images), "compute_seconds": seconds}

@@ -18,7 +18,7 @@ import numpy as np
 
 from .. import capture as cap
 from .. import geometry as geo
-from .photos import Photos, photo_theta_d
+from .photos import Photos, theta_d_ranges
 
 
 def kaist_grids(shape=(361, 91, 91)):
@@ -40,27 +40,41 @@ def jittered(g, nodes, rng, count: int):
     return rng.uniform(lo[:, None], hi[:, None], (len(nodes), count))
 
 
-def solve_points(phi_d, theta_h, light_pos, cam_pos, center, radius, iterations: int = 8):
+#: How closely a solved point's own (φd, θh) must match its target: the
+#: change of the normal (radians) in the last iteration.
+SOLVE_TOL = 1e-9
+
+
+def solve_points(phi_d, theta_h, light_pos, cam_pos, center, radius, max_iterations: int = 100, tol: float = SOLVE_TOL):
     """The sphere's points whose normal sees (θh, φd) between the light and
     the camera (the inverse of the Rusinkiewicz coordinates about the normal,
     ``python_tests``' oracle convention): from the half vector h and the
     light's direction a, t = cos φd·u − sin φd·(h × u) with u the part of a
     normal to h, and n = cos θh·h − sin θh·t; repeated with the point's own
-    directions (finite distances). Returns the points, normals, directions
-    to light and camera, and the points' θd."""
+    directions (finite distances) until the normal moves by less than
+    ``tol``. Returns the points, normals, directions to light and camera,
+    the points' θd, and whether each converged: the point's own (φd, θh)
+    are the target's within ``tol`` (near the camera and the light the
+    iteration need not converge, and such a point is not the entry's)."""
     n_pts = phi_d.size
     a = np.repeat(geo.normalize((light_pos - center)[:, None]), n_pts, 1)
     b = np.repeat(geo.normalize((cam_pos - center)[:, None]), n_pts, 1)
-    for _ in range(iterations):
+    n = np.zeros((3, n_pts))
+    moved = np.full(n_pts, np.inf)
+    for _ in range(max_iterations):
         h = geo.normalize(a + b)
         u = geo.normalize(a - geo.dot(a, h) * h)
         t = np.cos(phi_d) * u - np.sin(phi_d) * geo.cross(h, u)
-        n = np.cos(theta_h) * h - np.sin(theta_h) * t
+        new = np.cos(theta_h) * h - np.sin(theta_h) * t
+        moved = np.linalg.norm(new - n, axis=0)
+        n = new
         x = center[:, None] + radius * n
         a = geo.normalize(light_pos[:, None] - x)
         b = geo.normalize(cam_pos[:, None] - x)
+        if not (moved >= tol).any():  # every point converged (NaN only where a direction is undefined)
+            break
     h = geo.normalize(a + b)
-    return x, n, a, b, np.arccos(np.clip(geo.dot(a, h), -1, 1))
+    return x, n, a, b, np.arccos(np.clip(geo.dot(a, h), -1, 1)), moved < tol
 
 
 def bilinear(img, u, v, mask):
@@ -90,26 +104,74 @@ def to_table(m_cam, x, a, b, n, light_pos, camera: cap.Camera):
     return sh(co) @ m_cam @ sh(ci) * w.reshape((-1,) + (1,) * (extra + 2))
 
 
+def cell_index(g, x):
+    """The index of the node whose cell (midpoints to its neighbours) holds each x."""
+    g = np.asarray(g)
+    return np.clip(np.searchsorted(0.5 * (g[1:] + g[:-1]), x), 0, len(g) - 1)
+
+
+def usable_pixel_angles(c: cap.Capture, photos: Photos, light: str) -> np.ndarray:
+    """(φd, θd, θh) (3, n, float32) at the centres of ``light``'s usable
+    pixels: the pixel and its eight neighbours in the interior mask, so that
+    a lookup anywhere within the pixel is valid (its 2 × 2 pixels lit)."""
+    rows, cols = photos.window
+    _, mask = photos.get(light)
+    ok = np.zeros_like(mask)
+    ok[1:-1, 1:-1] = mask[1:-1, 1:-1]
+    for dj in (-1, 0, 1):
+        for di in (-1, 0, 1):
+            ok[1:-1, 1:-1] &= mask[1 + dj:mask.shape[0] - 1 + dj, 1 + di:mask.shape[1] - 1 + di]
+    j, i = np.nonzero(ok)
+    if not j.size:
+        return np.zeros((3, 0), np.float32)
+    x, _ = geo.sphere_hit(c.camera.position, c.camera.rays(i + cols.start, j + rows.start), photos.center,
+                          c.sphere_radius)
+    n = (x - photos.center[:, None]) / c.sphere_radius
+    a = geo.normalize(np.asarray(c.lights[light])[:, None] - x)
+    b = geo.normalize(c.camera.position[:, None] - x)
+    return np.stack(geo.rusinkiewicz_angles(n, a, b)).astype(np.float32)
+
+
+def seen_entries(angles, grids, cell) -> np.ndarray:
+    """The (φd, θh) entries (bool, Nφ × Nθh) of a θd node that usable pixels
+    (``usable_pixel_angles``) see with their own θd in the node's ``cell``:
+    what a photograph could measure, found forward (pixel → entry),
+    independently of the backward lookups."""
+    phi_d, theta_d, theta_h = angles
+    inside = (theta_d >= cell[0]) & (theta_d <= cell[1])
+    seen = np.zeros((len(grids[0]), len(grids[2])), bool)
+    seen[cell_index(grids[0], phi_d[inside]), cell_index(grids[2], theta_h[inside])] = True
+    if len(grids[0]) > 2 and np.isclose(grids[0][-1] - grids[0][0], 2 * np.pi):  # φd's two ends are one angle
+        seen[0] |= seen[-1]
+        seen[-1] = seen[0]
+    return seen
+
+
 def tabulate_nodes(c: cap.Capture, s, theta_d_nodes):
-    """With ``s`` the acquisition's ``job.Settings``: the raw table's slab (Nφ, len(theta_d_nodes), Nθh, bands, 4, 4) and
-    the valid lookups per entry (Nφ, len, Nθh)."""
+    """With ``s`` the acquisition's ``job.Settings``: the raw table's slab
+    (Nφ, len(theta_d_nodes), Nθh, bands, 4, 4), the valid lookups per entry
+    (Nφ, len, Nθh), the entries the photographs' usable pixels see (same
+    shape, ``seen_entries``) and the count of lookups whose solve did not
+    converge (rejected)."""
     phi_g, td_g, th_g = (np.asarray(g) for g in s.grids)
     center = np.asarray(s.center) if s.center else c.sphere_center
     photos = Photos(c, s, center)
     rows, cols = photos.window
-    ptd = photo_theta_d(c, center)
-    ids = sorted(ptd, key=ptd.get)
-    ptd_sorted = np.array([ptd[k] for k in ids])
-    # The photographs whose θd (at the sphere's centre) lies in an entry's θd
-    # cell measure it, the entry's lookups spread evenly over them; with one
-    # lookup (the node itself), the nearest of them. A lookup counts where
-    # the point it finds lies in the cell (θd varies over a sphere): an
-    # entry no photograph's θd falls into stays a hole.
+    ranges = theta_d_ranges(c, center)
+    # The candidates of a θd cell are the photographs whose lit, visible part
+    # reaches into it (θd varies over the sphere); each lookup goes to the
+    # candidate whose point has its own θd nearest the node, and counts where
+    # that θd is in the cell, its solve converged and the 2 × 2 pixels around
+    # its image see the sphere lit. An entry no candidate sees is a hole.
     mid = 0.5 * (td_g[1:] + td_g[:-1])
     cell_lo, cell_hi = np.r_[td_g[0], mid] - 1e-9, np.r_[mid, td_g[-1]] + 1e-9
     nb, J = len(s.bands), s.jitter
-    out = np.full((len(phi_g), len(theta_d_nodes), len(th_g), nb, 4, 4), np.nan, np.float32)
-    count = np.zeros((len(phi_g), len(theta_d_nodes), len(th_g)), np.uint16)
+    shape = (len(phi_g), len(theta_d_nodes), len(th_g))
+    out = np.full(shape + (nb, 4, 4), np.nan, np.float32)
+    count = np.zeros(shape, np.uint16)
+    seen = np.zeros(shape, bool)
+    angles = {}  # per light, its usable pixels' angles (the same for every θd node of the chunk)
+    rejected = 0
     ok_nodes = geo.above_horizon((phi_g, td_g[list(theta_d_nodes)], th_g))  # this chunk's θd columns only
     for col, jd in enumerate(theta_d_nodes):
         rng = np.random.default_rng([s.seed, jd])
@@ -117,32 +179,32 @@ def tabulate_nodes(c: cap.Capture, s, theta_d_nodes):
         pts_phi = jittered(phi_g, P.ravel(), rng, J)
         pts_th = jittered(th_g, H.ravel(), rng, J)
         vals = np.full((P.size, J, nb * 16), np.nan, np.float32)
-        inside = np.nonzero((ptd_sorted >= cell_lo[jd]) & (ptd_sorted <= cell_hi[jd]))[0]
-        if inside.size == 0:  # a photograph just outside the cell may still see into it (θd varies over a sphere)
-            inside = np.nonzero((ptd_sorted >= cell_lo[jd] - 0.01) & (ptd_sorted <= cell_hi[jd] + 0.01))[0]
-        if inside.size == 0:
-            pick = None
-        elif J == 1:
-            pick = np.full(pts_phi.shape, inside[np.argmin(np.abs(ptd_sorted[inside] - td_g[jd]))])
-        else:  # each entry's lookups over the photographs in turn, from a random start
-            start = rng.integers(0, inside.size, (P.size, 1))
-            pick = inside[(start + np.arange(J)) % inside.size]
-        for k in np.unique(pick) if pick is not None else ():
-            sel = np.nonzero(pick == k)
-            light = ids[k]
+        best = np.full(pts_phi.shape, np.inf)  # |θd of the point − the node| of the lookup kept
+        unsolved = np.zeros(pts_phi.shape, bool)
+        candidates = [k for k, (lo, hi) in ranges.items() if lo <= cell_hi[jd] and hi >= cell_lo[jd]]
+        for light in candidates:
             img, mask = photos.get(light)
             L = c.lights[light]
-            x, n, a, b, td_pt = solve_points(pts_phi[sel], pts_th[sel], L, c.camera.position, center, c.sphere_radius)
+            x, n, a, b, td_pt, converged = solve_points(pts_phi.ravel(), pts_th.ravel(), L, c.camera.position, center,
+                                                        c.sphere_radius)
             u, v, _ = c.camera.project(x)
             m, good = bilinear(img, u - cols.start, v - rows.start, mask)
             good &= (geo.dot(n, a) > 1e-3) & (geo.dot(n, b) > 1e-3) & (td_pt >= cell_lo[jd]) & (td_pt <= cell_hi[jd])
-            if not good.any():
-                continue
-            g = np.nonzero(good)[0]
-            mt = to_table(m[g].reshape(len(g), nb, 4, 4).astype(np.float64), x[:, g], a[:, g], b[:, g], n[:, g], L,
-                          c.camera)
-            vals[sel[0][g], sel[1][g]] = mt.reshape(len(g), nb * 16)
+            unsolved |= (good & ~converged).reshape(pts_phi.shape)
+            good &= converged
+            dist = np.abs(td_pt - td_g[jd])
+            better = good & (dist < best.ravel())
+            if better.any():
+                g = np.nonzero(better)[0]
+                mt = to_table(m[g].reshape(len(g), nb, 4, 4).astype(np.float64), x[:, g], a[:, g], b[:, g], n[:, g],
+                              L, c.camera)
+                vals.reshape(-1, nb * 16)[g] = mt.reshape(len(g), nb * 16)
+                best.ravel()[g] = dist[g]
+            if light not in angles:
+                angles[light] = usable_pixel_angles(c, photos, light)
+            seen[:, col] |= seen_entries(angles[light], s.grids, (cell_lo[jd], cell_hi[jd]))
         valid = np.isfinite(vals[..., 0])
+        rejected += int((unsolved & ~valid).sum())
         cnt = valid.sum(1)
         med = np.full((P.size, nb * 16), np.nan, np.float32)
         some = cnt > 0
@@ -152,5 +214,6 @@ def tabulate_nodes(c: cap.Capture, s, theta_d_nodes):
         cnt = cnt.reshape(len(phi_g), len(th_g))
         below = ~ok_nodes[:, col, :]
         med[below], cnt[below] = 0.0, 0
+        seen[:, col] &= ~below
         out[:, col], count[:, col] = med, cnt
-    return out, count
+    return out, count, seen, rejected

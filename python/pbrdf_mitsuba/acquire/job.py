@@ -18,7 +18,7 @@ import numpy as np
 from .. import capture as cap
 from .backward import tabulate_nodes
 
-PARTS_VERSION = 1
+PARTS_VERSION = 2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,16 +82,17 @@ def part_done(chunk: Chunk) -> bool:
 
 
 def run_chunk(chunk: Chunk) -> str:
-    """Tabulates one chunk of θd nodes and writes its part (raw medians and
-    counts) atomically; skips a part already written with the same identity."""
+    """Tabulates one chunk of θd nodes and writes its part (raw medians,
+    counts, the entries the photographs see, the rejected lookups)
+    atomically; skips a part already written with the same identity."""
     if part_done(chunk):
         return str(chunk.path)
     c = cap.load(chunk.capture)
     if capture_digest(c) != chunk.digest:
         raise cap.CaptureError(f"{c.path}: the capture changed while it was being acquired; run again")
-    m, count = tabulate_nodes(c, chunk.settings, chunk.theta_d)
+    m, count, seen, rejected = tabulate_nodes(c, chunk.settings, chunk.theta_d)
     tmp = chunk.path.with_name(f".tmp-{chunk.path.stem}-{os.getpid()}.npz")
-    np.savez(tmp, m=m, count=count, ident=np.array(chunk.ident))
+    np.savez(tmp, m=m, count=count, seen=seen, rejected=np.array(rejected), ident=np.array(chunk.ident))
     os.replace(tmp, chunk.path)
     return str(chunk.path)
 
@@ -104,14 +105,19 @@ def chunks(capture_path, settings: Settings, parts, per_chunk: int, digest: str)
 
 
 def assemble(all_chunks, settings: Settings):
-    """The raw table (Nφ, Nθd, Nθh, bands, 4, 4) and counts from the chunks' parts."""
+    """From the chunks' parts: the raw table (Nφ, Nθd, Nθh, bands, 4, 4),
+    its counts, the entries the photographs see and the rejected lookups."""
     shape = tuple(len(g) for g in settings.grids)
     m = np.full(shape + (len(settings.bands), 4, 4), np.nan, np.float32)
     count = np.zeros(shape, np.uint16)
+    seen = np.zeros(shape, bool)
+    rejected = 0
     for ch in all_chunks:
         if not part_done(ch):
             raise RuntimeError(f"{ch.path}: missing or made from another capture or settings; run again")
         with np.load(ch.path) as z:
             m[:, list(ch.theta_d)] = z["m"]
             count[:, list(ch.theta_d)] = z["count"]
-    return m, count
+            seen[:, list(ch.theta_d)] = z["seen"]
+            rejected += int(z["rejected"])
+    return m, count, seen, rejected

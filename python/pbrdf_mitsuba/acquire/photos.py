@@ -19,14 +19,16 @@ def require_center(c: cap.Capture, center=None) -> np.ndarray:
     """``center`` (a calibrated sphere centre) or the capture's own; refused where neither is known."""
     center = c.sphere_center if center is None else np.asarray(center, np.float64)
     if center is None:
-        raise cap.CaptureError(f"{c.path}: the sphere has no centre: estimate it from the silhouette "
-                               "(python -m pbrdf_mitsuba.calibrate sphere) and pass --calibration")
+        raise cap.CaptureError(f"{c.path}: the sphere has no centre: estimate it from the silhouette first "
+                               "(python -m pbrdf_mitsuba.calibrate sphere CAPTURE --out CAL), then give CAL to the "
+                               "acquisition (--calibration CAL) or to the other calibration steps (--out CAL)")
     return center
 
 
-def design(c: cap.Capture, light: str, band: float, offsets=(0.0, 0.0, 0.0, 0.0)) -> pm.Design:
-    """The least-squares solver of the images of ``light`` at ``band``, refused where rank-deficient."""
-    ims = c.groups()[(light, band)]
+def design(c: cap.Capture, light: str, band: float, offsets=(0.0, 0.0, 0.0, 0.0), images=None) -> pm.Design:
+    """The least-squares solver of the images of ``light`` at ``band`` (``images``, if given: the group's), refused
+    where rank-deficient."""
+    ims = c.groups()[(light, band)] if images is None else images
     return pm.optics_design([im.optics for im in ims], c.retardance[band], offsets,
                             f"{c.path}: light {light!r}, {band:g} nm", cap.CaptureError)
 
@@ -123,6 +125,39 @@ def photo_theta_d(c: cap.Capture, center) -> dict:
     """θd (radians) at the sphere's centre of each light position: half the light–camera angle."""
     b = geo.normalize((c.camera.position - center)[:, None])[:, 0]
     return {k: 0.5 * np.arccos(np.clip(geo.normalize((p - center)[:, None])[:, 0] @ b, -1, 1)) for k, p in c.lights.items()}
+
+
+def theta_d_ranges(c: cap.Capture, center, samples: int = 20000) -> dict:
+    """Per light, the range (radians) of θd over the part of the sphere its
+    photograph sees lit: at a finite distance θd varies over the sphere
+    (±1.3° at 40 radii), so a photograph sees into θd cells other than its
+    centre's. From a dense, even sampling of the sphere's normals (a
+    Fibonacci lattice), widened by what θd can change between neighbouring
+    samples."""
+    k = np.arange(samples) + 0.5
+    z = 1 - 2 * k / samples
+    phi = np.pi * (3 - np.sqrt(5)) * k
+    r = np.sqrt(1 - z * z)
+    n = np.stack([r * np.cos(phi), r * np.sin(phi), z])
+    x = np.asarray(center, np.float64)[:, None] + c.sphere_radius * n
+    to_c = geo.normalize(c.camera.position[:, None] - x)
+    u, v, depth = c.camera.project(x)
+    seen = (geo.dot(n, to_c) > 0) & (depth > 0) & (u > -0.5) & (u < c.camera.width - 0.5) & (v > -0.5) \
+        & (v < c.camera.height - 0.5)
+    spacing = np.sqrt(4 * np.pi / samples)  # radians between neighbouring samples
+    d_cam = np.linalg.norm(c.camera.position - center)
+    out = {}
+    for lid, pos in c.lights.items():
+        to_l = geo.normalize(np.asarray(pos)[:, None] - x)
+        ok = seen & (geo.dot(n, to_l) > 0)
+        if not ok.any():
+            out[lid] = (np.nan, np.nan)
+            continue
+        td = 0.5 * np.arccos(np.clip(geo.dot(to_l, to_c), -1, 1))
+        # θd moves by at most (r/d_light + r/d_camera)/2 per radian of the normal.
+        slope = 0.5 * c.sphere_radius * (1 / np.linalg.norm(pos - center) + 1 / d_cam)
+        out[lid] = (float(td[ok].min() - slope * spacing), float(td[ok].max() + slope * spacing))
+    return out
 
 
 class Photos:

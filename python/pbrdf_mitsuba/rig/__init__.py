@@ -7,7 +7,7 @@ the light, camera optics (QWP at θ' = 5θ, then a polarizer at 0°) facing the
 sphere. Next-event estimation reaches the light through the optics with the
 ``volpath`` integrator (null transmission on shadow rays).
 
-Conventions: Stokes frames are ``geometry``'s camera frames, (x, y, z) with
+Conventions: Stokes frames are ``geometry``'s horizontal frames, (x, y, z) with
 z the propagation direction, y the rig's up (+y) and x = y × z, horizontal.
 Optics angles are measured in them as in paper Eq. 2. On a sheet facing the
 light, Mitsuba's ``polarizer`` measures its angle the same way and its

@@ -16,9 +16,10 @@ import sys
 import numpy as np
 
 from .. import polarimetry as pm
+from ..capture import RETARDANCE_RANGE
 from .. import replica
 from .._cli import Parser, Shard, command_name, float_list, positive_int, run, shard, subcommands
-from . import PAPER_ANGLES, physical_design
+from . import FRAME, PAPER_ANGLES, Rig, physical_design
 
 
 def parser() -> Parser:
@@ -73,12 +74,12 @@ def parser() -> Parser:
     c.add_argument("--res", type=positive_int, default=64, help="image width and height in pixels")
     c.add_argument("--spp", type=positive_int, default=64, help="samples per pixel")
     c.add_argument("--retardance", type=float_list(0, 180, "--retardance"), default=[90.0],
-                   help="QWP retardance in degrees, one value or one per band")
+                   help="QWP retardance in degrees, one value or one per band, each 10–170 (as a capture states it)")
     c.add_argument("--offsets", type=float_list(-180, 180, "--offsets"), default=[0.0, 0.0, 0.0, 0.0],
                    help="a misaligned rig: degrees added to the light polarizer, light QWP, camera QWP and camera "
                         "polarizer while the capture records the nominal angles")
     c.add_argument("--intensity", type=float_list(0, float("inf"), "--intensity"), default=None,
-                   help="the light's radiant intensity the rig renders with (default: the rig's, 40000)")
+                   help=f"the light's radiant intensity the rig renders with (default: the rig's, {Rig.light_intensity:g})")
     c.add_argument("--recorded-intensity", type=float_list(0, float("inf"), "--recorded-intensity"), default=None,
                    help="the intensity the capture records (default: the rendered one; another value is a capture "
                         "for calibrate radiometric to correct)")
@@ -88,7 +89,7 @@ def parser() -> Parser:
     c.add_argument("--recorded-center", default=None, metavar="X,Y,Z|none",
                    help="the centre the capture records: none for none (calibrate sphere estimates it from the "
                         "silhouette; needs --silhouette); default: the real one")
-    c.add_argument("--frame", type=float_list(0, float("inf"), "--frame"), default=[1.08],
+    c.add_argument("--frame", type=float_list(0, float("inf"), "--frame"), default=[FRAME],
                    help="the image's half width at the sphere's distance, in sphere radii (an off-axis sphere needs "
                         "more than 1 + its offset)")
     c.add_argument("--silhouette", action="store_true",
@@ -174,7 +175,7 @@ def _run(a, r) -> int:
 
 def _capture(a, c) -> int:
     from ..core import Bsdf
-    from . import Rig, use_rig_variant, write_capture
+    from . import use_rig_variant, write_capture
 
     if not os.path.isfile(a.material):
         c.error(f"{a.material}: no such table")
@@ -190,6 +191,10 @@ def _capture(a, c) -> int:
                 f"{', '.join(f'{b:g}' for b in table_bands)})")
     if len(a.retardance) not in (1, len(bands)) or len(a.offsets) != 4:
         c.error("--retardance needs one value or one per band, --offsets four values")
+    lo, hi = RETARDANCE_RANGE
+    if not all(lo <= r <= hi for r in a.retardance):
+        c.error(f"--retardance: a capture states retardances within {lo:g}°–{hi:g}° (a retarder outside barely "
+                "converts linear to circular polarization)")
     one = lambda v, name: None if v is None else v[0] if len(v) == 1 else c.error(f"{name}: expected one value")  # noqa: E731
     intensity, recorded_intensity = one(a.intensity, "--intensity"), one(a.recorded_intensity, "--recorded-intensity")
     if len(a.sphere_center) != 3:

@@ -192,14 +192,15 @@ def cloude_repair(m, tol: float = 1e-6, progress: str = ""):
 
 def bin_kinds(t: Table) -> dict:
     """Per bin (φd, θd, θh, bands), what it holds: ``below`` the horizon (no
-    measurement can see it: its directions' geometry), ``missing`` (NaN),
+    measurement can see it: a direction strictly below, from the grids'
+    geometry; a node exactly on it may hold a value), ``missing`` (NaN),
     ``filled`` (supplied by a fill, where the table records it in its
     ``filled`` field, as ``fill`` and the acquisition write it) and
     ``measured`` (the rest: finite, above the horizon, not all zero, not
     filled)."""
     from ..geometry import above_horizon
 
-    below = np.broadcast_to(~above_horizon(t.grids[:3])[..., None], t.m.shape[:4])
+    below = np.broadcast_to(~above_horizon(t.grids[:3], -1e-6)[..., None], t.m.shape[:4])
     finite = np.isfinite(t.m).all((-1, -2))
     fields = tensor_file.read(t.path, mmap=True)
     recorded = "filled" in fields and tuple(fields["filled"].shape) == t.m.shape[:4]
@@ -338,27 +339,34 @@ def repair(path, out, tol: float = 1e-6, force: bool = False, progress: bool = T
 
 class FillWatch:
     """The core's per-band progress slots of a running fill, and the status
-    line made from them: sweeps of the slowest band, its last update
-    against the tolerance, and the sweeps and seconds left at the rate the
-    update has been falling (Gauss–Seidel's error falls geometrically)."""
+    line made from them: the band furthest from converging (the largest
+    last update), its sweeps, that update against the tolerance, and the
+    sweeps and seconds it has left at the rate its update has been falling
+    (Gauss–Seidel's error falls geometrically)."""
 
     def __init__(self, bands: int, tol: float, max_sweeps: int):
         self.slots = (FillProgress * bands)()
         self.tol, self.max_sweeps, self.t0 = tol, max_sweeps, time.time()
-        self.seen = []  # (seconds, sweeps, update) samples
+        self.seen = [[] for _ in range(bands)]  # per band, (seconds, sweeps, update) samples
 
     def status(self) -> str:
-        n = max(s.sweeps for s in self.slots)
-        u = max(s.last_update for s in self.slots)
-        if n == 0:
-            return "preparing"
-        self.seen.append((time.time() - self.t0, n, u))
-        text = f"sweep {n} of at most {self.max_sweeps}, largest update {u:.2g} (tolerance {self.tol:g})"
-        old = next((s for s in self.seen if s[1] <= n / 2), None)  # the rate over the last half of the sweeps
+        now = time.time() - self.t0
+        for k, s in enumerate(self.slots):
+            if s.sweeps:
+                self.seen[k].append((now, s.sweeps, s.last_update))
+        running = [k for k, s in enumerate(self.slots) if s.sweeps and s.last_update > self.tol]
+        if not running:
+            return "preparing" if not any(s.sweeps for s in self.slots) else "finishing"
+        k = max(running, key=lambda b: self.slots[b].last_update)
+        now, n, u = self.seen[k][-1]
+        band = f"band {k + 1} of {len(self.slots)}: " if len(self.slots) > 1 else ""
+        text = f"{band}sweep {n} of at most {self.max_sweeps}, largest update {u:.2g} (tolerance {self.tol:g})"
+        # The rate over the last half of this band's sweeps.
+        old = next((p for p in reversed(self.seen[k]) if p[1] <= n / 2), None)
         if old and old[2] > u > 0 and n > old[1]:
             per_sweep = np.log(u / old[2]) / (n - old[1])
-            left = min(np.log(self.tol / u) / per_sweep, self.max_sweeps - n) if u > self.tol else 0.0
-            text += f", about {left:.0f} sweeps ({left * (self.seen[-1][0] - old[0]) / (n - old[1]):.0f} s) left"
+            left = min(np.log(self.tol / u) / per_sweep, self.max_sweeps - n)
+            text += f", about {left:.0f} sweeps ({left * (now - old[0]) / (n - old[1]):.0f} s) left"
         return text
 
 
@@ -374,6 +382,8 @@ def poisson_fill(m: np.ndarray, periodic_phi: bool, tol: float = 1e-7, max_sweep
     s.entries, s.periodic_phi = 16, int(bool(periodic_phi))
     r = FillReport()
     slots = None if watch is None else watch.slots
+    if slots is not None and len(slots) != m.shape[3]:
+        raise ValueError(f"poisson_fill: {len(slots)} progress slots for {m.shape[3]} bands")
     check(lib.pbrdf_table_fill(_ptr(m), ctypes.byref(s), tol, max_sweeps, slots, ctypes.byref(r)), "pbrdf_table_fill")
     return {name: getattr(r, name) for name, _ in FillReport._fields_}
 

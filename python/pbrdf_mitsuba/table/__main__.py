@@ -94,7 +94,9 @@ def _print_info(r):
 def _print_validate(r):
     print(f"{r['file']}: {percent(r['valid_all_bins'])} of bins physically valid (Givens–Kostinski, tolerance "
           f"{r['tolerance']:g}); {percent(r['valid_measured_bins'])} of the {r['measured_bins']} measured bins; "
-          f"{r['missing_bins']} missing")
+          f"{r['missing_bins']} missing, "
+          + (f"{r['filled_bins']} filled (not counted as measured), " if r["filled_bins"] is not None else "")
+          + f"{r['below_horizon_bins']} below the horizon")
     for b in r["per_band"]:
         fails = ", ".join(f"{v} {k}" for k, v in b["failures"].items() if v)
         print(f"  {b['band']:.0f} nm: {percent(b['valid_all_bins'])} (measured {percent(b['valid_measured_bins'])}); {fails}")

@@ -183,8 +183,12 @@ pub unsafe extern "C" fn pbrdf_table_fill(
             return Err(Fail::argument(format!("pbrdf_table_fill: bad shape {:?} × {}", s.nodes, s.entries)));
         };
         let values = Arrays::new("pbrdf_table_fill").output(values, n)?;
-        // SAFETY: the caller holds `nodes[3]` slots valid for the call; u64
-        // and f64 fields are 8-aligned in a repr(C) struct, as AtomicU64 needs.
+        if !progress.is_null() && (progress as usize) % std::mem::align_of::<AtomicU64>() != 0 {
+            return Err(Fail::argument("pbrdf_table_fill: progress is not aligned as an atomic 64-bit integer needs"));
+        }
+        // SAFETY: the caller holds `nodes[3]` slots valid for the call, each
+        // aligned as AtomicU64 needs (checked above; the struct holds only
+        // 8-byte fields, so one aligned slot aligns them all).
         let watch: Vec<Progress> = if progress.is_null() {
             Vec::new()
         } else {
