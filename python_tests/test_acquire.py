@@ -401,3 +401,48 @@ def test_what_the_photographs_see_but_the_lookups_lose_is_not_made_up(tmp_path, 
     monkeypatch.setattr(backward, "bilinear", real)  # the same capture, nothing lost: no warning, a filled table
     r = A.acquire(p, tmp_path / "u.pbsdf", grid_shape=(37, 19, 19), jitter=1, figures=False, progress=False)
     assert r["out"] and not [w for w in r["warnings"] if "fill supplies" in w], r["warnings"]
+
+
+@pytest.mark.parametrize("where", ["light", "image", "capture"])
+def test_exclusion_masks_keep_a_holders_reflection_out(captures, tmp_path, where):
+    """The holder reflected on the sphere's lower part (simulated: those
+    pixels 5× too bright in every image of one light), masked out by an
+    exclusion mask of the light, of one of its images, or of the whole
+    capture: the table equals the clean capture's wherever it is measured,
+    entries only the masked pixels would measure are holes, and nothing of
+    the reflection gets in (ignored, the masks used to let it all through)."""
+    import shutil
+
+    src = captures["spectralon_direct"].parent
+    clean, dirty = tmp_path / "clean", tmp_path / "dirty"
+    shutil.copytree(src, clean)
+    shutil.copytree(src, dirty)
+    doc = json.loads((dirty / "capture.json").read_text())
+    c = cap.load(dirty)
+    rows = np.arange(c.camera.height)[:, None] >= int(0.7 * c.camera.height)
+    region = np.broadcast_to(rows, (c.camera.height, c.camera.width))
+    light = "alpha90"
+    for im in c.images:
+        if im.light == light:
+            f = dirty / im.file
+            cap.write_exr(f, np.where(region, 5.0, 1.0) * cap.read_exr(f))
+    cap.write_exr(dirty / "holder.exr", region.astype(np.float32))
+    if where == "light":
+        next(lt for lt in doc["lights"] if lt["id"] == light)["exclude"] = "holder.exr"
+    elif where == "image":
+        next(im for im in doc["images"] if im["light"] == light)["exclude"] = "holder.exr"
+    else:
+        doc["exclude"] = "holder.exr"
+    (dirty / "capture.json").write_text(json.dumps(doc))
+    kw = dict(grid_shape=(22, 9, 9), jitter=1, figures=False, progress=False)
+    A.acquire(clean, tmp_path / "c.pbsdf", **kw)
+    A.acquire(dirty, tmp_path / "d.pbsdf", **kw)
+    a, b = (tensor_file.read(tmp_path / f"{n}_raw.pbsdf") for n in "cd")
+    both = (a["count"] > 0) & (b["count"] > 0)
+    assert both.sum() > 100 and ((a["count"] > 0) & (b["count"] == 0)).sum() > 0
+    assert ((b["count"] > 0) <= (a["count"] > 0)).all()  # a mask never adds an entry
+    np.testing.assert_array_equal(a["M"][both], b["M"][both])
+    doc["exclude"] = "nowhere.exr"
+    (dirty / "capture.json").write_text(json.dumps(doc))
+    with pytest.raises(cap.CaptureError, match=r"nowhere\.exr \(listed in .*capture\.json\): no such exclusion mask"):
+        cap.load(dirty)

@@ -139,6 +139,7 @@ class Image:
     band: float
     optics: tuple  # degrees, in the order of OPTICS; None: the element is not in the beam
     scale: float = 1.0
+    exclude: str | None = None  # an exclusion mask of this image (relative file), or None
 
 
 @dataclasses.dataclass
@@ -146,7 +147,9 @@ class Capture:
     """A loaded capture: paths are absolute; ``lights`` maps a light's id to
     its position (3,); ``retardance`` maps a band to the (light, camera)
     QWP retardances in degrees; ``intensity`` a band to the light's
-    radiant intensity (image units × length²)."""
+    radiant intensity (image units × length²); ``exclude`` holds the
+    exclusion masks (absolute paths): ``None`` → the whole capture's, a
+    light's id → that light's (an image's own is on the image)."""
 
     path: pathlib.Path
     material: str
@@ -161,6 +164,7 @@ class Capture:
     lights: dict
     images: list
     meta: dict
+    exclude: dict = dataclasses.field(default_factory=dict)
 
     @property
     def folder(self) -> pathlib.Path:
@@ -176,6 +180,19 @@ class Capture:
     def image(self, im: Image) -> np.ndarray:
         """An image as float64 (height, width), times its scale."""
         return read_exr(self.folder / im.file, (self.camera.height, self.camera.width), self.path) * im.scale
+
+    def excluded(self, light: str, images=()) -> np.ndarray:
+        """The pixels (bool, height × width) never to be used for ``light``:
+        excluded by the capture's mask, the light's, or that of any of
+        ``images`` (one setting's pixel missing leaves the pixel's least
+        squares without it, so the pixel is not used at all)."""
+        out = np.zeros((self.camera.height, self.camera.width), bool)
+        files = [self.exclude.get(None), self.exclude.get(light)] + [self.folder / im.exclude for im in images
+                                                                       if im.exclude]
+        for f in files:
+            if f is not None:
+                out |= read_exr(f, out.shape, self.path) >= 0.5
+        return out
 
 
 def read_exr(path, shape=None, capture=None) -> np.ndarray:
@@ -304,6 +321,10 @@ def _parse(path, d) -> Capture:
                                                        path).items()}
         if not all(v > 0 and np.isfinite(v) for v in intensity.values()):
             raise ValueError("must be positive")
+    exclude = {}
+    with _Section("exclude"):
+        if d.get("exclude") is not None:
+            exclude[None] = _mask_file(path, d["exclude"])
     lights = {}
     for k, lt in enumerate(d["lights"]):
         with _Section(f"lights[{k}]"):
@@ -323,6 +344,8 @@ def _parse(path, d) -> Capture:
             if pos.shape != (3,) or not np.isfinite(pos).all():
                 raise ValueError("position must be 3 finite numbers")
             lights[lid] = pos
+            if lt.get("exclude") is not None:
+                exclude[lid] = _mask_file(path, lt["exclude"])
     images = []
     for k, im in enumerate(d["images"]):
         with _Section(f"images[{k}] ({im.get('file') if isinstance(im, dict) else repr(im)})"):
@@ -340,11 +363,22 @@ def _parse(path, d) -> Capture:
                 raise ValueError("optics angles must be finite and scale positive")
             if not (path.parent / str(im["file"])).is_file():
                 raise CaptureError(f"{path.parent / str(im['file'])} (listed in {path}, images[{k}]): no such image")
-            images.append(Image(str(im["file"]), str(im["light"]), band, optics, scale))
+            mask = None if im.get("exclude") is None else str(im["exclude"])
+            if mask is not None:
+                _mask_file(path, mask)
+            images.append(Image(str(im["file"]), str(im["light"]), band, optics, scale, mask))
     if not images:
         raise ValueError("no images")
     return Capture(path, str(d.get("material", path.parent.name)), str(d.get("units", "")), camera, radius, center,
-                   silhouette, bands, retardance, intensity, lights, images, d)
+                   silhouette, bands, retardance, intensity, lights, images, d, exclude)
+
+
+def _mask_file(path, name) -> pathlib.Path:
+    """An exclusion mask's file (relative to the capture's folder), which must exist."""
+    f = path.parent / str(name)
+    if not f.is_file():
+        raise CaptureError(f"{f} (listed in {path}): no such exclusion mask")
+    return f
 
 
 def write(folder, camera: Camera, sphere: dict, bands, lights: dict, images: list, retardance: dict | None = None,

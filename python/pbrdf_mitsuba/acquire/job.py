@@ -61,15 +61,16 @@ class Chunk:
 
 
 def capture_digest(c: cap.Capture) -> str:
-    """The capture's identity: its file's bytes and every image's size,
-    modification and status-change times and inode. The status-change time
+    """The capture's identity: its file's bytes and every image's and
+    exclusion mask's size, modification and status-change times and inode. The status-change time
     moves with any write to a file and no tool can set it back, so an image
     rewritten in place (even with its size and modification time kept)
     changes the identity; a copied capture is a new one."""
     h = hashlib.sha256(c.path.read_bytes())
-    for im in c.images:
-        st = os.stat(c.folder / im.file)
-        h.update(f"{im.file}:{st.st_size}:{st.st_mtime_ns}:{st.st_ctime_ns}:{st.st_ino}".encode())
+    masks = sorted({str(f) for f in c.exclude.values()} | {str(c.folder / im.exclude) for im in c.images if im.exclude})
+    for f in [str(c.folder / im.file) for im in c.images] + masks:  # the photographs, then the exclusion masks
+        st = os.stat(f)
+        h.update(f"{f}:{st.st_size}:{st.st_mtime_ns}:{st.st_ctime_ns}:{st.st_ino}".encode())
     return h.hexdigest()
 
 

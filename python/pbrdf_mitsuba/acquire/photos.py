@@ -62,6 +62,16 @@ def interior(c: cap.Capture, light_pos, center, supersample: int = 3, window=Non
     return ok.reshape(j.shape[0], j.shape[1], s * s).all(-1)
 
 
+def usable(c: cap.Capture, light: str, center, bands=None, window=None) -> np.ndarray:
+    """The pixels (height, width; or of ``window``) a lookup or a
+    calibration may use for ``light``: ``interior`` and not excluded by any
+    exclusion mask of the capture, the light or its images (at ``bands``;
+    default all)."""
+    ims = [im for im in c.images if im.light == light and (bands is None or im.band in bands)]
+    ok = interior(c, c.lights[light], center, window=window)
+    return ok & ~c.excluded(light, ims)[window or (slice(None), slice(None))]
+
+
 def pixel_geometry(c: cap.Capture, light_pos, center):
     """Per pixel centre (3, height·width): the surface point seen, its
     normal, the directions to the light and the camera, and whether the
@@ -180,6 +190,6 @@ class Photos:
             for k, b in enumerate(self.s.bands):
                 m, _ = mueller_image(self.c, light, b, self.s.offsets, self.intensity.get(b), self.window)
                 ms[..., 16 * k:16 * (k + 1)] = m.reshape(m.shape[:2] + (16,))
-            mask = interior(self.c, self.c.lights[light], self.center, window=self.window)
+            mask = usable(self.c, light, self.center, self.s.bands, self.window)
             self.cache[light] = (ms, mask)
         return self.cache[light]

@@ -21,7 +21,7 @@ import numpy as np
 from .. import capture as cap
 from .. import geometry as geo
 from .. import polarimetry as pm
-from ..acquire.photos import interior, pixel_geometry, require_center
+from ..acquire.photos import pixel_geometry, require_center, usable
 
 
 def _search(f, lo: float, hi: float, steps=(1.0, 0.25, 0.05), dims: int = 2):
@@ -62,7 +62,7 @@ def optics_offsets(c: cap.Capture, center=None, search_deg: float = 5.0, band=No
     for (lid, b), ims in groups:
         if len(ims) <= 16:
             continue  # no residual to see anything in
-        inner = interior(c, c.lights[lid], center).ravel()
+        inner = usable(c, lid, center, [b]).ravel()
         f = np.stack([c.image(im).ravel()[inner] for im in ims])
         stats.append((ims, c.retardance[b], f @ f.T))
     if not stats:
@@ -86,7 +86,7 @@ def optics_offsets(c: cap.Capture, center=None, search_deg: float = 5.0, band=No
         pn = geo.normalize(np.cross(pos - center, c.camera.position - center)[:, None])[:, 0]
         x, n, a, v, _ = pixel_geometry(c, pos, center)
         px = c.sphere_radius * c.camera.fx / np.linalg.norm(c.camera.position - center)  # the radius in pixels
-        near = interior(c, pos, center).ravel() & (np.abs(pn @ n) < 1.0 / px)
+        near = usable(c, lid, center, [b]).ravel() & (np.abs(pn @ n) < 1.0 / px)
         if near.sum() < 3:
             continue
         f = np.stack([c.image(im).ravel()[near] for im in ims])

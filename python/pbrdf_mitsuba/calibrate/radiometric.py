@@ -11,7 +11,7 @@ import numpy as np
 
 from .. import capture as cap
 from .. import geometry as geo
-from ..acquire.photos import interior, mueller_image, pixel_geometry, require_center
+from ..acquire.photos import mueller_image, pixel_geometry, require_center, usable
 
 
 def radiometric(c: cap.Capture, albedo: float = 0.99, center=None, max_angle_deg: float = 60.0,
@@ -32,7 +32,7 @@ def radiometric(c: cap.Capture, albedo: float = 0.99, center=None, max_angle_deg
                 continue
             m, _ = mueller_image(c, lid, b, offsets, intensity=1.0)
             x, n, a, v, _ = pixel_geometry(c, pos, center)
-            ok = interior(c, pos, center).ravel() & (geo.dot(n, a) > cmax) & (geo.dot(n, v) > cmax)
+            ok = usable(c, lid, center, [b]).ravel() & (geo.dot(n, a) > cmax) & (geo.dot(n, v) > cmax)
             d2 = ((pos[:, None] - x[:, ok]) ** 2).sum(0)
             est.append(m.reshape(-1, 16)[ok, 0] * np.pi * d2 / (albedo * geo.dot(n[:, ok], a[:, ok])))
         e = np.concatenate(est) if est else np.zeros(0)
