@@ -495,8 +495,8 @@ def child(capture, out, chunk_ids):
     if not chunk_ids:  # the coverage of the whole grid, from the parts
         from pbrdf_mitsuba.acquire.figures import coverage_map
 
-        raw, count, seen, rejected = A.assemble(all_chunks, s)
-        rep = A.summary(c, s, raw, count, 0.0, seen, rejected)
+        raw, count, seen, stats = A.assemble(all_chunks, s)
+        rep = A.summary(c, s, raw, count, 0.0, seen, stats["rejected"])
         r.update(coverage_summary(rep, count))
         png = out.with_name(out.stem + "_coverage_parts.png")
         coverage_map(png, s, count, geo.above_horizon(s.grids), c.material)

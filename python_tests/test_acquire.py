@@ -446,3 +446,76 @@ def test_exclusion_masks_keep_a_holders_reflection_out(captures, tmp_path, where
     (dirty / "capture.json").write_text(json.dumps(doc))
     with pytest.raises(cap.CaptureError, match=r"nowhere\.exr \(listed in .*capture\.json\): no such exclusion mask"):
         cap.load(dirty)
+
+
+def _bracketed(src, dst, exposures, saturation_of_peak: float, black: float = 0.02):
+    """``src`` rewritten as a lab's camera records it: each photograph at
+    several exposures (a bracket: relative exposure e, ``scale`` 1/e), as
+    raw values L·e·E + black clipped at the camera's saturation, which the
+    brightest pixel of the longest exposure exceeds ``saturation_of_peak``
+    times; the capture states both levels. Returns the saturation level."""
+    doc = json.loads((src / "capture.json").read_text())
+    c = cap.load(src)
+    peak = max(cap.read_exr(c.folder / im.file).max() for im in c.images)
+    gain = 1.0 / peak  # raw units per radiance unit at e = 1
+    sat = black + saturation_of_peak ** -1 * peak * gain * max(exposures)
+    images = []
+    for entry, im in zip(doc["images"], c.images):
+        rad = cap.read_exr(c.folder / im.file)
+        for k, e in enumerate(exposures):
+            raw = np.minimum(rad * gain * e + black, sat)
+            name = f"{entry['file'][:-4]}_e{k}.exr"
+            cap.write_exr(dst / name, raw)
+            images.append({**entry, "file": name, "scale": 1.0 / (gain * e)})
+    doc["images"] = images
+    doc["camera"].update(saturation=sat, black_level=black)
+    (dst / "capture.json").write_text(json.dumps(doc))
+    return sat
+
+
+def test_exposure_brackets_with_saturated_highlights_give_the_unsaturated_table(captures, tmp_path):
+    """Gold (its specular peak the brightest), each photograph bracketed at
+    exposures 1, 1/4 and 1/16 with a black level, the peak 3× over the
+    saturation level in the longest: the brackets merge (unsaturated
+    exposures only) into the table of the original, unsaturated photographs,
+    within float32 rounding. With the peak 20× over (every exposure of some
+    settings saturated there), those pixels are solved from the settings
+    they have (where these still determine the matrix well; the others are
+    not measured): no entry is invented, the report counts them, and the
+    specular lobe is as close to the true table as the unsaturated
+    acquisition's (its error against the truth, median and 95th percentile,
+    within 25 % of that one's: the photographs' noise). (Ignoring saturation
+    and brackets, the old reading took clipped values and each exposure for
+    a setting of its own.)"""
+    src = captures["dir"] / "gold_plain"
+    if not src.exists():
+        R.write_capture(R.Rig(str(captures["gold_table"]), res=32), src, [100.0], "physical", K36, spp=8, seed=7)
+    kw = dict(grid_shape=(37, 19, 19), jitter=1, figures=False, progress=False)
+    A.acquire(src, tmp_path / "plain.pbsdf", **kw)
+    ref = tensor_file.read(tmp_path / "plain_raw.pbsdf")
+    truth = T.load(captures["gold_table"]).m[..., 0, :, :]
+    lobe = (ref["count"] > 0) & (ref["M"][..., 0, 0, 0] > 0.2 * np.nanmax(ref["M"][..., 0, 0, 0]))
+    assert lobe.sum() > 20
+
+    def error(m, where):  # max |ΔM| / M00 per entry, against the truth
+        return np.abs(m[where][:, 0] - truth[where]).max((1, 2)) / truth[where][:, 0, 0]
+
+    for over in (3.0, 20.0):
+        dst = tmp_path / f"bracketed{over:g}"
+        dst.mkdir()
+        _bracketed(src, dst, (1.0, 0.25, 1 / 16), over)
+        r = A.acquire(dst, tmp_path / f"b{over:g}.pbsdf", **kw)
+        got = tensor_file.read(tmp_path / f"b{over:g}_raw.pbsdf")
+        measured = got["count"] > 0
+        assert (measured <= (ref["count"] > 0)).all()  # saturation never invents an entry
+        assert (sum(r["saturated_pixels"].values()) > 0) == (over > 16), r["saturated_pixels"]
+        if over < 16:
+            np.testing.assert_array_equal(measured, ref["count"] > 0)
+            m00 = ref["M"][lobe][:, 0, 0, 0][:, None, None]
+            assert (np.abs(got["M"][lobe] - ref["M"][lobe])[:, 0] / m00).max() < 1e-4
+            continue
+        both = lobe & measured
+        assert both.sum() > 0.8 * lobe.sum(), (both.sum(), lobe.sum())
+        plain, sat = error(ref["M"], both), error(got["M"], both)
+        for q in (0.5, 0.95):
+            assert np.quantile(sat, q) < 1.25 * np.quantile(plain, q), (q, np.quantile(sat, q), np.quantile(plain, q))

@@ -585,3 +585,12 @@ def test_a_retardance_in_radians_is_refused(tmp_path):
                                            r"1\.5708 rad is 90°"):
         go(bad(tmp_path, change))
     assert not list(tmp_path.glob("out/*.pbsdf"))
+
+
+def test_a_saturation_level_at_or_below_the_black_level_is_refused(tmp_path):
+    def change(f, d):
+        d["camera"].update(saturation=0.01, black_level=0.02)
+
+    with pytest.raises(CaptureError, match=r"capture\.json: camera: saturation \(0\.01\) must be finite and above the "
+                                           r"black level \(0\.02\)"):
+        go(bad(tmp_path, change))

@@ -140,6 +140,8 @@ class Image:
     optics: tuple  # degrees, in the order of OPTICS; None: the element is not in the beam
     scale: float = 1.0
     exclude: str | None = None  # an exclusion mask of this image (relative file), or None
+    saturation: float | None = None  # this image's saturation level (pixel value), or None: the camera's
+    black_level: float | None = None  # this image's black level, or None: the camera's
 
 
 @dataclasses.dataclass
@@ -165,6 +167,8 @@ class Capture:
     images: list
     meta: dict
     exclude: dict = dataclasses.field(default_factory=dict)
+    saturation: float | None = None  # the camera's saturation level (pixel value); None: never saturates
+    black_level: float = 0.0  # the camera's black level (pixel value), subtracted before the scale
 
     @property
     def folder(self) -> pathlib.Path:
@@ -178,8 +182,18 @@ class Capture:
         return out
 
     def image(self, im: Image) -> np.ndarray:
-        """An image as float64 (height, width), times its scale."""
-        return read_exr(self.folder / im.file, (self.camera.height, self.camera.width), self.path) * im.scale
+        """An image as radiance, float64 (height, width): (value − black level) × scale."""
+        return self.exposure(im)[0]
+
+    def exposure(self, im: Image):
+        """An image's radiance (as ``image``) and where it is not saturated
+        (its value below the saturation level, the image's or the camera's)."""
+        raw = read_exr(self.folder / im.file, (self.camera.height, self.camera.width), self.path)
+        black = self.black_level if im.black_level is None else im.black_level
+        sat = self.saturation if im.saturation is None else im.saturation
+        # Saturation compared in single precision, as the EXR stores the values.
+        ok = np.ones(raw.shape, bool) if sat is None else raw < np.float32(sat)
+        return (raw - black) * im.scale, ok
 
     def excluded(self, light: str, images=()) -> np.ndarray:
         """The pixels (bool, height × width) never to be used for ``light``:
@@ -289,6 +303,9 @@ class _Section:
 def _parse(path, d) -> Capture:
     with _Section("camera"):
         camera = Camera.from_dict(d["camera"])
+        saturation = d["camera"].get("saturation")
+        black = float(d["camera"].get("black_level", 0.0))
+        saturation = _levels(saturation, black)
     with _Section("sphere"):
         sph = d["sphere"]
         radius = float(sph["radius"])
@@ -366,11 +383,26 @@ def _parse(path, d) -> Capture:
             mask = None if im.get("exclude") is None else str(im["exclude"])
             if mask is not None:
                 _mask_file(path, mask)
-            images.append(Image(str(im["file"]), str(im["light"]), band, optics, scale, mask))
+            im_black = None if im.get("black_level") is None else float(im["black_level"])
+            im_sat = _levels(im.get("saturation", saturation), black if im_black is None else im_black)
+            images.append(Image(str(im["file"]), str(im["light"]), band, optics, scale, mask,
+                                None if im.get("saturation") is None else im_sat, im_black))
     if not images:
         raise ValueError("no images")
     return Capture(path, str(d.get("material", path.parent.name)), str(d.get("units", "")), camera, radius, center,
-                   silhouette, bands, retardance, intensity, lights, images, d, exclude)
+                   silhouette, bands, retardance, intensity, lights, images, d, exclude, saturation, black)
+
+
+def _levels(saturation, black: float):
+    """A saturation level (or None) checked against its black level."""
+    if not np.isfinite(black):
+        raise ValueError("black_level must be finite")
+    if saturation is None:
+        return None
+    saturation = float(saturation)
+    if not (np.isfinite(saturation) and saturation > black):
+        raise ValueError(f"saturation ({saturation:g}) must be finite and above the black level ({black:g})")
+    return saturation
 
 
 def _mask_file(path, name) -> pathlib.Path:

@@ -81,7 +81,7 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
     conditions = []
     for (lid, b), ims in groups.items():  # refuse a rank-deficient group, or a first image of the wrong size, before any work
         if b in bands:
-            conditions.append(design(c, lid, b, offsets, ims).condition)
+            conditions.append(design(c, lid, b, offsets).condition)
             c.image(ims[0])
     grids = kaist_grids(grid_shape)
     intensity = tuple(cal["intensity"][format(b, "g")] for b in bands) if "intensity" in cal else ()
@@ -102,12 +102,13 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
                            + "; ".join(f"{k}: {e}" for k, e in list(failed.items())[:3]))
     if nsh > 1:
         return {"shard": list(shard), "chunks": len(mine), "parts": str(parts)}
-    raw, count, seen, rejected = assemble(all_chunks, s)
+    raw, count, seen, stats = assemble(all_chunks, s)
     ok = above_horizon(s.grids)
     if not (count[ok] > 0).any():
         raise cap.CaptureError(f"{c.path}: no photograph measures any entry of the table: check the sphere's radius "
                                f"({c.sphere_radius:g} {c.units}), its centre and the lights against the images")
-    report = summary(c, s, raw, count, time.time() - t0, seen, rejected)
+    report = summary(c, s, raw, count, time.time() - t0, seen, stats["rejected"])
+    report["saturated_pixels"] = {k: v for k, v in stats["saturated"].items() if v}
     report["chunks"] = {"total": len(all_chunks), "resumed": len(mine) - len(todo)}
     report["design"] = {"settings_per_light_and_band": sorted({len(v) for v in groups.values()}),
                         "condition_max": float(max(conditions)), "condition_median": float(np.median(conditions))}
@@ -122,8 +123,8 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
     for r in short:
         report["warnings"].append(f"θd {r['theta_d']:g}°: the photographs see {r['seen']:.1%} of the feasible entries, "
                                   f"{r['seen_unmeasured']:.1%} of those not measured: the fill supplies them")
-    if rejected:
-        report["warnings"].append(f"{rejected} lookups rejected: the sphere point seeing their (φd, θh) did not "
+    if stats["rejected"]:
+        report["warnings"].append(f"{stats['rejected']} lookups rejected: the sphere point seeing their (φd, θh) did not "
                                   "converge (a light or the camera close to the sphere)")
     measured = (count > 0)[..., None] & np.isfinite(raw[..., 0, 0])
     verdict, _ = tb.givens_kostinski(raw)

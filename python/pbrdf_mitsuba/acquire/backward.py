@@ -151,8 +151,9 @@ def tabulate_nodes(c: cap.Capture, s, theta_d_nodes):
     """With ``s`` the acquisition's ``job.Settings``: the raw table's slab
     (Nφ, len(theta_d_nodes), Nθh, bands, 4, 4), the valid lookups per entry
     (Nφ, len, Nθh), the entries the photographs' usable pixels see (same
-    shape, ``seen_entries``) and the count of lookups whose solve did not
-    converge (rejected)."""
+    shape, ``seen_entries``), and ``stats``: the lookups whose solve did not
+    converge (``rejected``) and, per light and band used, the pixels that
+    lack a setting because every exposure of it saturated (``saturated``)."""
     phi_g, td_g, th_g = (np.asarray(g) for g in s.grids)
     center = np.asarray(s.center) if s.center else c.sphere_center
     photos = Photos(c, s, center)
@@ -216,4 +217,4 @@ def tabulate_nodes(c: cap.Capture, s, theta_d_nodes):
         med[below], cnt[below] = 0.0, 0
         seen[:, col] &= ~below
         out[:, col], count[:, col] = med, cnt
-    return out, count, seen, rejected
+    return out, count, seen, {"rejected": rejected, "saturated": photos.saturated}

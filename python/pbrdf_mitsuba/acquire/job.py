@@ -18,7 +18,7 @@ import numpy as np
 from .. import capture as cap
 from .backward import tabulate_nodes
 
-PARTS_VERSION = 2
+PARTS_VERSION = 3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,9 +91,9 @@ def run_chunk(chunk: Chunk) -> str:
     c = cap.load(chunk.capture)
     if capture_digest(c) != chunk.digest:
         raise cap.CaptureError(f"{c.path}: the capture changed while it was being acquired; run again")
-    m, count, seen, rejected = tabulate_nodes(c, chunk.settings, chunk.theta_d)
+    m, count, seen, stats = tabulate_nodes(c, chunk.settings, chunk.theta_d)
     tmp = chunk.path.with_name(f".tmp-{chunk.path.stem}-{os.getpid()}.npz")
-    np.savez(tmp, m=m, count=count, seen=seen, rejected=np.array(rejected), ident=np.array(chunk.ident))
+    np.savez(tmp, m=m, count=count, seen=seen, stats=np.array(json.dumps(stats)), ident=np.array(chunk.ident))
     os.replace(tmp, chunk.path)
     return str(chunk.path)
 
@@ -107,12 +107,13 @@ def chunks(capture_path, settings: Settings, parts, per_chunk: int, digest: str)
 
 def assemble(all_chunks, settings: Settings):
     """From the chunks' parts: the raw table (Nφ, Nθd, Nθh, bands, 4, 4),
-    its counts, the entries the photographs see and the rejected lookups."""
+    its counts, the entries the photographs see, and the chunks' stats
+    (``backward.tabulate_nodes``') combined."""
     shape = tuple(len(g) for g in settings.grids)
     m = np.full(shape + (len(settings.bands), 4, 4), np.nan, np.float32)
     count = np.zeros(shape, np.uint16)
     seen = np.zeros(shape, bool)
-    rejected = 0
+    stats = {"rejected": 0, "saturated": {}}
     for ch in all_chunks:
         if not part_done(ch):
             raise RuntimeError(f"{ch.path}: missing or made from another capture or settings; run again")
@@ -120,5 +121,8 @@ def assemble(all_chunks, settings: Settings):
             m[:, list(ch.theta_d)] = z["m"]
             count[:, list(ch.theta_d)] = z["count"]
             seen[:, list(ch.theta_d)] = z["seen"]
-            rejected += int(z["rejected"])
-    return m, count, seen, rejected
+            part = json.loads(str(z["stats"]))
+        stats["rejected"] += part["rejected"]
+        stats["saturated"].update(part["saturated"])  # a light's count is the same in every chunk that uses it
+    stats["saturated"] = dict(sorted(stats["saturated"].items()))
+    return m, count, seen, stats

@@ -25,23 +25,79 @@ def require_center(c: cap.Capture, center=None) -> np.ndarray:
     return center
 
 
-def design(c: cap.Capture, light: str, band: float, offsets=(0.0, 0.0, 0.0, 0.0), images=None) -> pm.Design:
-    """The least-squares solver of the images of ``light`` at ``band`` (``images``, if given: the group's), refused
-    where rank-deficient."""
-    ims = c.groups()[(light, band)] if images is None else images
-    return pm.optics_design([im.optics for im in ims], c.retardance[band], offsets,
+def settings(c: cap.Capture, light: str, band: float) -> list:
+    """The optics settings of ``light`` at ``band``, in the file's order,
+    each with its images: photographs with the same four optics angles are
+    one setting photographed at several exposures (a bracket)."""
+    out = {}
+    for im in c.groups()[(light, band)]:
+        out.setdefault(im.optics, []).append(im)
+    return list(out.items())
+
+
+def design(c: cap.Capture, light: str, band: float, offsets=(0.0, 0.0, 0.0, 0.0), sets=None) -> pm.Design:
+    """The least-squares solver of the settings of ``light`` at ``band``
+    (``sets``, if given: ``settings``'), refused where rank-deficient."""
+    sets = settings(c, light, band) if sets is None else sets
+    return pm.optics_design([o for o, _ in sets], c.retardance[band], offsets,
                             f"{c.path}: light {light!r}, {band:g} nm", cap.CaptureError)
+
+
+def setting_stack(c: cap.Capture, sets, window=None):
+    """Per pixel (of ``window``), each setting's radiance (height, width, K)
+    merged from its unsaturated exposures, and where it has one (same
+    shape). The merge is the photon counts' maximum-likelihood rate: Σ
+    (value − black level) / Σ exposure over the unsaturated exposures,
+    exposure = 1 / scale; a pixel every exposure of a setting saturates has
+    no value for it."""
+    window = window or (slice(None), slice(None))
+    f, valid = [], []
+    for _, ims in sets:
+        num = den = 0.0
+        for im in ims:
+            rad, ok = c.exposure(im)
+            rad, ok = rad[window], ok[window]
+            num = num + np.where(ok, rad / im.scale, 0.0)
+            den = den + np.where(ok, 1.0 / im.scale, 0.0)
+        has = den > 0
+        f.append(np.where(has, num / np.where(has, den, 1.0), 0.0))
+        valid.append(has)
+    return np.stack(f, -1).astype(np.float32), np.stack(valid, -1)
+
+
+#: The largest condition number of the settings a pixel that lacks some
+#: (saturated) is solved from; beyond it the pixel is not measured (the
+#: paper's uniform K = 36 design has 13).
+MAX_CONDITION = 50.0
 
 
 def mueller_image(c: cap.Capture, light: str, band: float, offsets=(0.0, 0.0, 0.0, 0.0), intensity=None,
                   window=None):
     """Per pixel (of the rows and columns ``window``), the Mueller matrix
     (height, width, 4, 4) from the light's optics frame to the camera's, per
-    unit light intensity (the capture's, or ``intensity``), and the design."""
-    d = design(c, light, band, offsets)
-    window = window or (slice(None), slice(None))
-    f = np.stack([c.image(im)[window].astype(np.float32) for im in c.groups()[(light, band)]], axis=-1)
-    return d.solve(f) / np.float32(c.intensity[band] if intensity is None else intensity), d
+    unit light intensity (the capture's, or ``intensity``); the design; and
+    how many pixels lack a setting (every exposure saturated). Such a pixel
+    is solved from the settings it has where they determine all 16 entries
+    with a condition number up to ``MAX_CONDITION`` (NaN where they do
+    not: the noise would be amplified too much)."""
+    sets = settings(c, light, band)
+    d = design(c, light, band, offsets, sets)
+    f, valid = setting_stack(c, sets, window)
+    m = d.solve(f)
+    short = ~valid.all(-1)
+    if short.any():
+        rows = np.array([pm.optics_row(o, c.retardance[band], offsets) for o, _ in sets])
+        patterns, which = np.unique(valid[short], axis=0, return_inverse=True)
+        got = np.full((short.sum(), 4, 4), np.nan, np.float32)
+        for k, keep in enumerate(patterns):
+            a = rows[keep]
+            sv = np.linalg.svd(a, compute_uv=False)
+            if len(sv) < 16 or not sv[15] > sv[0] / MAX_CONDITION:  # too few, or too ill-conditioned, to solve
+                continue
+            sel = which.ravel() == k
+            got[sel] = (f[short][sel][:, keep].astype(np.float64) @ np.linalg.pinv(a).T).reshape(-1, 4, 4)
+        m[short] = got
+    return m / np.float32(c.intensity[band] if intensity is None else intensity), d, int(short.sum())
 
 
 def interior(c: cap.Capture, light_pos, center, supersample: int = 3, window=None) -> np.ndarray:
@@ -178,6 +234,7 @@ class Photos:
 
     def __init__(self, c: cap.Capture, s, center):  # s: the acquisition's job.Settings
         self.c, self.s, self.center, self.cache = c, s, center, {}
+        self.saturated = {}  # "light band" → pixels lacking a setting (every exposure saturated)
         self.intensity = dict(zip(s.bands, s.intensity)) if s.intensity else {}
         self.window = sphere_window(c, center)
 
@@ -188,8 +245,9 @@ class Photos:
             rows, cols = self.window
             ms = np.empty((rows.stop - rows.start, cols.stop - cols.start, 16 * len(self.s.bands)), np.float32)
             for k, b in enumerate(self.s.bands):
-                m, _ = mueller_image(self.c, light, b, self.s.offsets, self.intensity.get(b), self.window)
+                m, _, short = mueller_image(self.c, light, b, self.s.offsets, self.intensity.get(b), self.window)
                 ms[..., 16 * k:16 * (k + 1)] = m.reshape(m.shape[:2] + (16,))
-            mask = usable(self.c, light, self.center, self.s.bands, self.window)
+                self.saturated[f"{light} {b:g}"] = short
+            mask = usable(self.c, light, self.center, self.s.bands, self.window) & np.isfinite(ms).all(-1)
             self.cache[light] = (ms, mask)
         return self.cache[light]

@@ -21,7 +21,7 @@ import numpy as np
 from .. import capture as cap
 from .. import geometry as geo
 from .. import polarimetry as pm
-from ..acquire.photos import pixel_geometry, require_center, usable
+from ..acquire.photos import pixel_geometry, require_center, setting_stack, settings, sphere_window, usable
 
 
 def _search(f, lo: float, hi: float, steps=(1.0, 0.25, 0.05), dims: int = 2):
@@ -56,23 +56,31 @@ def optics_offsets(c: cap.Capture, center=None, search_deg: float = 5.0, band=No
     """The four optics' rotational offsets (degrees, in the order of
     ``capture.OPTICS``): what to add to the capture's nominal angles."""
     center = require_center(c, center)
-    groups = [(k, ims) for k, ims in c.groups().items() if band is None or k[1] == band]
+    # Per (light, band), its settings (a bracket's exposures merged) and their
+    # radiance (pixels × settings) at the usable pixels of the sphere's window
+    # that have every setting (none saturated), with those pixels' flat indices.
+    window = sphere_window(c, center)
+    groups = []
+    for (lid, b) in c.groups():
+        if band is None or b == band:
+            sets = settings(c, lid, b)
+            f, valid = setting_stack(c, sets, window)
+            ok = usable(c, lid, center, [b], window) & valid.all(-1)
+            groups.append(((lid, b), [o for o, _ in sets], f[ok].astype(np.float64), np.flatnonzero(ok)))
     # (1) The QWPs relative to their polarizers, from the least-squares residual.
     stats = []
-    for (lid, b), ims in groups:
-        if len(ims) <= 16:
+    for (_, b), optics, f, _ in groups:
+        if len(optics) <= 16:
             continue  # no residual to see anything in
-        inner = usable(c, lid, center, [b]).ravel()
-        f = np.stack([c.image(im).ravel()[inner] for im in ims])
-        stats.append((ims, c.retardance[b], f @ f.T))
+        stats.append((optics, c.retardance[b], f.T @ f))
     if not stats:
         raise cap.CaptureError(f"{c.path}: the optics offsets need more than 16 settings per light and band")
     total = sum(np.trace(s) for _, _, s in stats)
 
     def residual(e):
         r = 0.0
-        for ims, ret, s in stats:
-            d = np.array([pm.optics_row(im.optics, ret, (0.0, e[0], e[1], 0.0)) for im in ims])
+        for optics, ret, s in stats:
+            d = np.array([pm.optics_row(o, ret, (0.0, e[0], e[1], 0.0)) for o in optics])
             q, _ = np.linalg.qr(d)
             r += np.trace(s) - np.trace(q.T @ s @ q)
         return r / total
@@ -81,26 +89,28 @@ def optics_offsets(c: cap.Capture, center=None, search_deg: float = 5.0, band=No
     _sensitive(c, residual, (el, ec), search_deg, "the QWPs against their polarizers")
     # (2) Each arm's rotation, from the mirror symmetry about the plane of incidence.
     rows = []
-    for (lid, b), ims in groups:
+    rows_, cols_ = window
+    for (lid, b), optics, f, idx in groups:
         pos = c.lights[lid]
         pn = geo.normalize(np.cross(pos - center, c.camera.position - center)[:, None])[:, 0]
         x, n, a, v, _ = pixel_geometry(c, pos, center)
+        n, a, v = (g.reshape(3, c.camera.height, c.camera.width)[:, rows_, cols_].reshape(3, -1)[:, idx]
+                   for g in (n, a, v))
         px = c.sphere_radius * c.camera.fx / np.linalg.norm(c.camera.position - center)  # the radius in pixels
-        near = usable(c, lid, center, [b]).ravel() & (np.abs(pn @ n) < 1.0 / px)
+        near = np.abs(pn @ n) < 1.0 / px
         if near.sum() < 3:
             continue
-        f = np.stack([c.image(im).ravel()[near] for im in ims])
         a, v = a[:, near], v[:, near]
         c_in, c_out = geo.table_rotations(a, v, geo.horizontal_frame_x(-a), c.camera.stokes_x(v))  # Eq. 6
         ci, co = np.transpose(c_in, (0, 2, 1)), np.transpose(c_out, (0, 2, 1))
-        rows.append((ims, c.retardance[b], f, co, ci))
+        rows.append((optics, c.retardance[b], f[near].T, co, ci))
     if not rows:
         raise cap.CaptureError(f"{c.path}: no pixels along the plane of incidence to calibrate the polarizers with")
 
     def coupling(p):
         num = den = 0.0
-        for ims, ret, f, co, ci in rows:
-            d = np.array([pm.optics_row(im.optics, ret, (p[0], el + p[0], ec + p[1], p[1])) for im in ims])
+        for optics, ret, f, co, ci in rows:
+            d = np.array([pm.optics_row(o, ret, (p[0], el + p[0], ec + p[1], p[1])) for o in optics])
             t = co @ (np.linalg.pinv(d) @ f).T.reshape(-1, 4, 4) @ ci
             num += (t[:, :2, 2:] ** 2).sum() + (t[:, 2:, :2] ** 2).sum()
             den += (t ** 2).sum()

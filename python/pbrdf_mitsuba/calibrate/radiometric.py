@@ -30,9 +30,10 @@ def radiometric(c: cap.Capture, albedo: float = 0.99, center=None, max_angle_deg
         for lid, pos in c.lights.items():
             if (lid, b) not in c.groups():
                 continue
-            m, _ = mueller_image(c, lid, b, offsets, intensity=1.0)
+            m, _, _ = mueller_image(c, lid, b, offsets, intensity=1.0)
             x, n, a, v, _ = pixel_geometry(c, pos, center)
             ok = usable(c, lid, center, [b]).ravel() & (geo.dot(n, a) > cmax) & (geo.dot(n, v) > cmax)
+            ok &= np.isfinite(m.reshape(-1, 16)).all(-1)
             d2 = ((pos[:, None] - x[:, ok]) ** 2).sum(0)
             est.append(m.reshape(-1, 16)[ok, 0] * np.pi * d2 / (albedo * geo.dot(n[:, ok], a[:, ok])))
         e = np.concatenate(est) if est else np.zeros(0)
