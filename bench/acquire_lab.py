@@ -35,18 +35,23 @@ def measure(tmp: pathlib.Path, seen_of=None) -> dict:
     ``seen_of`` (this version's) names."""
     import pbrdf_mitsuba.acquire as A
     from pbrdf_mitsuba import rig as R
+    from pbrdf_mitsuba.capture import CaptureError
     from synthetic import flat_capture, lab_capture
 
     out = {"radii": {}, "timing": {}}
     for radii in RADII:
         p = lab_capture(tmp / f"lab{radii}", radii)
         t0 = time.perf_counter()
-        r = A.acquire(p, tmp / f"lab{radii}.pbsdf", jitter=1, figures=False, progress=False, fill=False, force=True)
+        try:
+            r = A.acquire(p, tmp / f"lab{radii}.pbsdf", jitter=1, figures=False, progress=False, fill=False, force=True)
+        except CaptureError as e:  # an older version may measure nothing at all
+            r = {"per_theta_d": [], "error": str(e)}
         if seen_of is None:
             rows = [x for x in r["per_theta_d"] if (x["seen"] or 0) >= 0.03]
         else:
             names = {x["theta_d"] for x in seen_of["radii"][str(radii)]["nodes"]}
-            rows = [x for x in r["per_theta_d"] if x["theta_d"] in names]
+            got = {x["theta_d"]: x for x in r["per_theta_d"]}
+            rows = [got.get(t, {"theta_d": t, "coverage": 0.0}) for t in sorted(names)]
         out["radii"][str(radii)] = {"s": time.perf_counter() - t0, "rejected": r.get("rejected_lookups"),
                                     "nodes": [{k: x.get(k) for k in ("theta_d", "coverage", "seen", "seen_unmeasured")}
                                               for x in rows]}
@@ -81,7 +86,9 @@ def main():
             (tmp / "before").mkdir()
             env = {**os.environ, "PYTHONPATH": os.pathsep.join([a.baseline, os.environ.get("PYTHONPATH", "")])}
             r = subprocess.run([sys.executable, __file__, "--child", str(tmp / "before"), str(tmp / "seen.json")],
-                               capture_output=True, text=True, env=env, check=True)
+                               capture_output=True, text=True, env=env)
+            if r.returncode:
+                sys.exit(f"the baseline's run failed:\n{r.stderr}")
             out["before"] = json.loads(r.stdout.strip().splitlines()[-1])
     (ROOT / "bench" / "acquire_lab.json").write_text(json.dumps(out, indent=1))
     from run import replace_section
@@ -90,7 +97,7 @@ def main():
 
 
 def _nodes(r):
-    cov = [x["coverage"] for x in r["nodes"]]
+    cov = [x["coverage"] or 0.0 for x in r["nodes"]] or [0.0]
     return cov, [c for c in cov if c > 0.85]
 
 
