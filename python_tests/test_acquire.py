@@ -220,6 +220,14 @@ def test_command_line(captures, tmp_path):
     assert r["out"] is None and r["fill"] is None and not (tmp_path / "n.pbsdf").exists()
     assert np.isnan(tensor_file.read(tmp_path / "n_raw.pbsdf")["M"]).any()
     assert json.loads((tmp_path / "n_acquisition.json").read_text())["measured"] == r["measured"]
+    # Again into the same output with other settings (--force): no earlier output is left describing another table.
+    p = run(captures["spectralon_direct"].parent, "--out", tmp_path / "t.pbsdf", "--grid", "13,5,5", "--force")
+    assert p.returncode == 0 and (tmp_path / "t_coverage.png").exists(), p.stderr
+    p = run(captures["spectralon_direct"].parent, "--out", tmp_path / "t.pbsdf", "--grid", "11,9,9", "--force",
+            "--no-figures")
+    assert p.returncode == 0 and not (tmp_path / "t_coverage.png").exists(), p.stderr
+    assert tensor_file.read(tmp_path / "t.pbsdf")["M"].shape[:3] == (11, 9, 9)
+    assert json.loads((tmp_path / "t_acquisition.json").read_text())["grid"] == [11, 9, 9]
     assert "(default: 0/1)" in " ".join(run("--help").stdout.split())
     p = run(captures["spectralon_direct"].parent, "--out", tmp_path / "t.pbsdf", "--grid", "11,9,9")
     assert p.returncode == 2 and "exists" in p.stderr
@@ -519,3 +527,34 @@ def test_exposure_brackets_with_saturated_highlights_give_the_unsaturated_table(
         plain, sat = error(ref["M"], both), error(got["M"], both)
         for q in (0.5, 0.95):
             assert np.quantile(sat, q) < 1.25 * np.quantile(plain, q), (q, np.quantile(sat, q), np.quantile(plain, q))
+
+
+def test_rendered_round_trip_at_a_lab_distance_on_the_default_grid(tmp_path):
+    """The rig rendered (Mitsuba light transport, Monte Carlo noise) with the
+    camera at 40 sphere radii and the light at 32, a light every 2° of arm
+    angle from 86° to 94°, acquired onto the default 361 × 91 × 91 grid: the
+    1° θd nodes 44°–47° are measured over more than 80 % of their feasible
+    entries, and the measured entries equal the real Spectralon table
+    (interpolated at the nodes by the tests' float64 oracle) within the
+    photographs' noise (median |ΔM00|/M00 < 1.5 %, median max|ΔM|/M00 < 3 %;
+    measured 0.4 % and 1.0 % over ~95 000 entries). The code before measured
+    0–1 % of these nodes."""
+    from reference import Table
+
+    rig = R.Rig(str(SPECTRALON), res=64, camera_distance=20.0, light_distance=16.0)
+    p = R.write_capture(rig, tmp_path / "cap", [86.0, 88.0, 90.0, 92.0, 94.0], "direct", spp=32, seed=9)
+    r = A.acquire(p, tmp_path / "t.pbsdf", jitter=1, figures=False, progress=False, fill=False)
+    cov = {round(x["theta_d"]): x["coverage"] for x in r["per_theta_d"]}
+    assert all(cov[t] > 0.8 for t in range(44, 48)), {t: round(v, 3) for t, v in cov.items() if v}
+    raw = tensor_file.read(tmp_path / "t_raw.pbsdf")
+    grids = [raw[k].astype(np.float64).ravel() for k in ("phi_d", "theta_d", "theta_h")]
+    ok = raw["count"] > 0
+    ok[:, :44] = ok[:, 48:] = False
+    P, D, H = np.nonzero(ok)
+    ref = Table(SPECTRALON).interpolate((grids[0][P], grids[1][D], grids[2][H], np.full(P.size, 550.0)))
+    got = raw["M"][P, D, H, 0].astype(np.float64)
+    m00 = ref[:, 0, 0]
+    keep = m00 > 1e-3 * m00.max()
+    rel00 = np.abs(got[keep, 0, 0] - m00[keep]) / m00[keep]
+    rel = np.abs(got[keep] - ref[keep]).max((1, 2)) / m00[keep]
+    assert keep.sum() > 10000 and np.median(rel00) < 0.015 and np.median(rel) < 0.03, (np.median(rel00), np.median(rel))

@@ -29,7 +29,7 @@ from .. import capture as cap
 from ..geometry import above_horizon
 from .backward import kaist_grids
 from .job import Settings, assemble, capture_digest, chunks, part_done, run_chunk
-from .photos import check_in_view, check_lights, design, photo_theta_d, require_center
+from .photos import check_in_view, check_lights, design, photo_theta_d, require_center, settings
 
 __all__ = ["Settings", "acquire", "assemble", "capture_digest", "chunks", "kaist_grids", "run_chunk", "summary"]
 
@@ -81,7 +81,7 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
     conditions = []
     for (lid, b), ims in groups.items():  # refuse a rank-deficient group, or a first image of the wrong size, before any work
         if b in bands:
-            conditions.append(design(c, lid, b, offsets).condition)
+            conditions.append(design(c, lid, b, offsets, settings(c, lid, b, ims)).condition)
             c.image(ims[0])
     grids = kaist_grids(grid_shape)
     intensity = tuple(cal["intensity"][format(b, "g")] for b in bands) if "intensity" in cal else ()
@@ -139,12 +139,14 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
     # The raw table first: what was measured is kept even if the fill fails or is stopped.
     tensor_file.write(raw_path, tensor_file.with_history({**fields, "M": raw, "count": count}, entry))
     report.update(raw=str(raw_path), out=None, fill=None)
+    png = out.with_name(out.stem + "_coverage.png")
     if figures:
         from .figures import coverage_map
 
-        png = out.with_name(out.stem + "_coverage.png")
         coverage_map(png, s, count, ok, c.material)
         report["coverage_png"] = str(png)
+    else:
+        png.unlink(missing_ok=True)  # an earlier run's figure would describe another table
     report_path = out.with_name(out.stem + "_acquisition.json")
     if not fill and out.exists():
         report["warnings"].append(f"{out} is from an earlier run (--no-fill wrote the raw table only)")

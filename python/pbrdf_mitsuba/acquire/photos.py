@@ -25,12 +25,13 @@ def require_center(c: cap.Capture, center=None) -> np.ndarray:
     return center
 
 
-def settings(c: cap.Capture, light: str, band: float) -> list:
-    """The optics settings of ``light`` at ``band``, in the file's order,
-    each with its images: photographs with the same four optics angles are
-    one setting photographed at several exposures (a bracket)."""
+def settings(c: cap.Capture, light: str, band: float, images=None) -> list:
+    """The optics settings of ``light`` at ``band`` (of ``images``, if given:
+    that group's), in the file's order, each with its images: photographs
+    with the same four optics angles are one setting photographed at
+    several exposures (a bracket)."""
     out = {}
-    for im in c.groups()[(light, band)]:
+    for im in c.groups()[(light, band)] if images is None else images:
         out.setdefault(im.optics, []).append(im)
     return list(out.items())
 

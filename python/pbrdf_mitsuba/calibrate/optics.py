@@ -61,9 +61,9 @@ def optics_offsets(c: cap.Capture, center=None, search_deg: float = 5.0, band=No
     # that have every setting (none saturated), with those pixels' flat indices.
     window = sphere_window(c, center)
     groups = []
-    for (lid, b) in c.groups():
+    for (lid, b), ims in c.groups().items():
         if band is None or b == band:
-            sets = settings(c, lid, b)
+            sets = settings(c, lid, b, ims)
             f, valid = setting_stack(c, sets, window)
             ok = usable(c, lid, center, [b], window) & valid.all(-1)
             groups.append(((lid, b), [o for o, _ in sets], f[ok].astype(np.float64), np.flatnonzero(ok)))
