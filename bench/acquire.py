@@ -495,7 +495,7 @@ def child(capture, out, chunk_ids):
     if not chunk_ids:  # the coverage of the whole grid, from the parts
         from pbrdf_mitsuba.acquire.figures import coverage_map
 
-        raw, count, seen, stats = A.assemble(all_chunks, s)
+        raw, _, count, seen, stats = A.assemble(all_chunks, s)
         rep = A.summary(c, s, raw, count, 0.0, seen, stats["rejected"])
         r.update(coverage_summary(rep, count))
         png = out.with_name(out.stem + "_coverage_parts.png")

@@ -78,3 +78,86 @@ def lab_capture(folder, radii: float, res: int = 64):
     radii, the light's arm at 0.8 of that, a light every 1° of arm angle
     from 80° to 100° (a photograph every ~0.5° of θd)."""
     return flat_capture(folder, np.arange(80.0, 100.5, 1.0), res, camera_radii=radii, light_radii=0.8 * radii)
+
+
+def expected_photographs(src) -> dict:
+    """Per image file of capture ``src``, the radiance its optics setting
+    gives with the per-pixel Mueller matrices solved from all of them and
+    made physically valid (Cloude-filtered): the same photographs made
+    exactly consistent (no residual) with valid matrices, to draw camera
+    noise around."""
+    from pbrdf_mitsuba import capture as cap
+    from pbrdf_mitsuba import table
+    from pbrdf_mitsuba.acquire import photos
+    from pbrdf_mitsuba.polarimetry import optics_row
+
+    c = cap.load(src)
+    out = {}
+    for (lid, b), ims in c.groups().items():
+        m, _, _ = photos.mueller_image(c, lid, b, intensity=1.0)
+        m = table.cloude_repair(np.nan_to_num(m))[0]
+        m = m.reshape(m.shape[:2] + (16,)).astype(np.float64)
+        for im in ims:
+            out[im.file] = np.maximum(m @ optics_row(im.optics, c.retardance[b]), 0.0)
+    return out
+
+
+def consistent_capture(src, dst) -> None:
+    """``src`` rewritten with ``expected_photographs``: the noise-free reference."""
+    import json
+    import pathlib
+
+    from pbrdf_mitsuba import capture as cap
+
+    f = expected_photographs(src)
+    doc = json.loads((pathlib.Path(src) / "capture.json").read_text())
+    for entry in doc["images"]:
+        cap.write_exr(pathlib.Path(dst) / entry["file"], f[entry["file"]])
+    (pathlib.Path(dst) / "capture.json").write_text(json.dumps(doc))
+
+
+def camera_capture(src, dst, exposures=(1.0, 0.25, 1 / 16), peak_electrons: float = 2e5, gain: float = 0.5,
+                   read_noise: float = 3.0, black: float = 64.0, saturation=None, seed: int = 0, stated: bool = True,
+                   integer: bool = True) -> dict:
+    """``src``'s ``expected_photographs`` as a machine-vision camera records
+    them: each setting bracketed at ``exposures`` (relative; ``scale``
+    converts back), the brightest pixel of the longest exposure collecting
+    ``peak_electrons``; counts = gain·Poisson(electrons) + N(0, read noise)
+    + black, rounded to 16-bit TIFF and clipped at ``saturation`` (counts;
+    default the type's 65535), or with ``integer`` False a float EXR of
+    gain·Poisson + black (no read noise). With ``stated``, the capture
+    states the noise model (gain, read noise). Returns the saturation level
+    and how many pixel values reached it."""
+    import json
+    import pathlib
+
+    import tifffile
+
+    from pbrdf_mitsuba import capture as cap
+
+    f = expected_photographs(src)
+    doc = json.loads((pathlib.Path(src) / "capture.json").read_text())
+    dst = pathlib.Path(dst)
+    per_radiance = peak_electrons / (max(v.max() for v in f.values()) * max(exposures))
+    sat = 65535.0 if saturation is None else float(saturation)
+    rng = np.random.default_rng(seed)
+    images, clipped = [], 0
+    for entry in doc["images"]:
+        for k, e in enumerate(exposures):
+            v = gain * rng.poisson(f[entry["file"]] * per_radiance * e) + black
+            name = f"{entry['file'][:-4]}_e{k}" + (".tif" if integer else ".exr")
+            (dst / name).parent.mkdir(parents=True, exist_ok=True)
+            if integer:
+                v = np.clip(np.round(v + rng.normal(0.0, read_noise, v.shape)), 0, sat)
+                tifffile.imwrite(dst / name, v.astype(np.uint16))
+            else:
+                v = np.minimum(v, sat)
+                cap.write_exr(dst / name, v)
+            clipped += int((v >= sat).sum())
+            images.append({**entry, "file": name, "scale": 1.0 / (gain * per_radiance * e)})
+    doc["images"] = images
+    doc["camera"].update(saturation=sat, black_level=black)
+    if stated:
+        doc["camera"]["noise"] = {"gain": gain, "read_noise": read_noise if integer else 0.0}
+    (dst / "capture.json").write_text(json.dumps(doc))
+    return {"saturation": sat, "clipped": clipped}

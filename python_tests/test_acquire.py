@@ -14,6 +14,7 @@ the bilinear interpolation of the pixels and θd's variation over the sphere
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 
@@ -23,7 +24,7 @@ import pytest
 import pbrdf_mitsuba.acquire as A
 from pbrdf_mitsuba import geometry as geo
 from conftest import SPECTRALON, require_variant
-from synthetic import flat_capture, lab_capture
+from synthetic import camera_capture, consistent_capture, expected_photographs, flat_capture, lab_capture
 from pbrdf_mitsuba import capture as cap
 from pbrdf_mitsuba import polarimetry as pm
 from pbrdf_mitsuba import rig as R
@@ -293,8 +294,10 @@ def test_what_cannot_be_acquired_is_refused(tmp_path):
         f = tmp_path / "cal.json"
         f.write_text(json.dumps({"format": "pbrdf-calibration", **cal}))
         refused(good, match, calibration=f)
+    (tmp_path / "d" / "a60" / "00.exr").write_bytes(b"GIF89a" + bytes(64))
+    refused(good, r"00\.exr .*not an OpenEXR, TIFF or PNG file")
     (tmp_path / "d" / "a60" / "00.exr").write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(64))
-    refused(good, r"00\.exr .*not an OpenEXR file")
+    refused(good, r"00\.exr .*not a readable PNG image")
 
 
 def test_coverage_of_the_papers_rig(tmp_path):
@@ -392,13 +395,13 @@ def test_what_the_photographs_see_but_the_lookups_lose_is_not_made_up(tmp_path, 
     report written, no filled table), instead of a table the fill made up."""
     from pbrdf_mitsuba.acquire import backward
 
-    real, rng = backward.bilinear, np.random.default_rng(0)
+    real, rng = backward.corners, np.random.default_rng(0)
 
     def lossy(*a):
-        m, ok = real(*a)
-        return m, ok & (rng.random(ok.shape) > 0.7)
+        idx, wts, ok = real(*a)
+        return idx, wts, ok & (rng.random(ok.shape) > 0.7)
 
-    monkeypatch.setattr(backward, "bilinear", lossy)
+    monkeypatch.setattr(backward, "corners", lossy)
     p = flat_capture(tmp_path / "cap", np.linspace(20.0, 160.0, 8), res=32)
     with pytest.raises(RuntimeError, match=r"at θd .* the photographs see .* most of those were not measured"):
         A.acquire(p, tmp_path / "t.pbsdf", grid_shape=(37, 19, 19), jitter=1, figures=False, progress=False)
@@ -406,7 +409,7 @@ def test_what_the_photographs_see_but_the_lookups_lose_is_not_made_up(tmp_path, 
     report = json.loads((tmp_path / "t_acquisition.json").read_text())
     assert any("not measured: the fill supplies them" in w for w in report["warnings"]), report["warnings"]
     assert report["seen_unmeasured"] > 0.5 * report["seen"]
-    monkeypatch.setattr(backward, "bilinear", real)  # the same capture, nothing lost: no warning, a filled table
+    monkeypatch.setattr(backward, "corners", real)  # the same capture, nothing lost: no warning, a filled table
     r = A.acquire(p, tmp_path / "u.pbsdf", grid_shape=(37, 19, 19), jitter=1, figures=False, progress=False)
     assert r["out"] and not [w for w in r["warnings"] if "fill supplies" in w], r["warnings"]
 
@@ -483,18 +486,19 @@ def _bracketed(src, dst, exposures, saturation_of_peak: float, black: float = 0.
 
 def test_exposure_brackets_with_saturated_highlights_give_the_unsaturated_table(captures, tmp_path):
     """Gold (its specular peak the brightest), each photograph bracketed at
-    exposures 1, 1/4 and 1/16 with a black level, the peak 3× over the
-    saturation level in the longest: the brackets merge (unsaturated
-    exposures only) into the table of the original, unsaturated photographs,
-    within float32 rounding. With the peak 20× over (every exposure of some
-    settings saturated there), those pixels are solved from the settings
-    they have (where these still determine the matrix well; the others are
-    not measured): no entry is invented, the report counts them, and the
-    specular lobe is as close to the true table as the unsaturated
-    acquisition's (its error against the truth, median and 95th percentile,
-    within 25 % of that one's: the photographs' noise). (Ignoring saturation
-    and brackets, the old reading took clipped values and each exposure for
-    a setting of its own.)"""
+    exposures 1, 1/4 and 1/16 with a black level. With the peak below the
+    saturation level, the brackets merge into the table of the original
+    photographs within float32 rounding. With the peak 3× over in the
+    longest exposure (the shorter ones used there, weighted by the noise
+    model as the noisier measurement), and 20× over (every exposure of some
+    settings saturated there: those pixels solved from the settings they
+    have where these still determine the matrix well, the others not
+    measured), no entry is invented, the report counts the pixels lacking a
+    setting, and the specular lobe is as close to the true table as the
+    unsaturated acquisition's (its error against the truth, median and
+    95th percentile, within 25 % of that one's: the photographs' noise).
+    (Ignoring saturation and brackets, the old reading took clipped values
+    and each exposure for a setting of its own.)"""
     src = captures["dir"] / "gold_plain"
     if not src.exists():
         R.write_capture(R.Rig(str(captures["gold_table"]), res=32), src, [100.0], "physical", K36, spp=8, seed=7)
@@ -508,7 +512,7 @@ def test_exposure_brackets_with_saturated_highlights_give_the_unsaturated_table(
     def error(m, where):  # max |ΔM| / M00 per entry, against the truth
         return np.abs(m[where][:, 0] - truth[where]).max((1, 2)) / truth[where][:, 0, 0]
 
-    for over in (3.0, 20.0):
+    for over in (0.5, 3.0, 20.0):
         dst = tmp_path / f"bracketed{over:g}"
         dst.mkdir()
         _bracketed(src, dst, (1.0, 0.25, 1 / 16), over)
@@ -517,7 +521,7 @@ def test_exposure_brackets_with_saturated_highlights_give_the_unsaturated_table(
         measured = got["count"] > 0
         assert (measured <= (ref["count"] > 0)).all()  # saturation never invents an entry
         assert (sum(r["saturated_pixels"].values()) > 0) == (over > 16), r["saturated_pixels"]
-        if over < 16:
+        if over < 1:
             np.testing.assert_array_equal(measured, ref["count"] > 0)
             m00 = ref["M"][lobe][:, 0, 0, 0][:, None, None]
             assert (np.abs(got["M"][lobe] - ref["M"][lobe])[:, 0] / m00).max() < 1e-4
@@ -527,6 +531,143 @@ def test_exposure_brackets_with_saturated_highlights_give_the_unsaturated_table(
         plain, sat = error(ref["M"], both), error(got["M"], both)
         for q in (0.5, 0.95):
             assert np.quantile(sat, q) < 1.25 * np.quantile(plain, q), (q, np.quantile(sat, q), np.quantile(plain, q))
+
+
+def test_sixteen_bit_tiff_and_png_photographs_acquire_as_exr(captures, tmp_path):
+    """A machine-vision camera's 16-bit counts, as TIFF and as PNG, acquire
+    into the table the same counts give as float EXR, bit for bit; an
+    integer image's largest value counts as saturated without a stated
+    level; 8-bit images (gamma-encoded as a rule), colour images and other
+    integer types are refused, naming the file. (Before: every TIFF and
+    PNG refused as "not an OpenEXR file".)"""
+    import mitsuba as mi
+    import tifffile
+
+    src = tmp_path / "src"
+    R.write_capture(R.Rig(str(captures["gold_table"]), res=32), src, [100.0], "physical", K36, spp=4, seed=5)
+    f = expected_photographs(src)
+    counts = 40000.0 / max(v.max() for v in f.values())
+    doc = json.loads((src / "capture.json").read_text())
+    tables = {}
+    for kind in ("exr", "tif", "png"):
+        d = tmp_path / kind
+        images = []
+        for entry in doc["images"]:
+            v = np.round(f[entry["file"]] * counts) + 64
+            name = entry["file"][:-4] + "." + kind
+            (d / name).parent.mkdir(parents=True, exist_ok=True)
+            if kind == "exr":
+                cap.write_exr(d / name, v)
+            elif kind == "tif":
+                tifffile.imwrite(d / name, v.astype(np.uint16))
+            else:
+                mi.Bitmap(v.astype(np.uint16)[..., None], mi.Bitmap.PixelFormat.Y).write(str(d / name))
+            images.append({**entry, "file": name, "scale": 1.0 / counts})
+        (d / "capture.json").write_text(json.dumps({**doc, "images": images,
+                                                    "camera": {**doc["camera"], "black_level": 64.0}}))
+        A.acquire(d, tmp_path / f"{kind}.pbsdf", grid_shape=(37, 19, 19), jitter=1, figures=False, progress=False,
+                  fill=False)
+        tables[kind] = tensor_file.read(tmp_path / f"{kind}_raw.pbsdf")
+    assert (tables["exr"]["count"] > 0).sum() > 100
+    for kind in ("tif", "png"):
+        for field in ("M", "count", "stderr"):
+            np.testing.assert_array_equal(tables[kind][field], tables["exr"][field])
+
+    c = cap.load(tmp_path / "tif")
+    im = c.images[0]
+    v = tifffile.imread(c.folder / im.file)
+    v[3, 4] = 65535
+    tifffile.imwrite(c.folder / im.file, v)
+    assert not c.exposure(im).ok[3, 4] and c.exposure(im).ok.sum() == v.size - 1
+    cap.write_exr(c.folder / "full.exr", v.astype(np.float64))
+    assert cap.load(tmp_path / "exr").exposure(cap.Image("../tif/full.exr", im.light, im.band, im.optics)).ok.all()
+    bad = tmp_path / "bad"
+    tifffile.imwrite(bad / "8.tif" if bad.mkdir() is None else None, (v // 257).astype(np.uint8))
+    mi.Bitmap((v // 257).astype(np.uint8)[..., None], mi.Bitmap.PixelFormat.Y).write(str(bad / "8.png"))
+    tifffile.imwrite(bad / "rgb.tif", np.stack([v] * 3, -1))
+    tifffile.imwrite(bad / "i32.tif", v.astype(np.int32))
+    for name, match in (("8.tif", "an 8-bit image"), ("8.png", "an 8-bit image"), ("rgb.tif", "expected one channel"),
+                        ("i32.tif", "pixel type int32")):
+        with pytest.raises(cap.CaptureError, match=re.escape(str(bad / name)) + ": " + match):
+            cap.read_image(bad / name)
+
+
+def _z(got, ref, which):
+    """(got − ref) / got's standard error over the entries ``which``: all 16 per band."""
+    z = ((got["M"] - ref["M"]) / got["stderr"])[which]
+    assert np.isfinite(z).all()
+    return z.ravel()
+
+
+def _calibrated(z, what):
+    """Standard scores of a calibrated uncertainty: mean ≈ 0, spread ≈ 1, ±2σ covering 90–98 %."""
+    inside = float((np.abs(z) < 2).mean())
+    assert abs(z.mean()) < 0.15 and 0.85 < z.std() < 1.2 and 0.90 <= inside <= 0.98, (what, z.size, z.mean(), z.std(),
+                                                                                        inside)
+
+
+def test_standard_errors_describe_the_camera_noise(captures, tmp_path):
+    """Gold photographed by a 16-bit camera (shot noise at 0.5 counts per
+    photoelectron, read noise 3 counts, black level 64; each setting
+    bracketed at exposures 1, 1/4, 1/16), its noise model stated: each
+    measured entry's error against the noise-free acquisition, divided by
+    its standard error, has mean ≈ 0 and spread ≈ 1 (±2σ covering 90–98 %),
+    with one lookup per entry and with ten (their median); so too with the
+    specular peak saturating the longest exposure, and with float
+    photographs whose noise model is not stated (the shot noise's scale
+    estimated from the residuals). The saturated capture's table equals
+    the unsaturated one's within their joint standard errors, and the
+    residuals match the stated model (χ² per degree of freedom ≈ 1).
+    ``table validate`` on the raw table weighs each invalid bin against its
+    standard errors: of a valid truth, noise makes a quarter invalid, and
+    more than 95 % are valid within their noise. (Before: no standard error, unweighted least squares,
+    TIFF refused.)"""
+    src = tmp_path / "src"
+    R.write_capture(R.Rig(str(captures["gold_table"]), res=48), src, [60.0, 100.0], "physical", K36, spp=8, seed=6)
+    clean = tmp_path / "clean"
+    clean.mkdir()
+    consistent_capture(src, clean)
+    kw = dict(grid_shape=(37, 19, 19), figures=False, progress=False, fill=False)
+    peak = 1e5  # electrons: 50 064 counts at the peak, below the 16-bit limit
+    variants = {"plain": dict(seed=1), "saturated": dict(seed=2, saturation=64 + 0.33 * 0.5 * peak),
+                "unstated": dict(seed=3, stated=False, integer=False)}
+    for jitter in (1, 10):
+        A.acquire(clean, tmp_path / f"clean{jitter}.pbsdf", jitter=jitter, **kw)
+        ref = tensor_file.read(tmp_path / f"clean{jitter}_raw.pbsdf")
+        measured = ref["count"] > 0
+        assert measured.sum() > 500
+        got = {}
+        for name, opts in variants.items():
+            info = camera_capture(src, tmp_path / f"{name}{jitter}", peak_electrons=peak, **opts)
+            assert (info["clipped"] > 0) == (name == "saturated"), info
+            r = A.acquire(tmp_path / f"{name}{jitter}", tmp_path / f"{name}{jitter}.pbsdf", jitter=jitter, **kw)
+            got[name] = tensor_file.read(tmp_path / f"{name}{jitter}_raw.pbsdf")
+            if name != "unstated":
+                assert all(0.8 < v < 1.25 for v in r["noise"]["fit"].values()), r["noise"]
+                assert not [w for w in r["warnings"] if "noise model" in w], r["warnings"]
+            both = measured & (got[name]["count"] > 0)
+            assert both.sum() > 0.95 * measured.sum()
+            _calibrated(_z(got[name], ref, both), (name, jitter))
+        both = (got["plain"]["count"] > 0) & (got["saturated"]["count"] > 0)
+        d = (got["saturated"]["M"] - got["plain"]["M"]) / np.hypot(got["saturated"]["stderr"], got["plain"]["stderr"])
+        _calibrated(d[both].ravel(), ("saturated against plain", jitter))
+
+    # The noise-free photographs are of valid matrices, so are the entries
+    # (one lookup each: a convex combination of pixels); noise makes many
+    # invalid (gold's matrices are nearly pure, on the valid set's edge),
+    # within their noise.
+    raw = tmp_path / "plain1_raw.pbsdf"
+    v = T.validate(raw, progress=False)
+    assert v["valid_measured_bins"] < 0.8 and v["valid_within_noise_measured_bins"] > 0.95, v
+    fields = tensor_file.read(raw)
+    p, d_, h = np.argwhere(fields["count"] > 0)[0]
+    fields["M"][p, d_, h, 0] = -fields["M"][p, d_, h, 0]  # a matrix of negative intensity, far beyond its noise
+    tensor_file.write(tmp_path / "broken.pbsdf", fields)
+    w = T.validate(tmp_path / "broken.pbsdf", progress=False)
+    assert w["invalid_beyond_noise_bins"] == v["invalid_beyond_noise_bins"] + 1
+    del fields["stderr"]
+    tensor_file.write(tmp_path / "plain.pbsdf", fields)
+    assert T.validate(tmp_path / "plain.pbsdf", progress=False)["valid_within_noise_measured_bins"] is None
 
 
 def test_rendered_round_trip_at_a_lab_distance_on_the_default_grid(tmp_path):

@@ -144,6 +144,35 @@ class Image:
     black_level: float | None = None  # this image's black level, or None: the camera's
 
 
+@dataclasses.dataclass(frozen=True)
+class Noise:
+    """The camera's noise in its own counts: a pixel's value v (black level
+    b subtracted) has variance gain·(v − b) + read_noise² (shot noise of
+    gain counts per photoelectron, read noise in counts rms), plus 1/12 for
+    an integer image's rounding. ``gain`` None: not stated, the shot noise's
+    scale is estimated from the least squares' residuals."""
+
+    gain: float | None = None
+    read_noise: float = 0.0
+
+    @property
+    def stated(self) -> bool:
+        return self.gain is not None
+
+
+@dataclasses.dataclass(frozen=True)
+class Exposure:
+    """One photograph read: radiance (value − black level) × scale, float64
+    (height, width); where it is not saturated (below the saturation
+    level, the image's or the camera's; an integer image's largest value
+    always counts as saturated); and its rounding variance in counts²
+    (1/12 for an integer image, 0 for a float one)."""
+
+    radiance: np.ndarray
+    ok: np.ndarray
+    rounding: float
+
+
 @dataclasses.dataclass
 class Capture:
     """A loaded capture: paths are absolute; ``lights`` maps a light's id to
@@ -169,6 +198,7 @@ class Capture:
     exclude: dict = dataclasses.field(default_factory=dict)
     saturation: float | None = None  # the camera's saturation level (pixel value); None: never saturates
     black_level: float = 0.0  # the camera's black level (pixel value), subtracted before the scale
+    noise: Noise = Noise()
 
     @property
     def folder(self) -> pathlib.Path:
@@ -183,17 +213,18 @@ class Capture:
 
     def image(self, im: Image) -> np.ndarray:
         """An image as radiance, float64 (height, width): (value − black level) × scale."""
-        return self.exposure(im)[0]
+        return self.exposure(im).radiance
 
-    def exposure(self, im: Image):
-        """An image's radiance (as ``image``) and where it is not saturated
-        (its value below the saturation level, the image's or the camera's)."""
-        raw = read_exr(self.folder / im.file, (self.camera.height, self.camera.width), self.path)
+    def exposure(self, im: Image) -> Exposure:
+        """An image read: its radiance, where it is not saturated, its rounding variance."""
+        raw = read_image(self.folder / im.file, (self.camera.height, self.camera.width), self.path)
         black = self.black_level if im.black_level is None else im.black_level
         sat = self.saturation if im.saturation is None else im.saturation
-        # Saturation compared in single precision, as the EXR stores the values.
-        ok = np.ones(raw.shape, bool) if sat is None else raw < np.float32(sat)
-        return (raw - black) * im.scale, ok
+        if raw.full_scale is not None:
+            sat = raw.full_scale if sat is None else min(sat, raw.full_scale)
+        # Saturation compared in single precision, as an EXR stores the values.
+        ok = np.ones(raw.values.shape, bool) if sat is None else raw.values < np.float32(sat)
+        return Exposure((raw.values - black) * im.scale, ok, 0.0 if raw.full_scale is None else 1.0 / 12.0)
 
     def excluded(self, light: str, images=()) -> np.ndarray:
         """The pixels (bool, height × width) never to be used for ``light``:
@@ -205,8 +236,112 @@ class Capture:
                                                                        if im.exclude]
         for f in files:
             if f is not None:
-                out |= read_exr(f, out.shape, self.path) >= 0.5
+                out |= read_mask(f, out.shape, self.path)
         return out
+
+
+#: Magic numbers of the image formats a capture may use.
+_EXR, _PNG, _TIFF = b"\x76\x2f\x31\x01", b"\x89PNG", (b"II*\x00", b"MM\x00*", b"II+\x00", b"MM\x00+")
+
+
+@dataclasses.dataclass(frozen=True)
+class Raw:
+    """An image as the camera wrote it: its values (float64, height ×
+    width) and, for an integer image, the largest value its type holds
+    (None: a float image)."""
+
+    values: np.ndarray
+    full_scale: int | None = None
+
+
+def _decode(path, capture=None):
+    """An image file's pixels as stored (EXR as float64), and where it is (for errors)."""
+    path = pathlib.Path(path)
+    where = f"{path}" + (f" (listed in {capture})" if capture else "")
+    if not path.is_file():
+        raise CaptureError(f"{where}: no such image")
+    with open(path, "rb") as f:
+        magic = f.read(4)
+    if magic == _EXR:
+        return read_exr(path, None, capture), where
+    if magic == _PNG:
+        a = _read_png(path, where)
+    elif magic in _TIFF:
+        a = _read_tiff(path, where)
+    else:
+        raise CaptureError(f"{where}: not an OpenEXR, TIFF or PNG file (a capture's images are linear EXR, or "
+                           "16-bit TIFF or PNG)")
+    if a.ndim == 3 and a.shape[2] == 1:
+        a = a[..., 0]
+    if a.ndim != 2:
+        raise CaptureError(f"{where}: expected one channel, found an array of shape {a.shape}")
+    return a, where
+
+
+def _check_shape(a, shape, where) -> None:
+    if shape is not None and a.shape != tuple(shape):
+        raise CaptureError(f"{where}: {a.shape[1]} × {a.shape[0]} pixels, the camera has {shape[1]} × {shape[0]}")
+
+
+def read_image(path, shape=None, capture=None) -> Raw:
+    """A single-channel photograph: linear float EXR, or 16-bit integer
+    TIFF or PNG as machine-vision cameras write them (the camera's counts).
+    8-bit images are refused: they are gamma-encoded as a rule, and too
+    coarse for polarimetry. Errors name the file."""
+    a, where = _decode(path, capture)
+    if a.dtype == np.uint8:
+        raise CaptureError(f"{where}: an 8-bit image: 8-bit images are gamma-encoded as a rule and too coarse for "
+                           "polarimetry; write the camera's raw counts as 16-bit TIFF or PNG, or linear EXR")
+    if a.dtype.kind == "f":
+        full = None
+    elif a.dtype == np.uint16:
+        full = 65535
+    else:
+        raise CaptureError(f"{where}: pixel type {a.dtype} (a capture's integer images are 16-bit unsigned)")
+    _check_shape(a, shape, where)
+    a = a.astype(np.float64)
+    if not np.isfinite(a).all():
+        raise CaptureError(f"{where}: {int((~np.isfinite(a)).sum())} pixels are not finite")
+    return Raw(a, full)
+
+
+def read_mask(path, shape=None, capture=None) -> np.ndarray:
+    """A mask (EXR, or 8- or 16-bit PNG or TIFF) as bool: where its value is
+    at least half its full scale (1 for a float image)."""
+    a, where = _decode(path, capture)
+    _check_shape(a, shape, where)
+    if a.dtype.kind == "u":
+        return a >= (int(np.iinfo(a.dtype).max) + 1) // 2
+    if a.dtype.kind != "f":
+        raise CaptureError(f"{where}: pixel type {a.dtype} (a mask is float, or 8- or 16-bit unsigned)")
+    return a >= 0.5
+
+
+def _read_png(path, where) -> np.ndarray:
+    import mitsuba as mi
+
+    try:
+        return np.array(mi.Bitmap(str(path)))
+    except Exception as e:  # noqa: BLE001 (Mitsuba raises RuntimeError with its own text)
+        raise CaptureError(f"{where}: not a readable PNG image ({str(e).splitlines()[0]})") from None
+
+
+def _read_tiff(path, where) -> np.ndarray:
+    try:
+        import tifffile
+    except ImportError:
+        raise CaptureError(f"{where}: reading TIFF needs the tifffile package (pip install tifffile)") from None
+    try:
+        with tifffile.TiffFile(path) as t:
+            if len(t.series) != 1 or len(t.series[0].shape) > 3:
+                raise CaptureError(f"{where}: {len(t.series)} image series, a capture's TIFF holds one image")
+            return t.series[0].asarray()
+    except CaptureError:
+        raise
+    except Exception as e:  # noqa: BLE001 (tifffile raises many kinds, e.g. a codec it lacks)
+        hint = " (a compressed TIFF may need the imagecodecs package)" if "codec" in str(e).lower() else ""
+        raise CaptureError(f"{where}: not a readable TIFF image ({str(e).splitlines()[0] if str(e) else type(e).__name__})"
+                           f"{hint}") from None
 
 
 def read_exr(path, shape=None, capture=None) -> np.ndarray:
@@ -219,8 +354,8 @@ def read_exr(path, shape=None, capture=None) -> np.ndarray:
         raise CaptureError(f"{where}: no such image")
     with open(path, "rb") as f:
         magic = f.read(4)
-    if magic != b"\x76\x2f\x31\x01":  # OpenEXR's magic number
-        raise CaptureError(f"{where}: not an OpenEXR file (a capture's images are linear EXR)")
+    if magic != _EXR:
+        raise CaptureError(f"{where}: not an OpenEXR file")
     try:
         a = np.array(mi.Bitmap(str(path)), dtype=np.float64)
     except Exception as e:  # noqa: BLE001 (Mitsuba raises RuntimeError with its own text)
@@ -306,6 +441,7 @@ def _parse(path, d) -> Capture:
         saturation = d["camera"].get("saturation")
         black = float(d["camera"].get("black_level", 0.0))
         saturation = _levels(saturation, black)
+        noise = _noise(d["camera"].get("noise"))
     with _Section("sphere"):
         sph = d["sphere"]
         radius = float(sph["radius"])
@@ -390,7 +526,25 @@ def _parse(path, d) -> Capture:
     if not images:
         raise ValueError("no images")
     return Capture(path, str(d.get("material", path.parent.name)), str(d.get("units", "")), camera, radius, center,
-                   silhouette, bands, retardance, intensity, lights, images, d, exclude, saturation, black)
+                   silhouette, bands, retardance, intensity, lights, images, d, exclude, saturation, black, noise)
+
+
+def _noise(d) -> Noise:
+    """camera.noise: ``{"gain": counts per photoelectron, "read_noise": counts rms}``, or absent."""
+    if d is None:
+        return Noise()
+    if not isinstance(d, dict) or set(d) - {"gain", "read_noise"}:
+        raise ValueError('noise must be {"gain": counts per photoelectron, "read_noise": counts rms}')
+    gain = None if d.get("gain") is None else float(d["gain"])
+    read = float(d.get("read_noise", 0.0))
+    if gain is not None and not (np.isfinite(gain) and gain > 0):
+        raise ValueError(f"noise.gain ({gain:g}) must be positive: counts per photoelectron")
+    if not (np.isfinite(read) and read >= 0):
+        raise ValueError(f"noise.read_noise ({read:g}) must be non-negative: counts rms")
+    if gain is None and read > 0:
+        raise ValueError("noise.read_noise needs noise.gain (without it the shot noise's scale is estimated, and a "
+                         "read noise in counts cannot be set against it)")
+    return Noise(gain, read)
 
 
 def _levels(saturation, black: float):

@@ -1,13 +1,15 @@
 """Acquisition: from a capture's photographs to a pBRDF table (paper §5.4–5.5).
 
 1. Per light position and band, the per-pixel Mueller matrices by least
-   squares over the images' optics settings (paper Eq. 4), per unit light
+   squares over the images' optics settings (paper Eq. 4), weighted by the
+   camera's noise model, with each entry's variance, per unit light
    intensity (``photos``).
 2. The backward mapping (``backward``): for each table entry, jittered
    points of its cell looked up in the photographs that see them, turned
    into the table's frames (Eq. 6); per entry the median of the valid
-   lookups, NaN where no photograph sees it, zero below the horizon.
-3. The raw table written, then the Poisson fill of its holes
+   lookups, NaN where no photograph sees it, zero below the horizon, and
+   its standard error.
+3. The raw table written (with ``count`` and ``stderr`` fields), then the Poisson fill of its holes
    (``table.fill_missing``).
 
 The work splits by θd into independent, resumable chunks (``job``), run by
@@ -102,13 +104,15 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
                            + "; ".join(f"{k}: {e}" for k, e in list(failed.items())[:3]))
     if nsh > 1:
         return {"shard": list(shard), "chunks": len(mine), "parts": str(parts)}
-    raw, count, seen, stats = assemble(all_chunks, s)
+    raw, stderr, count, seen, stats = assemble(all_chunks, s)
     ok = above_horizon(s.grids)
     if not (count[ok] > 0).any():
         raise cap.CaptureError(f"{c.path}: no photograph measures any entry of the table: check the sphere's radius "
                                f"({c.sphere_radius:g} {c.units}), its centre and the lights against the images")
-    report = summary(c, s, raw, count, time.time() - t0, seen, stats["rejected"])
+    report = summary(c, s, raw, count, time.time() - t0, seen, stats["rejected"], stderr)
     report["saturated_pixels"] = {k: v for k, v in stats["saturated"].items() if v}
+    report["noise"] = {"model": "stated" if c.noise.stated else "shot noise, scale from the residuals",
+                       "gain": c.noise.gain, "read_noise": c.noise.read_noise, "fit": stats["fit"]}
     report["chunks"] = {"total": len(all_chunks), "resumed": len(mine) - len(todo)}
     report["design"] = {"settings_per_light_and_band": sorted({len(v) for v in groups.values()}),
                         "condition_max": float(max(conditions)), "condition_median": float(np.median(conditions))}
@@ -123,6 +127,15 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
     for r in short:
         report["warnings"].append(f"θd {r['theta_d']:g}°: the photographs see {r['seen']:.1%} of the feasible entries, "
                                   f"{r['seen_unmeasured']:.1%} of those not measured: the fill supplies them")
+    fits = {k: v for k, v in stats["fit"].items() if v is not None}
+    if c.noise.stated and fits:
+        lo, hi = min(fits, key=fits.get), max(fits, key=fits.get)
+        for k in {lo, hi}:
+            if not 1 / NOISE_FIT <= fits[k] <= NOISE_FIT:
+                report["warnings"].append(f"light and band {k}: the least squares' residuals are {fits[k]:.3g}× what the "
+                                          "noise model predicts (χ² per degree of freedom): check camera.noise's gain "
+                                          "and read noise, the optics' angles and retardances, or the calibration; the "
+                                          "standard errors assume the model")
     if stats["rejected"]:
         report["warnings"].append(f"{stats['rejected']} lookups rejected: the sphere point seeing their (φd, θh) did not "
                                   "converge (a light or the camera close to the sphere)")
@@ -137,7 +150,7 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
     fields = {name: np.asarray(g, np.float32)[None] for name, g in zip(tb.GRID_FIELDS, grids)}
     fields["wvls"] = np.asarray(bands).astype(np.uint16)
     # The raw table first: what was measured is kept even if the fill fails or is stopped.
-    tensor_file.write(raw_path, tensor_file.with_history({**fields, "M": raw, "count": count}, entry))
+    tensor_file.write(raw_path, tensor_file.with_history({**fields, "M": raw, "count": count, "stderr": stderr}, entry))
     report.update(raw=str(raw_path), out=None, fill=None)
     png = out.with_name(out.stem + "_coverage.png")
     if figures:
@@ -179,17 +192,22 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
     return report
 
 
+#: How far the residuals' χ² per degree of freedom may stray from 1 before
+#: the report warns that the stated noise model does not describe them.
+NOISE_FIT = 2.0
 #: The fraction of the entries the photographs see that may go unmeasured
 #: before the report warns of a θd node (the 2 × 2 pixels a lookup needs
 #: lose a rim of the lit crescent that pixel centres still see).
 SHORT = 0.2
 
 
-def summary(c: cap.Capture, s: Settings, raw, count, seconds, seen=None, rejected: int = 0) -> dict:
+def summary(c: cap.Capture, s: Settings, raw, count, seconds, seen=None, rejected: int = 0, stderr=None) -> dict:
     """Coverage and conditioning of an acquisition; per θd node, the
     fraction of the feasible entries measured, of those the photographs'
-    usable pixels see (``seen``, found forward, pixel → entry), and of the
-    seen ones not measured (which the fill makes up)."""
+    usable pixels see (``seen``, found forward, pixel → entry), of the
+    seen ones not measured (which the fill makes up), and the measured
+    entries' standard errors relative to M00 (median and 90th percentile
+    over entries and bands, of M00's and of the largest of the 16)."""
     ok = above_horizon(s.grids)
     measured = count > 0
     seen = np.zeros_like(measured) if seen is None else seen & ok
@@ -201,6 +219,8 @@ def summary(c: cap.Capture, s: Settings, raw, count, seconds, seen=None, rejecte
                "seen": float(seen[:, j].sum() / n) if n else None, "seen_unmeasured": None}
         if seen[:, j].any():
             row["seen_unmeasured"] = float((seen[:, j] & ~measured[:, j]).sum() / seen[:, j].sum())
+        if stderr is not None:
+            row.update(_stderr_row(raw[:, j], stderr[:, j], measured[:, j]))
         per_td.append(row)
     measured_td = [r["theta_d"] for r in per_td if r["coverage"]]
     ptd = list(photo_theta_d(c, np.asarray(s.center)).values())
@@ -212,3 +232,17 @@ def summary(c: cap.Capture, s: Settings, raw, count, seconds, seen=None, rejecte
             "photographs_theta_d_deg": [float(np.degrees(min(ptd))), float(np.degrees(max(ptd)))],
             "median_lookups": float(np.median(count[measured])) if measured.any() else 0.0,
             "per_theta_d": per_td, "lights": len(c.lights), "images": len(c.images), "compute_seconds": seconds}
+
+
+def _stderr_row(m, se, measured) -> dict:
+    """A θd node's standard errors relative to M00 (median and 90th
+    percentile): of M00, and of the largest of the 16 entries."""
+    m00 = m[..., 0, 0][measured]
+    e = se[measured]
+    ok = np.isfinite(e).all((-1, -2)) & (m00 > 0)
+    if not ok.any():
+        return {"stderr_m00": None, "stderr_max": None}
+    r00 = e[ok][:, 0, 0] / m00[ok]
+    rmax = e[ok].max((-1, -2)) / m00[ok]
+    q = lambda x: [float(np.median(x)), float(np.quantile(x, 0.9))]
+    return {"stderr_m00": q(r00), "stderr_max": q(rmax)}

@@ -6,10 +6,11 @@ each, a photograph that sees the point's θd and the point of the sphere
 whose normal sees the point's (θh, φd) in it (``solve_points``: found from
 the half vector and refined for the finite distances of camera and light),
 valid where that point's own θd is in the entry's cell; its Mueller matrix
-interpolated from the pixels (``bilinear``), turned into the table's frames
+interpolated bilinearly from the pixels (``corners``), turned into the table's frames
 (Eq. 6) and divided by cos θi and the light's falloff (``to_table``). Per
 entry the median of its valid lookups, NaN where none is valid, zero below
-the horizon (``tabulate_nodes``).
+the horizon (``tabulate_nodes``), and its standard error from the pixels'
+variances (``median_stderr``).
 """
 
 from __future__ import annotations
@@ -77,18 +78,71 @@ def solve_points(phi_d, theta_h, light_pos, cam_pos, center, radius, max_iterati
     return x, n, a, b, np.arccos(np.clip(geo.dot(a, h), -1, 1)), moved < tol
 
 
-def bilinear(img, u, v, mask):
-    """``img`` (H, W, C) at pixel coordinates (u, v) and whether all four
-    neighbouring pixels are in ``mask``."""
+def corners(u, v, mask):
+    """Bilinear interpolation at pixel coordinates (u, v): the four
+    neighbouring pixels' flat indices (n, 4) and weights (n, 4), and
+    whether all four are in ``mask``."""
     h, w = mask.shape
     i0, j0 = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
     ok = (i0 >= 0) & (j0 >= 0) & (i0 + 1 < w) & (j0 + 1 < h)
     i0, j0 = np.where(ok, i0, 0), np.where(ok, j0, 0)
-    fu, fv = (u - i0)[:, None], (v - j0)[:, None]
-    ok &= mask[j0, i0] & mask[j0, i0 + 1] & mask[j0 + 1, i0] & mask[j0 + 1, i0 + 1]
-    out = ((1 - fu) * (1 - fv) * img[j0, i0] + fu * (1 - fv) * img[j0, i0 + 1]
-           + (1 - fu) * fv * img[j0 + 1, i0] + fu * fv * img[j0 + 1, i0 + 1])
-    return out, ok
+    fu, fv = u - i0, v - j0
+    idx = np.stack([j0 * w + i0, j0 * w + i0 + 1, (j0 + 1) * w + i0, (j0 + 1) * w + i0 + 1], -1)
+    wts = np.stack([(1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv], -1)
+    ok &= mask.ravel()[idx].all(-1)
+    return idx, wts, ok
+
+
+#: var(median) / var(mean) of n independent normal samples (n = 1, 2, …;
+#: Monte Carlo, 4·10⁵ draws), 1.5 beyond: for even n the median averages
+#: the two middle values, hence the zigzag.
+MEDIAN_EFFICIENCY = (1.0, 1.0, 1.34, 1.20, 1.43, 1.29, 1.47, 1.35, 1.49, 1.38, 1.52, 1.40, 1.52, 1.43, 1.53, 1.44)
+
+
+def median_stderr(var, keys, coefs, valid, block: int = 4096):
+    """Per entry, the standard error (E, C) of the median of its valid
+    lookups (E, J), each of variance ``var`` (E, J, C) and interpolated from
+    the pixels ``keys`` (E, J, 4; unique per photograph) with bilinear
+    weights ``coefs``: lookups that share pixels share their noise, so the
+    variance of their mean is Σ ρ σ σ′ / n², ρ the two lookups' pixel
+    weights' overlap (exact where neighbouring pixels' variances are
+    equal); the median's is that times ``MEDIAN_EFFICIENCY`` for
+    independent lookups, falling to 1 as they become one (J_eff, the
+    number of independent lookups they are worth, from 1 to n). NaN
+    where an entry has no valid lookup."""
+    E, J, C = var.shape
+    out = np.full((E, C), np.nan, np.float32)
+    n = valid.sum(1)
+    eff = np.array((1.0,) + MEDIAN_EFFICIENCY + (1.5,) * max(J - len(MEDIAN_EFFICIENCY), 0))[n]
+    for a in range(0, E, block):
+        sl = slice(a, a + block)
+        ok, k, c = valid[sl], keys[sl], coefs[sl].astype(np.float64)
+        same = k[:, :, None, :, None] == k[:, None, :, None, :]  # (e, j, j', a, b)
+        o = (same * (c[:, :, None, :, None] * c[:, None, :, None, :])).sum((-1, -2))
+        q = np.sqrt(np.einsum("eja,eja->ej", c, c))
+        rho = o / np.maximum(q[:, :, None] * q[:, None, :], 1e-300) * (ok[:, :, None] & ok[:, None, :])
+        sig = np.sqrt(np.where(ok[..., None], var[sl].astype(np.float64), 0.0))
+        nn = np.maximum(n[sl], 1).astype(np.float64)
+        v_mean = np.einsum("ejk,ejc,ekc->ec", rho, sig, sig) / (nn ** 2)[:, None]
+        j_eff = nn ** 2 / np.maximum(rho.sum((1, 2)), 1e-300)
+        f = np.where(nn > 1, 1 + (eff[sl] - 1) * (j_eff - 1) / np.maximum(nn - 1, 1), 1.0)
+        se = np.sqrt(f[:, None] * v_mean)
+        out[sl] = np.where((n[sl] > 0)[:, None], se, np.nan)
+    return out
+
+
+def spread_stderr(vals, valid):
+    """Per entry, the standard error (E, C) of the median of its valid
+    lookups (E, J, C) from their spread alone (as if independent; NaN with
+    fewer than two): where the photographs' noise is not known."""
+    n = valid.sum(1)
+    eff = np.array((1.0,) + MEDIAN_EFFICIENCY + (1.5,) * max(vals.shape[1] - len(MEDIAN_EFFICIENCY), 0))[n]
+    out = np.full(vals.shape[::2], np.nan, np.float32)
+    two = n > 1
+    if two.any():
+        s2 = np.nanvar(vals[two].astype(np.float64), axis=1, ddof=1)
+        out[two] = np.sqrt(eff[two, None] * s2 / n[two, None])
+    return out
 
 
 def to_table(m_cam, x, a, b, n, light_pos, camera: cap.Camera):
@@ -115,7 +169,7 @@ def usable_pixel_angles(c: cap.Capture, photos: Photos, light: str) -> np.ndarra
     pixels: the pixel and its eight neighbours in the interior mask, so that
     a lookup anywhere within the pixel is valid (its 2 × 2 pixels lit)."""
     rows, cols = photos.window
-    _, mask = photos.get(light)
+    mask = photos.get(light)[2]
     ok = np.zeros_like(mask)
     ok[1:-1, 1:-1] = mask[1:-1, 1:-1]
     for dj in (-1, 0, 1):
@@ -149,11 +203,16 @@ def seen_entries(angles, grids, cell) -> np.ndarray:
 
 def tabulate_nodes(c: cap.Capture, s, theta_d_nodes):
     """With ``s`` the acquisition's ``job.Settings``: the raw table's slab
-    (Nφ, len(theta_d_nodes), Nθh, bands, 4, 4), the valid lookups per entry
-    (Nφ, len, Nθh), the entries the photographs' usable pixels see (same
-    shape, ``seen_entries``), and ``stats``: the lookups whose solve did not
-    converge (``rejected``) and, per light and band used, the pixels that
-    lack a setting because every exposure of it saturated (``saturated``)."""
+    (Nφ, len(theta_d_nodes), Nθh, bands, 4, 4), its entries' standard
+    errors (same shape: from the pixels' variances, ``median_stderr``, or
+    where these are unknown from the lookups' spread, ``spread_stderr``),
+    the valid lookups per entry (Nφ, len, Nθh), the entries the
+    photographs' usable pixels see (same shape, ``seen_entries``), and
+    ``stats``: the lookups whose solve did not converge (``rejected``) and,
+    per light and band used, the pixels that lack a setting because every
+    exposure of it saturated (``saturated``) and the least squares'
+    residuals against the noise model (``fit``: χ² per degree of
+    freedom)."""
     phi_g, td_g, th_g = (np.asarray(g) for g in s.grids)
     center = np.asarray(s.center) if s.center else c.sphere_center
     photos = Photos(c, s, center)
@@ -169,6 +228,7 @@ def tabulate_nodes(c: cap.Capture, s, theta_d_nodes):
     nb, J = len(s.bands), s.jitter
     shape = (len(phi_g), len(theta_d_nodes), len(th_g))
     out = np.full(shape + (nb, 4, 4), np.nan, np.float32)
+    out_se = np.full(shape + (nb, 4, 4), np.nan, np.float32)
     count = np.zeros(shape, np.uint16)
     seen = np.zeros(shape, bool)
     angles = {}  # per light, its usable pixels' angles (the same for every θd node of the chunk)
@@ -180,16 +240,19 @@ def tabulate_nodes(c: cap.Capture, s, theta_d_nodes):
         pts_phi = jittered(phi_g, P.ravel(), rng, J)
         pts_th = jittered(th_g, H.ravel(), rng, J)
         vals = np.full((P.size, J, nb * 16), np.nan, np.float32)
+        var = np.full((P.size, J, nb * 16), np.nan, np.float32)  # each lookup's variance
+        keys = np.full((P.size, J, 4), -1, np.int64)  # its pixels (unique per photograph) and their weights
+        coefs = np.zeros((P.size, J, 4), np.float32)
         best = np.full(pts_phi.shape, np.inf)  # |θd of the point − the node| of the lookup kept
         unsolved = np.zeros(pts_phi.shape, bool)
         candidates = [k for k, (lo, hi) in ranges.items() if lo <= cell_hi[jd] and hi >= cell_lo[jd]]
         for light in candidates:
-            img, mask = photos.get(light)
+            img, img_var, mask = photos.get(light)
             L = c.lights[light]
             x, n, a, b, td_pt, converged = solve_points(pts_phi.ravel(), pts_th.ravel(), L, c.camera.position, center,
                                                         c.sphere_radius)
             u, v, _ = c.camera.project(x)
-            m, good = bilinear(img, u - cols.start, v - rows.start, mask)
+            idx, wts, good = corners(u - cols.start, v - rows.start, mask)
             good &= (geo.dot(n, a) > 1e-3) & (geo.dot(n, b) > 1e-3) & (td_pt >= cell_lo[jd]) & (td_pt <= cell_hi[jd])
             unsolved |= (good & ~converged).reshape(pts_phi.shape)
             good &= converged
@@ -197,10 +260,21 @@ def tabulate_nodes(c: cap.Capture, s, theta_d_nodes):
             better = good & (dist < best.ravel())
             if better.any():
                 g = np.nonzero(better)[0]
-                mt = to_table(m[g].reshape(len(g), nb, 4, 4).astype(np.float64), x[:, g], a[:, g], b[:, g], n[:, g],
+                ig, wg = idx[g], wts[g]
+                flat = img.reshape(-1, nb * 16)
+                m = sum(wg[:, k, None] * flat[ig[:, k]] for k in range(4))
+                mt = to_table(m.reshape(len(g), nb, 4, 4).astype(np.float64), x[:, g], a[:, g], b[:, g], n[:, g],
                               L, c.camera)
                 vals.reshape(-1, nb * 16)[g] = mt.reshape(len(g), nb * 16)
                 best.ravel()[g] = dist[g]
+                if img_var is not None:  # the variances are in the table's frames; to_table's scale w squared
+                    w2 = (((L[:, None] - x[:, g]) ** 2).sum(0) / geo.dot(n[:, g], a[:, g])) ** 2
+                    fv = img_var.reshape(-1, nb * 16)
+                    var.reshape(-1, nb * 16)[g] = w2[:, None] * sum(wg[:, k, None] ** 2 * fv[ig[:, k]] for k in range(4))
+                else:
+                    var.reshape(-1, nb * 16)[g] = np.nan
+                keys.reshape(-1, 4)[g] = ig + photos.key(light)
+                coefs.reshape(-1, 4)[g] = wg
             if light not in angles:
                 angles[light] = usable_pixel_angles(c, photos, light)
             seen[:, col] |= seen_entries(angles[light], s.grids, (cell_lo[jd], cell_hi[jd]))
@@ -211,10 +285,15 @@ def tabulate_nodes(c: cap.Capture, s, theta_d_nodes):
         some = cnt > 0
         if some.any():
             med[some] = np.nanmedian(vals[some], axis=1)
+        se = median_stderr(var, keys, coefs, valid)
+        spread = ~np.isfinite(se).all(-1) & some
+        if spread.any():  # an entry a photograph of unknown noise measures: its lookups' spread
+            se[spread] = spread_stderr(vals[spread], valid[spread])
         med = med.reshape(len(phi_g), len(th_g), nb, 4, 4)
+        se = se.reshape(len(phi_g), len(th_g), nb, 4, 4)
         cnt = cnt.reshape(len(phi_g), len(th_g))
         below = ~ok_nodes[:, col, :]
-        med[below], cnt[below] = 0.0, 0
+        med[below], cnt[below], se[below] = 0.0, 0, np.nan
         seen[:, col] &= ~below
-        out[:, col], count[:, col] = med, cnt
-    return out, count, seen, {"rejected": rejected, "saturated": photos.saturated}
+        out[:, col], out_se[:, col], count[:, col] = med, se, cnt
+    return out, out_se, count, seen, {"rejected": rejected, "saturated": photos.saturated, "fit": photos.fit}

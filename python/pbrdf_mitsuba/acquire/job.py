@@ -18,7 +18,7 @@ import numpy as np
 from .. import capture as cap
 from .backward import tabulate_nodes
 
-PARTS_VERSION = 3
+PARTS_VERSION = 4
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,16 +84,16 @@ def part_done(chunk: Chunk) -> bool:
 
 def run_chunk(chunk: Chunk) -> str:
     """Tabulates one chunk of θd nodes and writes its part (raw medians,
-    counts, the entries the photographs see, the rejected lookups)
+    their standard errors, counts, the entries the photographs see, stats)
     atomically; skips a part already written with the same identity."""
     if part_done(chunk):
         return str(chunk.path)
     c = cap.load(chunk.capture)
     if capture_digest(c) != chunk.digest:
         raise cap.CaptureError(f"{c.path}: the capture changed while it was being acquired; run again")
-    m, count, seen, stats = tabulate_nodes(c, chunk.settings, chunk.theta_d)
+    m, se, count, seen, stats = tabulate_nodes(c, chunk.settings, chunk.theta_d)
     tmp = chunk.path.with_name(f".tmp-{chunk.path.stem}-{os.getpid()}.npz")
-    np.savez(tmp, m=m, count=count, seen=seen, stats=np.array(json.dumps(stats)), ident=np.array(chunk.ident))
+    np.savez(tmp, m=m, stderr=se, count=count, seen=seen, stats=np.array(json.dumps(stats)), ident=np.array(chunk.ident))
     os.replace(tmp, chunk.path)
     return str(chunk.path)
 
@@ -107,22 +107,26 @@ def chunks(capture_path, settings: Settings, parts, per_chunk: int, digest: str)
 
 def assemble(all_chunks, settings: Settings):
     """From the chunks' parts: the raw table (Nφ, Nθd, Nθh, bands, 4, 4),
-    its counts, the entries the photographs see, and the chunks' stats
-    (``backward.tabulate_nodes``') combined."""
+    its standard errors, its counts, the entries the photographs see, and
+    the chunks' stats (``backward.tabulate_nodes``') combined."""
     shape = tuple(len(g) for g in settings.grids)
     m = np.full(shape + (len(settings.bands), 4, 4), np.nan, np.float32)
+    se = np.full_like(m, np.nan)
     count = np.zeros(shape, np.uint16)
     seen = np.zeros(shape, bool)
-    stats = {"rejected": 0, "saturated": {}}
+    stats = {"rejected": 0, "saturated": {}, "fit": {}}
     for ch in all_chunks:
         if not part_done(ch):
             raise RuntimeError(f"{ch.path}: missing or made from another capture or settings; run again")
         with np.load(ch.path) as z:
             m[:, list(ch.theta_d)] = z["m"]
+            se[:, list(ch.theta_d)] = z["stderr"]
             count[:, list(ch.theta_d)] = z["count"]
             seen[:, list(ch.theta_d)] = z["seen"]
             part = json.loads(str(z["stats"]))
         stats["rejected"] += part["rejected"]
-        stats["saturated"].update(part["saturated"])  # a light's count is the same in every chunk that uses it
+        for k in ("saturated", "fit"):  # a light's is the same in every chunk that uses it
+            stats[k].update(part[k])
     stats["saturated"] = dict(sorted(stats["saturated"].items()))
-    return m, count, seen, stats
+    stats["fit"] = dict(sorted(stats["fit"].items()))
+    return m, se, count, seen, stats

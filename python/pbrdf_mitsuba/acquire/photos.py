@@ -8,6 +8,8 @@ lights are where a photograph can see them.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from .. import capture as cap
@@ -44,51 +46,89 @@ def design(c: cap.Capture, light: str, band: float, offsets=(0.0, 0.0, 0.0, 0.0)
                             f"{c.path}: light {light!r}, {band:g} nm", cap.CaptureError)
 
 
-def setting_stack(c: cap.Capture, sets, window=None):
-    """Per pixel (of ``window``), each setting's radiance (height, width, K)
-    merged from its unsaturated exposures, and where it has one (same
-    shape). The merge is the photon counts' maximum-likelihood rate: Σ
-    (value − black level) / Σ exposure over the unsaturated exposures,
-    exposure = 1 / scale; a pixel every exposure of a setting saturates has
-    no value for it."""
+@dataclasses.dataclass
+class Stack:
+    """Per pixel (height, width, K settings): each setting's radiance merged
+    from its unsaturated exposures (0 where it has none), where it has one,
+    the sum of those exposures' exposure (1 / scale), and the sum of their
+    read and rounding variances (counts²): what the noise model needs."""
+
+    f: np.ndarray
+    valid: np.ndarray
+    exposure: np.ndarray
+    floor: np.ndarray
+
+
+def setting_stack(c: cap.Capture, sets, window=None) -> Stack:
+    """Per pixel (of ``window``), each setting's radiance merged from its
+    unsaturated exposures: the photon counts' maximum-likelihood rate, Σ
+    (value − black level) / Σ exposure over them, exposure = 1 / scale; a
+    pixel every exposure of a setting saturates has no value for it."""
     window = window or (slice(None), slice(None))
-    f, valid = [], []
+    read2 = c.noise.read_noise ** 2
+    f, valid, expo, floor = [], [], [], []
     for _, ims in sets:
-        num = den = 0.0
+        num = den = var = 0.0
         for im in ims:
-            rad, ok = c.exposure(im)
-            rad, ok = rad[window], ok[window]
+            e = c.exposure(im)
+            rad, ok = e.radiance[window], e.ok[window]
             num = num + np.where(ok, rad / im.scale, 0.0)
             den = den + np.where(ok, 1.0 / im.scale, 0.0)
+            var = var + np.where(ok, read2 + e.rounding, 0.0)
         has = den > 0
         f.append(np.where(has, num / np.where(has, den, 1.0), 0.0))
         valid.append(has)
-    return np.stack(f, -1).astype(np.float32), np.stack(valid, -1)
+        expo.append(den)
+        floor.append(var)
+    stack = lambda xs: np.stack(np.broadcast_arrays(*xs), -1).astype(np.float32)
+    return Stack(stack(f), np.stack(valid, -1), stack(expo), stack(floor))
 
 
 #: The largest condition number of the settings a pixel that lacks some
 #: (saturated) is solved from; beyond it the pixel is not measured (the
 #: paper's uniform K = 36 design has 13).
 MAX_CONDITION = 50.0
+#: A setting's predicted radiance, for its weight, is at least this fraction
+#: of the pixel's mean over its settings: the model's variance of a setting
+#: the optics nearly extinguish is not trusted to weigh it a hundredfold more.
+WEIGHT_FLOOR = 0.01
 
 
-def mueller_image(c: cap.Capture, light: str, band: float, offsets=(0.0, 0.0, 0.0, 0.0), intensity=None,
-                  window=None):
+@dataclasses.dataclass
+class Solved:
+    """A light's and band's per-pixel Mueller matrices (``mueller_solve``)."""
+
+    m: np.ndarray  # (h, w, 4, 4) float32, per unit light intensity; NaN where not determined
+    design: pm.Design
+    saturated: int  # pixels lacking a setting (every exposure of it saturated)
+    variance: np.ndarray | None = None  # (h, w, 16) float32, each entry's variance (NaN where not weighted); None: unknown
+    fit: float | None = None  # the weighted residuals' χ² per degree of freedom against the noise model
+
+
+def mueller_solve(c: cap.Capture, light: str, band: float, offsets=(0.0, 0.0, 0.0, 0.0), intensity=None,
+                  window=None, where=None, frames=None) -> Solved:
     """Per pixel (of the rows and columns ``window``), the Mueller matrix
-    (height, width, 4, 4) from the light's optics frame to the camera's, per
-    unit light intensity (the capture's, or ``intensity``); the design; and
-    how many pixels lack a setting (every exposure saturated). Such a pixel
-    is solved from the settings it has where they determine all 16 entries
-    with a condition number up to ``MAX_CONDITION`` (NaN where they do
-    not: the noise would be amplified too much)."""
+    from the light's optics frame to the camera's, per unit light intensity
+    (the capture's, or ``intensity``), by least squares over the settings
+    (paper Eq. 4). A pixel lacking a setting (every exposure saturated) is
+    solved from those it has where they determine all 16 entries with a
+    condition number up to ``MAX_CONDITION`` (NaN where they do not).
+
+    At the pixels ``where`` (bool, h × w) the least squares is weighted by
+    the capture's noise model (``capture.Noise``; the weights from the
+    unweighted fit's predicted values, so that noise does not bias them),
+    and each entry's variance is given: in the table's frames where
+    ``frames(flat indices)`` gives the pixels' (C_outᵀ, C_inᵀ) (Eq. 6).
+    Without a stated gain, the shot noise's scale is the residuals' χ² per
+    degree of freedom pooled over those pixels (unknown with K = 16)."""
     sets = settings(c, light, band)
     d = design(c, light, band, offsets, sets)
-    f, valid = setting_stack(c, sets, window)
-    m = d.solve(f)
-    short = ~valid.all(-1)
+    st = setting_stack(c, sets, window)
+    rows = np.array([pm.optics_row(o, c.retardance[band], offsets) for o, _ in sets])
+    m = np.ascontiguousarray(d.solve(st.f))
+    short = ~st.valid.all(-1)
     if short.any():
-        rows = np.array([pm.optics_row(o, c.retardance[band], offsets) for o, _ in sets])
-        patterns, which = np.unique(valid[short], axis=0, return_inverse=True)
+        patterns, which = np.unique(st.valid[short], axis=0, return_inverse=True)
         got = np.full((short.sum(), 4, 4), np.nan, np.float32)
         for k, keep in enumerate(patterns):
             a = rows[keep]
@@ -96,9 +136,67 @@ def mueller_image(c: cap.Capture, light: str, band: float, offsets=(0.0, 0.0, 0.
             if len(sv) < 16 or not sv[15] > sv[0] / MAX_CONDITION:  # too few, or too ill-conditioned, to solve
                 continue
             sel = which.ravel() == k
-            got[sel] = (f[short][sel][:, keep].astype(np.float64) @ np.linalg.pinv(a).T).reshape(-1, 4, 4)
+            got[sel] = (st.f[short][sel][:, keep].astype(np.float64) @ np.linalg.pinv(a).T).reshape(-1, 4, 4)
         m[short] = got
-    return m / np.float32(c.intensity[band] if intensity is None else intensity), d, int(short.sum())
+    scale = np.float32(c.intensity[band] if intensity is None else intensity)
+    out = Solved(m, d, int(short.sum()))
+    if where is not None:
+        idx = np.flatnonzero(where & np.isfinite(m).all((-1, -2)))
+        var, chi2, dof = _weighted(c.noise, rows, st, m.reshape(-1, 16), idx, frames)
+        out.fit = float(chi2 / dof) if dof else None
+        kappa = 1.0 if c.noise.stated else out.fit
+        if kappa is not None:
+            out.variance = np.full(m.shape[:2] + (16,), np.nan, np.float32)
+            out.variance.reshape(-1, 16)[idx] = var * (kappa / float(scale) ** 2)
+    out.m = m / scale
+    return out
+
+
+def _weighted(noise: cap.Noise, rows, st: Stack, m, idx, frames, block: int = 8192):
+    """The weighted least squares at the pixels ``idx`` (flat): ``m`` (n, 16)
+    replaced in place, and the entries' variances (len(idx), 16; with the
+    shot noise's scale 1 where the gain is not stated); the residuals' χ²
+    and degrees of freedom summed."""
+    K = len(rows)
+    outer = (rows[:, :, None] * rows[:, None, :]).reshape(K, 256)
+    var_out = np.empty((len(idx), 16), np.float32)
+    chi2 = dof = 0.0
+    f_all, v_all = st.f.reshape(-1, K), st.valid.reshape(-1, K)
+    t_all, fl_all = st.exposure.reshape(-1, K), st.floor.reshape(-1, K)
+    for a in range(0, len(idx), block):
+        sel = idx[a:a + block]
+        f, ok = f_all[sel].astype(np.float64), v_all[sel]
+        t, fl = t_all[sel].astype(np.float64), fl_all[sel].astype(np.float64)
+        pred = m[sel].astype(np.float64) @ rows.T
+        base = WEIGHT_FLOOR * np.abs(np.where(ok, pred, 0).sum(-1) / ok.sum(-1))
+        pred = np.maximum(pred, np.where(base > 0, base, 1.0)[:, None])  # a dark pixel: equal weights
+        tt = np.where(ok, t, 1.0)
+        var = (noise.gain * pred * tt + fl) / tt ** 2 if noise.stated else pred / tt
+        w = np.where(ok, 1.0 / var, 0.0)
+        normal = (w @ outer).reshape(-1, 16, 16)
+        try:
+            cov = np.linalg.inv(normal)
+        except np.linalg.LinAlgError:  # a pixel whose settings lost rank (unweighted, it was refused)
+            cov = np.linalg.pinv(normal)
+        sol = np.einsum("nij,nj->ni", cov, (w * f) @ rows)
+        m[sel] = sol
+        chi2 += float((w * (f - sol @ rows.T) ** 2).sum())
+        dof += float((ok.sum(-1) - 16).clip(0).sum())
+        if frames is not None:  # vec(Ro·M·Ri) = T·vec(M), T[(ij), (kl)] = Ro[i, k]·Ri[l, j]
+            ro, ri = frames(sel)
+            tm = np.einsum("nik,nlj->nijkl", ro, ri).reshape(-1, 16, 16)
+            var_out[a:a + block] = np.einsum("nab,nbc,nac->na", tm, cov, tm)
+        else:
+            var_out[a:a + block] = np.diagonal(cov, axis1=1, axis2=2)
+    return var_out, chi2, dof
+
+
+def mueller_image(c: cap.Capture, light: str, band: float, offsets=(0.0, 0.0, 0.0, 0.0), intensity=None,
+                  window=None):
+    """``mueller_solve`` unweighted: the Mueller matrices (height, width, 4,
+    4), the design, and how many pixels lack a setting."""
+    r = mueller_solve(c, light, band, offsets, intensity, window)
+    return r.m, r.design, r.saturated
 
 
 def interior(c: cap.Capture, light_pos, center, supersample: int = 3, window=None) -> np.ndarray:
@@ -228,27 +326,56 @@ def theta_d_ranges(c: cap.Capture, center, samples: int = 20000) -> dict:
 
 
 class Photos:
-    """The Mueller images (float32, cropped to the sphere) and interior masks
-    of the photographs a chunk needs, each made once, the last few kept."""
+    """The Mueller images (float32, cropped to the sphere), their entries'
+    variances in the table's frames and the usable masks of the
+    photographs a chunk needs, each made once, the last few kept."""
 
     KEEP = 4
 
     def __init__(self, c: cap.Capture, s, center):  # s: the acquisition's job.Settings
         self.c, self.s, self.center, self.cache = c, s, center, {}
         self.saturated = {}  # "light band" → pixels lacking a setting (every exposure saturated)
+        self.fit = {}  # "light band" → the residuals' χ² per degree of freedom against the noise model
         self.intensity = dict(zip(s.bands, s.intensity)) if s.intensity else {}
         self.window = sphere_window(c, center)
 
+    def key(self, light: str) -> int:
+        """An offset that makes the window's flat pixel indices unique per photograph."""
+        rows, cols = self.window
+        return list(self.c.lights).index(light) * (rows.stop - rows.start) * (cols.stop - cols.start)
+
+    def frames(self, light: str):
+        """Per pixel of the window (flat indices), the rotations (C_outᵀ, C_inᵀ) of Eq. 6 at its centre."""
+        rows, cols = self.window
+        width = cols.stop - cols.start
+
+        def at(idx):
+            j, i = np.divmod(idx, width)
+            x, _ = geo.sphere_hit(self.c.camera.position, self.c.camera.rays(i + cols.start, j + rows.start),
+                                  self.center, self.c.sphere_radius)
+            a = geo.normalize(np.asarray(self.c.lights[light])[:, None] - x)
+            b = geo.normalize(self.c.camera.position[:, None] - x)
+            c_in, c_out = geo.table_rotations(a, b, geo.horizontal_frame_x(-a), self.c.camera.stokes_x(b))
+            return np.transpose(c_out, (0, 2, 1)), np.transpose(c_in, (0, 2, 1))
+        return at
+
     def get(self, light: str):
+        """(Mueller images (h, w, 16·bands), their variances (same shape, or
+        None where the noise is unknown), the usable pixels (h, w))."""
         if light not in self.cache:
             if len(self.cache) >= self.KEEP:
                 self.cache.pop(next(iter(self.cache)))
             rows, cols = self.window
-            ms = np.empty((rows.stop - rows.start, cols.stop - cols.start, 16 * len(self.s.bands)), np.float32)
+            shape = (rows.stop - rows.start, cols.stop - cols.start, 16 * len(self.s.bands))
+            ms, var = np.empty(shape, np.float32), np.empty(shape, np.float32)
+            mask = usable(self.c, light, self.center, self.s.bands, self.window)
             for k, b in enumerate(self.s.bands):
-                m, _, short = mueller_image(self.c, light, b, self.s.offsets, self.intensity.get(b), self.window)
-                ms[..., 16 * k:16 * (k + 1)] = m.reshape(m.shape[:2] + (16,))
-                self.saturated[f"{light} {b:g}"] = short
-            mask = usable(self.c, light, self.center, self.s.bands, self.window) & np.isfinite(ms).all(-1)
-            self.cache[light] = (ms, mask)
+                r = mueller_solve(self.c, light, b, self.s.offsets, self.intensity.get(b), self.window, mask,
+                                  self.frames(light))
+                ms[..., 16 * k:16 * (k + 1)] = r.m.reshape(r.m.shape[:2] + (16,))
+                var[..., 16 * k:16 * (k + 1)] = np.nan if r.variance is None else r.variance
+                self.saturated[f"{light} {b:g}"] = r.saturated
+                self.fit[f"{light} {b:g}"] = r.fit
+            mask &= np.isfinite(ms).all(-1)
+            self.cache[light] = (ms, None if np.isnan(var[mask]).any() else var, mask)
         return self.cache[light]

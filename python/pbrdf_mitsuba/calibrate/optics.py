@@ -64,9 +64,9 @@ def optics_offsets(c: cap.Capture, center=None, search_deg: float = 5.0, band=No
     for (lid, b), ims in c.groups().items():
         if band is None or b == band:
             sets = settings(c, lid, b, ims)
-            f, valid = setting_stack(c, sets, window)
-            ok = usable(c, lid, center, [b], window) & valid.all(-1)
-            groups.append(((lid, b), [o for o, _ in sets], f[ok].astype(np.float64), np.flatnonzero(ok)))
+            st = setting_stack(c, sets, window)
+            ok = usable(c, lid, center, [b], window) & st.valid.all(-1)
+            groups.append(((lid, b), [o for o, _ in sets], st.f[ok].astype(np.float64), np.flatnonzero(ok)))
     # (1) The QWPs relative to their polarizers, from the least-squares residual.
     stats = []
     for (_, b), optics, f, _ in groups:

@@ -242,13 +242,22 @@ def validate(path, tol: float = 1e-6, worst: int = 10, png=None, progress: bool 
                           "theta_h": float(np.degrees(t.grids[2][h])), "band": float(t.bands[k]),
                           "failure": FAILURES[verdict[idx]], "margin": float(margin[idx]),
                           "index": [int(p), int(d), int(h), int(k)]})
+    noise = within_noise(t, ~ok & measured)
+    if noise is not None:
+        for k, row in enumerate(bands):
+            ms = measured[..., k]
+            row["valid_within_noise_measured_bins"] = float((ok | noise)[..., k][ms].mean()) if ms.any() else None
     out = {"file": str(t.path), "tolerance": tol,
            "valid_all_bins": float(ok[~missing].mean()) if (~missing).any() else None,
            "valid_measured_bins": float(ok[measured].mean()) if measured.any() else None,
            "bins": int(ok.size), "measured_bins": int(measured.sum()), "missing_bins": int(missing.sum()),
            "filled_bins": int(kinds["filled"].sum()) if kinds["fill_recorded"] else None,
            "below_horizon_bins": int(kinds["below"].sum()),
-           "per_band": bands, "worst": offenders, "reciprocity": reciprocity(t)}
+           "per_band": bands, "worst": offenders, "reciprocity": reciprocity(t),
+           "valid_within_noise_measured_bins": float((ok | noise)[measured].mean()) if noise is not None and
+           measured.any() else None,
+           "invalid_beyond_noise_bins": int((~ok & measured & ~noise).sum()) if noise is not None else None,
+           "noise_sigmas": NOISE_SIGMAS}
     with busy("albedo"):
         out["albedo"] = albedo(t)
     if png:
@@ -256,6 +265,37 @@ def validate(path, tol: float = 1e-6, worst: int = 10, png=None, progress: bool 
 
         invalid_map(png, t, ok, kinds, out)
         out["png"] = str(png)
+    return out
+
+
+#: How many standard errors, along its direction, the correction to the
+#: nearest valid matrix may take for a bin to count as valid within its
+#: noise: nearly pure matrices (conductors) lie on a corner of the valid
+#: set, where noise leaves it along several directions at once (measured:
+#: 3σ keeps 97–98 % of noisy bins of a valid truth, 2σ 91–92 %).
+NOISE_SIGMAS = 3.0
+
+
+def within_noise(t: Table, which) -> np.ndarray | None:
+    """Of the bins ``which`` (φd, θd, θh, bands), those within their
+    uncertainty of a physically valid matrix, where the table has one (an
+    acquired raw table's per-entry standard errors, its ``stderr`` field;
+    None without): with Δ = M − C(M), C the Cloude filtering (the nearest
+    realizable, hence valid, matrix), ‖Δ‖ at most ``NOISE_SIGMAS`` times
+    the noise's standard deviation along Δ, √(Σ Δ²σ²) / ‖Δ‖. An entry of
+    unknown σ that the correction changes makes the bin beyond its noise."""
+    fields = tensor_file.read(t.path, mmap=True)
+    if "stderr" not in fields or tuple(fields["stderr"].shape) != t.m.shape:
+        return None
+    out = np.zeros(which.shape, bool)
+    if which.any():
+        m = t.m[which].astype(np.float64)
+        se = np.asarray(fields["stderr"])[which].astype(np.float64)
+        d = m - cloude_repair(m)[0]
+        d2 = (d * d).sum((-1, -2))
+        along = np.where(d == 0, 0.0, d * d * se * se).sum((-1, -2))  # ‖Δ‖²·(σ along Δ)²; NaN where σ is unknown
+        with np.errstate(invalid="ignore"):
+            out[which] = d2 * d2 <= NOISE_SIGMAS ** 2 * along
     return out
 
 

@@ -97,6 +97,10 @@ def _print_validate(r):
           f"{r['missing_bins']} missing, "
           + (f"{r['filled_bins']} filled (not counted as measured), " if r["filled_bins"] is not None else "")
           + f"{r['below_horizon_bins']} below the horizon")
+    if r["valid_within_noise_measured_bins"] is not None:
+        print(f"  weighed by the entries' standard errors: {percent(r['valid_within_noise_measured_bins'])} of the "
+              f"measured bins valid or within {r['noise_sigmas']:g}σ of a valid matrix; {r['invalid_beyond_noise_bins']} "
+              "invalid beyond their noise")
     for b in r["per_band"]:
         fails = ", ".join(f"{v} {k}" for k, v in b["failures"].items() if v)
         print(f"  {b['band']:.0f} nm: {percent(b['valid_all_bins'])} (measured {percent(b['valid_measured_bins'])}); {fails}")
