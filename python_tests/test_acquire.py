@@ -670,6 +670,37 @@ def test_standard_errors_describe_the_camera_noise(captures, tmp_path):
     assert T.validate(tmp_path / "plain.pbsdf", progress=False)["valid_within_noise_measured_bins"] is None
 
 
+def test_standard_errors_at_a_lab_distance_on_the_default_grid(captures, tmp_path):
+    """Where a lab lives: gold photographed with the camera at 20 sphere
+    radii and the light at 16 (three lights, 4° of arm apart), by the 16-bit
+    camera of the test above with its specular peak saturating the longest
+    exposure, acquired onto the default 361 × 91 × 91 grid with ten lookups
+    per entry: the standard errors are calibrated against the noise-free
+    acquisition (mean ≈ 0, spread ≈ 1, ±2σ covering 90–98 %), every
+    measured θd node reports them (the photographs' own nodes: a median
+    0.3 % of M00 for M00), and the residuals match the model."""
+    rig = R.Rig(str(captures["gold_table"]), res=64, camera_distance=20.0, light_distance=16.0)
+    src = tmp_path / "src"
+    R.write_capture(rig, src, [86.0, 90.0, 94.0], "physical", K36, spp=4, seed=11)
+    clean = tmp_path / "clean"
+    clean.mkdir()
+    consistent_capture(src, clean)
+    kw = dict(figures=False, progress=False, fill=False)
+    A.acquire(clean, tmp_path / "clean.pbsdf", **kw)
+    info = camera_capture(src, tmp_path / "lab", peak_electrons=1e5, saturation=64 + 0.33 * 0.5 * 1e5, seed=12)
+    assert info["clipped"] > 0
+    r = A.acquire(tmp_path / "lab", tmp_path / "lab.pbsdf", **kw)
+    ref, got = (tensor_file.read(tmp_path / f"{k}_raw.pbsdf") for k in ("clean", "lab"))
+    both = (ref["count"] > 0) & (got["count"] > 0)
+    assert both.sum() > 20000 and both.sum() > 0.95 * (ref["count"] > 0).sum()
+    _calibrated(_z(got, ref, both), "lab distance")
+    rows = [x for x in r["per_theta_d"] if x["coverage"]]
+    assert all(x["stderr_m00"] for x in rows), rows
+    main = [x for x in rows if x["coverage"] > 0.5]  # the photographs' own nodes (the others: their fringes)
+    assert len(main) == 3 and all(0 < x["stderr_m00"][0] < 0.01 for x in main), main
+    assert all(0.8 < v < 1.25 for v in r["noise"]["fit"].values()), r["noise"]
+
+
 def test_rendered_round_trip_at_a_lab_distance_on_the_default_grid(tmp_path):
     """The rig rendered (Mitsuba light transport, Monte Carlo noise) with the
     camera at 40 sphere radii and the light at 32, a light every 2° of arm

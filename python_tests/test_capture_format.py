@@ -488,6 +488,41 @@ def test_the_pages_example_is_a_valid_capture(tmp_path):
     assert np.degrees(photos.photo_theta_d(c, c.sphere_center)["L090"]) == pytest.approx(45.0)
 
 
+def test_the_pages_bracketed_example_is_a_valid_capture(tmp_path):
+    """The page's lab camera (levels, noise model) and bracketed setting, in
+    the minimal capture in place of its first setting: it loads, the three
+    exposures are one setting of the sixteen, and its 16-bit TIFFs read
+    with the stated saturation."""
+    import tifffile
+
+    from pbrdf_mitsuba import capture
+    from pbrdf_mitsuba.acquire import photos
+
+    page = (pathlib.Path(__file__).resolve().parent.parent / "docs" / "CAPTURE.md").read_text()
+    blocks = re.findall(r"```json\n(.*?)```", page, re.S)
+    doc = json.loads(next(b for b in blocks if "\"pbrdf-capture\"" in b))
+    lab = json.loads(next(b for b in blocks if "\"noise\"" in b))
+    first = lab["images"][0]
+    same = lambda im: all(im[k] == first[k] for k in capture.OPTICS)
+    doc["camera"] = {**doc["camera"], **lab["camera"]}
+    doc["images"] = lab["images"] + [im for im in doc["images"] if not same(im)]
+    (tmp_path / "capture.json").write_text(json.dumps(doc))
+    shape = (doc["camera"]["height"], doc["camera"]["width"])
+    for im in doc["images"]:
+        if im["file"].endswith(".tif"):
+            (tmp_path / im["file"]).parent.mkdir(parents=True, exist_ok=True)
+            tifffile.imwrite(tmp_path / im["file"], np.full(shape, 65520, np.uint16))
+        else:
+            write_exr(tmp_path / im["file"], np.full(shape, 0.5))
+    c = capture.load(tmp_path)
+    assert c.noise == capture.Noise(0.37, 9.5) and c.saturation == 65520 and c.black_level == 1024
+    sets = photos.settings(c, "L090", 550.0)
+    assert len(sets) == 16 and [len(ims) for _, ims in sets].count(3) == 1
+    (optics, ims), = [s for s in sets if len(s[1]) == 3]
+    e = c.exposure(ims[0])
+    assert not e.ok.any() and e.rounding == 1 / 12 and e.radiance[0, 0] == (65520 - 1024) * 100
+
+
 def small_capture(folder):
     """A valid capture: one arm light, one band, the direct scheme, flat images."""
     entries = [{"file": f"im{k:02d}.exr", "light": "L", "band": 550.0, **opt, "scale": 1.0}

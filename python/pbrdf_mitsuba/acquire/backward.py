@@ -114,8 +114,9 @@ def median_stderr(var, keys, coefs, valid, block: int = 4096):
     out = np.full((E, C), np.nan, np.float32)
     n = valid.sum(1)
     eff = np.array((1.0,) + MEDIAN_EFFICIENCY + (1.5,) * max(J - len(MEDIAN_EFFICIENCY), 0))[n]
-    for a in range(0, E, block):
-        sl = slice(a, a + block)
+    some = np.flatnonzero(n > 0)  # the measured entries only (most of a column is not)
+    for a in range(0, len(some), block):
+        sl = some[a:a + block]
         ok, k, c = valid[sl], keys[sl], coefs[sl].astype(np.float64)
         same = k[:, :, None, :, None] == k[:, None, :, None, :]  # (e, j, j', a, b)
         o = (same * (c[:, :, None, :, None] * c[:, None, :, None, :])).sum((-1, -2))
@@ -126,8 +127,7 @@ def median_stderr(var, keys, coefs, valid, block: int = 4096):
         v_mean = np.einsum("ejk,ejc,ekc->ec", rho, sig, sig) / (nn ** 2)[:, None]
         j_eff = nn ** 2 / np.maximum(rho.sum((1, 2)), 1e-300)
         f = np.where(nn > 1, 1 + (eff[sl] - 1) * (j_eff - 1) / np.maximum(nn - 1, 1), 1.0)
-        se = np.sqrt(f[:, None] * v_mean)
-        out[sl] = np.where((n[sl] > 0)[:, None], se, np.nan)
+        out[sl] = np.sqrt(f[:, None] * v_mean)
     return out
 
 
