@@ -80,7 +80,7 @@ def setting_stack(c: cap.Capture, sets, window=None) -> Stack:
         valid.append(has)
         expo.append(den)
         floor.append(var)
-    stack = lambda xs: np.stack(np.broadcast_arrays(*xs), -1).astype(np.float32)
+    stack = lambda xs: np.stack(xs, -1).astype(np.float32)
     return Stack(stack(f), np.stack(valid, -1), stack(expo), stack(floor))
 
 
