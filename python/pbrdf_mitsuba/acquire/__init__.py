@@ -28,6 +28,7 @@ import numpy as np
 
 from .. import calibration as calib
 from .. import capture as cap
+from . import checks
 from ..geometry import above_horizon
 from .backward import kaist_grids
 from .job import Settings, assemble, capture_digest, chunks, part_done, run_chunk
@@ -74,17 +75,20 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
     center = require_center(c, cal.get("sphere_center"))
     check_in_view(c, center)
     check_lights(c, center)
+    checks.geometry(c, center)
     groups = c.groups()
     for lid in c.lights:
         for b in bands:
             if (lid, b) not in groups:
                 raise cap.CaptureError(f"{c.path}: light {lid!r} has no images at {b:g} nm")
     offsets = tuple(cal.get("offsets_deg", (0.0,) * 4))
-    conditions = []
+    conditions, firsts = [], []
     for (lid, b), ims in groups.items():  # refuse a rank-deficient group, or a first image of the wrong size, before any work
         if b in bands:
             conditions.append(design(c, lid, b, offsets, settings(c, lid, b, ims)).condition)
-            c.image(ims[0])
+            firsts.append(ims[0])
+    level_warnings = checks.levels(c, firsts)
+    highlights = checks.highlights(c, center, bands[0])
     grids = kaist_grids(grid_shape)
     intensity = tuple(cal["intensity"][format(b, "g")] for b in bands) if "intensity" in cal else ()
     s = Settings(grids, bands, int(jitter), int(seed), offsets, intensity, tuple(float(x) for x in center))
@@ -112,11 +116,13 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
     report = summary(c, s, raw, count, time.time() - t0, seen, stats["rejected"], stderr)
     report["saturated_pixels"] = {k: v for k, v in stats["saturated"].items() if v}
     report["noise"] = {"model": "stated" if c.noise.stated else "shot noise, scale from the residuals",
-                       "gain": c.noise.gain, "read_noise": c.noise.read_noise, "fit": stats["fit"]}
+                       "gain": c.noise.gain, "read_noise": c.noise.read_noise, "fit": stats["fit"],
+                       "residual": stats["residual"], "negative": stats["negative"]}
+    report["highlights"] = highlights
     report["chunks"] = {"total": len(all_chunks), "resumed": len(mine) - len(todo)}
     report["design"] = {"settings_per_light_and_band": sorted({len(v) for v in groups.values()}),
                         "condition_max": float(max(conditions)), "condition_median": float(np.median(conditions))}
-    report["warnings"] = []
+    report["warnings"] = level_warnings
     if max(conditions) > 100:  # the paper's uniform K = 36 design: 13
         report["warnings"].append(f"optics settings with condition number up to {max(conditions):.0f}: noise in the "
                                   "photographs is amplified as much in the matrices")
@@ -127,15 +133,7 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
     for r in short:
         report["warnings"].append(f"θd {r['theta_d']:g}°: the photographs see {r['seen']:.1%} of the feasible entries, "
                                   f"{r['seen_unmeasured']:.1%} of those not measured: the fill supplies them")
-    fits = {k: v for k, v in stats["fit"].items() if v is not None}
-    if c.noise.stated and fits:
-        lo, hi = min(fits, key=fits.get), max(fits, key=fits.get)
-        for k in {lo, hi}:
-            if not 1 / NOISE_FIT <= fits[k] <= NOISE_FIT:
-                report["warnings"].append(f"light and band {k}: the least squares' residuals are {fits[k]:.3g}× what the "
-                                          "noise model predicts (χ² per degree of freedom): check camera.noise's gain "
-                                          "and read noise, the optics' angles and retardances, or the calibration; the "
-                                          "standard errors assume the model")
+    report["warnings"] += checks.photo_warnings(c, stats)
     if stats["rejected"]:
         report["warnings"].append(f"{stats['rejected']} lookups rejected: the sphere point seeing their (φd, θh) did not "
                                   "converge (a light or the camera close to the sphere)")
@@ -152,6 +150,9 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
     # The raw table first: what was measured is kept even if the fill fails or is stopped.
     tensor_file.write(raw_path, tensor_file.with_history({**fields, "M": raw, "count": count, "stderr": stderr}, entry))
     report.update(raw=str(raw_path), out=None, fill=None)
+    if "intensity" in cal or "intensity" in (c.meta.get("light") or {}):  # the table's scale is radiometric
+        report["albedo_measured"], warn = checks.passivity(raw_path)
+        report["warnings"] += warn
     png = out.with_name(out.stem + "_coverage.png")
     if figures:
         from .figures import coverage_map
@@ -192,9 +193,6 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
     return report
 
 
-#: How far the residuals' χ² per degree of freedom may stray from 1 before
-#: the report warns that the stated noise model does not describe them.
-NOISE_FIT = 2.0
 #: The fraction of the entries the photographs see that may go unmeasured
 #: before the report warns of a θd node (the 2 × 2 pixels a lookup needs
 #: lose a rim of the lit crescent that pixel centres still see).

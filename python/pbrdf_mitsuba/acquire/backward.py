@@ -211,8 +211,7 @@ def tabulate_nodes(c: cap.Capture, s, theta_d_nodes):
     ``stats``: the lookups whose solve did not converge (``rejected``) and,
     per light and band used, the pixels that lack a setting because every
     exposure of it saturated (``saturated``) and the least squares'
-    residuals against the noise model (``fit``: χ² per degree of
-    freedom)."""
+    residuals (``fit``, ``residual``, ``negative``: ``photos.Solved``'s)."""
     phi_g, td_g, th_g = (np.asarray(g) for g in s.grids)
     center = np.asarray(s.center) if s.center else c.sphere_center
     photos = Photos(c, s, center)
@@ -296,4 +295,5 @@ def tabulate_nodes(c: cap.Capture, s, theta_d_nodes):
         med[below], cnt[below], se[below] = 0.0, 0, np.nan
         seen[:, col] &= ~below
         out[:, col], out_se[:, col], count[:, col] = med, se, cnt
-    return out, out_se, count, seen, {"rejected": rejected, "saturated": photos.saturated, "fit": photos.fit}
+    return out, out_se, count, seen, {"rejected": rejected, "saturated": photos.saturated, "fit": photos.fit,
+                                      "residual": photos.residual, "negative": photos.negative}

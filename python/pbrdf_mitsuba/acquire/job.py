@@ -114,7 +114,8 @@ def assemble(all_chunks, settings: Settings):
     se = np.full_like(m, np.nan)
     count = np.zeros(shape, np.uint16)
     seen = np.zeros(shape, bool)
-    stats = {"rejected": 0, "saturated": {}, "fit": {}}
+    per_photo = ("saturated", "fit", "residual", "negative")
+    stats = {"rejected": 0, **{k: {} for k in per_photo}}
     for ch in all_chunks:
         if not part_done(ch):
             raise RuntimeError(f"{ch.path}: missing or made from another capture or settings; run again")
@@ -125,8 +126,8 @@ def assemble(all_chunks, settings: Settings):
             seen[:, list(ch.theta_d)] = z["seen"]
             part = json.loads(str(z["stats"]))
         stats["rejected"] += part["rejected"]
-        for k in ("saturated", "fit"):  # a light's is the same in every chunk that uses it
+        for k in per_photo:  # a light's is the same in every chunk that uses it
             stats[k].update(part[k])
-    stats["saturated"] = dict(sorted(stats["saturated"].items()))
-    stats["fit"] = dict(sorted(stats["fit"].items()))
+    for k in per_photo:
+        stats[k] = dict(sorted(stats[k].items()))
     return m, se, count, seen, stats

@@ -103,6 +103,8 @@ class Solved:
     saturated: int  # pixels lacking a setting (every exposure of it saturated)
     variance: np.ndarray | None = None  # (h, w, 16) float32, each entry's variance (NaN where not weighted); None: unknown
     fit: float | None = None  # the weighted residuals' χ² per degree of freedom against the noise model
+    residual: float | None = None  # the unweighted residuals' variance over the photographs' own pixel noise
+    negative: float | None = None  # the fraction of the settings' values below zero by more than 3σ of that noise
 
 
 def mueller_solve(c: cap.Capture, light: str, band: float, offsets=(0.0, 0.0, 0.0, 0.0), intensity=None,
@@ -142,8 +144,14 @@ def mueller_solve(c: cap.Capture, light: str, band: float, offsets=(0.0, 0.0, 0.
     out = Solved(m, d, int(short.sum()))
     if where is not None:
         idx = np.flatnonzero(where & np.isfinite(m).all((-1, -2)))
-        var, chi2, dof = _weighted(c.noise, rows, st, m.reshape(-1, 16), idx, frames)
+        noise = pixel_noise(st.f, where & st.valid.all(-1))
+        if noise is not None and len(idx):
+            f, ok = st.f.reshape(-1, len(rows))[idx], st.valid.reshape(-1, len(rows))[idx]
+            out.negative = float(((f < -3 * np.sqrt(noise)) & ok).sum() / ok.sum())
+        var, chi2, dof, res = _weighted(c.noise, rows, st, m.reshape(-1, 16), idx, frames)
         out.fit = float(chi2 / dof) if dof else None
+        if dof and noise is not None and noise.mean() > 0:
+            out.residual = float(res / dof / noise.mean())
         kappa = 1.0 if c.noise.stated else out.fit
         if kappa is not None:
             out.variance = np.full(m.shape[:2] + (16,), np.nan, np.float32)
@@ -156,11 +164,12 @@ def _weighted(noise: cap.Noise, rows, st: Stack, m, idx, frames, block: int = 81
     """The weighted least squares at the pixels ``idx`` (flat): ``m`` (n, 16)
     replaced in place, and the entries' variances (len(idx), 16; with the
     shot noise's scale 1 where the gain is not stated); the residuals' χ²
-    and degrees of freedom summed."""
+    and degrees of freedom summed, and the unweighted fit's squared
+    residuals summed."""
     K = len(rows)
     outer = (rows[:, :, None] * rows[:, None, :]).reshape(K, 256)
     var_out = np.empty((len(idx), 16), np.float32)
-    chi2 = dof = 0.0
+    chi2 = dof = res = 0.0
     f_all, v_all = st.f.reshape(-1, K), st.valid.reshape(-1, K)
     t_all, fl_all = st.exposure.reshape(-1, K), st.floor.reshape(-1, K)
     for a in range(0, len(idx), block):
@@ -168,6 +177,7 @@ def _weighted(noise: cap.Noise, rows, st: Stack, m, idx, frames, block: int = 81
         f, ok = f_all[sel].astype(np.float64), v_all[sel]
         t, fl = t_all[sel].astype(np.float64), fl_all[sel].astype(np.float64)
         pred = m[sel].astype(np.float64) @ rows.T
+        res += float((np.where(ok, f - pred, 0.0) ** 2).sum())
         base = WEIGHT_FLOOR * np.abs(np.where(ok, pred, 0).sum(-1) / ok.sum(-1))
         pred = np.maximum(pred, np.where(base > 0, base, 1.0)[:, None])  # a dark pixel: equal weights
         tt = np.where(ok, t, 1.0)
@@ -188,7 +198,24 @@ def _weighted(noise: cap.Noise, rows, st: Stack, m, idx, frames, block: int = 81
             var_out[a:a + block] = np.einsum("nab,nbc,nac->na", tm, cov, tm)
         else:
             var_out[a:a + block] = np.diagonal(cov, axis1=1, axis2=2)
-    return var_out, chi2, dof
+    return var_out, chi2, dof, res
+
+
+def pixel_noise(f, where):
+    """Per setting, the photographs' own pixel-to-pixel noise variance at the
+    pixels ``where`` (and their neighbours along the row): from the
+    residual of a fourth-order fit to each pixel's four row neighbours
+    (f − (4(f₋₁ + f₊₁) − (f₋₂ + f₊₂)) / 6, variance 35/18 σ² for white noise;
+    a smooth image's curvature cancels to fourth order). None with too few
+    pixels. What the least squares' residuals are compared with: a model
+    that does not describe the photographs (nonlinear values, the wrong
+    optics) leaves residuals far above it."""
+    ok = where[:, 2:-2] & where[:, 1:-3] & where[:, 3:-1] & where[:, :-4] & where[:, 4:]
+    if ok.sum() < 50:
+        return None
+    g = f.astype(np.float64)
+    d = g[:, 2:-2] - (4 * (g[:, 1:-3] + g[:, 3:-1]) - (g[:, :-4] + g[:, 4:])) / 6
+    return (d[ok] ** 2).mean(0) / (35 / 18)
 
 
 def mueller_image(c: cap.Capture, light: str, band: float, offsets=(0.0, 0.0, 0.0, 0.0), intensity=None,
@@ -335,7 +362,10 @@ class Photos:
     def __init__(self, c: cap.Capture, s, center):  # s: the acquisition's job.Settings
         self.c, self.s, self.center, self.cache = c, s, center, {}
         self.saturated = {}  # "light band" → pixels lacking a setting (every exposure saturated)
-        self.fit = {}  # "light band" → the residuals' χ² per degree of freedom against the noise model
+        # "light band" → the least squares' residuals: χ² per degree of freedom against the noise model
+        # (``fit``), variance against the photographs' own pixel noise (``residual``), and the fraction of
+        # values below zero beyond that noise (``negative``); see ``Solved``.
+        self.fit, self.residual, self.negative = {}, {}, {}
         self.intensity = dict(zip(s.bands, s.intensity)) if s.intensity else {}
         self.window = sphere_window(c, center)
 
@@ -376,6 +406,8 @@ class Photos:
                 var[..., 16 * k:16 * (k + 1)] = np.nan if r.variance is None else r.variance
                 self.saturated[f"{light} {b:g}"] = r.saturated
                 self.fit[f"{light} {b:g}"] = r.fit
+                self.residual[f"{light} {b:g}"] = r.residual
+                self.negative[f"{light} {b:g}"] = r.negative
             mask &= np.isfinite(ms).all(-1)
             self.cache[light] = (ms, None if np.isnan(var[mask]).any() else var, mask)
         return self.cache[light]

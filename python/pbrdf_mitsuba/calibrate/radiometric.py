@@ -14,6 +14,12 @@ from .. import geometry as geo
 from ..acquire.photos import mueller_image, pixel_geometry, require_center, usable
 
 
+#: The largest spread (interquartile range over the median) of a diffuse
+#: reference's intensity estimates over its pixels: real Spectralon through
+#: the rig measures 31 % (it is not Lambertian at 60°), a gold sphere 250 %.
+DIFFUSE_IQR = 0.75
+
+
 def radiometric(c: cap.Capture, albedo: float = 0.99, center=None, max_angle_deg: float = 60.0,
                 offsets=(0.0, 0.0, 0.0, 0.0)) -> dict:
     """The light's intensity per band from a capture of a diffuse sphere of
@@ -40,5 +46,10 @@ def radiometric(c: cap.Capture, albedo: float = 0.99, center=None, max_angle_deg
         if e.size < 10:
             raise cap.CaptureError(f"{c.path}: {e.size} usable pixels at {b:g} nm: too few for a radiometric scale")
         q1, med, q3 = np.quantile(e, [0.25, 0.5, 0.75])
+        if not (med > 0 and (q3 - q1) / med <= DIFFUSE_IQR):
+            raise cap.CaptureError(f"{c.path}: at {b:g} nm the reference's M00·π·d²/(albedo·cos θi) spreads over "
+                                   f"{(q3 - q1) / abs(med):.0%} of its median (interquartile range; a diffuse reference "
+                                   f"at most {DIFFUSE_IQR:.0%}): not a diffuse reference — photograph one (e.g. "
+                                   "Spectralon) for the radiometric calibration")
         out[format(b, "g")], spread[format(b, "g")], used[format(b, "g")] = float(med), float((q3 - q1) / med), int(e.size)
     return {"intensity": out, "relative_iqr": spread, "pixels": used, "albedo": albedo}
