@@ -3,8 +3,9 @@
 
 A JSON object with ``"format": "pbrdf-calibration"`` and any of
 ``sphere_center`` (3 numbers, the capture's world frame), ``offsets_deg``
-(the four optics' rotational offsets, in the order of ``capture.OPTICS``)
-and ``intensity`` (band, as ``"550"``, → the light's intensity, positive);
+(the four optics' rotational offsets, in the order of ``capture.OPTICS``),
+``intensity`` (band, as ``"550"``, → the light's intensity, positive) and
+``light_positions`` (light id → its calibrated position, 3 numbers);
 ``steps`` records each step's result and the capture it came from.
 """
 
@@ -39,6 +40,10 @@ def load(path, bands=None) -> dict:
         raise CaptureError(f"{path}: offsets_deg must be 4 finite angles ({', '.join(OPTICS)})")
     if "sphere_center" in d and not _finite(d["sphere_center"], 3):
         raise CaptureError(f"{path}: sphere_center must be 3 finite numbers")
+    if "light_positions" in d:
+        lp = d["light_positions"]
+        if not (isinstance(lp, dict) and all(_finite(v, 3) for v in lp.values())):
+            raise CaptureError(f"{path}: light_positions must map light ids to 3 finite numbers")
     if "intensity" in d:
         it = d["intensity"]
         if not isinstance(it, dict):
@@ -64,3 +69,13 @@ def write(path, d: dict) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(d, indent=1, default=lambda v: np.asarray(v).tolist()))
     tmp.replace(path)
+
+
+def apply_lights(c, cal: dict, where) -> None:
+    """Replaces the capture ``c``'s light positions by the calibration's
+    (``light_positions``), refusing one that names a light the capture lacks."""
+    lp = cal.get("light_positions") or {}
+    unknown = sorted(set(lp) - set(c.lights))
+    if unknown:
+        raise CaptureError(f"{where}: light_positions names lights the capture {c.path} lacks: {', '.join(unknown)}")
+    c.lights.update({k: np.asarray(v, np.float64) for k, v in lp.items()})

@@ -72,6 +72,7 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
         raise cap.CaptureError(f"{c.path}: band {odd[0]:g} nm is not a whole number of nanometres, which a table's "
                                "wvls field (uint16) cannot hold")
     cal = calib.load(calibration, bands) if calibration else {}
+    calib.apply_lights(c, cal, calibration)
     center = require_center(c, cal.get("sphere_center"))
     check_in_view(c, center)
     check_lights(c, center)
@@ -91,7 +92,8 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
     highlights = checks.highlights(c, center, bands[0])
     grids = kaist_grids(grid_shape)
     intensity = tuple(cal["intensity"][format(b, "g")] for b in bands) if "intensity" in cal else ()
-    s = Settings(grids, bands, int(jitter), int(seed), offsets, intensity, tuple(float(x) for x in center))
+    lights = tuple((k, tuple(float(x) for x in v)) for k, v in sorted(cal.get("light_positions", {}).items()))
+    s = Settings(grids, bands, int(jitter), int(seed), offsets, intensity, tuple(float(x) for x in center), lights)
     parts = out.with_name(out.name + ".parts")
     parts.mkdir(parents=True, exist_ok=True)
     digest = capture_digest(c)

@@ -32,9 +32,10 @@ class Settings:
     offsets: tuple = (0.0, 0.0, 0.0, 0.0)  # optics angle offsets, degrees (calibration)
     intensity: tuple = ()  # per band light intensity (calibration); () = the capture's
     center: tuple = ()  # sphere centre (calibration); () = the capture's
+    lights: tuple = ()  # (id, position) pairs replacing the capture's (calibration)
 
     def ident(self) -> dict:
-        return {k: (list(map(list, v)) if k == "grids" else list(v) if isinstance(v, tuple) else v)
+        return {k: (list(map(list, v)) if k in ("grids", "lights") else list(v) if isinstance(v, tuple) else v)
                 for k, v in dataclasses.asdict(self).items()}
 
 
@@ -89,6 +90,7 @@ def run_chunk(chunk: Chunk) -> str:
     if part_done(chunk):
         return str(chunk.path)
     c = cap.load(chunk.capture)
+    c.lights.update({k: np.asarray(v, np.float64) for k, v in chunk.settings.lights})
     if capture_digest(c) != chunk.digest:
         raise cap.CaptureError(f"{c.path}: the capture changed while it was being acquired; run again")
     m, se, count, seen, stats = tabulate_nodes(c, chunk.settings, chunk.theta_d)

@@ -5,6 +5,7 @@ its result to the calibration file that ``pbrdf-acquire --calibration`` reads.
     sphere CAPTURE --out CAL            the sphere's centre from the capture's silhouette image
     radiometric CAPTURE --out CAL       the light's intensity per band from a diffuse reference sphere
     optics CAPTURE --out CAL            the rotational offsets of the polarizers and QWPs
+    lights CAPTURE --out CAL            the lights' positions from a mirror sphere's highlights
 
 A step keeps what the file already holds from other steps (and uses its
 sphere centre); bad input gets one line naming the file and exit status 2."""
@@ -24,7 +25,9 @@ def parser() -> Parser:
                        ("radiometric", "the light's intensity per band from a capture of a diffuse sphere of known "
                                        "albedo"),
                        ("optics", "the rotational offsets of the light and camera polarizers and QWPs, from a capture "
-                                  "of a polarizing sphere with more than 16 settings per light and band")):
+                                  "of a polarizing sphere with more than 16 settings per light and band"),
+                       ("lights", "the lights' effective positions from a capture of a mirror (chrome) sphere: its "
+                                  "highlights fitted to the arm's model, or each light turned")):
         p = sub.add_parser(name, help=text, description=text[0].upper() + text[1:] + ".")
         p.add_argument("capture", help="the capture's folder or its capture.json")
         p.add_argument("--out", required=True, help="the calibration file to write (its other steps' results are kept)")
@@ -34,6 +37,8 @@ def parser() -> Parser:
                            help="use pixels with incidence and exitance below this angle (degrees)")
         if name == "optics":
             p.add_argument("--search", type=float, default=5.0, help="largest offset searched (degrees)")
+        if name == "lights":
+            p.add_argument("--band", type=float, help="the band whose photographs to use (default: the first)")
         p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     return ap
 
@@ -46,6 +51,8 @@ def calibrate(step: str, capture, out, **kw) -> dict:
     c = cap.load(capture)
     cal = calibration.load_or_new(out)
     center = cal.get("sphere_center")
+    if step in ("radiometric", "optics"):  # their geometry with the lights' calibrated positions
+        calibration.apply_lights(c, cal, out)
     if step == "sphere":
         from .sphere import center_from_silhouette
 
@@ -62,6 +69,11 @@ def calibrate(step: str, capture, out, **kw) -> dict:
         result = radiometric(c, kw.get("albedo", 0.99), center, kw.get("max_angle", 60.0),
                              cal.get("offsets_deg", (0.0,) * 4))
         cal["intensity"] = result["intensity"]
+    elif step == "lights":
+        from .lights import lights
+
+        result = lights(c, center, kw.get("band"))
+        cal["light_positions"] = result["light_positions"]
     else:
         from .optics import optics_offsets
 
@@ -77,12 +89,18 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
 
     def body():
-        kw = {k: getattr(a, k) for k in ("albedo", "max_angle", "search") if hasattr(a, k)}
+        kw = {k: getattr(a, k) for k in ("albedo", "max_angle", "search", "band") if hasattr(a, k)}
         r = calibrate(a.step, a.capture, a.out, **kw)
         if a.json:
             print(json.dumps(r))
         elif a.step == "sphere":
             print(f"sphere centre {r['sphere_center']} (edge RMS {r['rms_px']:.2f} px over {r['edge_points']} points)")
+        elif a.step == "lights":
+            m = r["model"]
+            how = (f"arm: zero offset {m['zero_offset_deg']:+.3f}°, distance {m['distance']:.6g}, axis tilt "
+                   f"{m['tilt_deg'][0]:+.3f}°, {m['tilt_deg'][1]:+.3f}°" if m["kind"] == "arm" else "each light turned")
+            print(f"{r['lights_seen']} highlights; {how}; reprojection {r['rms_px']:.3g} px rms (as recorded: "
+                  f"{max(r['recorded_px'].values()):.3g} px at most)")
         elif a.step == "radiometric":
             for b, v in r["intensity"].items():
                 print(f"{b} nm: light intensity {v:.6g} (relative IQR {r['relative_iqr'][b]:.1%}, "
