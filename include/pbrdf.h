@@ -510,16 +510,17 @@ typedef struct {
 
 /**
  * A band's progress while `pbrdf_table_fill` runs, written by the core
- * after every sweep (as relaxed atomic stores) for a caller that watches
- * from another thread.
+ * after every iteration (as relaxed atomic stores) for a caller that
+ * watches from another thread.
  */
 typedef struct {
   /**
-   * Gauss–Seidel sweeps done.
+   * Solver iterations done.
    */
   uint64_t sweeps;
   /**
-   * The last sweep's largest update, relative to the band's largest |M00|.
+   * The last iteration's largest distance of a hole from its neighbours'
+   * mean, relative to the band's largest |M00|.
    */
   double last_update;
 } PbrdfFillProgress;
@@ -541,7 +542,7 @@ typedef struct {
    */
   size_t unreachable;
   /**
-   * Gauss–Seidel sweeps of the slowest band.
+   * Solver iterations of the slowest band.
    */
   size_t iterations;
   /**
@@ -549,7 +550,8 @@ typedef struct {
    */
   bool converged;
   /**
-   * Largest update of the last sweep, relative to the band's largest |M00|.
+   * Largest distance of a hole from its neighbours' mean at the last
+   * iteration, relative to the band's largest |M00|.
    */
   double last_update;
   /**
@@ -914,10 +916,11 @@ PbrdfResult pbrdf_mueller_repair(const float *m,
 /**
  * Fills the missing (NaN) bins of a table in place with the smoothest
  * interpolant: Laplace's equation over the angular dimensions (in grid
- * index space), the measured bins as boundary values, solved by
- * Gauss–Seidel sweeps per band and Mueller entry (never mixing them)
- * until the largest update is below `tol` (relative to the band's largest
- * |M00|) or `max_sweeps` sweeps have run. Bands run in parallel.
+ * index space), the measured bins as boundary values, solved per band and
+ * Mueller entry (never mixing them) by BiCGSTAB with an aggregation
+ * multigrid preconditioner until every hole is within `tol` of its
+ * neighbours' mean (relative to the band's largest |M00|) or `max_sweeps`
+ * iterations have run. Bands run in parallel.
  * `progress` is null or holds one `PbrdfFillProgress` per band, which the
  * core updates during the call.
  *

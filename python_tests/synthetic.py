@@ -69,8 +69,9 @@ def flat_capture(folder, angles, res: int = 24, radius=None, extra_lights=None, 
                 "camera_qwp_deg": qc, "camera_polarizer_deg": pc}, np.full((res, res), 0.1))
               for lid in lights for k, (p, q) in enumerate(R.DIRECT_STATES)
               for j, (qc, pc) in enumerate(R.DIRECT_ANALYZERS)]
+    # A light bright enough for flat photographs (0.1) to be of a passive material.
     return cap.write(folder, R.capture_camera(rig), {"center": [0.0, 0.0, 0.0], "radius": radius or rig.radius},
-                     [550.0], lights, images)
+                     [550.0], lights, images, intensity={550.0: 1e6})
 
 
 def lab_capture(folder, radii: float, res: int = 64):

@@ -556,25 +556,27 @@ def test_look_shows_diffuse_polarization_parallel_to_the_exit_plane(tmp_path):
 
 def test_a_long_fill_says_how_far_it_is_in_a_log(tmp_path):
     """A fill of large holes, its standard error a log file (not a
-    terminal): lines of their own (no carriage returns) with the sweeps, the
-    largest update against the tolerance and an estimate of what is left,
+    terminal): lines of their own (no carriage returns) with the iterations,
+    the residual against the tolerance and an estimate of what is left,
     then the time it took (it used to print one growing line of "running,
     N s" only)."""
-    g = tensor_file.kaist_grids(61, 31, 31)
-    m = np.zeros((61, 31, 31, 1, 4, 4), np.float32)
-    m[..., 0, 0] = 1.0
-    m[:, 1:25] = np.nan
+    g = tensor_file.kaist_grids(181, 91, 91)
+    m = np.zeros((181, 91, 91, 1, 4, 4), np.float32)
+    m[..., 0, 0] = 1.0 + np.sin(np.arange(181) / 9.0)[:, None, None, None]
+    m[..., 1, 2] = np.cos(np.arange(91) / 7.0)[None, :, None, None]
+    m[:, 1:80] = np.nan
     tensor_file.write(tmp_path / "holes.pbsdf", {"phi_d": g[0][None], "theta_d": g[1][None], "theta_h": g[2][None],
                                                  "wvls": np.array([550], np.uint16), "M": m})
     import os
 
     r = subprocess.run([sys.executable, "-m", "pbrdf_mitsuba.table", "fill", str(tmp_path / "holes.pbsdf"),
                         str(tmp_path / "f.pbsdf"), "--tol", "1e-7"], capture_output=True, text=True, timeout=600,
-                       env={**os.environ, "PBRDF_PROGRESS_INTERVAL": "0.5"})
+                       env={**os.environ, "PBRDF_PROGRESS_INTERVAL": "0.1"})
     assert r.returncode == 0, r.stderr
     lines = r.stderr.splitlines()
     assert "\r" not in r.stderr and lines[-1].startswith("fill: done in"), r.stderr
-    sweeps = [line for line in lines if "sweep " in line]
-    assert len(sweeps) >= 2 and all("largest update" in line and "(tolerance 1e-07)" in line for line in sweeps)
-    assert any("sweeps (" in line and "s) left" in line for line in sweeps), r.stderr
+    its = [line for line in lines if "iteration " in line]
+    assert len(its) >= 2 and all("largest distance from the neighbours' mean" in line and "(tolerance 1e-07)" in line
+                                 for line in its), r.stderr
+    assert any("iterations (" in line and "s) left" in line for line in its), r.stderr
     assert np.isfinite(tensor_file.read(tmp_path / "f.pbsdf")["M"]).all()

@@ -182,9 +182,9 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
         filled = np.ascontiguousarray(raw).copy()
         r = tb.fill_missing(filled, bands, True, c.path, progress=progress,
                             advice=f"the raw table {raw_path} holds what was measured; fill it with "
-                                   "python -m pbrdf_mitsuba.table fill and a higher --max-sweeps")
+                                   "python -m pbrdf_mitsuba.table fill and a higher --max-iterations")
         report["fill"] = {k: (v if isinstance(v, (bool, str)) else float(v)) for k, v in r.items()}
-        entry_f = tb.history_entry("fill", raw_path, {"method": "poisson-gauss-seidel"}, report["fill"])
+        entry_f = tb.history_entry("fill", raw_path, {"method": tb.FILL_METHOD}, report["fill"])
         mask = tb.filled_mask(np.isnan(raw).any((-1, -2)), filled)
         tensor_file.write(out, tensor_file.with_history(tensor_file.with_history(
             {**fields, "M": filled, "filled": mask}, entry), entry_f))

@@ -77,7 +77,7 @@ def _print(r) -> None:
         print(f"warning: {w}", file=sys.stderr)
     if r["out"]:
         f = r["fill"]
-        print(f"fill: {f['filled']:.0f} holes in {f['iterations']:.0f} sweeps, residual {f['residual']:.2g}")
+        print(f"fill: {f['filled']:.0f} holes in {f['iterations']:.0f} iterations, residual {f['residual']:.2g}")
         print(f"wrote {r['out']} (filled), {r['raw']} (raw, NaN holes) in {r['seconds']:.1f} s")
     else:
         print(f"wrote {r['raw']} (raw, NaN holes; not filled) in {r['seconds']:.1f} s")

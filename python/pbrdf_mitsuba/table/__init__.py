@@ -380,9 +380,10 @@ def repair(path, out, tol: float = 1e-6, force: bool = False, progress: bool = T
 class FillWatch:
     """The core's per-band progress slots of a running fill, and the status
     line made from them: the band furthest from converging (the largest
-    last update), its sweeps, that update against the tolerance, and the
-    sweeps and seconds it has left at the rate its update has been falling
-    (Gauss–Seidel's error falls geometrically)."""
+    distance of a hole from its neighbours' mean), its iterations, that
+    distance against the tolerance, and the iterations and seconds it has
+    left at the rate the distance has been falling (a Krylov method's
+    residual falls about geometrically)."""
 
     def __init__(self, bands: int, tol: float, max_sweeps: int):
         self.slots = (FillProgress * bands)()
@@ -400,14 +401,19 @@ class FillWatch:
         k = max(running, key=lambda b: self.slots[b].last_update)
         now, n, u = self.seen[k][-1]
         band = f"band {k + 1} of {len(self.slots)}: " if len(self.slots) > 1 else ""
-        text = f"{band}sweep {n} of at most {self.max_sweeps}, largest update {u:.2g} (tolerance {self.tol:g})"
-        # The rate over the last half of this band's sweeps.
+        text = (f"{band}iteration {n} of at most {self.max_sweeps}, largest distance from the neighbours' mean "
+                f"{u:.2g} (tolerance {self.tol:g})")
+        # The rate over the last half of this band's iterations.
         old = next((p for p in reversed(self.seen[k]) if p[1] <= n / 2), None)
         if old and old[2] > u > 0 and n > old[1]:
             per_sweep = np.log(u / old[2]) / (n - old[1])
             left = min(np.log(self.tol / u) / per_sweep, self.max_sweeps - n)
-            text += f", about {left:.0f} sweeps ({left * (now - old[0]) / (n - old[1]):.0f} s) left"
+            text += f", about {left:.0f} iterations ({left * (now - old[0]) / (n - old[1]):.0f} s) left"
         return text
+
+
+#: How the fill solves the Poisson problem (recorded in the table's history).
+FILL_METHOD = "poisson-multigrid-bicgstab"
 
 
 def poisson_fill(m: np.ndarray, periodic_phi: bool, tol: float = 1e-7, max_sweeps: int = 20000,
@@ -433,7 +439,7 @@ def fill_missing(m: np.ndarray, bands, periodic_phi: bool, where, tol: float = 1
     """``poisson_fill`` of ``m``'s NaN bins in place, refusing a band with
     nothing measured to fill from (it would stay NaN) and a fill that did not
     converge; ``where`` names the table in the errors; with ``progress``, a
-    status line (sweeps, update, an estimate of what is left) on stderr."""
+    status line (iterations, residual, an estimate of what is left) on stderr."""
     empty = [f"{b:g}" for k, b in enumerate(bands) if not np.isfinite(m[..., k, :, :]).any()]
     if empty:
         raise ValueError(f"{where}: no measured bin to fill {what}from at {', '.join(empty)} nm")
@@ -444,7 +450,8 @@ def fill_missing(m: np.ndarray, bands, periodic_phi: bool, where, tol: float = 1
     else:
         r = poisson_fill(m, periodic_phi, tol, max_sweeps, watch)
     if not r["converged"]:
-        raise RuntimeError(f"{where}: the fill did not converge in {max_sweeps} sweeps (last update "
+        raise RuntimeError(f"{where}: the fill did not converge in {max_sweeps} iterations (largest distance from "
+                           f"the neighbours' mean "
                            f"{r['last_update']:.2g}); {advice}")
     return r
 
@@ -466,7 +473,7 @@ def fill(path, out, tol: float = 1e-7, max_sweeps: int = 20000, remove_theta_d: 
         m[:, t.grids[1] <= np.radians(remove_theta_d) + 1e-9] = np.nan
     holes = np.isnan(m).any((-1, -2))
     r = fill_missing(m, t.bands, t.periodic_phi, path, tol, max_sweeps)
-    params = {"method": "poisson-gauss-seidel", "tolerance": tol, "max_sweeps": max_sweeps, "remove_theta_d": remove_theta_d}
+    params = {"method": FILL_METHOD, "tolerance": tol, "max_sweeps": max_sweeps, "remove_theta_d": remove_theta_d}
     write_table(out, t, m, history_entry("fill", path, params, r), extra={"filled": filled_mask(holes, m, t)})
     return {"file": str(path), "out": str(out), **r}
 

@@ -142,12 +142,12 @@ def parser() -> Parser:
     p.add_argument("out", help=out)
     p.add_argument("--tol", type=_number, default=1e-6, help="validity tolerance, relative to M00")
     p.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
-    p = add("fill", "fill missing (NaN) bins by the Poisson problem (Gauss–Seidel)")
+    p = add("fill", "fill missing (NaN) bins by the Poisson problem (multigrid-preconditioned BiCGSTAB)")
     p.add_argument("file", help=table)
     p.add_argument("out", help=out)
     p.add_argument("--tol", type=_number, default=1e-7, help="stop when the largest update, relative to M00, is below")
-    p.add_argument("--max-sweeps", type=positive_int, default=20000,
-                   help="Gauss–Seidel sweeps at most (an error if the fill has not converged by then)")
+    p.add_argument("--max-iterations", "--max-sweeps", dest="max_sweeps", type=positive_int, default=20000,
+                   help="solver iterations at most (an error if the fill has not converged by then)")
     p.add_argument("--remove-theta-d", type=_number, metavar="DEG",
                    help="first mark every bin with θd ≤ DEG as missing (the retro-reflection holes)")
     p.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
@@ -263,7 +263,7 @@ def _print_summary(c, r):
               f"max {rc['max']:.3g}")
     elif c == "fill":
         print(f"fill: wrote {r['out']}: {r['filled']} of {r['missing']} missing bins filled ({r['unreachable']} with no "
-              f"measured neighbour left missing) in {r['iterations']} Gauss–Seidel sweeps; last update "
+              f"measured neighbour left missing) in {r['iterations']} iterations; largest distance from the neighbours' mean "
               f"{r['last_update']:.2g}, residual {r['residual']:.2g} (relative to M00)")
     elif c == "tabulate":
         print(f"tabulate: wrote {r['out']}: {r['model']} {json.dumps(r['parameters'])} on {' × '.join(map(str, r['shape']))} "
@@ -293,7 +293,7 @@ def _print_summary(c, r):
         else:
             f = r["fill"]
             how = (f"pbrdf_T_f is its NaN holes filled by the Poisson problem ({f['filled']} of {f['missing']} missing "
-                   f"bins filled, {f['unreachable']} unreachable, in {f['iterations']} Gauss–Seidel sweeps)")
+                   f"bins filled, {f['unreachable']} unreachable, in {f['iterations']} iterations)")
         print(f"to-matlab: wrote {r['out']} (MAT-file v{r['mat_version']}, {r['size_on_disk']:,} bytes): pbrdf_T from "
               f"{r['file']}, {how}")
         print(f"  pbrdf_T, pbrdf_T_f: φd × θd × θh × bands × 4 × 4 = {' × '.join(map(str, r['shape']))} × 4 × 4 single; "

@@ -130,11 +130,12 @@ pub struct PbrdfFillReport {
     pub filled: usize,
     /// Missing bins with no measured bin connected to them (left NaN).
     pub unreachable: usize,
-    /// Gauss–Seidel sweeps of the slowest band.
+    /// Solver iterations of the slowest band.
     pub iterations: usize,
     /// Whether every band converged within `max_sweeps`.
     pub converged: bool,
-    /// Largest update of the last sweep, relative to the band's largest |M00|.
+    /// Largest distance of a hole from its neighbours' mean at the last
+    /// iteration, relative to the band's largest |M00|.
     pub last_update: f64,
     /// Largest residual of the discrete Laplace equation in the holes at the
     /// end, relative to the band's largest |M00|.
@@ -142,23 +143,25 @@ pub struct PbrdfFillReport {
 }
 
 /// A band's progress while `pbrdf_table_fill` runs, written by the core
-/// after every sweep (as relaxed atomic stores) for a caller that watches
-/// from another thread.
+/// after every iteration (as relaxed atomic stores) for a caller that
+/// watches from another thread.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default)]
 pub struct PbrdfFillProgress {
-    /// Gauss–Seidel sweeps done.
+    /// Solver iterations done.
     pub sweeps: u64,
-    /// The last sweep's largest update, relative to the band's largest |M00|.
+    /// The last iteration's largest distance of a hole from its neighbours'
+    /// mean, relative to the band's largest |M00|.
     pub last_update: f64,
 }
 
 /// Fills the missing (NaN) bins of a table in place with the smoothest
 /// interpolant: Laplace's equation over the angular dimensions (in grid
-/// index space), the measured bins as boundary values, solved by
-/// Gauss–Seidel sweeps per band and Mueller entry (never mixing them)
-/// until the largest update is below `tol` (relative to the band's largest
-/// |M00|) or `max_sweeps` sweeps have run. Bands run in parallel.
+/// index space), the measured bins as boundary values, solved per band and
+/// Mueller entry (never mixing them) by BiCGSTAB with an aggregation
+/// multigrid preconditioner until every hole is within `tol` of its
+/// neighbours' mean (relative to the band's largest |M00|) or `max_sweeps`
+/// iterations have run. Bands run in parallel.
 /// `progress` is null or holds one `PbrdfFillProgress` per band, which the
 /// core updates during the call.
 ///
