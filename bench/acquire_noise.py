@@ -71,17 +71,15 @@ def main():
         print(json.dumps({"seconds": timed_acquire(a.child, pathlib.Path(a.child).parent / "before.pbsdf")}))
         return
     from pbrdf_mitsuba import rig as R
-    from pbrdf_mitsuba import table as T
     from pbrdf_mitsuba import polarimetry as pm
     from pbrdf_mitsuba import tensor_file
-    from synthetic import camera_capture, consistent_capture
+    from synthetic import camera_capture, consistent_capture, rough_gold
 
     out = {"variants": {}}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = pathlib.Path(tmp)
         gold = tmp / "gold.pbsdf"
-        T.tabulate("roughconductor", gold, shape=(37, 19, 19), bands=[550.0],
-                   params={"material": "Au", "alpha": 0.3}, progress=False)
+        rough_gold(gold)
         rig = R.Rig(str(gold), res=64, camera_distance=20.0, light_distance=16.0)
         R.write_capture(rig, tmp / "src", [86.0, 90.0, 94.0], "physical", np.degrees(pm.retarder_angles(36)), spp=4,
                         seed=11)

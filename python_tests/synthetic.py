@@ -49,6 +49,15 @@ def layered_table(path, shape=(24, 32, 48)) -> None:
     specular_table(path, kd=0.02, shape=shape, lobes=[(0.03, 0.6), (0.3, 0.4)], retro=0.3)
 
 
+def rough_gold(path) -> None:
+    """Mitsuba's rough gold conductor (α 0.3) tabulated at 550 nm on a
+    37 × 19 × 19 grid (θd nodes every 5°): glossy and strongly polarizing."""
+    from pbrdf_mitsuba import table
+
+    table.tabulate("roughconductor", path, shape=(37, 19, 19), bands=[550.0], params={"material": "Au", "alpha": 0.3},
+                   progress=False)
+
+
 def flat_capture(folder, angles, res: int = 24, radius=None, extra_lights=None, camera_radii: float | None = None,
                  light_radii: float | None = None):
     """A capture of the rig's geometry with flat images (the direct scheme):

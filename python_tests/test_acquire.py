@@ -24,7 +24,7 @@ import pytest
 import pbrdf_mitsuba.acquire as A
 from pbrdf_mitsuba import geometry as geo
 from conftest import SPECTRALON, require_variant
-from synthetic import camera_capture, consistent_capture, expected_photographs, flat_capture, lab_capture
+from synthetic import camera_capture, consistent_capture, expected_photographs, flat_capture, lab_capture, rough_gold
 from pbrdf_mitsuba import capture as cap
 from pbrdf_mitsuba import polarimetry as pm
 from pbrdf_mitsuba import rig as R
@@ -53,8 +53,7 @@ def captures(tmp_path_factory):
     require_variant("llvm_ad_mono_polarized")
     d = tmp_path_factory.mktemp("acquire")
     gold = d / "gold.pbsdf"
-    T.tabulate("roughconductor", gold, shape=(37, 19, 19), bands=[550.0], params={"material": "Au", "alpha": 0.3},
-               progress=False)
+    rough_gold(gold)
     lambert = d / "lambert.pbsdf"
     grids = tensor_file.kaist_grids(5, 4, 4)
     m = np.zeros((5, 4, 4, 1, 4, 4), np.float32)

@@ -20,8 +20,8 @@ from pbrdf_mitsuba import capture as cap
 from pbrdf_mitsuba import geometry as geo
 from pbrdf_mitsuba import polarimetry as pm
 from pbrdf_mitsuba import rig as R
-from pbrdf_mitsuba import table as T
 from pbrdf_mitsuba.calibrate.radiometric import radiometric
+from synthetic import rough_gold
 
 
 @pytest.fixture(scope="module")
@@ -29,8 +29,7 @@ def gold(tmp_path_factory):
     require_variant("llvm_ad_mono_polarized")
     d = tmp_path_factory.mktemp("mistakes")
     table = d / "gold.pbsdf"
-    T.tabulate("roughconductor", table, shape=(37, 19, 19), bands=[550.0], params={"material": "Au", "alpha": 0.3},
-               progress=False)
+    rough_gold(table)
     R.write_capture(R.Rig(str(table), res=48), d / "gold", [60.0, 100.0], "physical",
                     np.degrees(pm.retarder_angles(36)), spp=32, seed=3)
     return d / "gold"

@@ -254,14 +254,19 @@ class Raw:
     full_scale: int | None = None
 
 
-def _decode(path, capture=None):
-    """An image file's pixels as stored (EXR as float64), and where it is (for errors)."""
+def _magic(path, capture=None):
+    """An image file's path, where it is (for errors) and its first four bytes; refused where missing."""
     path = pathlib.Path(path)
     where = f"{path}" + (f" (listed in {capture})" if capture else "")
     if not path.is_file():
         raise CaptureError(f"{where}: no such image")
     with open(path, "rb") as f:
-        magic = f.read(4)
+        return path, where, f.read(4)
+
+
+def _decode(path, capture=None):
+    """An image file's pixels as stored (EXR as float64), and where it is (for errors)."""
+    path, where, magic = _magic(path, capture)
     if magic == _EXR:
         return read_exr(path, None, capture), where
     if magic == _PNG:
@@ -348,12 +353,7 @@ def read_exr(path, shape=None, capture=None) -> np.ndarray:
     """A single-channel EXR as float64 (height, width); errors name the file."""
     import mitsuba as mi
 
-    path = pathlib.Path(path)
-    where = f"{path}" + (f" (listed in {capture})" if capture else "")
-    if not path.is_file():
-        raise CaptureError(f"{where}: no such image")
-    with open(path, "rb") as f:
-        magic = f.read(4)
+    path, where, magic = _magic(path, capture)
     if magic != _EXR:
         raise CaptureError(f"{where}: not an OpenEXR file")
     try:
