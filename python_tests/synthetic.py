@@ -171,3 +171,145 @@ def camera_capture(src, dst, exposures=(1.0, 0.25, 1 / 16), peak_electrons: floa
         doc["camera"]["noise"] = {"gain": gain, "read_noise": read_noise if integer else 0.0}
     (dst / "capture.json").write_text(json.dumps(doc))
     return {"saturation": sat, "clipped": clipped}
+
+
+def rig_optics(retardance=(90.0, 90.0), diattenuation: float = 0.0, offsets=(0.0, 0.0, 0.0, 0.0),
+               extinction: float = 0.0):
+    """A rotating-retarder rig's real optics: (p, a), the light's Stokes
+    vector p(θ) behind its polarizer (at 0°) and QWP (at θ), and the camera
+    optics' first row a(θ′) (QWP at θ′, polarizer at 0°), in the light's
+    optics frame, with QWPs of ``retardance`` (light, camera; degrees) and
+    ``diattenuation``, polarizers leaking ``extinction`` of the crossed
+    intensity, and ``offsets`` (degrees, ``capture.OPTICS``' order) on
+    every angle."""
+    from pbrdf_mitsuba import polarimetry as pm
+
+    cos2psi = (1 - extinction) / (1 + extinction)
+    pol = lambda t: pm.diattenuating_retarder(np.radians(t), 0.5 * (1 + extinction), cos2psi, 0.0)
+    qwp = lambda t, d: pm.diattenuating_retarder(np.radians(t), 1.0, diattenuation, np.radians(d))
+    p = lambda t: (qwp(t + offsets[1], retardance[0]) @ pol(offsets[0]))[:, 0]
+    a = lambda t: (pol(offsets[3]) @ qwp(t + offsets[2], retardance[1]))[0]
+    return p, a
+
+
+#: The classic reference samples of the eigenvalue calibration, as a lab
+#: records them (id, kind, recorded angle) and as they are (Mueller matrix).
+def reference_samples():
+    from pbrdf_mitsuba import polarimetry as pm
+
+    return [("air", "air", None, np.eye(4)),
+            ("p0", "polarizer", 0.0, pm.diattenuating_retarder(0.0, 0.45, 0.998, 0.0)),
+            ("p90", "polarizer", 90.0, pm.diattenuating_retarder(np.radians(91.2), 0.45, 0.998, 0.0)),
+            ("r30", "retarder", 30.0, pm.diattenuating_retarder(np.radians(31.5), 0.97, 0.01, np.radians(87.0)))]
+
+
+def reference_capture(folder, optics: dict, thetas, noise: float = 1e-4, seed: int = 0, size: int = 16,
+                      samples=None):
+    """Straight-through photographs of the light through each reference
+    sample at each retarder setting θ (camera QWP at 5θ), band → (p, a) of
+    ``optics`` (``rig_optics``), as 16-bit TIFF counts with shot noise:
+    each pixel's relative noise ``noise`` × √(size²), so the region's mean
+    has ``noise``. Writes ``reference.json``; returns its path."""
+    import json
+    import pathlib
+
+    import tifffile
+
+    folder = pathlib.Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    images = []
+    samples = reference_samples() if samples is None else samples
+    for band, (p, a) in optics.items():
+        for sid, _, _, m in samples:
+            for k, t in enumerate(thetas):
+                f = a(5 * t) @ m @ p(t)
+                counts = 4e4 * f * (1 + noise * size * rng.normal(size=(size, size))) + 100.0
+                name = f"{sid}/{band:g}_{k:02d}.tif"
+                (folder / sid).mkdir(exist_ok=True)
+                tifffile.imwrite(folder / name, np.clip(np.round(counts), 0, 65535).astype(np.uint16))
+                images.append({"file": name, "sample": sid, "band": band, "light_polarizer_deg": 0.0,
+                               "light_qwp_deg": float(t), "camera_qwp_deg": float(5 * t) % 180.0,
+                               "camera_polarizer_deg": 0.0, "scale": 1.0})
+    doc = {"format": "pbrdf-polarimeter-reference", "version": 1, "camera": {"black_level": 100.0},
+           "samples": [{"id": sid, "kind": kind, **({} if ang is None else {"angle_deg": ang})}
+                       for sid, kind, ang, _ in samples],
+           "images": images}
+    (folder / "reference.json").write_text(json.dumps(doc, indent=1))
+    return folder / "reference.json"
+
+
+def photographs_through(src, dst, optics: dict) -> None:
+    """``src`` photographed again through real optics (band → (p, a) of
+    ``rig_optics``), the capture still recording the nominal angles: each
+    pixel's Mueller matrix that ``expected_photographs`` draws around, seen
+    through p(θ) and a(θ′) at each image's recorded QWP angles."""
+    import json
+    import pathlib
+
+    from pbrdf_mitsuba import capture as cap
+    from pbrdf_mitsuba import table
+    from pbrdf_mitsuba.acquire import photos
+
+    c = cap.load(src)
+    doc = json.loads((pathlib.Path(src) / "capture.json").read_text())
+    files = {}
+    for (lid, b), ims in c.groups().items():
+        m, _, _ = photos.mueller_image(c, lid, b, intensity=1.0)
+        m = table.cloude_repair(np.nan_to_num(m))[0].reshape(m.shape[:2] + (16,)).astype(np.float64)
+        p, a = optics[b]
+        for im in ims:
+            files[im.file] = np.maximum(m @ np.outer(a(im.optics[2]), p(im.optics[1])).ravel(), 0.0)
+    for entry in doc["images"]:
+        cap.write_exr(pathlib.Path(dst) / entry["file"], files[entry["file"]])
+    (pathlib.Path(dst) / "capture.json").write_text(json.dumps(doc))
+
+
+def board_image(height: int, width: int, origin, square: float, squares=(7, 6), low: float = 0.05,
+                high: float = 0.5, supersample: int = 16) -> np.ndarray:
+    """A checkerboard of ``squares`` (columns, rows) with its top-left
+    corner at ``origin`` (x, y; pixel centres at integers), area-sampled,
+    on a ``high`` background (its top-left square ``low``)."""
+    o = (np.arange(supersample) + 0.5) / supersample - 0.5
+    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
+    dark = np.zeros((height, width))
+    for a in o:
+        for b in o:
+            x, y = (u + a - origin[0]) / square, (v + b - origin[1]) / square
+            inside = (x >= 0) & (x < squares[0]) & (y >= 0) & (y < squares[1])
+            dark += inside & ((np.floor(x) + np.floor(y)) % 2 == 0)
+    return high - (high - low) * dark / supersample ** 2
+
+
+def shifted_capture(src, dst, shift, square: float = 5.6, squares=(7, 6), blur: float = 0.5) -> dict:
+    """``src``'s ``expected_photographs`` (noise-free) widened by a strip
+    on the right that holds a checkerboard, each photograph (board
+    included) moved by ``shift(optics)`` pixels (x, y), as the retarders'
+    refraction moves it, the board seen through a lens's blur (Gaussian,
+    ``blur`` px; its squares not whole pixels, as a real board's are not);
+    the camera model unchanged (its principal point
+    and focal length kept). Returns the region the board is in (x, y,
+    width, height) and each file's shift."""
+    import json
+    import pathlib
+
+    from scipy import ndimage
+
+    from pbrdf_mitsuba import capture as cap
+
+    f = expected_photographs(src)
+    doc = json.loads((pathlib.Path(src) / "capture.json").read_text())
+    h, w = doc["camera"]["height"], doc["camera"]["width"]
+    strip = int(squares[0] * square) + 12
+    doc["camera"]["width"] = w + strip
+    peak = max(v.max() for v in f.values())
+    shifts = {}
+    for entry in doc["images"]:
+        d = shifts[entry["file"]] = tuple(float(x) for x in shift(entry))
+        photo = np.zeros((h, w + strip))
+        photo[:, :w] = ndimage.shift(f[entry["file"]], (d[1], d[0]), order=3, mode="constant", cval=0.0)
+        photo[:, w:] = peak * ndimage.gaussian_filter(board_image(h, strip, (6 + d[0], 6 + d[1]), square, squares),
+                                                      blur, mode="nearest")
+        cap.write_exr(pathlib.Path(dst) / entry["file"], np.maximum(photo, 0.0))
+    (pathlib.Path(dst) / "capture.json").write_text(json.dumps(doc))
+    return {"region": (w, 0, strip, h), "shifts": shifts}

@@ -4,19 +4,28 @@
 A JSON object with ``"format": "pbrdf-calibration"`` and any of
 ``sphere_center`` (3 numbers, the capture's world frame), ``offsets_deg``
 (the four optics' rotational offsets, in the order of ``capture.OPTICS``),
-``intensity`` (band, as ``"550"``, → the light's intensity, positive) and
-``light_positions`` (light id → its calibrated position, 3 numbers);
+``intensity`` (band, as ``"550"``, → the light's intensity, positive),
+``light_positions`` (light id → its calibrated position, 3 numbers),
+``registration`` (image file, as in capture.json, → its homography,
+``registration``; replacing the capture's) and
+``polarimeter`` (band → the eigenvalue-calibrated generator and analyzer,
+``polarimetry.Polarimeter``; where present, the acquisition uses them
+instead of the ideal elements and ``offsets_deg``);
 ``steps`` records each step's result and the capture it came from.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import pathlib
 
 import numpy as np
 
+from . import geometry as geo
+from . import registration
 from .capture import OPTICS, CaptureError
+from .polarimetry import Polarimeter
 
 FORMAT = "pbrdf-calibration"
 
@@ -44,6 +53,27 @@ def load(path, bands=None) -> dict:
         lp = d["light_positions"]
         if not (isinstance(lp, dict) and all(_finite(v, 3) for v in lp.values())):
             raise CaptureError(f"{path}: light_positions must map light ids to 3 finite numbers")
+    if "registration" in d:
+        reg = d["registration"]
+        if not isinstance(reg, dict):
+            raise CaptureError(f"{path}: registration must map image files to 3 × 3 homographies")
+        for name, h in reg.items():
+            try:
+                registration.parse(h)
+            except ValueError as e:
+                raise CaptureError(f"{path}: registration of {name}: {e}") from None
+    if "polarimeter" in d:
+        pol = d["polarimeter"]
+        if not isinstance(pol, dict):
+            raise CaptureError(f"{path}: polarimeter must map bands (\"550\") to a generator and an analyzer")
+        for key, v in pol.items():
+            try:
+                Polarimeter.from_dict(v)
+            except (KeyError, TypeError, ValueError) as e:
+                raise CaptureError(f"{path}: polarimeter at {key} nm: {e}") from None
+        for b in bands or ():
+            if format(b, "g") not in pol:
+                raise CaptureError(f"{path}: no polarimeter calibration at {b:g} nm")
     if "intensity" in d:
         it = d["intensity"]
         if not isinstance(it, dict):
@@ -79,3 +109,36 @@ def apply_lights(c, cal: dict, where) -> None:
     if unknown:
         raise CaptureError(f"{where}: light_positions names lights the capture {c.path} lacks: {', '.join(unknown)}")
     c.lights.update({k: np.asarray(v, np.float64) for k, v in lp.items()})
+
+
+def optics_model(c, cal: dict, bands):
+    """What the design rows of ``c``'s images are made from: a band →
+    ``Polarimeter`` map (the analyzer turned into the camera's Stokes frames:
+    the calibration's frame is the light optics' on the line from the light
+    to the camera, which a rolled camera's differs from), or the ideal
+    elements' four offsets (degrees)."""
+    if "polarimeter" not in cal:
+        return tuple(cal.get("offsets_deg", (0.0,) * 4))
+    d = -c.camera.rotation[2][:, None]  # straight through: the light's beam along the camera's axis
+    turn = geo.rotator(d, geo.horizontal_frame_x(d), c.camera.stokes_x(d))[0]
+    out = {}
+    for b in bands:
+        p = Polarimeter.from_dict(cal["polarimeter"][format(b, "g")])
+        out[b] = Polarimeter(p.generator, turn @ p.analyzer, p.light_polarizer_deg, p.camera_polarizer_deg)
+    return out
+
+
+def registered(cal: dict, c, where) -> tuple:
+    """The calibration's homographies as (image file, 9 floats) pairs,
+    refusing one that names an image the capture lacks."""
+    reg = cal.get("registration") or {}
+    unknown = sorted(set(reg) - {im.file for im in c.images})
+    if unknown:
+        raise CaptureError(f"{where}: registration names images the capture {c.path} lacks: {', '.join(unknown)}")
+    return tuple(sorted((f, registration.parse(h)) for f, h in reg.items()))
+
+
+def apply_registration(c, pairs) -> None:
+    """Gives the capture ``c``'s images the homographies of ``pairs`` (``registered``)."""
+    h = dict(pairs)
+    c.images[:] = [dataclasses.replace(im, homography=h[im.file]) if im.file in h else im for im in c.images]

@@ -25,6 +25,7 @@ import pathlib
 
 import numpy as np
 
+from . import registration
 from .geometry import UP
 from .geometry import normalize as _normalize
 
@@ -142,6 +143,7 @@ class Image:
     exclude: str | None = None  # an exclusion mask of this image (relative file), or None
     saturation: float | None = None  # this image's saturation level (pixel value), or None: the camera's
     black_level: float | None = None  # this image's black level, or None: the camera's
+    homography: tuple | None = None  # 9 floats: camera model's pixel → this photograph's (registration), or None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -165,12 +167,15 @@ class Exposure:
     """One photograph read: radiance (value − black level) × scale, float64
     (height, width); where it is not saturated (below the saturation
     level, the image's or the camera's; an integer image's largest value
-    always counts as saturated); and its rounding variance in counts²
-    (1/12 for an integer image, 0 for a float one)."""
+    always counts as saturated); its rounding variance in counts²
+    (1/12 for an integer image, 0 for a float one); and, for a registered
+    image (resampled on the camera model's pixels), the factor its pixels'
+    variance is reduced by (``registration.warp``)."""
 
     radiance: np.ndarray
     ok: np.ndarray
     rounding: float
+    spread: np.ndarray | float = 1.0
 
 
 @dataclasses.dataclass
@@ -224,7 +229,10 @@ class Capture:
             sat = raw.full_scale if sat is None else min(sat, raw.full_scale)
         # Saturation compared in single precision, as an EXR stores the values.
         ok = np.ones(raw.values.shape, bool) if sat is None else raw.values < np.float32(sat)
-        return Exposure((raw.values - black) * im.scale, ok, 0.0 if raw.full_scale is None else 1.0 / 12.0)
+        values, spread = raw.values, 1.0
+        if im.homography is not None:
+            values, ok, spread = registration.warp(values, ok, im.homography)
+        return Exposure((values - black) * im.scale, ok, 0.0 if raw.full_scale is None else 1.0 / 12.0, spread)
 
     def excluded(self, light: str, images=()) -> np.ndarray:
         """The pixels (bool, height × width) never to be used for ``light``:
@@ -521,8 +529,9 @@ def _parse(path, d) -> Capture:
                 _mask_file(path, mask)
             im_black = None if im.get("black_level") is None else float(im["black_level"])
             im_sat = _levels(im.get("saturation", saturation), black if im_black is None else im_black)
+            hom = None if im.get("homography") is None else registration.parse(im["homography"])
             images.append(Image(str(im["file"]), str(im["light"]), band, optics, scale, mask,
-                                None if im.get("saturation") is None else im_sat, im_black))
+                                None if im.get("saturation") is None else im_sat, im_black, hom))
     if not images:
         raise ValueError("no images")
     return Capture(path, str(d.get("material", path.parent.name)), str(d.get("units", "")), camera, radius, center,

@@ -9,6 +9,7 @@ models)."""
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import warnings
 
 import numpy as np
@@ -201,3 +202,205 @@ def fresnel_mueller(theta: np.ndarray, eta: complex) -> np.ndarray:
     m[..., 2, 3] = x.imag
     m[..., 3, 2] = -x.imag
     return m
+
+
+# The eigenvalue calibration method (ECM; Compain, Poirier & Drévillon, Appl.
+# Opt. 38, 3490, 1999) for the rig's rotating retarders. Any linear element
+# turned by θ has the Mueller matrix R(−θ)·M·R(θ), whose entries are
+# combinations of 1, cos 2θ, sin 2θ, cos 4θ, sin 4θ; so behind a fixed
+# polarizer the light's Stokes vector is p(θ) = G·h(θ) and the camera
+# optics' first row a(θ′) = A·h(θ′), with G and A 4 × 5 whatever the
+# elements' retardance, diattenuation or offsets. A sample's intensities,
+# a(θ′)ᵀ·M·p(θ) = h(θ′)ᵀ·(Aᵀ·M·G)·h(θ), give the 5 × 5 matrix Aᵀ·M·G by
+# linear least squares (θ′ = 5θ: its 25 products are distinct harmonics);
+# in the rank-4 subspaces all the samples share it is X·M·Y with X, Y
+# 4 × 4, and air's (M = I) is X·Y. So (X·Y)⁻¹·(X·M·Y) = Y⁻¹·M·Y has M's
+# eigenvalues, which give each reference sample's transmission,
+# diattenuation and retardance without a model of the polarimeter; Y
+# is the one matrix (up to scale) with M·Y = Y·(Y⁻¹·M·Y) for every sample,
+# the samples' orientations being those where such a Y exists.
+ECM_HARMONICS = 5
+#: How far (degrees) a reference sample's angle may lie from its recording.
+SAMPLE_WINDOW_DEG = 20.0
+
+
+def harmonics(theta_deg) -> np.ndarray:
+    """h(θ) (..., 5): 1, cos 2θ, sin 2θ, cos 4θ, sin 4θ of angles in degrees."""
+    t = np.radians(np.asarray(theta_deg, np.float64))
+    return np.stack([np.ones_like(t), np.cos(2 * t), np.sin(2 * t), np.cos(4 * t), np.sin(4 * t)], -1)
+
+
+def stokes_rotation(theta):
+    """R(θ) (4, 4): a Stokes vector's components in a frame turned by θ (radians)."""
+    c, s = np.cos(2 * theta), np.sin(2 * theta)
+    return np.array([[1.0, 0, 0, 0], [0, c, s, 0], [0, -s, c, 0], [0, 0, 0, 1]])
+
+
+def diattenuating_retarder(theta, tau: float, cos2psi: float, retardance: float) -> np.ndarray:
+    """The Mueller matrix of a linear diattenuating retarder with its axis at
+    θ (radians): transmission τ, diattenuation cos 2ψ, retardance Δ (radians).
+    A linear polarizer has cos 2ψ = 1, a retarder cos 2ψ = 0."""
+    s = np.sqrt(max(1.0 - cos2psi * cos2psi, 0.0))
+    m0 = tau * np.array([[1, cos2psi, 0, 0], [cos2psi, 1, 0, 0],
+                         [0, 0, s * np.cos(retardance), s * np.sin(retardance)],
+                         [0, 0, -s * np.sin(retardance), s * np.cos(retardance)]])
+    return stokes_rotation(-theta) @ m0 @ stokes_rotation(theta)
+
+
+@dataclasses.dataclass(frozen=True)
+class Polarimeter:
+    """One band's calibrated polarimeter: the light's Stokes vector
+    ``generator @ harmonics(light QWP angle)`` (in the light's optics frame)
+    and the camera optics' first row ``analyzer @ harmonics(camera QWP
+    angle)`` (in the camera's), with the polarizers fixed at the angles the
+    calibration was photographed with."""
+
+    generator: np.ndarray  # (4, 5)
+    analyzer: np.ndarray  # (4, 5)
+    light_polarizer_deg: float
+    camera_polarizer_deg: float
+
+    def row(self, optics, where: str = "") -> np.ndarray:
+        """The design row (16,) of one image's optics (``optics_row``'s order)."""
+        pl, ql, qc, pc = optics
+        if None in optics or not (np.isclose(pl, self.light_polarizer_deg, atol=1e-6)
+                                  and np.isclose(pc, self.camera_polarizer_deg, atol=1e-6)):
+            raise ValueError(f"{where}: optics {tuple(optics)}: the polarimeter was calibrated with the polarizers at "
+                             f"{self.light_polarizer_deg:g}° (light) and {self.camera_polarizer_deg:g}° (camera) and "
+                             "both retarders in the beam; only their retarders' angles may vary")
+        return np.outer(self.analyzer @ harmonics(qc), self.generator @ harmonics(ql)).ravel()
+
+    def to_dict(self) -> dict:
+        return {"generator": self.generator.tolist(), "analyzer": self.analyzer.tolist(),
+                "light_polarizer_deg": self.light_polarizer_deg, "camera_polarizer_deg": self.camera_polarizer_deg}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Polarimeter:
+        g, a = np.asarray(d["generator"], np.float64), np.asarray(d["analyzer"], np.float64)
+        if g.shape != (4, ECM_HARMONICS) or a.shape != (4, ECM_HARMONICS) or not np.isfinite([*g.ravel(), *a.ravel()]).all():
+            raise ValueError("generator and analyzer must be 4 × 5 finite matrices")
+        return cls(g, a, float(d["light_polarizer_deg"]), float(d["camera_polarizer_deg"]))
+
+
+def harmonic_matrix(light_qwp_deg, camera_qwp_deg, f, what: str) -> np.ndarray:
+    """A sample's Aᵀ·M·G (5, 5) from its intensities ``f`` at the retarder
+    angles (least squares), refused where the angles do not determine it."""
+    rows = (harmonics(camera_qwp_deg)[:, :, None] * harmonics(light_qwp_deg)[:, None, :]).reshape(len(f), -1)
+    sv = np.linalg.svd(rows, compute_uv=False)
+    if len(f) < 25 or sv[-1] < 1e-6 * sv[0]:
+        raise ValueError(f"{what}: the {len(f)} retarder settings do not determine the polarimeter (it needs 25 "
+                         "harmonics: at least 25 settings with the camera's retarder at 5 × the light's, as the "
+                         "paper's uniform K = 36)")
+    return np.linalg.lstsq(rows, np.asarray(f, np.float64), rcond=None)[0].reshape(5, 5)
+
+
+def sample_form(t: np.ndarray):
+    """(τ, cos 2ψ, Δ) of a linear diattenuating retarder from the eigenvalues
+    of a matrix similar to its Mueller matrix: τ(1 ± cos 2ψ) real,
+    τ·sin 2ψ·e^{±iΔ} a conjugate pair."""
+    import itertools
+
+    lam = np.linalg.eigvals(t)
+    # The split of the four into a real pair (r1, r2) and a conjugate pair
+    # (q1, q2) with r1·r2 = q1·q2 that the eigenvalues fit best.
+    best = None
+    for i, j in itertools.combinations(range(4), 2):
+        q1, q2 = np.delete(lam, [i, j])
+        r1, r2 = lam[i], lam[j]
+        score = abs(q1 - np.conj(q2)) + abs(r1.imag) + abs(r2.imag) + abs(r1 * r2 - q1 * q2) / max(abs(r1), abs(r2))
+        if best is None or score < best[0]:
+            best = (score, sorted((r1.real, r2.real), reverse=True), q1)
+    _, (r1, r2), q1 = best
+    tau = float((r1 + r2) / 2)
+    return tau, float(np.clip((r1 - r2) / (r1 + r2), -1, 1)), float(np.abs(np.angle(q1)))
+
+
+def _commutation(ms, ts) -> np.ndarray:
+    """Σ_j K_jᵀK_j, K_j the map Y ↦ M_j·Y − Y·T_j (row-major vec)."""
+    eye = np.eye(4)
+    h = np.zeros((16, 16))
+    for m, t in zip(ms, ts):
+        k = np.kron(m, eye) - np.kron(eye, t.T)
+        h += k.T @ k
+    return h
+
+
+def _ratio(h) -> float:
+    w = np.linalg.eigvalsh(h)
+    return w[0] / w[1]
+
+
+def eigenvalue_calibration(samples, what: str = "") -> dict:
+    """The polarimeter (``Polarimeter``'s ``generator`` and ``analyzer``, up
+    to one common factor) from straight-through intensities of reference
+    samples: ``samples`` a list of (kind, angle_deg, light_qwp_deg,
+    camera_qwp_deg, f), the first of kind "air", then "polarizer" or
+    "retarder"; the first polarizer's angle is taken as exact (it fixes the
+    frame: M of air is the identity in the light's optics frame), the
+    others' are found. Returns the generator, the analyzer, each sample's
+    (τ, cos 2ψ, Δ, angle) and how well one polarimeter explains them all."""
+    kinds = [s[0] for s in samples]
+    if not kinds or kinds[0] != "air" or "polarizer" not in kinds or "retarder" not in kinds or kinds.count("air") != 1:
+        raise ValueError(f"{what}: the eigenvalue calibration needs air (first), at least one polarizer and at least "
+                         f"one retarder (got {', '.join(kinds) or 'none'}); air, polarizers at 0° and 90° and a "
+                         "retarder at 30° are the classic set")
+    cs = [harmonic_matrix(s[2], s[3], s[4], f"{what}: {s[0]} at {s[1]}°" if s[1] is not None else f"{what}: air")
+          for s in samples]
+    u = np.linalg.svd(np.hstack(cs))[0][:, :4]
+    v = np.linalg.svd(np.vstack(cs))[2][:4].T
+    b = [u.T @ c @ v for c in cs]
+    ts = [np.linalg.solve(b[0], x) for x in b]
+    forms = [sample_form(t) for t in ts[1:]]
+    fixed = kinds.index("polarizer")
+    angles = [np.radians(s[1] or 0.0) for s in samples[1:]]
+    free = [j for j in range(len(angles)) if j != fixed - 1]
+
+    def h_at(a):
+        ms = [np.eye(4)] + [diattenuating_retarder(a[j], *forms[j]) for j in range(len(forms))]
+        return _commutation(ms, ts)
+
+    def search(a, j, lo, hi, n):
+        best = None
+        for x in np.linspace(lo, hi, n):
+            a2 = list(a)
+            a2[j] = x
+            r = _ratio(h_at(a2))
+            if best is None or r < best[0]:
+                best = (r, x)
+        return best[1]
+
+    # ECM cannot tell the polarimeter from its mirror image (s2, s3 negated),
+    # which sees every sample turned by −θ: the recorded angles decide, so
+    # one of them must be far from its mirror image, and each found one
+    # within SAMPLE_WINDOW_DEG of its recording.
+    win = np.radians(SAMPLE_WINDOW_DEG)
+    if not any(min(angles[j] % (np.pi / 2), -angles[j] % (np.pi / 2)) >= win for j in free):
+        raise ValueError(f"{what}: no reference sample lies {SAMPLE_WINDOW_DEG:g}° or more from 0° and 90°, so the "
+                         "calibration cannot tell the polarimeter from its mirror image: photograph the retarder at "
+                         "30° (or a polarizer at 45°)")
+    a = list(angles)
+    for j in free:  # each alone over its window, then all together, finer and finer
+        a[j] = search(a, j, angles[j] - win, angles[j] + win, 81)
+    for step in np.radians([1.0, 0.1, 0.01, 0.001, 0.0001]):
+        for _ in range(50):  # coordinate descent until it rests
+            before = list(a)
+            for j in free:
+                a[j] = search(a, j, a[j] - 2 * step, a[j] + 2 * step, 5)
+            if a == before:
+                break
+    h = h_at(a)
+    w, vec = np.linalg.eigh(h)
+    if not w[1] > 1e-8 * w[-1]:
+        raise ValueError(f"{what}: the reference samples leave the polarimeter undetermined (two solutions): add a "
+                         "retarder, or a polarizer at another angle")
+    y = vec[:, 0].reshape(4, 4)
+    x = b[0] @ np.linalg.inv(y)
+    g, an = y @ v.T, (u @ x).T
+    ms = [np.eye(4)] + [diattenuating_retarder(a[j], *forms[j]) for j in range(len(forms))]
+    misfit = []
+    for s, m in zip(samples, ms):
+        pred = np.einsum("ki,ij,kj->k", harmonics(s[3]) @ an.T, m, harmonics(s[2]) @ g.T)
+        misfit.append(float(np.sqrt(np.mean((pred - s[4]) ** 2)) / np.abs(s[4]).mean()))
+    return {"generator": g, "analyzer": an, "misfit": misfit, "separation": float(w[1] / max(w[0], 1e-300)),
+            "samples": [{"kind": k, "transmission": f[0], "diattenuation": f[1], "retardance_deg": float(np.degrees(f[2])),
+                         "angle_deg": float(np.degrees(t) % 180.0)} for k, f, t in zip(kinds[1:], forms, a)]}

@@ -73,6 +73,8 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
                                "wvls field (uint16) cannot hold")
     cal = calib.load(calibration, bands) if calibration else {}
     calib.apply_lights(c, cal, calibration)
+    registration = calib.registered(cal, c, calibration)
+    calib.apply_registration(c, registration)
     center = require_center(c, cal.get("sphere_center"))
     check_in_view(c, center)
     check_lights(c, center)
@@ -82,18 +84,19 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
         for b in bands:
             if (lid, b) not in groups:
                 raise cap.CaptureError(f"{c.path}: light {lid!r} has no images at {b:g} nm")
-    offsets = tuple(cal.get("offsets_deg", (0.0,) * 4))
+    optics = calib.optics_model(c, cal, bands)
     conditions, firsts = [], []
     for (lid, b), ims in groups.items():  # refuse a rank-deficient group, or a first image of the wrong size, before any work
         if b in bands:
-            conditions.append(design(c, lid, b, offsets, settings(c, lid, b, ims)).condition)
+            conditions.append(design(c, lid, b, optics, settings(c, lid, b, ims)).condition)
             firsts.append(ims[0])
     level_warnings = checks.levels(c, firsts)
     highlights = checks.highlights(c, center, bands[0])
     grids = kaist_grids(grid_shape)
     intensity = tuple(cal["intensity"][format(b, "g")] for b in bands) if "intensity" in cal else ()
     lights = tuple((k, tuple(float(x) for x in v)) for k, v in sorted(cal.get("light_positions", {}).items()))
-    s = Settings(grids, bands, int(jitter), int(seed), offsets, intensity, tuple(float(x) for x in center), lights)
+    s = Settings(grids, bands, int(jitter), int(seed), intensity=intensity, center=tuple(float(x) for x in center),
+                 lights=lights, registration=registration, **Settings.optics_of(optics))
     parts = out.with_name(out.name + ".parts")
     parts.mkdir(parents=True, exist_ok=True)
     digest = capture_digest(c)

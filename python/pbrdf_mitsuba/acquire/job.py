@@ -15,6 +15,7 @@ import pathlib
 
 import numpy as np
 
+from .. import calibration
 from .. import capture as cap
 from .backward import tabulate_nodes
 
@@ -33,6 +34,27 @@ class Settings:
     intensity: tuple = ()  # per band light intensity (calibration); () = the capture's
     center: tuple = ()  # sphere centre (calibration); () = the capture's
     lights: tuple = ()  # (id, position) pairs replacing the capture's (calibration)
+    # (band, generator (20,), analyzer (20,), light polarizer, camera polarizer): the calibrated
+    # polarimeter (in the camera's frames), used instead of the ideal elements and their offsets
+    polarimeter: tuple = ()
+    registration: tuple = ()  # (image file, homography's 9 floats) pairs replacing the capture's (calibration)
+
+    @classmethod
+    def optics_of(cls, model) -> dict:
+        """The fields that hold ``calibration.optics_model``'s result."""
+        if not isinstance(model, dict):
+            return {"offsets": tuple(float(x) for x in model)}
+        return {"polarimeter": tuple((b, tuple(p.generator.ravel()), tuple(p.analyzer.ravel()), p.light_polarizer_deg,
+                                      p.camera_polarizer_deg) for b, p in model.items())}
+
+    def optics(self):
+        """What the design rows are made from (``photos.optics_rows``' ``optics``)."""
+        from ..polarimetry import Polarimeter
+
+        if not self.polarimeter:
+            return self.offsets
+        return {b: Polarimeter(np.reshape(g, (4, 5)), np.reshape(a, (4, 5)), pl, pc)
+                for b, g, a, pl, pc in self.polarimeter}
 
     def ident(self) -> dict:
         return {k: (list(map(list, v)) if k in ("grids", "lights") else list(v) if isinstance(v, tuple) else v)
@@ -91,6 +113,7 @@ def run_chunk(chunk: Chunk) -> str:
         return str(chunk.path)
     c = cap.load(chunk.capture)
     c.lights.update({k: np.asarray(v, np.float64) for k, v in chunk.settings.lights})
+    calibration.apply_registration(c, chunk.settings.registration)
     if capture_digest(c) != chunk.digest:
         raise cap.CaptureError(f"{c.path}: the capture changed while it was being acquired; run again")
     m, se, count, seen, stats = tabulate_nodes(c, chunk.settings, chunk.theta_d)

@@ -38,12 +38,26 @@ def settings(c: cap.Capture, light: str, band: float, images=None) -> list:
     return list(out.items())
 
 
-def design(c: cap.Capture, light: str, band: float, offsets=(0.0, 0.0, 0.0, 0.0), sets=None) -> pm.Design:
+def optics_rows(c: cap.Capture, light: str, band: float, sets, optics=(0.0, 0.0, 0.0, 0.0)) -> np.ndarray:
+    """The design rows (K, 16) of the settings ``sets`` of ``light`` at
+    ``band``: of the ideal elements turned by ``optics``, four offsets
+    (degrees), or of the calibrated polarimeter where ``optics`` is a band →
+    ``polarimetry.Polarimeter`` map (``calibration.optics_model``)."""
+    where = f"{c.path}: light {light!r}, {band:g} nm"
+    if isinstance(optics, dict):
+        try:
+            return np.array([optics[band].row(o, where) for o, _ in sets])
+        except ValueError as e:
+            raise cap.CaptureError(str(e)) from None
+    return np.array([pm.optics_row(o, c.retardance[band], optics) for o, _ in sets])
+
+
+def design(c: cap.Capture, light: str, band: float, optics=(0.0, 0.0, 0.0, 0.0), sets=None) -> pm.Design:
     """The least-squares solver of the settings of ``light`` at ``band``
     (``sets``, if given: ``settings``'), refused where rank-deficient."""
     sets = settings(c, light, band) if sets is None else sets
-    return pm.optics_design([o for o, _ in sets], c.retardance[band], offsets,
-                            f"{c.path}: light {light!r}, {band:g} nm", cap.CaptureError)
+    return pm.require_full_rank(pm.Design.from_rows(optics_rows(c, light, band, sets, optics)),
+                                f"{c.path}: light {light!r}, {band:g} nm", cap.CaptureError)
 
 
 @dataclasses.dataclass
@@ -63,23 +77,29 @@ def setting_stack(c: cap.Capture, sets, window=None) -> Stack:
     """Per pixel (of ``window``), each setting's radiance merged from its
     unsaturated exposures: the photon counts' maximum-likelihood rate, Σ
     (value − black level) / Σ exposure over them, exposure = 1 / scale; a
-    pixel every exposure of a setting saturates has no value for it."""
+    pixel every exposure of a setting saturates has no value for it. A
+    registered image's interpolation, which reduces its noise by a factor
+    s, counts as exposure and read variance divided by s (the
+    exposure-weighted mean s of a setting's exposures)."""
     window = window or (slice(None), slice(None))
     read2 = c.noise.read_noise ** 2
     f, valid, expo, floor = [], [], [], []
     for _, ims in sets:
-        num = den = var = 0.0
+        num = den = var = spread = 0.0
         for im in ims:
             e = c.exposure(im)
             rad, ok = e.radiance[window], e.ok[window]
+            s = e.spread[window] if isinstance(e.spread, np.ndarray) else e.spread
             num = num + np.where(ok, rad / im.scale, 0.0)
             den = den + np.where(ok, 1.0 / im.scale, 0.0)
             var = var + np.where(ok, read2 + e.rounding, 0.0)
+            spread = spread + np.where(ok, s / im.scale, 0.0)
         has = den > 0
+        s = np.where(has, spread / np.where(has, den, 1.0), 1.0)
         f.append(np.where(has, num / np.where(has, den, 1.0), 0.0))
         valid.append(has)
-        expo.append(den)
-        floor.append(var)
+        expo.append(den / s)
+        floor.append(var / s)
     stack = lambda xs: np.stack(xs, -1).astype(np.float32)
     return Stack(stack(f), np.stack(valid, -1), stack(expo), stack(floor))
 
@@ -107,7 +127,7 @@ class Solved:
     negative: float | None = None  # the fraction of the settings' values below zero by more than 3σ of that noise
 
 
-def mueller_solve(c: cap.Capture, light: str, band: float, offsets=(0.0, 0.0, 0.0, 0.0), intensity=None,
+def mueller_solve(c: cap.Capture, light: str, band: float, optics=(0.0, 0.0, 0.0, 0.0), intensity=None,
                   window=None, where=None, frames=None) -> Solved:
     """Per pixel (of the rows and columns ``window``), the Mueller matrix
     from the light's optics frame to the camera's, per unit light intensity
@@ -124,9 +144,9 @@ def mueller_solve(c: cap.Capture, light: str, band: float, offsets=(0.0, 0.0, 0.
     Without a stated gain, the shot noise's scale is the residuals' χ² per
     degree of freedom pooled over those pixels (unknown with K = 16)."""
     sets = settings(c, light, band)
-    d = design(c, light, band, offsets, sets)
+    rows = optics_rows(c, light, band, sets, optics)
+    d = pm.require_full_rank(pm.Design.from_rows(rows), f"{c.path}: light {light!r}, {band:g} nm", cap.CaptureError)
     st = setting_stack(c, sets, window)
-    rows = np.array([pm.optics_row(o, c.retardance[band], offsets) for o, _ in sets])
     m = np.ascontiguousarray(d.solve(st.f))
     short = ~st.valid.all(-1)
     if short.any():
@@ -218,11 +238,11 @@ def pixel_noise(f, where):
     return (d[ok] ** 2).mean(0) / (35 / 18)
 
 
-def mueller_image(c: cap.Capture, light: str, band: float, offsets=(0.0, 0.0, 0.0, 0.0), intensity=None,
+def mueller_image(c: cap.Capture, light: str, band: float, optics=(0.0, 0.0, 0.0, 0.0), intensity=None,
                   window=None):
     """``mueller_solve`` unweighted: the Mueller matrices (height, width, 4,
     4), the design, and how many pixels lack a setting."""
-    r = mueller_solve(c, light, band, offsets, intensity, window)
+    r = mueller_solve(c, light, band, optics, intensity, window)
     return r.m, r.design, r.saturated
 
 
@@ -368,6 +388,7 @@ class Photos:
         self.fit, self.residual, self.negative = {}, {}, {}
         self.intensity = dict(zip(s.bands, s.intensity)) if s.intensity else {}
         self.window = sphere_window(c, center)
+        self.optics = s.optics()
 
     def key(self, light: str) -> int:
         """An offset that makes the window's flat pixel indices unique per photograph."""
@@ -400,7 +421,7 @@ class Photos:
             ms, var = np.empty(shape, np.float32), np.empty(shape, np.float32)
             mask = usable(self.c, light, self.center, self.s.bands, self.window)
             for k, b in enumerate(self.s.bands):
-                r = mueller_solve(self.c, light, b, self.s.offsets, self.intensity.get(b), self.window, mask,
+                r = mueller_solve(self.c, light, b, self.optics, self.intensity.get(b), self.window, mask,
                                   self.frames(light))
                 ms[..., 16 * k:16 * (k + 1)] = r.m.reshape(r.m.shape[:2] + (16,))
                 var[..., 16 * k:16 * (k + 1)] = np.nan if r.variance is None else r.variance

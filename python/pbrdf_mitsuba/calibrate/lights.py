@@ -23,6 +23,7 @@ from .. import capture as cap
 from .. import geometry as geo
 from ..acquire.backward import solve_points
 from ..acquire.photos import require_center
+from ._fit import least_squares
 
 #: A single sphere's highlights see a light's distance only through
 #: parallax: the arm's fitted distance costs as much as 1 px of
@@ -93,30 +94,6 @@ def _rotation(axis, angle):
     return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
 
 
-def _fit(residuals, p0, iterations: int = 50):
-    """Levenberg–Marquardt on ``residuals(p)`` with a forward-difference
-    Jacobian: the parameters and the residuals at them."""
-    p = np.asarray(p0, np.float64)
-    r = residuals(p)
-    lam = 1e-3
-    for _ in range(iterations):
-        h = 1e-6 * np.maximum(np.abs(p), 1.0)
-        jac = np.stack([(residuals(p + h[k] * np.eye(len(p))[k]) - r) / h[k] for k in range(len(p))], 1)
-        a, g = jac.T @ jac, jac.T @ r
-        while True:
-            step = np.linalg.solve(a + lam * np.diag(np.diag(a) + 1e-12), -g)
-            r_new = residuals(p + step)
-            if (r_new ** 2).sum() < (r ** 2).sum():
-                p, r, lam = p + step, r_new, lam / 3
-                break
-            lam *= 4
-            if lam > 1e12:
-                return p, r
-        if np.abs(step).max() < 1e-9 * max(np.abs(p).max(), 1.0):
-            break
-    return p, r
-
-
 def lights(c: cap.Capture, center=None, band=None) -> dict:
     """The lights' calibrated positions (``light_positions``: id → [x, y,
     z]) from a capture of a mirror sphere, with each light's reprojection
@@ -154,7 +131,7 @@ def lights(c: cap.Capture, center=None, band=None) -> dict:
                 pos = arm_positions(c, center, {k: arms[k] for k in seen}, p, sign)
                 px = (np.array([predicted(c, center, pos)[k] for k in seen]) - obs).ravel()
                 return np.r_[px, (p[1] / d0 - 1) / DISTANCE_PRIOR]  # the distance's prior: 1 px² per DISTANCE_PRIOR
-            p, r = _fit(res, [0.0, d0, 0.0, 0.0])
+            p, r = least_squares(res, [0.0, d0, 0.0, 0.0])
             fits[sign] = (p, float(np.sqrt((r[:-1] ** 2).reshape(-1, 2).sum(1).mean())))
         p, rms = fits[1.0]
         if rms > tol:
@@ -178,7 +155,7 @@ def lights(c: cap.Capture, center=None, band=None) -> dict:
             def res(t, k=k, q=q, e1=e1, e2=e2):
                 turned = _rotation(e2, np.radians(t[0])) @ _rotation(e1, np.radians(t[1])) @ q
                 return np.array(predicted(c, center, {k: center + turned})[k]) - np.array(seen[k])
-            t, _ = _fit(res, [0.0, 0.0])
+            t, _ = least_squares(res, [0.0, 0.0])
             pos[k] = center + _rotation(e2, np.radians(t[0])) @ _rotation(e1, np.radians(t[1])) @ q
         out["model"] = {"kind": "free"}
     calibrated = error({k: pos[k] for k in seen})

@@ -21,11 +21,11 @@ DIFFUSE_IQR = 0.75
 
 
 def radiometric(c: cap.Capture, albedo: float = 0.99, center=None, max_angle_deg: float = 60.0,
-                offsets=(0.0, 0.0, 0.0, 0.0)) -> dict:
+                optics=(0.0, 0.0, 0.0, 0.0)) -> dict:
     """The light's intensity per band from a capture of a diffuse sphere of
     albedo ``albedo``, over interior pixels with θi and θo below
     ``max_angle_deg`` (a real reference is least Lambertian at grazing
-    angles), with the optics' ``offsets`` (degrees) where calibrated."""
+    angles), with the optics as calibrated (``photos.optics_rows``)."""
     if not 0 < albedo <= 1:
         raise ValueError(f"albedo must be in (0, 1], got {albedo:g}")
     center = require_center(c, center)
@@ -36,7 +36,7 @@ def radiometric(c: cap.Capture, albedo: float = 0.99, center=None, max_angle_deg
         for lid, pos in c.lights.items():
             if (lid, b) not in c.groups():
                 continue
-            m, _, _ = mueller_image(c, lid, b, offsets, intensity=1.0)
+            m, _, _ = mueller_image(c, lid, b, optics, intensity=1.0)
             x, n, a, v, _ = pixel_geometry(c, pos, center)
             ok = usable(c, lid, center, [b]).ravel() & (geo.dot(n, a) > cmax) & (geo.dot(n, v) > cmax)
             ok &= np.isfinite(m.reshape(-1, 16)).all(-1)
