@@ -136,3 +136,21 @@ def test_a_bad_homography_is_refused_with_the_file(gold, tmp_path, h, match):
     (tmp_path / "capture.json").write_text(json.dumps(doc, allow_nan=True))
     with pytest.raises(cap.CaptureError, match=rf"capture\.json: images\[3\].*homography must be .*{match}"):
         cap.load(tmp_path / "capture.json")
+
+
+@pytest.mark.parametrize("model", ["translation", "affine", "homography"])
+def test_each_model_recovers_its_own_motion(model):
+    """Corners moved by a motion of the model come back (misfit 0);
+    a translation fitted to an affine motion says how far it misses."""
+    from pbrdf_mitsuba.calibrate.registration import fit
+
+    g = np.stack(np.meshgrid(np.arange(6) * 5.6 + 60, np.arange(5) * 5.6 + 8), -1).reshape(-1, 2)
+    h = {"translation": [[1, 0, 1.3], [0, 1, -0.7], [0, 0, 1]],
+         "affine": [[1.01, 0.02, 1.3], [-0.015, 0.995, -0.7], [0, 0, 1]],
+         "homography": [[1.01, 0.02, 1.3], [-0.015, 0.995, -0.7], [1e-4, -2e-4, 1]]}[model]
+    q = np.hstack([g, np.ones((len(g), 1))]) @ np.array(h).T
+    got, rms = fit(g, q[:, :2] / q[:, 2:], model)
+    np.testing.assert_allclose(got, np.array(h) / h[2][2], atol=1e-4)  # OpenCV's homography: single precision
+    assert rms < 1e-4
+    if model != "translation":
+        assert fit(g, q[:, :2] / q[:, 2:], "translation")[1] > 0.1
