@@ -127,3 +127,55 @@ def test_a_mistake_in_the_capture_is_caught(gold, tmp_path, mistake):
 def test_a_glossy_sphere_is_refused_as_the_diffuse_reference(gold):
     with pytest.raises(cap.CaptureError, match=r"spreads over \d+% of its median .* not a diffuse reference"):
         radiometric(cap.load(gold))
+
+
+def test_the_light_polarizer_and_qwp_swapped_in_the_direct_scheme_is_caught(tmp_path):
+    """The direct scheme's 16 settings fit any photographs exactly, so its
+    residuals cannot see a mistake in the optics. With the light's QWP
+    before its polarizer the light leaves linear whatever the QWP's angle:
+    the "circular" state photographs as the horizontal one (here: the
+    horizontal state rendered again, with other noise), the gold table's
+    entries are off by 100 % of M00 in the median (its circular column
+    made up), and the photographs' likeness says so. The correct capture:
+    no warning."""
+    require_variant("llvm_ad_mono_polarized")
+    rough_gold(tmp_path / "gold.pbsdf")
+    rig = R.Rig(str(tmp_path / "gold.pbsdf"), res=48)
+    for name, seed in (("right", 3), ("again", 4)):
+        R.write_capture(rig, tmp_path / name, [60.0, 100.0], "direct", spp=32, seed=seed)
+    assert _outcome(tmp_path / "right", tmp_path / "right.pbsdf") == ""
+    shutil.copytree(tmp_path / "right", tmp_path / "swapped")
+    doc = json.loads((tmp_path / "right" / "capture.json").read_text())
+    key = lambda e, p, q: (e["light"], e["band"], p, q, e["camera_qwp_deg"], e["camera_polarizer_deg"])
+    horizontal = {key(e, 0.0, 0.0): e["file"] for e in doc["images"]
+                  if (e["light_polarizer_deg"], e["light_qwp_deg"]) == (0.0, 0.0)}
+    n = 0
+    for e in doc["images"]:
+        if (e["light_polarizer_deg"], e["light_qwp_deg"]) == (0.0, 45.0):  # the circular state, really horizontal
+            shutil.copy(tmp_path / "again" / horizontal[key(e, 0.0, 0.0)], tmp_path / "swapped" / e["file"])
+            n += 1
+    assert n == 8  # 4 analyzers × 2 lights
+    got = _outcome(tmp_path / "swapped", tmp_path / "swapped.pbsdf")
+    assert re.search(r"warning: 2 of 2 lights and bands \(e\.g\. alpha\d+ 550\) photograph the light's states "
+                     r"\(polarizer 0°, QWP 0°\) and \(polarizer 0°, QWP 45°\) alike through every state of the other "
+                     r"arm.*the light's QWP before its polarizer", got), got
+
+
+def test_the_two_arms_swapped_are_the_transposed_sample():
+    """Why the arms swapped cannot be caught from photographs: with the
+    light's and the camera's optics records exchanged, every setting's
+    design row is that of the true one for D·Mᵀ·D (D = diag(1, 1, 1, −1)),
+    at any retardance, so each pixel's least squares fits D·Mᵀ·D with the
+    true residual; a linear polarizer or retarder, the only references a
+    rig has, equals its own D·Mᵀ·D, and so does Fresnel reflection:
+    only a sample whose response is not reciprocal in that sense can tell."""
+    rng = np.random.default_rng(1)
+    dd = np.diag([1.0, 1.0, 1.0, -1.0])
+    for ret in ((90.0, 90.0), (84.0, 93.0)):
+        for th in np.degrees(pm.retarder_angles(36)):
+            o = (0.0, th, 5 * th, 90.0)
+            row, swapped = pm.optics_row(o, ret), pm.optics_row((o[3], o[2], o[1], o[0]), ret[::-1])
+            m = rng.normal(size=(4, 4))
+            assert abs(row @ m.ravel() - swapped @ (dd @ m.T @ dd).ravel()) < 1e-12
+    for m in (pm.linear_polarizer(0.3), pm.retarder(0.7, 1.4), pm.fresnel_mueller(np.array([0.6]), 0.2 + 3.1j)[0]):
+        np.testing.assert_allclose(dd @ m.T @ dd, m, atol=1e-12)

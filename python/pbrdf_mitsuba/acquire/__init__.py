@@ -122,7 +122,7 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
     report["saturated_pixels"] = {k: v for k, v in stats["saturated"].items() if v}
     report["noise"] = {"model": "stated" if c.noise.stated else "shot noise, scale from the residuals",
                        "gain": c.noise.gain, "read_noise": c.noise.read_noise, "fit": stats["fit"],
-                       "residual": stats["residual"], "negative": stats["negative"]}
+                       "residual": stats["residual"], "negative": stats["negative"], "alike": stats["alike"]}
     report["highlights"] = highlights
     report["chunks"] = {"total": len(all_chunks), "resumed": len(mine) - len(todo)}
     report["design"] = {"settings_per_light_and_band": sorted({len(v) for v in groups.values()}),

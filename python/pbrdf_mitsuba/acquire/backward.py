@@ -296,4 +296,5 @@ def tabulate_nodes(c: cap.Capture, s, theta_d_nodes):
         seen[:, col] &= ~below
         out[:, col], out_se[:, col], count[:, col] = med, se, cnt
     return out, out_se, count, seen, {"rejected": rejected, "saturated": photos.saturated, "fit": photos.fit,
-                                      "residual": photos.residual, "negative": photos.negative}
+                                      "residual": photos.residual, "negative": photos.negative,
+                                      "alike": photos.alike}

@@ -113,10 +113,16 @@ def highlights(c: cap.Capture, center, band: float, count: int = 5) -> dict:
     return out
 
 
+def _state(arm: str, s) -> str:
+    """An arm's state as the capture records it: the light's polarizer and QWP, the camera's QWP and polarizer."""
+    names = ("polarizer", "QWP") if arm == "light" else ("QWP", "polarizer")
+    return "(" + ", ".join(f"{n} {'out' if v is None else f'{v:g}°'}" for n, v in zip(names, s)) + ")"
+
+
 def photo_warnings(c: cap.Capture, stats) -> list:
     """Warnings from the least squares of each light and band: residuals far
     above the photographs' own pixel noise, values below zero beyond it,
-    residuals off a stated noise model."""
+    settings photographed alike, residuals off a stated noise model."""
     out = []
     res = {k: v for k, v in stats["residual"].items() if v is not None}
     if res and max(res.values()) > RESIDUAL:
@@ -133,6 +139,16 @@ def photo_warnings(c: cap.Capture, stats) -> list:
         out.append(f"{neg[k]:.1%} of the values of {k} at the sphere are below zero by more than 3σ of the pixel noise "
                    "(a correct black level leaves about 0.1 %): is the black level, or the dark frame subtracted, too "
                    "high?")
+    alike = {k: v for k, v in stats["alike"].items() if v}
+    if alike:
+        k = next(iter(alike))
+        arm, s, t = alike[k][0]
+        out.append(f"{len(alike)} of {len(stats['alike'])} lights and bands (e.g. {k}) photograph the {arm}'s "
+                   f"states {_state(arm, s)} and {_state(arm, t)} alike through every state of the other arm, within the "
+                   "pixel noise, though its other states photograph differently: the element did not move (a stuck "
+                   "rotation stage), or does not act as recorded (the light's QWP before its polarizer leaves the "
+                   "light linear whatever the QWP's angle); the least squares fits such photographs as well as "
+                   "right ones, and the table is wrong")
     fits = {k: v for k, v in stats["fit"].items() if v is not None}
     if c.noise.stated and fits:
         for k in {min(fits, key=fits.get), max(fits, key=fits.get)}:

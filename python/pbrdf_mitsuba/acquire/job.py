@@ -19,7 +19,7 @@ from .. import calibration
 from .. import capture as cap
 from .backward import tabulate_nodes
 
-PARTS_VERSION = 4
+PARTS_VERSION = 5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -139,7 +139,7 @@ def assemble(all_chunks, settings: Settings):
     se = np.full_like(m, np.nan)
     count = np.zeros(shape, np.uint16)
     seen = np.zeros(shape, bool)
-    per_photo = ("saturated", "fit", "residual", "negative")
+    per_photo = ("saturated", "fit", "residual", "negative", "alike")
     stats = {"rejected": 0, **{k: {} for k in per_photo}}
     for ch in all_chunks:
         if not part_done(ch):

@@ -125,6 +125,7 @@ class Solved:
     fit: float | None = None  # the weighted residuals' χ² per degree of freedom against the noise model
     residual: float | None = None  # the unweighted residuals' variance over the photographs' own pixel noise
     negative: float | None = None  # the fraction of the settings' values below zero by more than 3σ of that noise
+    alike: list | None = None  # one arm's states photographed alike (``alike_settings``)
 
 
 def mueller_solve(c: cap.Capture, light: str, band: float, optics=(0.0, 0.0, 0.0, 0.0), intensity=None,
@@ -168,6 +169,9 @@ def mueller_solve(c: cap.Capture, light: str, band: float, optics=(0.0, 0.0, 0.0
         if noise is not None and len(idx):
             f, ok = st.f.reshape(-1, len(rows))[idx], st.valid.reshape(-1, len(rows))[idx]
             out.negative = float(((f < -3 * np.sqrt(noise)) & ok).sum() / ok.sum())
+            full = np.flatnonzero(ok.all(-1))
+            if len(full) >= 50:  # on at most ~20 000 pixels: plenty for a mean squared difference
+                out.alike = alike_settings(f[full[::max(1, len(full) // 20000)]], noise, [o for o, _ in sets])
         var, chi2, dof, res = _weighted(c.noise, rows, st, m.reshape(-1, 16), idx, frames)
         out.fit = float(chi2 / dof) if dof else None
         if dof and noise is not None and noise.mean() > 0:
@@ -219,6 +223,50 @@ def _weighted(noise: cap.Noise, rows, st: Stack, m, idx, frames, block: int = 81
         else:
             var_out[a:a + block] = np.diagonal(cov, axis1=1, axis2=2)
     return var_out, chi2, dof, res
+
+
+#: Two photographs are alike where their mean squared difference is at
+#: most this many times the sum of their pixel noise variances (identical
+#: photographs: 1) ...
+ALIKE = 3.0
+#: ... and the photographs vary with the optics where a third setting
+#: differs from them by at least this many times it.
+VARIED = 100.0
+
+
+def alike_settings(f, noise, optics) -> list:
+    """One arm's two states, recorded as different, that photograph alike
+    through every state of the other arm they were both photographed with
+    (two or more), where another state of the first arm does not: the
+    element did not move (a stuck rotation stage), or it does not act as
+    recorded (a QWP before the polarizer leaves the light linear whatever
+    its angle: the direct scheme's circular state then photographs as its
+    horizontal one). Only a state as good as the other explains that
+    (a material whose response is the same for both under every analyzer
+    does not vary with the first arm at all). The least squares cannot see
+    it: the direct scheme's 16 settings fit any photographs exactly.
+    ``f`` (n pixels, K), ``noise`` (K,) variances, ``optics`` the K
+    settings' four angles; returns [["light" or "camera", state, state], ...]
+    with each state that arm's two angles."""
+    g = f.astype(np.float64).T @ f.astype(np.float64) / len(f)
+    d2 = np.diag(g)[:, None] + np.diag(g)[None, :] - 2 * g
+    alike = d2 <= ALIKE * (noise[:, None] + noise[None, :])
+    varied = d2 > VARIED * (noise[:, None] + noise[None, :])
+    out = []
+    for arm, mine, other in (("light", slice(0, 2), slice(2, 4)), ("camera", slice(2, 4), slice(0, 2))):
+        at = {}  # this arm's state → {the other arm's state: setting index}
+        for k, o in enumerate(optics):
+            at.setdefault(tuple(o[mine]), {})[tuple(o[other])] = k
+        states = list(at)
+        for i, s in enumerate(states):
+            for t in states[i + 1:]:
+                shared = [(at[s][o], at[t][o]) for o in at[s] if o in at[t]]
+                if len(shared) < 2 or not all(alike[a, b] for a, b in shared):
+                    continue
+                rest = [at[u][o] for u in states if u not in (s, t) for o in at[s] if o in at[u]]
+                if any(varied[a, k] for a, _ in shared for k in rest if optics[k][other] == optics[a][other]):
+                    out.append([arm, list(s), list(t)])
+    return out
 
 
 def pixel_noise(f, where):
@@ -386,6 +434,7 @@ class Photos:
         # (``fit``), variance against the photographs' own pixel noise (``residual``), and the fraction of
         # values below zero beyond that noise (``negative``); see ``Solved``.
         self.fit, self.residual, self.negative = {}, {}, {}
+        self.alike = {}  # "light band" → pairs of settings photographed alike (``alike_settings``)
         self.intensity = dict(zip(s.bands, s.intensity)) if s.intensity else {}
         self.window = sphere_window(c, center)
         self.optics = s.optics()
@@ -429,6 +478,7 @@ class Photos:
                 self.fit[f"{light} {b:g}"] = r.fit
                 self.residual[f"{light} {b:g}"] = r.residual
                 self.negative[f"{light} {b:g}"] = r.negative
+                self.alike[f"{light} {b:g}"] = r.alike
             mask &= np.isfinite(ms).all(-1)
             self.cache[light] = (ms, None if np.isnan(var[mask]).any() else var, mask)
         return self.cache[light]
