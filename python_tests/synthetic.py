@@ -313,3 +313,55 @@ def shifted_capture(src, dst, shift, square: float = 5.6, squares=(7, 6), blur: 
         cap.write_exr(pathlib.Path(dst) / entry["file"], np.maximum(photo, 0.0))
     (pathlib.Path(dst) / "capture.json").write_text(json.dumps(doc))
     return {"region": (w, 0, strip, h), "shifts": shifts}
+
+
+def paper_capture(folder, size=(2448, 2048), diameter: float = 2000.0, angles=(70.0, 110.0), bands=(550.0,),
+                  k: int = 36, albedo: float = 0.9, radii: float = 40.0):
+    """A capture of the paper's geometry at full size: a ``size`` (width,
+    height) camera at ``radii`` sphere radii that sees the sphere
+    ``diameter`` pixels across, the light's arm at 0.8 of that at
+    ``angles``, ``k`` retarder settings per light and band (the paper's
+    36), each photograph written as it is made (a whole capture is never in
+    memory). The sphere is a Lambertian reference of ``albedo``: each
+    photograph is ρ/π·cos θi·I/d² through the setting's optics, so that
+    ``calibrate radiometric`` and the acquisition both apply. Returns the
+    path of capture.json and the light's intensity."""
+    from pbrdf_mitsuba import capture as cap
+    from pbrdf_mitsuba import geometry as geo
+    from pbrdf_mitsuba import polarimetry as pm
+    from pbrdf_mitsuba import rig as R
+
+    width, height = size
+    r, dist = 1.0, radii
+    f = (diameter / 2) / np.tan(np.arcsin(r / dist))
+    fov = float(np.degrees(2 * np.arctan(width / 2 / f)))
+    camera = cap.Camera.look_at(width, height, fov, [0.0, 0.0, dist], [0.0, 0.0, 0.0])
+    lights = {f"a{a:g}": 0.8 * dist * geo.arm_direction(a) for a in angles}
+    intensity = float((0.8 * dist) ** 2)  # a radiance of about ρ/π on the lit side
+    thetas = np.degrees(pm.retarder_angles(k))
+
+    def lambert(pos):
+        out = np.zeros(height * width)
+        for j0 in range(0, height, 128):  # in blocks of rows
+            j, i = np.meshgrid(np.arange(j0, min(height, j0 + 128)), np.arange(width), indexing="ij")
+            x, hit = geo.sphere_hit(camera.position, camera.rays(i.ravel(), j.ravel()), np.zeros(3), r)
+            to_l = pos[:, None] - x
+            d2 = (to_l ** 2).sum(0)
+            cos = geo.dot(x / r, to_l / np.sqrt(d2))
+            out[j0 * width:j0 * width + hit.size] = np.where(hit, albedo / np.pi * np.maximum(cos, 0) * intensity / d2,
+                                                            0.0)
+        return out.reshape(height, width)
+
+    def images():
+        for lid, pos in lights.items():
+            m00 = lambert(pos)
+            for b in bands:
+                for n, (light, cam) in enumerate(R.physical_settings(thetas)):
+                    optics = (light[0][1], light[1][1], cam[0][1], cam[1][1])
+                    entry = {"file": f"{lid}/{b:g}/k{n:02d}.exr", "light": lid, "band": b,
+                             **dict(zip(cap.OPTICS, optics))}
+                    yield entry, (m00 * pm.optics_row(optics, (90.0, 90.0))[0]).astype(np.float32)
+
+    path = cap.write(folder, camera, {"center": [0.0, 0.0, 0.0], "radius": r}, bands, lights, images(),
+                     intensity={b: intensity for b in bands})
+    return path, intensity

@@ -121,6 +121,9 @@ def test_warp_reads_the_photograph_at_the_homography():
     assert not good[near].any()
     fx, fy = x - np.floor(x), y - np.floor(y)
     np.testing.assert_allclose(spread, ((1 - fx) ** 2 + fx ** 2) * ((1 - fy) ** 2 + fy ** 2), atol=1e-12)
+    win = (slice(3, 17), slice(5, 26))  # a window of the camera model's pixels reads the same
+    w_out, w_good, w_spread = reg.warp(photo, ok, h, win)
+    assert np.array_equal(w_out, out[win]) and np.array_equal(w_good, good[win]) and np.array_equal(w_spread, spread[win])
     still, good0, s0 = reg.warp(photo, np.ones(photo.shape, bool), reg.parse(np.eye(3)))
     assert good0.all() and np.array_equal(still, photo) and (s0 == 1).all()
 

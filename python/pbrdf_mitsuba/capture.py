@@ -220,8 +220,9 @@ class Capture:
         """An image as radiance, float64 (height, width): (value − black level) × scale."""
         return self.exposure(im).radiance
 
-    def exposure(self, im: Image) -> Exposure:
-        """An image read: its radiance, where it is not saturated, its rounding variance."""
+    def exposure(self, im: Image, window=None) -> Exposure:
+        """An image read (the rows and columns ``window`` of it, if given):
+        its radiance, where it is not saturated, its rounding variance."""
         raw = read_image(self.folder / im.file, (self.camera.height, self.camera.width), self.path)
         black = self.black_level if im.black_level is None else im.black_level
         sat = self.saturation if im.saturation is None else im.saturation
@@ -231,7 +232,9 @@ class Capture:
         ok = np.ones(raw.values.shape, bool) if sat is None else raw.values < np.float32(sat)
         values, spread = raw.values, 1.0
         if im.homography is not None:
-            values, ok, spread = registration.warp(values, ok, im.homography)
+            values, ok, spread = registration.warp(values, ok, im.homography, window)
+        elif window is not None:
+            values, ok = values[window], ok[window]
         return Exposure((values - black) * im.scale, ok, 0.0 if raw.full_scale is None else 1.0 / 12.0, spread)
 
     def excluded(self, light: str, images=()) -> np.ndarray:
@@ -402,8 +405,11 @@ def _band_key(b: float) -> str:
     return format(float(b), "g")
 
 
-def load(path) -> Capture:
-    """Reads and checks a capture (its folder or its ``capture.json``)."""
+def load(path, check_files: bool = True) -> Capture:
+    """Reads and checks a capture (its folder or its ``capture.json``);
+    without ``check_files``, that its images exist is left to their reads
+    (a job's worker: one metadata call per image saved, tens of thousands
+    per capture)."""
     path = pathlib.Path(path)
     if path.is_dir():
         path = path / "capture.json"
@@ -419,7 +425,7 @@ def load(path) -> Capture:
     if d.get("version") != VERSION:
         raise CaptureError(f"{path}: capture version {d.get('version')!r}, this tool reads version {VERSION}")
     try:
-        return _parse(path, d)
+        return _parse(path, d, check_files)
     except CaptureError:
         raise
     except (KeyError, TypeError, ValueError) as e:
@@ -443,7 +449,7 @@ class _Section:
         return False
 
 
-def _parse(path, d) -> Capture:
+def _parse(path, d, check_files: bool = True) -> Capture:
     with _Section("camera"):
         camera = Camera.from_dict(d["camera"])
         saturation = d["camera"].get("saturation")
@@ -522,7 +528,7 @@ def _parse(path, d) -> Capture:
             scale = float(im.get("scale", 1.0))
             if not (np.isfinite([x for x in optics if x is not None]).all() and scale > 0 and np.isfinite(scale)):
                 raise ValueError("optics angles must be finite and scale positive")
-            if not (path.parent / str(im["file"])).is_file():
+            if check_files and not (path.parent / str(im["file"])).is_file():
                 raise CaptureError(f"{path.parent / str(im['file'])} (listed in {path}, images[{k}]): no such image")
             mask = None if im.get("exclude") is None else str(im["exclude"])
             if mask is not None:

@@ -62,6 +62,15 @@ def _worker_init(parent: int) -> None:
     _end_with_parent(parent)
 
 
+def peak_memory() -> int:
+    """The largest resident set (bytes) of this process or of any worker it
+    has waited for: what one process of a job needed at most."""
+    import resource
+
+    return 1024 * max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
+                      resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)
+
+
 def run_calls(call, todo, workers: int = 0, scheduler: str | None = None, retries: int = 2, bar=None,
               failed: dict | None = None, cleanup=None) -> dict:
     """``call(t)`` for every item of ``todo`` (each with a ``key``), in this

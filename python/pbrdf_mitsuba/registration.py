@@ -26,22 +26,25 @@ def parse(h) -> tuple:
     return tuple((a / a[2, 2]).ravel().tolist())
 
 
-def warp(values: np.ndarray, ok: np.ndarray, h: tuple):
-    """A photograph (height, width) resampled on the camera model's pixels:
-    its values at H·p (bilinear), where they are usable (all four
-    neighbours inside the photograph and usable), and the interpolation's
-    variance factor Σ wᵢ² per pixel (the noise of an interpolated pixel is
-    that much smaller; 1 at an unmoved one)."""
+def warp(values: np.ndarray, ok: np.ndarray, h: tuple, window=None):
+    """A photograph (height, width) resampled on the camera model's pixels
+    (those of ``window``, rows and columns, if given): its values at H·p
+    (bilinear), where they are usable (all four neighbours inside the
+    photograph and usable), and the interpolation's variance factor Σ wᵢ²
+    per pixel (the noise of an interpolated pixel is that much smaller; 1
+    at an unmoved one)."""
     hgt, wid = values.shape
+    rows, cols = window or (slice(None), slice(None))
+    rows, cols = slice(*rows.indices(hgt)[:2]), slice(*cols.indices(wid)[:2])
     m = np.reshape(h, (3, 3))
-    v, u = np.mgrid[0:hgt, 0:wid].astype(np.float64)
+    v, u = np.mgrid[rows, cols].astype(np.float64)
     q = m @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
-    x, y = (q[0] / q[2]).reshape(hgt, wid), (q[1] / q[2]).reshape(hgt, wid)
+    x, y = (q[0] / q[2]).reshape(u.shape), (q[1] / q[2]).reshape(u.shape)
     x0, y0 = np.floor(x), np.floor(y)
     fx, fy = x - x0, y - y0
-    out = np.zeros_like(values)
+    out = np.zeros(u.shape)
     good = (x0 >= 0) & (y0 >= 0) & (x0 <= wid - 1) & (y0 <= hgt - 1)
-    spread = np.zeros_like(values)
+    spread = np.zeros(u.shape)
     for dy, dx, w in ((0, 0, (1 - fx) * (1 - fy)), (0, 1, fx * (1 - fy)), (1, 0, (1 - fx) * fy), (1, 1, fx * fy)):
         xi = np.clip(x0 + dx, 0, wid - 1).astype(np.intp)
         yi = np.clip(y0 + dy, 0, hgt - 1).astype(np.intp)

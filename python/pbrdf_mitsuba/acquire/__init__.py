@@ -111,6 +111,8 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
     if failed:
         raise RuntimeError(f"{len(failed)} of {len(mine)} chunks failed (run again to retry them): "
                            + "; ".join(f"{k}: {e}" for k, e in list(failed.items())[:3]))
+    if capture_digest(c) != digest:  # once per run: an image rewritten while the chunks read it
+        raise cap.CaptureError(f"{c.path}: the capture changed while it was being acquired; run again")
     if nsh > 1:
         return {"shard": list(shard), "chunks": len(mine), "parts": str(parts)}
     raw, stderr, count, seen, stats = assemble(all_chunks, s)
@@ -193,6 +195,7 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
             {**fields, "M": filled, "filled": mask}, entry), entry_f))
         report["out"] = str(out)
     report["seconds"] = time.time() - t0
+    report["peak_memory_bytes"] = jobs.peak_memory()
     report_path.write_text(json.dumps(report, indent=1))
     shutil.rmtree(parts, ignore_errors=True)
     return report

@@ -201,7 +201,7 @@ def seen_entries(angles, grids, cell) -> np.ndarray:
     return seen
 
 
-def tabulate_nodes(c: cap.Capture, s, theta_d_nodes):
+def tabulate_nodes(c: cap.Capture, s, theta_d_nodes, photos: Photos | None = None):
     """With ``s`` the acquisition's ``job.Settings``: the raw table's slab
     (Nφ, len(theta_d_nodes), Nθh, bands, 4, 4), its entries' standard
     errors (same shape: from the pixels' variances, ``median_stderr``, or
@@ -211,10 +211,13 @@ def tabulate_nodes(c: cap.Capture, s, theta_d_nodes):
     ``stats``: the lookups whose solve did not converge (``rejected``) and,
     per light and band used, the pixels that lack a setting because every
     exposure of it saturated (``saturated``) and the least squares'
-    residuals (``fit``, ``residual``, ``negative``: ``photos.Solved``'s)."""
+    residuals (``fit``, ``residual``, ``negative``, ``alike``:
+    ``photos.Solved``'s). ``photos``: the Mueller images of ``c`` already
+    solved for ``s`` (``job.run_chunk`` keeps them across the chunks a
+    worker runs)."""
     phi_g, td_g, th_g = (np.asarray(g) for g in s.grids)
     center = np.asarray(s.center) if s.center else c.sphere_center
-    photos = Photos(c, s, center)
+    photos = photos or Photos(c, s, center)
     rows, cols = photos.window
     ranges = theta_d_ranges(c, center)
     # The candidates of a θd cell are the photographs whose lit, visible part
@@ -246,7 +249,7 @@ def tabulate_nodes(c: cap.Capture, s, theta_d_nodes):
         unsolved = np.zeros(pts_phi.shape, bool)
         candidates = [k for k, (lo, hi) in ranges.items() if lo <= cell_hi[jd] and hi >= cell_lo[jd]]
         for light in candidates:
-            img, img_var, mask = photos.get(light)
+            img, img_var, mask, lut = photos.get(light)
             L = c.lights[light]
             x, n, a, b, td_pt, converged = solve_points(pts_phi.ravel(), pts_th.ravel(), L, c.camera.position, center,
                                                         c.sphere_radius)
@@ -260,16 +263,16 @@ def tabulate_nodes(c: cap.Capture, s, theta_d_nodes):
             if better.any():
                 g = np.nonzero(better)[0]
                 ig, wg = idx[g], wts[g]
-                flat = img.reshape(-1, nb * 16)
-                m = sum(wg[:, k, None] * flat[ig[:, k]] for k in range(4))
+                rg = lut[ig]  # the corners' rows in the packed matrices (all usable: ``corners``)
+                m = sum(wg[:, k, None] * img[rg[:, k]] for k in range(4))
                 mt = to_table(m.reshape(len(g), nb, 4, 4).astype(np.float64), x[:, g], a[:, g], b[:, g], n[:, g],
                               L, c.camera)
                 vals.reshape(-1, nb * 16)[g] = mt.reshape(len(g), nb * 16)
                 best.ravel()[g] = dist[g]
                 if img_var is not None:  # the variances are in the table's frames; to_table's scale w squared
                     w2 = (((L[:, None] - x[:, g]) ** 2).sum(0) / geo.dot(n[:, g], a[:, g])) ** 2
-                    fv = img_var.reshape(-1, nb * 16)
-                    var.reshape(-1, nb * 16)[g] = w2[:, None] * sum(wg[:, k, None] ** 2 * fv[ig[:, k]] for k in range(4))
+                    var.reshape(-1, nb * 16)[g] = w2[:, None] * sum(wg[:, k, None] ** 2 * img_var[rg[:, k]]
+                                                                    for k in range(4))
                 else:
                     var.reshape(-1, nb * 16)[g] = np.nan
                 keys.reshape(-1, 4)[g] = ig + photos.key(light)

@@ -18,6 +18,7 @@ import numpy as np
 from .. import calibration
 from .. import capture as cap
 from .backward import tabulate_nodes
+from .photos import Photos
 
 PARTS_VERSION = 5
 
@@ -67,7 +68,8 @@ class Chunk:
     settings: Settings
     theta_d: tuple  # node indices
     parts: str  # folder of the parts
-    digest: str  # the capture's identity when the acquisition started
+    digest: str  # the capture's identity when the acquisition started (``capture_digest``)
+    file_digest: str = ""  # capture.json's bytes' SHA-256 then: what a chunk checks (one read, no per-image stat)
 
     @property
     def key(self) -> str:
@@ -105,18 +107,35 @@ def part_done(chunk: Chunk) -> bool:
         return False
 
 
+_PHOTOS: dict = {}
+
+
+def _photos(c: cap.Capture, chunk: Chunk) -> Photos:
+    """This process's solved Mueller images for the chunk's capture (its
+    identity at the run's start) and settings: the chunks a worker runs one
+    after another share their lights' (within ``Photos.CACHE_BYTES``), so a
+    light is solved once per worker instead of once per chunk that asks
+    for it. Another capture or settings start afresh."""
+    key = (chunk.digest, json.dumps(chunk.settings.ident(), sort_keys=True))
+    if key not in _PHOTOS:
+        _PHOTOS.clear()
+        center = np.asarray(chunk.settings.center) if chunk.settings.center else c.sphere_center
+        _PHOTOS[key] = Photos(c, chunk.settings, center)
+    return _PHOTOS[key]
+
+
 def run_chunk(chunk: Chunk) -> str:
     """Tabulates one chunk of θd nodes and writes its part (raw medians,
     their standard errors, counts, the entries the photographs see, stats)
     atomically; skips a part already written with the same identity."""
     if part_done(chunk):
         return str(chunk.path)
-    c = cap.load(chunk.capture)
+    c = cap.load(chunk.capture, check_files=False)  # the run's start checked them; an image gone fails its read
+    if hashlib.sha256(c.path.read_bytes()).hexdigest() != chunk.file_digest:
+        raise cap.CaptureError(f"{c.path}: the capture changed while it was being acquired; run again")
     c.lights.update({k: np.asarray(v, np.float64) for k, v in chunk.settings.lights})
     calibration.apply_registration(c, chunk.settings.registration)
-    if capture_digest(c) != chunk.digest:
-        raise cap.CaptureError(f"{c.path}: the capture changed while it was being acquired; run again")
-    m, se, count, seen, stats = tabulate_nodes(c, chunk.settings, chunk.theta_d)
+    m, se, count, seen, stats = tabulate_nodes(c, chunk.settings, chunk.theta_d, _photos(c, chunk))
     tmp = chunk.path.with_name(f".tmp-{chunk.path.stem}-{os.getpid()}.npz")
     np.savez(tmp, m=m, stderr=se, count=count, seen=seen, stats=np.array(json.dumps(stats)), ident=np.array(chunk.ident))
     os.replace(tmp, chunk.path)
@@ -124,10 +143,15 @@ def run_chunk(chunk: Chunk) -> str:
 
 
 def chunks(capture_path, settings: Settings, parts, per_chunk: int, digest: str) -> list[Chunk]:
-    """The tabulation's independent chunks: ``per_chunk`` θd nodes each."""
+    """The tabulation's independent chunks: ``per_chunk`` θd nodes each.
+    The capture's identity is computed once per run (``digest``, passed
+    in); a chunk checks only capture.json's bytes, and the run checks the
+    whole identity again once its chunks are done (``acquire``)."""
     n = len(settings.grids[1])
-    return [Chunk(str(pathlib.Path(capture_path).resolve()), settings, tuple(range(i, min(i + per_chunk, n))),
-                  str(pathlib.Path(parts).resolve()), digest) for i in range(0, n, per_chunk)]
+    path = pathlib.Path(capture_path).resolve()
+    file_digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    return [Chunk(str(path), settings, tuple(range(i, min(i + per_chunk, n))), str(pathlib.Path(parts).resolve()),
+                  digest, file_digest) for i in range(0, n, per_chunk)]
 
 
 def assemble(all_chunks, settings: Settings):

@@ -65,12 +65,18 @@ class Stack:
     """Per pixel (height, width, K settings): each setting's radiance merged
     from its unsaturated exposures (0 where it has none), where it has one,
     the sum of those exposures' exposure (1 / scale), and the sum of their
-    read and rounding variances (counts²): what the noise model needs."""
+    read and rounding variances (counts²): what the noise model needs. The
+    last two, which only weigh the least squares, are held as float16
+    fractions of their largest value per setting (``exposure_scale``,
+    ``floor_scale``): a thousandth is precision enough for a weight, and a
+    full frame's 36 settings take 0.6 GB less."""
 
     f: np.ndarray
     valid: np.ndarray
     exposure: np.ndarray
     floor: np.ndarray
+    exposure_scale: np.ndarray
+    floor_scale: np.ndarray
 
 
 def setting_stack(c: cap.Capture, sets, window=None) -> Stack:
@@ -83,27 +89,33 @@ def setting_stack(c: cap.Capture, sets, window=None) -> Stack:
     exposure-weighted mean s of a setting's exposures)."""
     window = window or (slice(None), slice(None))
     read2 = c.noise.read_noise ** 2
-    f, valid, expo, floor = [], [], [], []
-    for _, ims in sets:
+    st = None
+    for k, (_, ims) in enumerate(sets):
         num = den = var = spread = 0.0
         for im in ims:
-            e = c.exposure(im)
-            rad, ok = e.radiance[window], e.ok[window]
-            s = e.spread[window] if isinstance(e.spread, np.ndarray) else e.spread
+            e = c.exposure(im, window)
+            rad, ok, s = e.radiance, e.ok, e.spread
             num = num + np.where(ok, rad / im.scale, 0.0)
             den = den + np.where(ok, 1.0 / im.scale, 0.0)
             var = var + np.where(ok, read2 + e.rounding, 0.0)
             spread = spread + np.where(ok, s / im.scale, 0.0)
+        if st is None:  # filled setting by setting: never the K settings in float64
+            shape = np.shape(num) + (len(sets),)
+            st = Stack(np.empty(shape, np.float32), np.empty(shape, bool), np.empty(shape, np.float16),
+                       np.empty(shape, np.float16), np.empty(len(sets)), np.empty(len(sets)))
         has = den > 0
         s = np.where(has, spread / np.where(has, den, 1.0), 1.0)
-        f.append(np.where(has, num / np.where(has, den, 1.0), 0.0))
-        valid.append(has)
-        expo.append(den / s)
-        floor.append(var / s)
-    stack = lambda xs: np.stack(xs, -1).astype(np.float32)
-    return Stack(stack(f), np.stack(valid, -1), stack(expo), stack(floor))
+        st.f[..., k] = np.where(has, num / np.where(has, den, 1.0), 0.0)
+        st.valid[..., k] = has
+        for field, scale, x in (("exposure", "exposure_scale", den / s), ("floor", "floor_scale", var / s)):
+            getattr(st, scale)[k] = top = max(float(np.max(x)), 1e-300)
+            getattr(st, field)[..., k] = x / top
+    return st
 
 
+#: Sub-pixel rays per block where the geometry of a window is made in
+#: blocks of rows (a few tens of MB of float64 vectors).
+GEOMETRY_SAMPLES = 1 << 20
 #: The largest condition number of the settings a pixel that lacks some
 #: (saturated) is solved from; beyond it the pixel is not measured (the
 #: paper's uniform K = 36 design has 13).
@@ -196,10 +208,11 @@ def _weighted(noise: cap.Noise, rows, st: Stack, m, idx, frames, block: int = 81
     chi2 = dof = res = 0.0
     f_all, v_all = st.f.reshape(-1, K), st.valid.reshape(-1, K)
     t_all, fl_all = st.exposure.reshape(-1, K), st.floor.reshape(-1, K)
+    ts, fs = st.exposure_scale[None, :], st.floor_scale[None, :]
     for a in range(0, len(idx), block):
         sel = idx[a:a + block]
         f, ok = f_all[sel].astype(np.float64), v_all[sel]
-        t, fl = t_all[sel].astype(np.float64), fl_all[sel].astype(np.float64)
+        t, fl = t_all[sel].astype(np.float64) * ts, fl_all[sel].astype(np.float64) * fs
         pred = m[sel].astype(np.float64) @ rows.T
         res += float((np.where(ok, f - pred, 0.0) ** 2).sum())
         base = WEIGHT_FLOOR * np.abs(np.where(ok, pred, 0).sum(-1) / ok.sum(-1))
@@ -297,37 +310,44 @@ def mueller_image(c: cap.Capture, light: str, band: float, optics=(0.0, 0.0, 0.0
 def interior(c: cap.Capture, light_pos, center, supersample: int = 3, window=None) -> np.ndarray:
     """Pixels (height, width; or of the rows and columns ``window``) whose
     every sub-pixel sample sees the sphere lit (away from silhouette and
-    terminator): those a lookup may interpolate."""
+    terminator): those a lookup may interpolate. In blocks of rows, so that
+    the sub-pixel rays of a full frame never are all in memory."""
     cam = c.camera
     rows, cols = window or (slice(0, cam.height), slice(0, cam.width))
     s = supersample
     offs = (np.arange(s) + 0.5) / s - 0.5
-    j, i, b, a = np.meshgrid(np.arange(rows.start, rows.stop), np.arange(cols.start, cols.stop), offs, offs,
-                             indexing="ij")
-    x, ok = geo.sphere_hit(cam.position, cam.rays((i + a).ravel(), (j + b).ravel()), center, c.sphere_radius)
-    n = (x - center[:, None]) / c.sphere_radius
-    to_l = geo.normalize(np.asarray(light_pos)[:, None] - x)
-    to_c = geo.normalize(cam.position[:, None] - x)
-    ok &= (geo.dot(n, to_l) > 0) & (geo.dot(n, to_c) > 0)
-    return ok.reshape(j.shape[0], j.shape[1], s * s).all(-1)
+    out = np.zeros((rows.stop - rows.start, cols.stop - cols.start), bool)
+    step = max(1, GEOMETRY_SAMPLES // (out.shape[1] * s * s))
+    for r in range(0, out.shape[0], step):
+        j, i, b, a = np.meshgrid(np.arange(rows.start + r, min(rows.stop, rows.start + r + step)),
+                                 np.arange(cols.start, cols.stop), offs, offs, indexing="ij")
+        x, ok = geo.sphere_hit(cam.position, cam.rays((i + a).ravel(), (j + b).ravel()), center, c.sphere_radius)
+        n = (x - center[:, None]) / c.sphere_radius
+        ok &= (geo.dot(n, geo.normalize(np.asarray(light_pos)[:, None] - x)) > 0)
+        ok &= (geo.dot(n, geo.normalize(cam.position[:, None] - x)) > 0)
+        out[r:r + j.shape[0]] = ok.reshape(j.shape[0], j.shape[1], s * s).all(-1)
+    return out
 
 
-def usable(c: cap.Capture, light: str, center, bands=None, window=None) -> np.ndarray:
+def usable(c: cap.Capture, light: str, center, bands=None, window=None, inside=None) -> np.ndarray:
     """The pixels (height, width; or of ``window``) a lookup or a
-    calibration may use for ``light``: ``interior`` and not excluded by any
-    exclusion mask of the capture, the light or its images (at ``bands``;
-    default all)."""
+    calibration may use for ``light``: ``interior`` (or ``inside``, that
+    already made) and not excluded by any exclusion mask of the capture,
+    the light or its images (at ``bands``; default all)."""
     ims = [im for im in c.images if im.light == light and (bands is None or im.band in bands)]
-    ok = interior(c, c.lights[light], center, window=window)
+    ok = interior(c, c.lights[light], center, window=window) if inside is None else inside
     return ok & ~c.excluded(light, ims)[window or (slice(None), slice(None))]
 
 
-def pixel_geometry(c: cap.Capture, light_pos, center):
-    """Per pixel centre (3, height·width): the surface point seen, its
-    normal, the directions to the light and the camera, and whether the
-    pixel's ray hits the sphere (where it misses, the closest approach)."""
+def pixel_geometry(c: cap.Capture, light_pos, center, window=None):
+    """Per pixel centre (3, height·width; or of the rows and columns
+    ``window``): the surface point seen, its normal, the directions to the
+    light and the camera, and whether the pixel's ray hits the sphere
+    (where it misses, the closest approach)."""
     cam = c.camera
-    x, hit = geo.sphere_hit(cam.position, cam.pixel_rays(1), center, c.sphere_radius)
+    rows, cols = window or (slice(0, cam.height), slice(0, cam.width))
+    j, i = np.meshgrid(np.arange(rows.start, rows.stop), np.arange(cols.start, cols.stop), indexing="ij")
+    x, hit = geo.sphere_hit(cam.position, cam.rays(i.ravel(), j.ravel()), center, c.sphere_radius)
     n = (x - center[:, None]) / c.sphere_radius
     a = geo.normalize(np.asarray(light_pos)[:, None] - x)
     v = geo.normalize(cam.position[:, None] - x)
@@ -425,7 +445,8 @@ class Photos:
     variances in the table's frames and the usable masks of the
     photographs a chunk needs, each made once, the last few kept."""
 
-    KEEP = 4
+    #: The bytes of packed Mueller matrices and variances the cache keeps.
+    CACHE_BYTES = 1 << 30
 
     def __init__(self, c: cap.Capture, s, center):  # s: the acquisition's job.Settings
         self.c, self.s, self.center, self.cache = c, s, center, {}
@@ -460,25 +481,32 @@ class Photos:
         return at
 
     def get(self, light: str):
-        """(Mueller images (h, w, 16·bands), their variances (same shape, or
-        None where the noise is unknown), the usable pixels (h, w))."""
+        """(Mueller matrices (n, 16·bands) of the usable pixels, their
+        variances (same shape, or None where the noise is unknown), the
+        usable pixels (h, w) and, per pixel of the window (flat), its row in
+        the two (−1 where not usable)). Packed to the usable pixels, and the
+        cache holds at most ``CACHE_BYTES`` of them (the newest always)."""
         if light not in self.cache:
-            if len(self.cache) >= self.KEEP:
-                self.cache.pop(next(iter(self.cache)))
-            rows, cols = self.window
-            shape = (rows.stop - rows.start, cols.stop - cols.start, 16 * len(self.s.bands))
-            ms, var = np.empty(shape, np.float32), np.empty(shape, np.float32)
             mask = usable(self.c, light, self.center, self.s.bands, self.window)
+            flat = np.flatnonzero(mask)
+            need = 2 * 4 * 16 * len(self.s.bands) * len(flat)
+            while self.cache and sum(v[0].nbytes + (0 if v[1] is None else v[1].nbytes)
+                                     for v in self.cache.values()) + need > self.CACHE_BYTES:
+                self.cache.pop(next(iter(self.cache)))
+            ms = np.empty((len(flat), 16 * len(self.s.bands)), np.float32)
+            var = np.empty_like(ms)
             for k, b in enumerate(self.s.bands):
                 r = mueller_solve(self.c, light, b, self.optics, self.intensity.get(b), self.window, mask,
                                   self.frames(light))
-                ms[..., 16 * k:16 * (k + 1)] = r.m.reshape(r.m.shape[:2] + (16,))
-                var[..., 16 * k:16 * (k + 1)] = np.nan if r.variance is None else r.variance
-                self.saturated[f"{light} {b:g}"] = r.saturated
-                self.fit[f"{light} {b:g}"] = r.fit
-                self.residual[f"{light} {b:g}"] = r.residual
-                self.negative[f"{light} {b:g}"] = r.negative
-                self.alike[f"{light} {b:g}"] = r.alike
-            mask &= np.isfinite(ms).all(-1)
-            self.cache[light] = (ms, None if np.isnan(var[mask]).any() else var, mask)
+                ms[:, 16 * k:16 * (k + 1)] = r.m.reshape(-1, 16)[flat]
+                var[:, 16 * k:16 * (k + 1)] = np.nan if r.variance is None else r.variance.reshape(-1, 16)[flat]
+                key = f"{light} {b:g}"
+                self.saturated[key], self.fit[key], self.residual[key] = r.saturated, r.fit, r.residual
+                self.negative[key], self.alike[key] = r.negative, r.alike
+            keep = np.isfinite(ms).all(-1)
+            mask.ravel()[flat[~keep]] = False
+            ms, var = ms[keep], var[keep]
+            lut = np.full(mask.size, -1, np.int64)
+            lut[flat[keep]] = np.arange(keep.sum())
+            self.cache[light] = (ms, None if np.isnan(var).any() else var, mask, lut)
         return self.cache[light]

@@ -145,6 +145,9 @@ def calibrate(step: str, capture, out, **kw) -> dict:
 
         result = optics_offsets(c, center, kw.get("search", 5.0))
         cal["offsets_deg"] = result["offsets_deg"]
+    from ..jobs import peak_memory
+
+    result["peak_memory_bytes"] = peak_memory()
     cal.setdefault("steps", {})[step] = {"capture": str(c.path), **result}
     calibration.write(out, cal)
     return result

@@ -21,7 +21,7 @@ import numpy as np
 from .. import capture as cap
 from .. import geometry as geo
 from .. import polarimetry as pm
-from ..acquire.photos import pixel_geometry, require_center, setting_stack, settings, sphere_window, usable
+from ..acquire.photos import interior, pixel_geometry, require_center, setting_stack, settings, sphere_window, usable
 
 
 def _search(f, lo: float, hi: float, steps=(1.0, 0.25, 0.05), dims: int = 2):
@@ -56,23 +56,38 @@ def optics_offsets(c: cap.Capture, center=None, search_deg: float = 5.0, band=No
     """The four optics' rotational offsets (degrees, in the order of
     ``capture.OPTICS``): what to add to the capture's nominal angles."""
     center = require_center(c, center)
-    # Per (light, band), its settings (a bracket's exposures merged) and their
-    # radiance (pixels × settings) at the usable pixels of the sphere's window
-    # that have every setting (none saturated), with those pixels' flat indices.
+    # Per (light, band), its settings (a bracket's exposures merged) at the
+    # usable pixels of the sphere's window that have every setting (none
+    # saturated): for (1) their radiances' Gram matrix (settings × settings),
+    # for (2) the radiances and Stokes frames of those along the plane of
+    # incidence. Only these are kept: a whole capture's radiances are not.
     window = sphere_window(c, center)
-    groups = []
+    px = c.sphere_radius * c.camera.fx / np.linalg.norm(c.camera.position - center)  # the radius in pixels
+    stats, rows, geometry = [], [], {}
     for (lid, b), ims in c.groups().items():
-        if band is None or b == band:
-            sets = settings(c, lid, b, ims)
-            st = setting_stack(c, sets, window)
-            ok = usable(c, lid, center, [b], window) & st.valid.all(-1)
-            groups.append(((lid, b), [o for o, _ in sets], st.f[ok].astype(np.float64), np.flatnonzero(ok)))
+        if band is not None and b != band:
+            continue
+        sets = settings(c, lid, b, ims)
+        optics = [o for o, _ in sets]
+        st = setting_stack(c, sets, window)
+        if lid not in geometry:  # once per light, for every band
+            pos = c.lights[lid]
+            _, n, a, v, _ = pixel_geometry(c, pos, center, window)
+            pn = geo.normalize(np.cross(pos - center, c.camera.position - center)[:, None])[:, 0]
+            geometry = {lid: (n, a, v, np.abs(pn @ n) < 1.0 / px, interior(c, pos, center, window=window))}
+        n, a, v, plane, inside = geometry[lid]
+        ok = (usable(c, lid, center, [b], window, inside) & st.valid.all(-1)).ravel()
+        f = st.f.reshape(-1, len(optics))
+        if len(optics) > 16:  # (1) needs a residual to see anything in
+            g = f[ok].astype(np.float64)
+            stats.append((optics, c.retardance[b], g.T @ g))
+        near = ok & plane
+        if near.sum() >= 3:
+            an, vn = a[:, near], v[:, near]
+            c_in, c_out = geo.table_rotations(an, vn, geo.horizontal_frame_x(-an), c.camera.stokes_x(vn))  # Eq. 6
+            rows.append((optics, c.retardance[b], f[near].astype(np.float64).T, np.transpose(c_out, (0, 2, 1)),
+                         np.transpose(c_in, (0, 2, 1))))
     # (1) The QWPs relative to their polarizers, from the least-squares residual.
-    stats = []
-    for (_, b), optics, f, _ in groups:
-        if len(optics) <= 16:
-            continue  # no residual to see anything in
-        stats.append((optics, c.retardance[b], f.T @ f))
     if not stats:
         raise cap.CaptureError(f"{c.path}: the optics offsets need more than 16 settings per light and band")
     total = sum(np.trace(s) for _, _, s in stats)
@@ -88,22 +103,6 @@ def optics_offsets(c: cap.Capture, center=None, search_deg: float = 5.0, band=No
     (el, ec), res = _search(residual, -search_deg, search_deg)
     _sensitive(c, residual, (el, ec), search_deg, "the QWPs against their polarizers")
     # (2) Each arm's rotation, from the mirror symmetry about the plane of incidence.
-    rows = []
-    rows_, cols_ = window
-    for (lid, b), optics, f, idx in groups:
-        pos = c.lights[lid]
-        pn = geo.normalize(np.cross(pos - center, c.camera.position - center)[:, None])[:, 0]
-        x, n, a, v, _ = pixel_geometry(c, pos, center)
-        n, a, v = (g.reshape(3, c.camera.height, c.camera.width)[:, rows_, cols_].reshape(3, -1)[:, idx]
-                   for g in (n, a, v))
-        px = c.sphere_radius * c.camera.fx / np.linalg.norm(c.camera.position - center)  # the radius in pixels
-        near = np.abs(pn @ n) < 1.0 / px
-        if near.sum() < 3:
-            continue
-        a, v = a[:, near], v[:, near]
-        c_in, c_out = geo.table_rotations(a, v, geo.horizontal_frame_x(-a), c.camera.stokes_x(v))  # Eq. 6
-        ci, co = np.transpose(c_in, (0, 2, 1)), np.transpose(c_out, (0, 2, 1))
-        rows.append((optics, c.retardance[b], f[near].T, co, ci))
     if not rows:
         raise cap.CaptureError(f"{c.path}: no pixels along the plane of incidence to calibrate the polarizers with")
 

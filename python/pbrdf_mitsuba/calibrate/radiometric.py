@@ -11,7 +11,7 @@ import numpy as np
 
 from .. import capture as cap
 from .. import geometry as geo
-from ..acquire.photos import mueller_image, pixel_geometry, require_center, usable
+from ..acquire.photos import interior, mueller_image, pixel_geometry, require_center, sphere_window, usable
 
 
 #: The largest spread (interquartile range over the median) of a diffuse
@@ -31,18 +31,22 @@ def radiometric(c: cap.Capture, albedo: float = 0.99, center=None, max_angle_deg
     center = require_center(c, center)
     out, spread, used = {}, {}, {}
     cmax = np.cos(np.radians(max_angle_deg))
-    for b in c.bands:
-        est = []
-        for lid, pos in c.lights.items():
-            if (lid, b) not in c.groups():
-                continue
-            m, _, _ = mueller_image(c, lid, b, optics, intensity=1.0)
-            x, n, a, v, _ = pixel_geometry(c, pos, center)
-            ok = usable(c, lid, center, [b]).ravel() & (geo.dot(n, a) > cmax) & (geo.dot(n, v) > cmax)
-            ok &= np.isfinite(m.reshape(-1, 16)).all(-1)
+    window = sphere_window(c, center)  # the geometry and the photographs cropped to the sphere
+    est, groups = {b: [] for b in c.bands}, c.groups()
+    for lid, pos in c.lights.items():
+        bands = [b for b in c.bands if (lid, b) in groups]
+        if not bands:
+            continue
+        x, n, a, v, _ = pixel_geometry(c, pos, center, window)  # once per light, for every band
+        lit = (geo.dot(n, a) > cmax) & (geo.dot(n, v) > cmax)
+        inside = interior(c, pos, center, window=window)
+        for b in bands:
+            m, _, _ = mueller_image(c, lid, b, optics, intensity=1.0, window=window)
+            ok = usable(c, lid, center, [b], window, inside).ravel() & lit & np.isfinite(m.reshape(-1, 16)).all(-1)
             d2 = ((pos[:, None] - x[:, ok]) ** 2).sum(0)
-            est.append(m.reshape(-1, 16)[ok, 0] * np.pi * d2 / (albedo * geo.dot(n[:, ok], a[:, ok])))
-        e = np.concatenate(est) if est else np.zeros(0)
+            est[b].append(m.reshape(-1, 16)[ok, 0] * np.pi * d2 / (albedo * geo.dot(n[:, ok], a[:, ok])))
+    for b in c.bands:
+        e = np.concatenate(est[b]) if est[b] else np.zeros(0)
         if e.size < 10:
             raise cap.CaptureError(f"{c.path}: {e.size} usable pixels at {b:g} nm: too few for a radiometric scale")
         q1, med, q3 = np.quantile(e, [0.25, 0.5, 0.75])

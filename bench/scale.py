@@ -1,0 +1,185 @@
+"""The acquisition and the radiometric calibration at the paper's image
+size: per image size (two lights, one band, the paper's 36 settings, the
+sphere 82 % of the frame's height across), each step's peak memory (the
+process's largest resident set) and wall time, and its time reading
+photographs against computing, by this version and, with ``--baseline
+DIR`` (another version's ``pbrdf_mitsuba`` package), by that one in a child
+process of the same run. Memory per worker does not depend on the number
+of lights (a worker holds a few lights' photographs at a time). The times
+fit a line in the pixels, which projects the paper's capture (147 lights,
+5 bands, 36 settings) on 1, 16 and 64 workers.
+
+    .venv/bin/python bench/scale.py [--baseline DIR] [--sizes 612x512,1224x1024,2448x2048]
+
+writes bench/scale.json and section 10f of bench/results.md (about half
+an hour at the three sizes with a baseline, on 2 cores)."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import resource
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "python_tests"))
+sys.path.insert(0, str(ROOT / "bench"))
+
+ANGLES = (86.0, 90.0)  # θd 43° and 45°: the chunk at θd 44° asks both lights (±1.6° at 40 radii)
+PAPER = {"lights": 147, "bands": 5, "settings": 36, "theta_d_chunks": 91}
+
+
+def child(step: str, capture: str, out: str) -> dict:
+    """One step in this process: its wall time, the time inside the image
+    reader and inside the per-pixel least squares, and the peak memory."""
+    from pbrdf_mitsuba import capture as cap
+    from pbrdf_mitsuba.acquire import photos
+
+    spent = {"read": 0.0, "solve": 0.0, "solves": 0}
+
+    def timed(f, key):
+        def g(*a, **k):
+            spent["solves"] += key == "solve"
+            t = time.perf_counter()
+            try:
+                return f(*a, **k)
+            finally:
+                spent[key] += time.perf_counter() - t
+        return g
+
+    cap.read_image = timed(cap.read_image, "read")
+    photos.mueller_solve = timed(photos.mueller_solve, "solve")
+    t = time.perf_counter()
+    if step == "radiometric":
+        from pbrdf_mitsuba.calibrate.__main__ import calibrate
+
+        calibrate("radiometric", capture, out, albedo=0.9)
+    else:  # one θd chunk of the default grid (θd 44°, which both lights' photographs see), as a worker runs it
+        import pbrdf_mitsuba.acquire as A
+
+        A.acquire(capture, out, shard=(44, 91), figures=False, progress=False)
+    return {"seconds": time.perf_counter() - t, "read_seconds": spent["read"], "solve_seconds": spent["solve"],
+            "solves": spent["solves"],
+            "peak_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}
+
+
+def measure(step, capture, tmp, package=None) -> dict:
+    import os
+    import subprocess
+
+    env = dict(os.environ)
+    if package:
+        env["PYTHONPATH"] = os.pathsep.join([package, env.get("PYTHONPATH", "")])
+    out = pathlib.Path(tmp) / f"{step}-{time.monotonic_ns()}{'.json' if step == 'radiometric' else '.pbsdf'}"
+    r = subprocess.run([sys.executable, __file__, "--child", step, str(capture), str(out)], capture_output=True,
+                       text=True, env=env)
+    if r.returncode:
+        sys.exit(f"{step} failed ({package or 'this version'}):\n{r.stderr[-3000:]}")
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def main():
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--baseline", help="a folder holding another version's pbrdf_mitsuba package")
+    ap.add_argument("--sizes", default="612x512,1224x1024,2448x2048")
+    ap.add_argument("--child", nargs=3, help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    if a.child:
+        print(json.dumps(child(*a.child)))
+        return
+    from synthetic import paper_capture
+
+    out = {"sizes": {}}
+    for size in a.sizes.split(","):
+        w, h = (int(v) for v in size.split("x"))
+        with tempfile.TemporaryDirectory() as tmp:
+            t = time.perf_counter()
+            path, _ = paper_capture(pathlib.Path(tmp) / "capture", (w, h), 0.82 * h, ANGLES)
+            row = {"pixels": w * h, "write_seconds": time.perf_counter() - t}
+            for step in ("radiometric", "chunk"):
+                row[step] = {"now": measure(step, path, tmp)}
+                if a.baseline:
+                    row[step]["before"] = measure(step, path, tmp, a.baseline)
+            out["sizes"][size] = row
+            print(size, json.dumps(row), flush=True)
+    out["model"] = model(out["sizes"])
+    (ROOT / "bench" / "scale.json").write_text(json.dumps(out, indent=1))
+    from run import replace_section
+
+    replace_section("## 10f. The paper's capture: memory and time", section(out, a.baseline),
+                    before="## 10e. The hole fill")
+
+
+def model(sizes) -> dict:
+    """Per step, seconds = a + b·pixels fitted to the sizes (the largest's
+    misfit said), and the paper's capture projected from it: the solve per
+    light and band (each solved once per chunk that asks for the light),
+    the rest per chunk."""
+    px = np.array([v["pixels"] for v in sizes.values()], float)
+    out = {}
+    for step in ("radiometric", "chunk"):
+        for part in ("seconds", "solve_seconds", "read_seconds"):
+            y = np.array([v[step]["now"][part] for v in sizes.values()])
+            coef = np.polyfit(px, y, 1) if len(px) > 1 else np.array([y[0] / px[0], 0.0])
+            out.setdefault(step, {})[part] = {"per_pixel": float(coef[0]), "fixed": float(coef[1]),
+                                              "misfit_at_largest": float((np.polyval(coef, px[-1]) - y[-1]) / y[-1])}
+    full = max(sizes.values(), key=lambda v: v["pixels"])
+    solve = full["chunk"]["now"]["solve_seconds"] / full["chunk"]["now"]["solves"]  # a light and band, full size
+    rest = full["chunk"]["now"]["seconds"] - full["chunk"]["now"]["solve_seconds"]
+    # Each light's photographs are asked by the chunks whose θd cell its θd range reaches: about 4 at 40 radii.
+    asks = 4
+    candidates = PAPER["lights"] * asks / PAPER["theta_d_chunks"]
+    total = (PAPER["lights"] * PAPER["bands"] * asks * solve * PAPER["settings"] / 36
+             + PAPER["theta_d_chunks"] * rest * candidates / full["chunk"]["now"]["solves"])
+    radiometric = full["radiometric"]["now"]["seconds"] / len(ANGLES) * PAPER["lights"] * PAPER["bands"]
+    out["paper"] = {"solve_per_light_band_seconds": solve, "chunk_rest_seconds": rest, "asks_per_light": asks,
+                    "acquisition_cpu_seconds": total,
+                    "acquisition_seconds": {str(n): total / n for n in (1, 16, 64)},
+                    "radiometric_seconds": radiometric}
+    return out
+
+
+def section(d, baseline) -> str:
+    gb = lambda b: f"{b / 2 ** 30:.2f}"
+    rows = []
+    for size, v in d["sizes"].items():
+        for step in ("radiometric", "chunk"):
+            n, b = v[step]["now"], v[step].get("before")
+            row = (f"| {size} | {step} | {gb(n['peak_bytes'])} | {n['seconds']:.1f} | {n['read_seconds']:.1f} | "
+                   f"{n['solve_seconds']:.1f} |")
+            if b:
+                row += f" {gb(b['peak_bytes'])} | {b['seconds']:.1f} | {b['read_seconds']:.1f} |"
+            rows.append(row)
+    p = d["model"]["paper"]
+    s = d["model"]["chunk"]["seconds"]
+    return ("## 10f. The paper's capture: memory and time\n\n"
+            "`bench/scale.py" + (" --baseline DIR" if baseline else "") + "`: synthetic captures of the paper's "
+            "geometry (camera at 40 sphere radii, the light's arm at 32, the sphere 82 % of the frame's height "
+            "across, a Lambertian reference of albedo 0.9) with two lights, one band and the paper's 36 settings; "
+            "each step in a child process of the same run: its peak memory (largest resident set), wall time, the "
+            "time inside the image reader and inside the per-pixel least squares. `chunk`: one θd chunk of the "
+            "default 361 × 91 × 91 grid, as a worker runs it (both lights asked); `radiometric`: `calibrate "
+            "radiometric` on the whole capture." + (" Before: the version before, in the same run." if baseline
+                                                     else "") + "\n\n"
+            "| size | step | peak GiB | s | reading s | solving s |" + (" before peak GiB | before s | before reading s |"
+                                                                     if baseline else "") + "\n"
+            "|---|---|---|---|---|---|" + ("---|---|---|" if baseline else "") + "\n" + "\n".join(rows) + "\n\n"
+            f"A chunk's time is {s['fixed']:.2f} s + {s['per_pixel'] * 1e6:.2f} s per megapixel (misfit at the "
+            f"largest size {s['misfit_at_largest']:+.0%}). The paper's capture (147 lights, 5 bands, 36 settings), "
+            f"each light's photographs solved in the {p['asks_per_light']} chunks that ask for it "
+            f"({p['solve_per_light_band_seconds']:.0f} s per light and band at full size) and the chunks' lookups "
+            f"scaled to their ~{147 * p['asks_per_light'] / 91:.1f} candidate lights: "
+            f"{p['acquisition_cpu_seconds'] / 3600:.1f} CPU hours, so "
+            + ", ".join(f"{v / 60:.0f} min on {k} worker{'s' if k != '1' else ''}"
+                        for k, v in p['acquisition_seconds'].items())
+            + f"; `calibrate radiometric` (one process) {p['radiometric_seconds'] / 60:.0f} min.\n")
+
+
+if __name__ == "__main__":
+    main()

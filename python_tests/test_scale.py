@@ -1,0 +1,54 @@
+"""The paper's image size on CI's machine: a 2448 × 2048 capture (the
+sphere 1 680 px across, two lights, the paper's 36 settings, one band)
+through ``calibrate radiometric`` and ``acquire``, each in its own process
+as a lab runs them. The light's intensity comes back, the measured entries
+are the Lambertian reference's, and each step's peak memory, as its result
+reports it, stays under 4 GiB per process: the paper's capture (147 lights,
+5 bands) needs no more per worker, since a worker holds the photographs of
+a few lights at a time (bench/results.md §10f measures it at three sizes
+against the version before, whose acquisition chunk needed 3.4× more)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from pbrdf_mitsuba import tensor_file
+from synthetic import paper_capture
+
+GIB = 2 ** 30
+ALBEDO = 0.9
+
+
+@pytest.fixture(scope="module")
+def paper(tmp_path_factory):
+    d = tmp_path_factory.mktemp("paper")
+    _, intensity = paper_capture(d / "capture", (2448, 2048), 0.82 * 2048, (70.0, 110.0), albedo=ALBEDO)
+    return d, intensity
+
+
+def _run(*args) -> dict:
+    r = subprocess.run([sys.executable, "-m", *args, "--json"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def test_the_paper_image_size_calibrates_and_acquires_in_bounded_memory(paper):
+    d, intensity = paper
+    cal = d / "cal.json"
+    r = _run("pbrdf_mitsuba.calibrate", "radiometric", str(d / "capture"), "--albedo", str(ALBEDO), "--out", str(cal))
+    assert abs(r["intensity"]["550"] / intensity - 1) < 1e-3, r
+    assert r["peak_memory_bytes"] < 4 * GIB, r["peak_memory_bytes"] / GIB
+    rep = _run("pbrdf_mitsuba.acquire", str(d / "capture"), "--out", str(d / "t.pbsdf"), "--calibration", str(cal),
+               "--no-fill")
+    assert rep["peak_memory_bytes"] < 4 * GIB, rep["peak_memory_bytes"] / GIB
+    t = tensor_file.read(d / "t_raw.pbsdf")
+    m, count = t["M"][..., 0, :, :], t["count"]
+    ok = (count > 0) & np.isfinite(m).all((-1, -2))
+    assert ok.sum() > 20000, ok.sum()
+    np.testing.assert_allclose(m[ok][:, 0, 0], ALBEDO / np.pi, rtol=2e-3)
+    assert np.abs(m[ok].reshape(-1, 16)[:, 1:]).max() < 2e-3 * ALBEDO / np.pi
