@@ -179,11 +179,17 @@ def mueller_solve(c: cap.Capture, light: str, band: float, optics=(0.0, 0.0, 0.0
         idx = np.flatnonzero(where & np.isfinite(m).all((-1, -2)))
         noise = pixel_noise(st.f, where & st.valid.all(-1))
         if noise is not None and len(idx):
-            f, ok = st.f.reshape(-1, len(rows))[idx], st.valid.reshape(-1, len(rows))[idx]
-            out.negative = float(((f < -3 * np.sqrt(noise)) & ok).sum() / ok.sum())
-            full = np.flatnonzero(ok.all(-1))
+            f_all, ok_all = st.f.reshape(-1, len(rows)), st.valid.reshape(-1, len(rows))
+            neg = n_ok = 0
+            block = 1 << 16  # in blocks: no copy of the settings at every pixel
+            for a in range(0, len(idx), block):
+                f, ok = f_all[idx[a:a + block]], ok_all[idx[a:a + block]]
+                neg += int(((f < -3 * np.sqrt(noise)) & ok).sum())
+                n_ok += int(ok.sum())
+            out.negative = neg / n_ok
+            full = idx[ok_all[idx].all(-1)]
             if len(full) >= 50:  # on at most ~20 000 pixels: plenty for a mean squared difference
-                out.alike = alike_settings(f[full[::max(1, len(full) // 20000)]], noise, [o for o, _ in sets])
+                out.alike = alike_settings(f_all[full[::max(1, len(full) // 20000)]], noise, [o for o, _ in sets])
         var, chi2, dof, res = _weighted(c.noise, rows, st, m.reshape(-1, 16), idx, frames)
         out.fit = float(chi2 / dof) if dof else None
         if dof and noise is not None and noise.mean() > 0:
@@ -294,9 +300,12 @@ def pixel_noise(f, where):
     ok = where[:, 2:-2] & where[:, 1:-3] & where[:, 3:-1] & where[:, :-4] & where[:, 4:]
     if ok.sum() < 50:
         return None
-    g = f.astype(np.float64)
-    d = g[:, 2:-2] - (4 * (g[:, 1:-3] + g[:, 3:-1]) - (g[:, :-4] + g[:, 4:])) / 6
-    return (d[ok] ** 2).mean(0) / (35 / 18)
+    out = np.empty(f.shape[-1])
+    for k in range(f.shape[-1]):  # a setting at a time: a full frame's settings in float64 would be GBs
+        g = f[..., k].astype(np.float64)
+        d = g[:, 2:-2] - (4 * (g[:, 1:-3] + g[:, 3:-1]) - (g[:, :-4] + g[:, 4:])) / 6
+        out[k] = (d[ok] ** 2).mean() / (35 / 18)
+    return out
 
 
 def mueller_image(c: cap.Capture, light: str, band: float, optics=(0.0, 0.0, 0.0, 0.0), intensity=None,
@@ -441,9 +450,10 @@ def theta_d_ranges(c: cap.Capture, center, samples: int = 20000) -> dict:
 
 
 class Photos:
-    """The Mueller images (float32, cropped to the sphere), their entries'
-    variances in the table's frames and the usable masks of the
-    photographs a chunk needs, each made once, the last few kept."""
+    """The Mueller matrices (float32, at the usable pixels of the sphere's
+    window), their entries' variances in the table's frames and the usable
+    masks of the photographs the chunks need, each light's made once and
+    the newest kept within ``CACHE_BYTES``."""
 
     #: The bytes of packed Mueller matrices and variances the cache keeps.
     CACHE_BYTES = 1 << 30
