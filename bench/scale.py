@@ -37,9 +37,9 @@ def child(step: str, capture: str, out: str) -> dict:
     """One step in this process: its wall time, the time inside the image
     reader and inside the per-pixel least squares, and the peak memory."""
     from pbrdf_mitsuba import capture as cap
-    from pbrdf_mitsuba.acquire import photos
+    from pbrdf_mitsuba.acquire import job, photos
 
-    spent = {"read": 0.0, "solve": 0.0, "solves": 0}
+    spent = {"read": 0.0, "solve": 0.0, "solves": 0, "tabulate": 0.0}
 
     def timed(f, key):
         def g(*a, **k):
@@ -53,6 +53,7 @@ def child(step: str, capture: str, out: str) -> dict:
 
     cap.read_image = timed(cap.read_image, "read")
     photos.mueller_solve = timed(photos.mueller_solve, "solve")
+    job.tabulate_nodes = timed(job.tabulate_nodes, "tabulate")
     t = time.perf_counter()
     if step == "radiometric":
         from pbrdf_mitsuba.calibrate.__main__ import calibrate
@@ -63,7 +64,7 @@ def child(step: str, capture: str, out: str) -> dict:
 
         A.acquire(capture, out, shard=(44, 91), figures=False, progress=False)
     return {"seconds": time.perf_counter() - t, "read_seconds": spent["read"], "solve_seconds": spent["solve"],
-            "solves": spent["solves"],
+            "solves": spent["solves"], "tabulate_seconds": spent["tabulate"],
             "peak_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}
 
 
@@ -131,16 +132,19 @@ def model(sizes) -> dict:
                                               "misfit_at_largest": float((np.polyval(coef, px[-1]) - y[-1]) / y[-1])}
     full = max(sizes.values(), key=lambda v: v["pixels"])
     solve = full["chunk"]["now"]["solve_seconds"] / full["chunk"]["now"]["solves"]  # a light and band, full size
-    rest = full["chunk"]["now"]["seconds"] - full["chunk"]["now"]["solve_seconds"]
-    # Each light's photographs are asked by the chunks whose θd cell its θd range reaches: about 4 at 40 radii.
+    now = full["chunk"]["now"]
+    lookups = now["tabulate_seconds"] - now["solve_seconds"]  # the chunk's own work besides the solves
+    setup = now["seconds"] - now["tabulate_seconds"]  # the run's checks before its chunks (once per run)
+    # Each light's photographs are asked by the chunks whose θd cell its θd range reaches: about 4 at 40 radii;
+    # a worker solves a light once for the chunks it runs one after another, at worst once per chunk.
     asks = 4
     candidates = PAPER["lights"] * asks / PAPER["theta_d_chunks"]
     total = (PAPER["lights"] * PAPER["bands"] * asks * solve * PAPER["settings"] / 36
-             + PAPER["theta_d_chunks"] * rest * candidates / full["chunk"]["now"]["solves"])
+             + PAPER["theta_d_chunks"] * lookups * candidates / now["solves"])
     radiometric = full["radiometric"]["now"]["seconds"] / len(ANGLES) * PAPER["lights"] * PAPER["bands"]
-    out["paper"] = {"solve_per_light_band_seconds": solve, "chunk_rest_seconds": rest, "asks_per_light": asks,
-                    "acquisition_cpu_seconds": total,
-                    "acquisition_seconds": {str(n): total / n for n in (1, 16, 64)},
+    out["paper"] = {"solve_per_light_band_seconds": solve, "lookups_per_light_seconds": lookups / now["solves"],
+                    "setup_seconds": setup, "asks_per_light": asks, "acquisition_cpu_seconds": total,
+                    "acquisition_seconds": {str(n): setup + total / n for n in (1, 16, 64)},
                     "radiometric_seconds": radiometric}
     return out
 
@@ -164,17 +168,19 @@ def section(d, baseline) -> str:
             "across, a Lambertian reference of albedo 0.9) with two lights, one band and the paper's 36 settings; "
             "each step in a child process of the same run: its peak memory (largest resident set), wall time, the "
             "time inside the image reader and inside the per-pixel least squares. `chunk`: one θd chunk of the "
-            "default 361 × 91 × 91 grid, as a worker runs it (both lights asked); `radiometric`: `calibrate "
-            "radiometric` on the whole capture." + (" Before: the version before, in the same run." if baseline
-                                                     else "") + "\n\n"
+            "default 361 × 91 × 91 grid (θd 44°), as a worker runs it, with the run's checks before it; "
+            "`radiometric`: `calibrate radiometric` on the whole capture."
+            + (" Before: the version before, in the same run." if baseline else "") + "\n\n"
             "| size | step | peak GiB | s | reading s | solving s |" + (" before peak GiB | before s | before reading s |"
                                                                      if baseline else "") + "\n"
             "|---|---|---|---|---|---|" + ("---|---|---|" if baseline else "") + "\n" + "\n".join(rows) + "\n\n"
             f"A chunk's time is {s['fixed']:.2f} s + {s['per_pixel'] * 1e6:.2f} s per megapixel (misfit at the "
             f"largest size {s['misfit_at_largest']:+.0%}). The paper's capture (147 lights, 5 bands, 36 settings), "
             f"each light's photographs solved in the {p['asks_per_light']} chunks that ask for it "
-            f"({p['solve_per_light_band_seconds']:.0f} s per light and band at full size) and the chunks' lookups "
-            f"scaled to their ~{147 * p['asks_per_light'] / 91:.1f} candidate lights: "
+            f"({p['solve_per_light_band_seconds']:.0f} s per light and band at full size, reading included), the "
+            f"chunks' lookups ({p['lookups_per_light_seconds']:.0f} s per light asked) scaled to their "
+            f"~{147 * p['asks_per_light'] / 91:.1f} candidate lights, and the run's checks once "
+            f"({p['setup_seconds']:.0f} s): "
             f"{p['acquisition_cpu_seconds'] / 3600:.1f} CPU hours, so "
             + ", ".join(f"{v / 60:.0f} min on {k} worker{'s' if k != '1' else ''}"
                         for k, v in p['acquisition_seconds'].items())

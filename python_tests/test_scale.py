@@ -6,7 +6,8 @@ are the Lambertian reference's, and each step's peak memory, as its result
 reports it, stays under 4 GiB per process: the paper's capture (147 lights,
 5 bands) needs no more per worker, since a worker holds the photographs of
 a few lights at a time (bench/results.md §10f measures it at three sizes
-against the version before, whose acquisition chunk needed 3.4× more)."""
+against the version before: at this size a chunk 1.65 GiB against 4.74,
+``calibrate radiometric`` 1.75 against 8.85)."""
 
 from __future__ import annotations
 
