@@ -163,3 +163,17 @@ def test_a_capture_photographed_with_other_polarizers_is_refused(gold, tmp_path)
     with pytest.raises(cap.CaptureError, match=r"no reference photographs at 550 nm, which the capture .* has"):
         calibrate("polarimeter", reference_capture(tmp_path / "ref450", {450.0: REAL}, K36), tmp_path / "c2.json",
                   for_capture=gold / "real")
+
+
+def test_a_calibration_without_the_band_or_with_a_broken_polarimeter_is_refused(tmp_path):
+    from pbrdf_mitsuba import calibration
+
+    ref = reference_capture(tmp_path / "ref", {550.0: REAL}, K36)
+    cal = tmp_path / "cal.json"
+    calibrate("polarimeter", ref, cal)
+    assert calibration.load(cal, [550.0])
+    with pytest.raises(cap.CaptureError, match=r"cal\.json: no polarimeter calibration at 450 nm"):
+        calibration.load(cal, [450.0])
+    _edit(cal, lambda d: d["polarimeter"]["550"].pop("analyzer"))
+    with pytest.raises(cap.CaptureError, match=r"cal\.json: polarimeter at 550 nm: "):
+        calibration.load(cal)

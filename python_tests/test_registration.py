@@ -157,3 +157,17 @@ def test_each_model_recovers_its_own_motion(model):
     assert rms < 1e-4
     if model != "translation":
         assert fit(g, q[:, :2] / q[:, 2:], "translation")[1] > 0.1
+
+
+@pytest.mark.parametrize("entry, match", [
+    ([[1, 0, 0]], r"registration at alpha60/550nm/k00\.exr: homography must be a 3 × 3 matrix"),
+    ("none", r"registration must map image files to 3 × 3 homographies"),
+])
+def test_a_bad_registration_in_a_calibration_is_refused(tmp_path, entry, match):
+    from pbrdf_mitsuba import calibration
+
+    f = tmp_path / "cal.json"
+    f.write_text(json.dumps({"format": "pbrdf-calibration",
+                             "registration": entry if isinstance(entry, str) else {"alpha60/550nm/k00.exr": entry}}))
+    with pytest.raises(cap.CaptureError, match=rf"cal\.json: {match}"):
+        calibration.load(f)

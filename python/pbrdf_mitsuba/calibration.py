@@ -35,6 +35,19 @@ def _finite(v, n: int) -> bool:
             and all(isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x) for x in v))
 
 
+def _entries(path, d, key, what, check, name) -> None:
+    """Refuses ``d[key]`` unless it maps names to values ``check`` accepts."""
+    if key not in d:
+        return
+    if not isinstance(d[key], dict):
+        raise CaptureError(f"{path}: {key} must map {what}")
+    for k, v in d[key].items():
+        try:
+            check(v)
+        except (KeyError, TypeError, ValueError) as e:
+            raise CaptureError(f"{path}: {key} at {name.format(k)}: {e}") from None
+
+
 def load(path, bands=None) -> dict:
     """Reads and checks a calibration file; with ``bands``, the intensity
     of each of them is required (when the file has intensities at all)."""
@@ -53,24 +66,10 @@ def load(path, bands=None) -> dict:
         lp = d["light_positions"]
         if not (isinstance(lp, dict) and all(_finite(v, 3) for v in lp.values())):
             raise CaptureError(f"{path}: light_positions must map light ids to 3 finite numbers")
-    if "registration" in d:
-        reg = d["registration"]
-        if not isinstance(reg, dict):
-            raise CaptureError(f"{path}: registration must map image files to 3 × 3 homographies")
-        for name, h in reg.items():
-            try:
-                registration.parse(h)
-            except ValueError as e:
-                raise CaptureError(f"{path}: registration of {name}: {e}") from None
+    _entries(path, d, "registration", "image files to 3 × 3 homographies", registration.parse, "{}")
+    _entries(path, d, "polarimeter", 'bands ("550") to a generator and an analyzer', Polarimeter.from_dict, "{} nm")
     if "polarimeter" in d:
         pol = d["polarimeter"]
-        if not isinstance(pol, dict):
-            raise CaptureError(f"{path}: polarimeter must map bands (\"550\") to a generator and an analyzer")
-        for key, v in pol.items():
-            try:
-                Polarimeter.from_dict(v)
-            except (KeyError, TypeError, ValueError) as e:
-                raise CaptureError(f"{path}: polarimeter at {key} nm: {e}") from None
         for b in bands or ():
             if format(b, "g") not in pol:
                 raise CaptureError(f"{path}: no polarimeter calibration at {b:g} nm")
