@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import pathlib
-import resource
 import sys
 import tempfile
 import time
@@ -31,6 +30,13 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 ANGLES = (86.0, 90.0)  # θd 43° and 45°: the chunk at θd 44° asks both lights (±1.6° at 40 radii)
 PAPER = {"lights": 147, "bands": 5, "settings": 36, "theta_d_chunks": 91}
+
+
+def peak_memory() -> int:
+    """This process's largest resident set (Linux's VmHWM, which starts
+    afresh at exec; ``ru_maxrss`` would carry the bench's own peak over)."""
+    with open("/proc/self/status") as f:
+        return next(1024 * int(line.split()[1]) for line in f if line.startswith("VmHWM:"))
 
 
 def child(step: str, capture: str, out: str) -> dict:
@@ -65,7 +71,7 @@ def child(step: str, capture: str, out: str) -> dict:
         A.acquire(capture, out, shard=(44, 91), figures=False, progress=False)
     return {"seconds": time.perf_counter() - t, "read_seconds": spent["read"], "solve_seconds": spent["solve"],
             "solves": spent["solves"], "tabulate_seconds": spent["tabulate"],
-            "peak_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}
+            "peak_bytes": peak_memory()}
 
 
 def measure(step, capture, tmp, package=None) -> dict:

@@ -2,7 +2,7 @@
 sphere 1 680 px across, two lights, the paper's 36 settings, one band)
 through ``calibrate radiometric`` and ``acquire``, each in its own process
 as a lab runs them. The light's intensity comes back, the measured entries
-are the Lambertian reference's, and each step's peak memory, as its result
+are the Lambertian reference's (M00 = ρ/π, no polarization), and each step's peak memory, as its result
 reports it, stays under 4 GiB per process: the paper's capture (147 lights,
 5 bands) needs no more per worker, since a worker holds the photographs of
 a few lights at a time (bench/results.md §10f measures it at three sizes
@@ -51,6 +51,8 @@ def test_the_paper_image_size_calibrates_and_acquires_in_bounded_memory(paper):
     m, count = t["M"][..., 0, :, :], t["count"]
     ok = (count > 0) & np.isfinite(m).all((-1, -2))
     assert ok.sum() > 20000, ok.sum()
-    # Bilinear lookups in the photographs: a Lambertian image is not linear in the pixels (measured: 0.23 % at most).
-    np.testing.assert_allclose(m[ok][:, 0, 0], ALBEDO / np.pi, rtol=5e-3)
+    # Bilinear lookups in the photographs: a Lambertian image is not linear in the pixels, least near the
+    # terminator, where it goes to zero (measured: 0.18 % at the 99.9th percentile, 1.5 % at most).
+    err = np.abs(m[ok][:, 0, 0] / (ALBEDO / np.pi) - 1)
+    assert np.percentile(err, 99.9) < 5e-3 and err.max() < 0.03, (np.percentile(err, 99.9), err.max())
     assert np.abs(m[ok].reshape(-1, 16)[:, 1:]).max() < 2e-3 * ALBEDO / np.pi

@@ -63,12 +63,20 @@ def _worker_init(parent: int) -> None:
 
 
 def peak_memory() -> int:
-    """The largest resident set (bytes) of this process or of any worker it
-    has waited for: what one process of a job needed at most."""
+    """This process's largest resident set so far (bytes): Linux's VmHWM,
+    which starts afresh at exec (``ru_maxrss`` does not: a process started
+    from a big one reports the big one's peak); elsewhere ``ru_maxrss``."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return 1024 * int(line.split()[1])
+    except OSError:
+        pass
     import resource
 
-    return 1024 * max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
-                      resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)
+    scale = 1 if sys.platform == "darwin" else 1024  # bytes on macOS, KiB elsewhere
+    return scale * resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 
 
 def run_calls(call, todo, workers: int = 0, scheduler: str | None = None, retries: int = 2, bar=None,

@@ -195,7 +195,7 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
             {**fields, "M": filled, "filled": mask}, entry), entry_f))
         report["out"] = str(out)
     report["seconds"] = time.time() - t0
-    report["peak_memory_bytes"] = jobs.peak_memory()
+    report["peak_memory_bytes"] = max(jobs.peak_memory(), stats["peak_memory_bytes"])  # this process's, a worker's
     report_path.write_text(json.dumps(report, indent=1))
     shutil.rmtree(parts, ignore_errors=True)
     return report

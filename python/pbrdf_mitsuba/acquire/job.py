@@ -15,12 +15,12 @@ import pathlib
 
 import numpy as np
 
-from .. import calibration
+from .. import calibration, jobs
 from .. import capture as cap
 from .backward import tabulate_nodes
 from .photos import Photos
 
-PARTS_VERSION = 5
+PARTS_VERSION = 6
 
 
 @dataclasses.dataclass(frozen=True)
@@ -136,6 +136,7 @@ def run_chunk(chunk: Chunk) -> str:
     c.lights.update({k: np.asarray(v, np.float64) for k, v in chunk.settings.lights})
     calibration.apply_registration(c, chunk.settings.registration)
     m, se, count, seen, stats = tabulate_nodes(c, chunk.settings, chunk.theta_d, _photos(c, chunk))
+    stats["peak_memory_bytes"] = jobs.peak_memory()  # this worker's, so far
     tmp = chunk.path.with_name(f".tmp-{chunk.path.stem}-{os.getpid()}.npz")
     np.savez(tmp, m=m, stderr=se, count=count, seen=seen, stats=np.array(json.dumps(stats)), ident=np.array(chunk.ident))
     os.replace(tmp, chunk.path)
@@ -164,7 +165,7 @@ def assemble(all_chunks, settings: Settings):
     count = np.zeros(shape, np.uint16)
     seen = np.zeros(shape, bool)
     per_photo = ("saturated", "fit", "residual", "negative", "alike")
-    stats = {"rejected": 0, **{k: {} for k in per_photo}}
+    stats = {"rejected": 0, "peak_memory_bytes": 0, **{k: {} for k in per_photo}}
     for ch in all_chunks:
         if not part_done(ch):
             raise RuntimeError(f"{ch.path}: missing or made from another capture or settings; run again")
@@ -175,6 +176,7 @@ def assemble(all_chunks, settings: Settings):
             seen[:, list(ch.theta_d)] = z["seen"]
             part = json.loads(str(z["stats"]))
         stats["rejected"] += part["rejected"]
+        stats["peak_memory_bytes"] = max(stats["peak_memory_bytes"], part["peak_memory_bytes"])
         for k in per_photo:  # a light's is the same in every chunk that uses it
             stats[k].update(part[k])
     for k in per_photo:
