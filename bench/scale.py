@@ -172,7 +172,7 @@ def section(d, baseline) -> str:
             "`bench/scale.py" + (" --baseline DIR" if baseline else "") + "`: synthetic captures of the paper's "
             "geometry (camera at 40 sphere radii, the light's arm at 32, the sphere 82 % of the frame's height "
             "across, a Lambertian reference of albedo 0.9) with two lights, one band and the paper's 36 settings; "
-            "each step in a child process of the same run: its peak memory (largest resident set), wall time, the "
+            "each step in a child process of the same run: its peak memory (largest resident set, VmHWM), wall time, the "
             "time inside the image reader and inside the per-pixel least squares. `chunk`: one θd chunk of the "
             "default 361 × 91 × 91 grid (θd 44°), as a worker runs it, with the run's checks before it; "
             "`radiometric`: `calibrate radiometric` on the whole capture."
