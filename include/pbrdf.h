@@ -817,6 +817,28 @@ PbrdfResult pbrdf_design_solve(const PbrdfDesign *design,
                                float *out);
 
 /**
+ * Weighted least squares per pixel: M (16 floats per pixel, row-major)
+ * from `f` (K intensities per pixel) with weights `w` (K doubles per pixel:
+ * the intensities' inverse variances, 0 leaving one out), and each entry's
+ * variance into `var` (16 floats per pixel): the diagonal of the covariance
+ * (DᵀWD)⁻¹, or where `frames` is not null (32 doubles per pixel: C_outᵀ then
+ * C_inᵀ, 4 × 4 row-major each) that of the entries of C_outᵀ·M·C_inᵀ (paper
+ * Eq. 6). A pixel whose weighted settings do not determine M gets NaN in
+ * both. In parallel over pixels.
+ *
+ * # Safety
+ * `f` must hold `pixels * K` floats, `w` `pixels * K` doubles, `frames`
+ * (unless null) `pixels * 32` doubles, `m` and `var` `pixels * 16` floats each.
+ */
+PbrdfResult pbrdf_design_solve_weighted(const PbrdfDesign *design,
+                                        size_t pixels,
+                                        const float *f,
+                                        const double *w,
+                                        const double *frames,
+                                        float *m,
+                                        float *var);
+
+/**
  * Azzam's Fourier reconstruction (12 harmonics, angles taken as uniformly
  * spaced on [0, π)), for comparison with least squares (paper Fig. 14).
  *

@@ -63,3 +63,45 @@ def test_a_point_light_is_seen_from_each_hit_point():
     to = light[:, None] - g["x"]
     assert np.allclose(g["dist2"], (to * to).sum(0)) and np.allclose(g["to_light"], geo.normalize(to))
     assert np.allclose(g["to_camera"], -d)
+
+
+def _interior_every_sample(c, light_pos, center, window, s=3):
+    """The interior mask by brute force: every pixel's s × s sub-pixel rays traced."""
+    rows, cols = window
+    offs = (np.arange(s) + 0.5) / s - 0.5
+    j, i, b, a = np.meshgrid(np.arange(rows.start, rows.stop), np.arange(cols.start, cols.stop), offs, offs,
+                             indexing="ij")
+    x, ok = geo.sphere_hit(c.camera.position, c.camera.rays((i + a).ravel(), (j + b).ravel()), center, c.sphere_radius)
+    n = (x - center[:, None]) / c.sphere_radius
+    ok &= geo.dot(n, geo.normalize(np.asarray(light_pos)[:, None] - x)) > 0
+    ok &= geo.dot(n, geo.normalize(c.camera.position[:, None] - x)) > 0
+    return ok.reshape(j.shape[0], j.shape[1], s * s).all(-1)
+
+
+def test_the_interior_mask_traces_sub_pixels_at_its_edges_only_and_loses_none(tmp_path):
+    """``photos.interior`` traces sub-pixel rays only near silhouette and
+    terminator: it gives the brute-force mask (every pixel's 3 × 3 rays)
+    exactly, near and far, with the light from near the camera to grazing,
+    through a distorting lens, with the sphere off the image's centre."""
+    import dataclasses
+
+    from synthetic import flat_capture
+
+    from pbrdf_mitsuba import capture as cap
+    from pbrdf_mitsuba.acquire import photos
+
+    checked = 0
+    for radii, grazing in ((400.0, 165.0), (10.0, 140.0)):  # at 10 radii a light at 150° lights nothing seen
+        c = cap.load(flat_capture(tmp_path / f"r{radii:g}", [6.0, 45.0, 90.0, 135.0, grazing], res=96,
+                                  camera_radii=radii, light_radii=0.8 * radii))
+        for distortion in ((0.0, 0.0), (-0.25, 0.08)):
+            c.camera = dataclasses.replace(c.camera, distortion=distortion)
+            for center in (c.sphere_center, c.sphere_center + 0.15 * c.sphere_radius * c.camera.x_axis):
+                window = photos.sphere_window(c, center)
+                for pos in c.lights.values():
+                    want = _interior_every_sample(c, pos, center, window)
+                    got = photos.interior(c, pos, center, window=window)
+                    assert want.any() and not want.all(), (radii, distortion, pos)
+                    assert np.array_equal(got, want), (radii, distortion, int((got != want).sum()))
+                    checked += 1
+    assert checked == 40

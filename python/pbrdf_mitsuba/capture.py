@@ -112,11 +112,16 @@ class Camera:
         """Unit world directions (3, n) of the rays through pixel coordinates (u, v)."""
         xd = (np.asarray(u, np.float64).ravel() - self.cx) / self.fx
         yd = (np.asarray(v, np.float64).ravel() - self.cy) / self.fy
-        x, y = xd.copy(), yd.copy()
-        for _ in range(20):  # undistort by fixed point (converges for the mild distortion of measurement lenses)
-            r2 = x * x + y * y
-            g = 1 + self.distortion[0] * r2 + self.distortion[1] * r2 * r2
-            x, y = xd / g, yd / g
+        x, y = xd, yd
+        if any(self.distortion):
+            for _ in range(50):  # undistort by fixed point (converges for the mild distortion of measurement lenses)
+                r2 = x * x + y * y
+                g = 1 + self.distortion[0] * r2 + self.distortion[1] * r2 * r2
+                nx, ny = xd / g, yd / g
+                moved = np.max(np.abs(nx - x) + np.abs(ny - y), initial=0.0)
+                x, y = nx, ny
+                if moved < 1e-15:
+                    break
         return _normalize(self.rotation.T @ np.stack([x, y, np.ones_like(x)]))
 
     def pixel_rays(self, supersample: int = 1):

@@ -131,6 +131,7 @@ def library():
         lib.pbrdf_design_from_rows.argtypes = [pd, n, d, ctypes.POINTER(p)]
         lib.pbrdf_design_info.argtypes = [p, ctypes.POINTER(DesignInfo)]
         lib.pbrdf_design_solve.argtypes = [p, n, _FP, _FP]
+        lib.pbrdf_design_solve_weighted.argtypes = [p, n, _FP, pd, pd, _FP, _FP]
         lib.pbrdf_design_free.argtypes = [p]
         lib.pbrdf_azzam_solve.argtypes = [pd, n, d, d, d, n, _FP, _FP]
         lib.pbrdf_mueller_validate.argtypes = [_FP, n, d, u8, _FP]

@@ -104,6 +104,31 @@ class Design:
         check(_core().pbrdf_design_solve(self._h, n, f.ctypes.data_as(fp), out.ctypes.data_as(fp)), "design_solve")
         return out
 
+    def solve_weighted(self, f, w, frames=None):
+        """Weighted least squares per pixel: M (..., 4, 4) from intensities f
+        (..., K) with weights w (..., K; the intensities' inverse
+        variances, 0 leaving one out), and each entry's variance (..., 16):
+        the diagonal of (DᵀWD)⁻¹, or with ``frames`` (..., 2, 4, 4: C_outᵀ,
+        C_inᵀ) that of the entries of C_outᵀ·M·C_inᵀ (Eq. 6). NaN at a pixel
+        whose weighted settings do not determine M."""
+        k = len(self.thetas)
+        f = np.ascontiguousarray(f, dtype=np.float32)
+        w = np.ascontiguousarray(w, dtype=np.float64)
+        if f.shape[-1] != k or w.shape != f.shape:
+            raise ValueError(f"expected {k} intensities and as many weights per pixel, got {f.shape} and {w.shape}")
+        n = f.size // k
+        if frames is not None:
+            frames = np.ascontiguousarray(frames, dtype=np.float64)
+            if frames.size != 32 * n:
+                raise ValueError(f"expected two 4 × 4 frames per pixel, got {frames.shape}")
+        m = np.empty(f.shape[:-1] + (4, 4), np.float32)
+        var = np.empty(f.shape[:-1] + (16,), np.float32)
+        fp, pd = ctypes.POINTER(ctypes.c_float), ctypes.POINTER(ctypes.c_double)
+        check(_core().pbrdf_design_solve_weighted(self._h, n, f.ctypes.data_as(fp), w.ctypes.data_as(pd),
+                                                  None if frames is None else frames.ctypes.data_as(pd),
+                                                  m.ctypes.data_as(fp), var.ctypes.data_as(fp)), "design_solve_weighted")
+        return m, var
+
 
 def require_full_rank(design: Design, what: str, error=ValueError) -> Design:
     """``design``, refused (``error`` naming ``what``) where it does not

@@ -6,7 +6,7 @@
 //! The per-pixel least-squares solution uses the pseudo-inverse of the
 //! K × 16 design matrix, computed once (Jacobi eigen-decomposition of DᵀD).
 
-use crate::linalg::symmetric_eigen;
+use crate::linalg::{spd_inverse, symmetric_eigen};
 use crate::mueller::{mul, Mueller};
 
 /// Ideal linear polarizer with its transmission axis at `angle` (radians).
@@ -140,6 +140,72 @@ impl Design {
     pub fn solve_many(&self, f: &[f32], out: &mut [f32]) {
         solve_pixels(self.rows.len(), f, out, |fi| self.solve(fi));
     }
+
+    /// Weighted least squares at one pixel: M (row-major) minimizing
+    /// Σ w_k (f_k − d_k·m)², with w_k the inverse variance of intensity k (0
+    /// leaves it out), and each entry's variance: the diagonal of the
+    /// covariance (DᵀWD)⁻¹, or with `frames` (C_outᵀ then C_inᵀ, 4 × 4
+    /// row-major each) that of the entries of C_outᵀ·M·C_inᵀ (Eq. 6), whose
+    /// vec is T·vec(M) with T[4i+j][4k+l] = C_outᵀ[i][k]·C_inᵀ[l][j].
+    /// `None` where the weighted settings do not determine M.
+    pub fn solve_weighted(&self, f: &[f32], w: &[f64], frames: Option<&[f64]>) -> Option<([f64; 16], [f64; 16])> {
+        let mut normal = [[0.0f64; 16]; 16];
+        let mut rhs = [0.0f64; 16];
+        for ((r, &fk), &wk) in self.rows.iter().zip(f).zip(w) {
+            if wk == 0.0 {
+                continue;
+            }
+            for i in 0..16 {
+                let wr = wk * r[i];
+                rhs[i] += wr * fk as f64;
+                for j in 0..=i {
+                    normal[i][j] += wr * r[j];
+                }
+            }
+        }
+        for i in 0..16 {
+            for j in 0..i {
+                normal[j][i] = normal[i][j];
+            }
+        }
+        let cov = spd_inverse(&normal, 1e-12)?;
+        let m = std::array::from_fn(|i| (0..16).map(|j| cov[i][j] * rhs[j]).sum());
+        let var = match frames {
+            None => std::array::from_fn(|i| cov[i][i]),
+            Some(t) => {
+                let (ro, ri) = (&t[..16], &t[16..32]);
+                let tm: [[f64; 16]; 16] = std::array::from_fn(|a| std::array::from_fn(|c| ro[(a / 4) * 4 + c / 4] * ri[(c % 4) * 4 + a % 4]));
+                std::array::from_fn(|a| {
+                    let row = &tm[a];
+                    (0..16).filter(|&b| row[b] != 0.0).map(|b| row[b] * (0..16).map(|c| cov[b][c] * row[c]).sum::<f64>()).sum()
+                })
+            }
+        };
+        Some((m, var))
+    }
+
+    /// `solve_weighted` per pixel, in parallel: `f` (pixels × K), `w` (pixels
+    /// × K), `frames` (pixels × 32, or none) into `m` and `var` (pixels × 16
+    /// each; NaN where the pixel's weighted settings do not determine M).
+    pub fn solve_weighted_many(&self, f: &[f32], w: &[f64], frames: Option<&[f64]>, m: &mut [f32], var: &mut [f32]) {
+        use rayon::prelude::*;
+        let k = self.rows.len();
+        m.par_chunks_mut(16).zip(var.par_chunks_mut(16)).enumerate().for_each(|(p, (mo, vo))| {
+            let fr = frames.map(|t| &t[32 * p..32 * (p + 1)]);
+            match self.solve_weighted(&f[k * p..k * (p + 1)], &w[k * p..k * (p + 1)], fr) {
+                Some((sol, v)) => {
+                    for e in 0..16 {
+                        mo[e] = sol[e] as f32;
+                        vo[e] = v[e] as f32;
+                    }
+                }
+                None => {
+                    mo.fill(f32::NAN);
+                    vo.fill(f32::NAN);
+                }
+            }
+        });
+    }
 }
 
 /// Applies a per-pixel solver in parallel: `f` holds K values per pixel,
@@ -254,6 +320,62 @@ mod tests {
         for e in 0..16 {
             assert!((r[e] - m[e / 4][e % 4]).abs() < 1e-5, "entry {e}");
         }
+    }
+
+    #[test]
+    fn weighted_least_squares_is_exact_on_exact_data_and_its_variance_is_the_covariance() {
+        let d = design(36);
+        let m = mul(&retarder(0.3, 1.1), &linear_polarizer(0.7));
+        let f: Vec<f32> = d.rows.iter().map(|r| (0..16).map(|e| r[e] * m[e / 4][e % 4]).sum::<f64>() as f32).collect();
+        // Weights from 0.5 to 2, and two intensities left out.
+        let mut w: Vec<f64> = (0..36).map(|k| 0.5 + 1.5 * ((k * 7) % 36) as f64 / 35.0).collect();
+        w[3] = 0.0;
+        w[20] = 0.0;
+        let (sol, var) = d.solve_weighted(&f, &w, None).unwrap();
+        let cov = covariance(&d, &w);
+        for e in 0..16 {
+            assert!((sol[e] - m[e / 4][e % 4]).abs() < 1e-5, "entry {e}");
+            assert!((var[e] - cov[e][e]).abs() < 1e-9 * cov[e][e], "entry {e}");
+        }
+        // Equal weights: the covariance is (DᵀD)⁻¹ = pinv·pinvᵀ.
+        let (_, v1) = d.solve_weighted(&f, &[1.0; 36], None).unwrap();
+        for e in 0..16 {
+            let want: f64 = (0..36).map(|c| d.pinv[e * 36 + c].powi(2)).sum();
+            assert!((v1[e] - want).abs() < 1e-10 * want, "entry {e}: {} vs {want}", v1[e]);
+        }
+        // In rotated frames: an entry of Ro·M·Ri is g·vec(M), so its variance is gᵀ·cov·g.
+        let rot = |t: f64| [1.0, 0.0, 0.0, 0.0, 0.0, t.cos(), t.sin(), 0.0, 0.0, -t.sin(), t.cos(), 0.0, 0.0, 0.0, 0.0, 1.0];
+        let frames: Vec<f64> = rot(0.7).into_iter().chain(rot(-1.9)).collect();
+        let (_, vr) = d.solve_weighted(&f, &w, Some(&frames)).unwrap();
+        let (ro, ri) = (&frames[..16], &frames[16..]);
+        for i in 0..4 {
+            for j in 0..4 {
+                // g[4k+l] = Ro[i][k]·Ri[l][j]
+                let g: [f64; 16] = std::array::from_fn(|c| ro[i * 4 + c / 4] * ri[(c % 4) * 4 + j]);
+                let mut want = 0.0;
+                for (b, &gb) in g.iter().enumerate() {
+                    for (c, &gc) in g.iter().enumerate() {
+                        want += gb * gc * cov[b][c];
+                    }
+                }
+                assert!((vr[4 * i + j] - want).abs() < 1e-9 * want.abs().max(1e-12), "({i}, {j})");
+            }
+        }
+        assert!(d.solve_weighted(&f, &[0.0; 36], None).is_none(), "nothing weighted: not determined");
+    }
+
+    /// (DᵀWD)⁻¹ by the Jacobi eigen-decomposition: an independent route.
+    fn covariance(d: &Design, w: &[f64]) -> [[f64; 16]; 16] {
+        let mut n = [[0.0; 16]; 16];
+        for (r, &wk) in d.rows.iter().zip(w) {
+            for i in 0..16 {
+                for j in 0..16 {
+                    n[i][j] += wk * r[i] * r[j];
+                }
+            }
+        }
+        let (e, v) = symmetric_eigen(n);
+        std::array::from_fn(|i| std::array::from_fn(|j| (0..16).map(|k| v[i][k] * v[j][k] / e[k]).sum()))
     }
 
     #[test]

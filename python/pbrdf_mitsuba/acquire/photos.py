@@ -190,7 +190,7 @@ def mueller_solve(c: cap.Capture, light: str, band: float, optics=(0.0, 0.0, 0.0
             full = idx[ok_all[idx].all(-1)]
             if len(full) >= 50:  # on at most ~20 000 pixels: plenty for a mean squared difference
                 out.alike = alike_settings(f_all[full[::max(1, len(full) // 20000)]], noise, [o for o, _ in sets])
-        var, chi2, dof, res = _weighted(c.noise, rows, st, m.reshape(-1, 16), idx, frames)
+        var, chi2, dof, res = _weighted(c.noise, d, rows, st, m.reshape(-1, 16), idx, frames)
         out.fit = float(chi2 / dof) if dof else None
         if dof and noise is not None and noise.mean() > 0:
             out.residual = float(res / dof / noise.mean())
@@ -202,14 +202,14 @@ def mueller_solve(c: cap.Capture, light: str, band: float, optics=(0.0, 0.0, 0.0
     return out
 
 
-def _weighted(noise: cap.Noise, rows, st: Stack, m, idx, frames, block: int = 8192):
-    """The weighted least squares at the pixels ``idx`` (flat): ``m`` (n, 16)
-    replaced in place, and the entries' variances (len(idx), 16; with the
-    shot noise's scale 1 where the gain is not stated); the residuals' χ²
-    and degrees of freedom summed, and the unweighted fit's squared
-    residuals summed."""
+def _weighted(noise: cap.Noise, d: pm.Design, rows, st: Stack, m, idx, frames, block: int = 32768):
+    """The weighted least squares at the pixels ``idx`` (flat), in the core
+    (``Design.solve_weighted``): ``m`` (n, 16) replaced in place (NaN where
+    the weighted settings do not determine it), and the entries' variances
+    (len(idx), 16; with the shot noise's scale 1 where the gain is not
+    stated); the residuals' χ² and degrees of freedom summed, and the
+    unweighted fit's squared residuals summed."""
     K = len(rows)
-    outer = (rows[:, :, None] * rows[:, None, :]).reshape(K, 256)
     var_out = np.empty((len(idx), 16), np.float32)
     chi2 = dof = res = 0.0
     f_all, v_all = st.f.reshape(-1, K), st.valid.reshape(-1, K)
@@ -226,21 +226,12 @@ def _weighted(noise: cap.Noise, rows, st: Stack, m, idx, frames, block: int = 81
         tt = np.where(ok, t, 1.0)
         var = (noise.gain * pred * tt + fl) / tt ** 2 if noise.stated else pred / tt
         w = np.where(ok, 1.0 / var, 0.0)
-        normal = (w @ outer).reshape(-1, 16, 16)
-        try:
-            cov = np.linalg.inv(normal)
-        except np.linalg.LinAlgError:  # a pixel whose settings lost rank (unweighted, it was refused)
-            cov = np.linalg.pinv(normal)
-        sol = np.einsum("nij,nj->ni", cov, (w * f) @ rows)
+        sol, var_out[a:a + block] = d.solve_weighted(f_all[sel], w, None if frames is None else np.stack(frames(sel), 1))
+        sol = sol.reshape(-1, 16)
         m[sel] = sol
-        chi2 += float((w * (f - sol @ rows.T) ** 2).sum())
-        dof += float((ok.sum(-1) - 16).clip(0).sum())
-        if frames is not None:  # vec(Ro·M·Ri) = T·vec(M), T[(ij), (kl)] = Ro[i, k]·Ri[l, j]
-            ro, ri = frames(sel)
-            tm = np.einsum("nik,nlj->nijkl", ro, ri).reshape(-1, 16, 16)
-            var_out[a:a + block] = np.einsum("nab,nbc,nac->na", tm, cov, tm)
-        else:
-            var_out[a:a + block] = np.diagonal(cov, axis1=1, axis2=2)
+        fine = np.isfinite(sol).all(-1)
+        chi2 += float((w[fine] * (f[fine] - sol[fine].astype(np.float64) @ rows.T) ** 2).sum())
+        dof += float((ok[fine].sum(-1) - 16).clip(0).sum())
     return var_out, chi2, dof, res
 
 
@@ -318,23 +309,43 @@ def mueller_image(c: cap.Capture, light: str, band: float, optics=(0.0, 0.0, 0.0
 
 def interior(c: cap.Capture, light_pos, center, supersample: int = 3, window=None) -> np.ndarray:
     """Pixels (height, width; or of the rows and columns ``window``) whose
-    every sub-pixel sample sees the sphere lit (away from silhouette and
-    terminator): those a lookup may interpolate. In blocks of rows, so that
-    the sub-pixel rays of a full frame never are all in memory."""
+    every sub-pixel sample (``supersample``² of them) sees the sphere lit
+    (away from silhouette and terminator): those a lookup may interpolate.
+    The sub-pixel samples are traced only near the edges: a pixel whose
+    centre and the centres of the pixels up to two away all agree (all lit,
+    or all not) is taken as its centre is, since the edges (silhouette and
+    terminator) curve over hundreds of pixels; in blocks of rows, so that no
+    full frame of rays is ever in memory."""
     cam = c.camera
     rows, cols = window or (slice(0, cam.height), slice(0, cam.width))
-    s = supersample
-    offs = (np.arange(s) + 0.5) / s - 0.5
-    out = np.zeros((rows.stop - rows.start, cols.stop - cols.start), bool)
-    step = max(1, GEOMETRY_SAMPLES // (out.shape[1] * s * s))
-    for r in range(0, out.shape[0], step):
-        j, i, b, a = np.meshgrid(np.arange(rows.start + r, min(rows.stop, rows.start + r + step)),
-                                 np.arange(cols.start, cols.stop), offs, offs, indexing="ij")
-        x, ok = geo.sphere_hit(cam.position, cam.rays((i + a).ravel(), (j + b).ravel()), center, c.sphere_radius)
+    light_pos = np.asarray(light_pos, np.float64)
+
+    def lit(u, v):
+        x, ok = geo.sphere_hit(cam.position, cam.rays(u, v), center, c.sphere_radius)
         n = (x - center[:, None]) / c.sphere_radius
-        ok &= (geo.dot(n, geo.normalize(np.asarray(light_pos)[:, None] - x)) > 0)
-        ok &= (geo.dot(n, geo.normalize(cam.position[:, None] - x)) > 0)
-        out[r:r + j.shape[0]] = ok.reshape(j.shape[0], j.shape[1], s * s).all(-1)
+        ok &= geo.dot(n, geo.normalize(light_pos[:, None] - x)) > 0
+        return ok & (geo.dot(n, geo.normalize(cam.position[:, None] - x)) > 0)
+
+    h, w = rows.stop - rows.start, cols.stop - cols.start
+    centre = np.zeros((h, w), bool)
+    step = max(1, GEOMETRY_SAMPLES // w)
+    for r in range(0, h, step):
+        j, i = np.mgrid[rows.start + r:min(rows.stop, rows.start + r + step), cols.start:cols.stop]
+        centre[r:r + j.shape[0]] = lit(i.ravel(), j.ravel()).reshape(j.shape)
+    pad = np.pad(centre, 2)  # beyond the window: not the sphere (its window has a margin)
+    every, some = centre.copy(), centre.copy()
+    for dj in range(5):
+        for di in range(5):
+            every &= pad[dj:dj + h, di:di + w]
+            some |= pad[dj:dj + h, di:di + w]
+    out = every
+    j, i = np.nonzero(every != some)  # the edges' pixels: each sub-pixel sample traced
+    offs = (np.arange(supersample) + 0.5) / supersample - 0.5
+    per = max(1, GEOMETRY_SAMPLES // supersample ** 2)
+    for a in range(0, len(j), per):
+        jb, ib = j[a:a + per, None, None], i[a:a + per, None, None]
+        u, v = np.broadcast_arrays(ib + cols.start + offs[None, None, :], jb + rows.start + offs[None, :, None])
+        out[jb[:, 0, 0], ib[:, 0, 0]] = lit(u.ravel(), v.ravel()).reshape(len(u), -1).all(-1)
     return out
 
 

@@ -139,6 +139,44 @@ pub unsafe extern "C" fn pbrdf_design_solve(design: *const PbrdfDesign, pixels: 
     })
 }
 
+/// Weighted least squares per pixel: M (16 floats per pixel, row-major)
+/// from `f` (K intensities per pixel) with weights `w` (K doubles per pixel:
+/// the intensities' inverse variances, 0 leaving one out), and each entry's
+/// variance into `var` (16 floats per pixel): the diagonal of the covariance
+/// (DᵀWD)⁻¹, or where `frames` is not null (32 doubles per pixel: C_outᵀ then
+/// C_inᵀ, 4 × 4 row-major each) that of the entries of C_outᵀ·M·C_inᵀ (paper
+/// Eq. 6). A pixel whose weighted settings do not determine M gets NaN in
+/// both. In parallel over pixels.
+///
+/// # Safety
+/// `f` must hold `pixels * K` floats, `w` `pixels * K` doubles, `frames`
+/// (unless null) `pixels * 32` doubles, `m` and `var` `pixels * 16` floats each.
+#[no_mangle]
+pub unsafe extern "C" fn pbrdf_design_solve_weighted(
+    design: *const PbrdfDesign,
+    pixels: usize,
+    f: *const f32,
+    w: *const f64,
+    frames: *const f64,
+    m: *mut f32,
+    var: *mut f32,
+) -> PbrdfResult {
+    const CALL: &str = "pbrdf_design_solve_weighted";
+    guard(CALL, || {
+        let Some(d) = design.as_ref() else { return Err(Fail::null(CALL)) };
+        let mut a = Arrays::new(CALL);
+        let n = a.count(pixels, d.design.settings())?;
+        let (f, w) = (a.input(f, n)?, a.input(w, n)?);
+        if !w.iter().all(|x| x.is_finite() && *x >= 0.0) {
+            return Err(Fail::argument(format!("{CALL}: weights must be finite and not negative")));
+        }
+        let frames = if frames.is_null() { None } else { Some(a.input(frames, a.count(pixels, 32)?)?) };
+        let (m, var) = (a.output(m, a.count(pixels, 16)?)?, a.output(var, a.count(pixels, 16)?)?);
+        d.design.solve_weighted_many(f, w, frames, m, var);
+        Ok(())
+    })
+}
+
 /// Azzam's Fourier reconstruction (12 harmonics, angles taken as uniformly
 /// spaced on [0, π)), for comparison with least squares (paper Fig. 14).
 ///
