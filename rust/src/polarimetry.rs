@@ -174,7 +174,8 @@ impl Design {
             None => std::array::from_fn(|i| cov[i][i]),
             Some(t) => {
                 let (ro, ri) = (&t[..16], &t[16..32]);
-                let tm: [[f64; 16]; 16] = std::array::from_fn(|a| std::array::from_fn(|c| ro[(a / 4) * 4 + c / 4] * ri[(c % 4) * 4 + a % 4]));
+                let tm: [[f64; 16]; 16] =
+                    std::array::from_fn(|a| std::array::from_fn(|c| ro[(a / 4) * 4 + c / 4] * ri[(c % 4) * 4 + a % 4]));
                 std::array::from_fn(|a| {
                     let row = &tm[a];
                     (0..16).filter(|&b| row[b] != 0.0).map(|b| row[b] * (0..16).map(|c| cov[b][c] * row[c]).sum::<f64>()).sum()
