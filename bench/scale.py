@@ -45,7 +45,7 @@ def child(step: str, capture: str, out: str) -> dict:
     from pbrdf_mitsuba import capture as cap
     from pbrdf_mitsuba.acquire import job, photos
 
-    spent = {"read": 0.0, "solve": 0.0, "solves": 0, "tabulate": 0.0}
+    spent = {"read": 0.0, "solve": 0.0, "solves": 0, "light": 0.0, "tabulate": 0.0}
 
     def timed(f, key):
         def g(*a, **k):
@@ -59,6 +59,8 @@ def child(step: str, capture: str, out: str) -> dict:
 
     cap.read_image = timed(cap.read_image, "read")
     photos.mueller_solve = timed(photos.mueller_solve, "solve")
+    if hasattr(photos.Photos, "_solve"):  # a light's whole solve: its usable pixels, then each band's least squares
+        photos.Photos._solve = timed(photos.Photos._solve, "light")
     job.tabulate_nodes = timed(job.tabulate_nodes, "tabulate")
     t = time.perf_counter()
     if step == "radiometric":
@@ -70,7 +72,7 @@ def child(step: str, capture: str, out: str) -> dict:
 
         A.acquire(capture, out, shard=(44, 91), figures=False, progress=False)
     return {"seconds": time.perf_counter() - t, "read_seconds": spent["read"], "solve_seconds": spent["solve"],
-            "solves": spent["solves"], "tabulate_seconds": spent["tabulate"],
+            "solves": spent["solves"], "light_seconds": spent["light"], "tabulate_seconds": spent["tabulate"],
             "peak_bytes": peak_memory()}
 
 
@@ -137,15 +139,15 @@ def model(sizes) -> dict:
             out.setdefault(step, {})[part] = {"per_pixel": float(coef[0]), "fixed": float(coef[1]),
                                               "misfit_at_largest": float((np.polyval(coef, px[-1]) - y[-1]) / y[-1])}
     full = max(sizes.values(), key=lambda v: v["pixels"])
-    solve = full["chunk"]["now"]["solve_seconds"] / full["chunk"]["now"]["solves"]  # a light and band, full size
     now = full["chunk"]["now"]
-    lookups = now["tabulate_seconds"] - now["solve_seconds"]  # the chunk's own work besides the solves
+    solve = now["light_seconds"] / now["solves"]  # a light and band at full size (one band here), its mask included
+    lookups = now["tabulate_seconds"] - now["light_seconds"]  # the chunk's own work besides the solves
     setup = now["seconds"] - now["tabulate_seconds"]  # the run's checks before its chunks (once per run)
-    # Each light's photographs are asked by the chunks whose θd cell its θd range reaches: about 4 at 40 radii;
-    # a worker solves a light once for the chunks it runs one after another, at worst once per chunk.
+    # Each light's photographs are solved once (stored for the chunks that ask for it) and looked up by the
+    # chunks whose θd cell its θd range reaches: about 4 at 40 radii.
     asks = 4
     candidates = PAPER["lights"] * asks / PAPER["theta_d_chunks"]
-    total = (PAPER["lights"] * PAPER["bands"] * asks * solve * PAPER["settings"] / 36
+    total = (PAPER["lights"] * PAPER["bands"] * solve * PAPER["settings"] / 36
              + PAPER["theta_d_chunks"] * lookups * candidates / now["solves"])
     radiometric = full["radiometric"]["now"]["seconds"] / len(ANGLES) * PAPER["lights"] * PAPER["bands"]
     out["paper"] = {"solve_per_light_band_seconds": solve, "lookups_per_light_seconds": lookups / now["solves"],
@@ -182,8 +184,8 @@ def section(d, baseline) -> str:
             "|---|---|---|---|---|---|" + ("---|---|---|" if baseline else "") + "\n" + "\n".join(rows) + "\n\n"
             f"A chunk's time is {s['fixed']:.2f} s + {s['per_pixel'] * 1e6:.2f} s per megapixel (misfit at the "
             f"largest size {s['misfit_at_largest']:+.0%}). The paper's capture (147 lights, 5 bands, 36 settings), "
-            f"each light's photographs solved in the {p['asks_per_light']} chunks that ask for it "
-            f"({p['solve_per_light_band_seconds']:.0f} s per light and band at full size, reading included), the "
+            f"each light's photographs solved once ({p['solve_per_light_band_seconds']:.0f} s per light and band "
+            f"at full size, reading included) and looked up by the {p['asks_per_light']} chunks that ask for it, the "
             f"chunks' lookups ({p['lookups_per_light_seconds']:.0f} s per light asked) scaled to their "
             f"~{147 * p['asks_per_light'] / 91:.1f} candidate lights, and the run's checks once "
             f"({p['setup_seconds']:.0f} s): "

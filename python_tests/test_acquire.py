@@ -365,6 +365,35 @@ def test_lab_distances_measure_what_the_photographs_see_on_the_default_grid(tmp_
     assert r["rejected_lookups"] == 0 and not r["warnings"], r["warnings"]
 
 
+def test_each_light_is_solved_once_and_its_stored_solve_gives_the_table(tmp_path, monkeypatch):
+    """Each light's photographs are solved once per acquisition, however
+    many θd chunks look them up (at 40 radii a light reaches ~3 of the
+    default grid's 1° nodes) and across shards, and the table from the
+    stored solves is the one from solving in memory, bit for bit."""
+    from pbrdf_mitsuba.acquire import backward, photos
+
+    path = lab_capture(tmp_path / "cap", 40.0, res=48)
+    c = cap.load(path)
+    solved = []
+    real = photos.mueller_solve
+    monkeypatch.setattr(photos, "mueller_solve", lambda c_, light, *a, **k: solved.append(light) or real(c_, light, *a, **k))
+    monkeypatch.setattr(photos.Photos, "CACHE_BYTES", 1)  # as at full size, where a worker's memory holds about one light
+    out = tmp_path / "t.pbsdf"
+    run = dict(grid_shape=(37, 91, 19), jitter=2, figures=False, progress=False, fill=False)
+    A.acquire(path, out, shard=(0, 3), **run)
+    first = list(solved)
+    assert set(list(c.lights)[0::3]) <= set(first)  # its share, and the lights its chunks asked for besides
+    r = A.acquire(path, out, **run)  # the other shards' chunks, then the table
+    assert sorted(solved) == sorted(c.lights), "each light solved once"
+    assert r["chunks"]["resumed"] == len(range(0, 91, 3))
+    raw = tensor_file.read(out.with_name("t_raw.pbsdf"))["M"]
+    s = A.Settings(A.kaist_grids((37, 91, 19)), (550.0,), 2, 0, center=tuple(float(x) for x in c.sphere_center))
+    nodes = [int(np.argmin(np.abs(np.asarray(s.grids[1]) - np.radians(t)))) for t in (42.0, 45.0, 48.0)]
+    mem = backward.tabulate_nodes(c, s, nodes, photos.Photos(c, s, c.sphere_center))[0]
+    assert np.isfinite(mem).sum() > 1000
+    np.testing.assert_array_equal(raw[:, nodes], mem)
+
+
 @pytest.mark.parametrize("radii", [10, 20])
 def test_solved_points_see_their_entry_or_are_rejected(radii):
     """The sphere point that sees (φd, θh) at finite distances, iterated to

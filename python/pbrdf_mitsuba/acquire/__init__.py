@@ -12,8 +12,9 @@
 3. The raw table written (with ``count`` and ``stderr`` fields), then the Poisson fill of its holes
    (``table.fill_missing``).
 
-The work splits by θd into independent, resumable chunks (``job``), run by
-the job engine (``jobs.run_calls``). ``acquire`` is the whole of it;
+The work splits into independent, resumable jobs (``job``), run by the job
+engine (``jobs.run_calls``): first each light position's solve (step 1,
+stored under the parts), then chunks of θd nodes (step 2). ``acquire`` is the whole of it;
 ``python -m pbrdf_mitsuba.acquire`` its command line.
 """
 
@@ -31,7 +32,7 @@ from .. import capture as cap
 from . import checks
 from ..geometry import above_horizon
 from .backward import kaist_grids
-from .job import Settings, assemble, capture_digest, chunks, part_done, run_chunk
+from .job import Settings, assemble, capture_digest, chunks, light_solves, part_done, run_chunk, run_light
 from .photos import check_in_view, check_lights, design, photo_theta_d, require_center, settings
 
 __all__ = ["Settings", "acquire", "assemble", "capture_digest", "chunks", "kaist_grids", "run_chunk", "summary"]
@@ -103,14 +104,19 @@ def acquire(capture_path, out, grid_shape=(361, 91, 91), bands=None, jitter: int
     all_chunks = chunks(c.path, s, parts, per_chunk, digest)
     mine = all_chunks[i::nsh]
     todo = [ch for ch in mine if not part_done(ch)]
-    bar = Progress(len(mine), "θd chunks", done=len(mine) - len(todo), label="acquire") if progress else None
-    failed = jobs.run_calls(run_chunk, todo, workers, scheduler, bar=bar)
-    bad = [e for e in failed.values() if isinstance(e, cap.CaptureError)]
-    if bad:  # the capture's fault (an image read during the work): running again will not help
-        raise bad[0]
-    if failed:
-        raise RuntimeError(f"{len(failed)} of {len(mine)} chunks failed (run again to retry them): "
-                           + "; ".join(f"{k}: {e}" for k, e in list(failed.items())[:3]))
+    # First each light's photographs solved once (stored under the parts), then the chunks that look them up;
+    # a shard solves its share of the lights, and a chunk solves (and stores) one no shard has yet.
+    solves = light_solves(c.path, s, parts, digest, list(c.lights)[i::nsh]) if todo else []
+    for what, call, items in (("lights", run_light, solves), ("θd chunks", run_chunk, todo)):
+        done = len(mine) - len(todo) if call is run_chunk else 0
+        bar = Progress(len(items) + done, what, done=done, label="acquire") if progress else None
+        failed = jobs.run_calls(call, items, workers, scheduler, bar=bar)
+        bad = [e for e in failed.values() if isinstance(e, cap.CaptureError)]
+        if bad:  # the capture's fault (an image read during the work): running again will not help
+            raise bad[0]
+        if failed:
+            raise RuntimeError(f"{len(failed)} of {len(items)} {what} failed (run again to retry them): "
+                               + "; ".join(f"{k}: {e}" for k, e in list(failed.items())[:3]))
     if capture_digest(c) != digest:  # once per run: an image rewritten while the chunks read it
         raise cap.CaptureError(f"{c.path}: the capture changed while it was being acquired; run again")
     if nsh > 1:

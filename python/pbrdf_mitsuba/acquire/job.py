@@ -20,7 +20,7 @@ from .. import capture as cap
 from .backward import tabulate_nodes
 from .photos import Photos
 
-PARTS_VERSION = 6
+PARTS_VERSION = 7
 
 
 @dataclasses.dataclass(frozen=True)
@@ -107,21 +107,63 @@ def part_done(chunk: Chunk) -> bool:
         return False
 
 
+@dataclasses.dataclass(frozen=True)
+class Light:
+    """One light position's solve (every band's per-pixel Mueller matrices),
+    stored under the parts for the chunks that ask for it (``Photos``)."""
+
+    capture: str
+    settings: Settings
+    light: str
+    parts: str
+    digest: str
+    file_digest: str = ""
+
+    @property
+    def key(self) -> str:
+        return f"light {self.light}"
+
+
+def solve_identity(digest: str, settings: Settings) -> str:
+    """What a light's stored solve depends on: the capture and the settings but the grid's and the lookups'."""
+    ident = {k: v for k, v in settings.ident().items() if k not in ("grids", "jitter", "seed")}
+    return json.dumps({"version": PARTS_VERSION, "capture": digest, "settings": ident}, sort_keys=True)
+
+
 _PHOTOS: dict = {}
 
 
-def _photos(c: cap.Capture, chunk: Chunk) -> Photos:
-    """This process's solved Mueller images for the chunk's capture (its
-    identity at the run's start) and settings: the chunks a worker runs one
-    after another share their lights' (within ``Photos.CACHE_BYTES``), so a
-    light is solved once per worker instead of once per chunk that asks
-    for it. Another capture or settings start afresh."""
-    key = (chunk.digest, json.dumps(chunk.settings.ident(), sort_keys=True))
+def _photos(c: cap.Capture, job) -> Photos:
+    """This process's Mueller images for the job's (a ``Chunk``'s or a
+    ``Light``'s) capture, at its identity when the run started, and
+    settings: each light's solved once and stored under the parts
+    (``Photos``' store), shared by every worker and shard. Another capture
+    or settings start afresh."""
+    identity = solve_identity(job.digest, job.settings)
+    key = (identity, job.parts)
     if key not in _PHOTOS:
         _PHOTOS.clear()
-        center = np.asarray(chunk.settings.center) if chunk.settings.center else c.sphere_center
-        _PHOTOS[key] = Photos(c, chunk.settings, center)
+        center = np.asarray(job.settings.center) if job.settings.center else c.sphere_center
+        _PHOTOS[key] = Photos(c, job.settings, center, pathlib.Path(job.parts) / "lights", identity)
     return _PHOTOS[key]
+
+
+def _capture(job) -> cap.Capture:
+    """The job's capture as the run's start found it: capture.json's bytes
+    checked (the run checked its images; one gone fails its read), the
+    calibrated lights and registration applied."""
+    c = cap.load(job.capture, check_files=False)
+    if hashlib.sha256(c.path.read_bytes()).hexdigest() != job.file_digest:
+        raise cap.CaptureError(f"{c.path}: the capture changed while it was being acquired; run again")
+    c.lights.update({k: np.asarray(v, np.float64) for k, v in job.settings.lights})
+    calibration.apply_registration(c, job.settings.registration)
+    return c
+
+
+def run_light(job: Light) -> str:
+    """Solves and stores one light's Mueller images (none if stored already)."""
+    _photos(_capture(job), job).get(job.light)
+    return job.key
 
 
 def run_chunk(chunk: Chunk) -> str:
@@ -130,17 +172,20 @@ def run_chunk(chunk: Chunk) -> str:
     atomically; skips a part already written with the same identity."""
     if part_done(chunk):
         return str(chunk.path)
-    c = cap.load(chunk.capture, check_files=False)  # the run's start checked them; an image gone fails its read
-    if hashlib.sha256(c.path.read_bytes()).hexdigest() != chunk.file_digest:
-        raise cap.CaptureError(f"{c.path}: the capture changed while it was being acquired; run again")
-    c.lights.update({k: np.asarray(v, np.float64) for k, v in chunk.settings.lights})
-    calibration.apply_registration(c, chunk.settings.registration)
+    c = _capture(chunk)
     m, se, count, seen, stats = tabulate_nodes(c, chunk.settings, chunk.theta_d, _photos(c, chunk))
     stats["peak_memory_bytes"] = jobs.peak_memory()  # this worker's, so far
     tmp = chunk.path.with_name(f".tmp-{chunk.path.stem}-{os.getpid()}.npz")
     np.savez(tmp, m=m, stderr=se, count=count, seen=seen, stats=np.array(json.dumps(stats)), ident=np.array(chunk.ident))
     os.replace(tmp, chunk.path)
     return str(chunk.path)
+
+
+def light_solves(capture_path, settings: Settings, parts, digest: str, ids) -> list[Light]:
+    """The acquisition's light solves, one per light position ``ids``."""
+    path = pathlib.Path(capture_path).resolve()
+    file_digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    return [Light(str(path), settings, lid, str(pathlib.Path(parts).resolve()), digest, file_digest) for lid in ids]
 
 
 def chunks(capture_path, settings: Settings, parts, per_chunk: int, digest: str) -> list[Chunk]:

@@ -9,6 +9,10 @@ lights are where a photograph can see them.
 from __future__ import annotations
 
 import dataclasses
+import json
+import os
+import pathlib
+import shutil
 
 import numpy as np
 
@@ -463,14 +467,23 @@ def theta_d_ranges(c: cap.Capture, center, samples: int = 20000) -> dict:
 class Photos:
     """The Mueller matrices (float32, at the usable pixels of the sphere's
     window), their entries' variances in the table's frames and the usable
-    masks of the photographs the chunks need, each light's made once and
-    the newest kept within ``CACHE_BYTES``."""
+    masks of the photographs the chunks need, each light's solved once.
 
-    #: The bytes of packed Mueller matrices and variances the cache keeps.
+    With a ``store`` (a folder), a light's solve is written there
+    atomically (``m.npy``, ``var.npy``, ``mask.npy``, ``light.json`` with
+    its ``identity`` and the solve's statistics) and read back memory-mapped
+    by every chunk, in any worker or shard, that asks for the light: solved
+    once per acquisition, not once per chunk, and a chunk holds in memory
+    only the pages its lookups read. Without one, the newest lights' are
+    kept in memory within ``CACHE_BYTES``."""
+
+    #: The bytes of packed Mueller matrices and variances (or, of stored
+    #: lights, of their masks) the cache keeps.
     CACHE_BYTES = 1 << 30
 
-    def __init__(self, c: cap.Capture, s, center):  # s: the acquisition's job.Settings
+    def __init__(self, c: cap.Capture, s, center, store=None, identity: str = ""):  # s: the acquisition's job.Settings
         self.c, self.s, self.center, self.cache = c, s, center, {}
+        self.store, self.identity = (None if store is None else pathlib.Path(store)), identity
         self.saturated = {}  # "light band" → pixels lacking a setting (every exposure saturated)
         # "light band" → the least squares' residuals: χ² per degree of freedom against the noise model
         # (``fit``), variance against the photographs' own pixel noise (``residual``), and the fraction of
@@ -505,29 +518,90 @@ class Photos:
         """(Mueller matrices (n, 16·bands) of the usable pixels, their
         variances (same shape, or None where the noise is unknown), the
         usable pixels (h, w) and, per pixel of the window (flat), its row in
-        the two (−1 where not usable)). Packed to the usable pixels, and the
-        cache holds at most ``CACHE_BYTES`` of them (the newest always)."""
+        the two (−1 where not usable)). Of a stored light, the first two
+        are memory-mapped: drop them once read."""
         if light not in self.cache:
-            mask = usable(self.c, light, self.center, self.s.bands, self.window)
-            flat = np.flatnonzero(mask)
-            need = 2 * 4 * 16 * len(self.s.bands) * len(flat)
-            while self.cache and sum(v[0].nbytes + (0 if v[1] is None else v[1].nbytes)
-                                     for v in self.cache.values()) + need > self.CACHE_BYTES:
+            entry = self._stored(light)
+            if entry is None:
+                entry = self._solve(light)
+                if self.store is not None:
+                    self._write(light, entry)
+                    entry = self._stored(light)
+            nbytes = lambda v: sum(x.nbytes for x in v if isinstance(x, np.ndarray) and not isinstance(x, np.memmap))
+            while self.cache and sum(nbytes(v) for v in self.cache.values()) + nbytes(entry) > self.CACHE_BYTES:
                 self.cache.pop(next(iter(self.cache)))
-            ms = np.empty((len(flat), 16 * len(self.s.bands)), np.float32)
-            var = np.empty_like(ms)
-            for k, b in enumerate(self.s.bands):
-                r = mueller_solve(self.c, light, b, self.optics, self.intensity.get(b), self.window, mask,
-                                  self.frames(light))
-                ms[:, 16 * k:16 * (k + 1)] = r.m.reshape(-1, 16)[flat]
-                var[:, 16 * k:16 * (k + 1)] = np.nan if r.variance is None else r.variance.reshape(-1, 16)[flat]
-                key = f"{light} {b:g}"
-                self.saturated[key], self.fit[key], self.residual[key] = r.saturated, r.fit, r.residual
-                self.negative[key], self.alike[key] = r.negative, r.alike
-            keep = np.isfinite(ms).all(-1)
-            mask.ravel()[flat[~keep]] = False
-            ms, var = ms[keep], var[keep]
-            lut = np.full(mask.size, -1, np.int64)
-            lut[flat[keep]] = np.arange(keep.sum())
-            self.cache[light] = (ms, None if np.isnan(var).any() else var, mask, lut)
-        return self.cache[light]
+            self.cache[light] = entry
+        ms, var, mask, lut = self.cache[light]
+        if isinstance(ms, pathlib.Path):  # stored: mapped afresh, so that its pages leave with the caller's use
+            ms, var = np.load(ms / "m.npy", mmap_mode="r"), np.load(var, mmap_mode="r") if var else None
+        return ms, var, mask, lut
+
+    def _folder(self, light: str) -> pathlib.Path:
+        return self.store / f"light{list(self.c.lights).index(light):04d}"
+
+    def _stored(self, light: str):
+        """A stored light's entry (its folder in place of the matrices), its
+        statistics taken in; None where it is not stored with this identity."""
+        if self.store is None:
+            return None
+        folder = self._folder(light)
+        try:
+            meta = json.loads((folder / "light.json").read_text())
+            mask = np.load(folder / "mask.npy")
+        except (OSError, ValueError):
+            return None
+        if meta.get("identity") != self.identity or meta.get("light") != light or mask.shape != self._shape():
+            return None
+        for name in ("saturated", "fit", "residual", "negative", "alike"):
+            getattr(self, name).update(meta[name])
+        lut = np.full(mask.size, -1, np.int64)
+        lut[np.flatnonzero(mask)] = np.arange(int(mask.sum()))
+        var = folder / "var.npy"
+        return folder, (var if var.is_file() else None), mask, lut
+
+    def _shape(self):
+        rows, cols = self.window
+        return rows.stop - rows.start, cols.stop - cols.start
+
+    def _write(self, light: str, entry) -> None:
+        """Stores a light's solve: written to a folder of its own, renamed
+        into place (a concurrent writer's identical result may win)."""
+        ms, var, mask, _ = entry
+        folder = self._folder(light)
+        tmp = folder.with_name(f".tmp-{folder.name}-{os.getpid()}")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        np.save(tmp / "m.npy", ms)
+        if var is not None:
+            np.save(tmp / "var.npy", var)
+        np.save(tmp / "mask.npy", mask)
+        keys = [f"{light} {b:g}" for b in self.s.bands]
+        meta = {"identity": self.identity, "light": light,
+                **{name: {k: getattr(self, name)[k] for k in keys}
+                   for name in ("saturated", "fit", "residual", "negative", "alike")}}
+        (tmp / "light.json").write_text(json.dumps(meta))
+        shutil.rmtree(folder, ignore_errors=True)  # another identity's, or a concurrent writer's
+        try:
+            os.rename(tmp, folder)
+        except OSError:  # a concurrent writer renamed its own first
+            shutil.rmtree(tmp, ignore_errors=True)
+
+    def _solve(self, light: str):
+        mask = usable(self.c, light, self.center, self.s.bands, self.window)
+        flat = np.flatnonzero(mask)
+        ms = np.empty((len(flat), 16 * len(self.s.bands)), np.float32)
+        var = np.empty_like(ms)
+        for k, b in enumerate(self.s.bands):
+            r = mueller_solve(self.c, light, b, self.optics, self.intensity.get(b), self.window, mask,
+                              self.frames(light))
+            ms[:, 16 * k:16 * (k + 1)] = r.m.reshape(-1, 16)[flat]
+            var[:, 16 * k:16 * (k + 1)] = np.nan if r.variance is None else r.variance.reshape(-1, 16)[flat]
+            key = f"{light} {b:g}"
+            self.saturated[key], self.fit[key], self.residual[key] = r.saturated, r.fit, r.residual
+            self.negative[key], self.alike[key] = r.negative, r.alike
+        keep = np.isfinite(ms).all(-1)
+        mask.ravel()[flat[~keep]] = False
+        ms, var = ms[keep], var[keep]
+        lut = np.full(mask.size, -1, np.int64)
+        lut[flat[keep]] = np.arange(keep.sum())
+        return ms, None if np.isnan(var).any() else var, mask, lut
