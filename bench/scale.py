@@ -9,7 +9,7 @@ of lights (a worker holds a few lights' photographs at a time). The times
 fit a line in the pixels, which projects the paper's capture (147 lights,
 5 bands, 36 settings) on 1, 16 and 64 workers.
 
-    .venv/bin/python bench/scale.py [--baseline DIR] [--sizes 612x512,1224x1024,2448x2048]
+    .venv/bin/python bench/scale.py [--baseline DIR] [--sizes 612x512,1224x1024,2448x2048] [--report]
 
 writes bench/scale.json and section 10f of bench/results.md (about half
 an hour at the three sizes with a baseline, on 2 cores)."""
@@ -98,9 +98,20 @@ def main():
     ap.add_argument("--baseline", help="a folder holding another version's pbrdf_mitsuba package")
     ap.add_argument("--sizes", default="612x512,1224x1024,2448x2048")
     ap.add_argument("--child", nargs=3, help=argparse.SUPPRESS)
+    ap.add_argument("--report", action="store_true", help="rewrite section 10f from bench/scale.json, measuring nothing")
     a = ap.parse_args()
     if a.child:
         print(json.dumps(child(*a.child)))
+        return
+    if a.report:
+        from run import replace_section
+
+        out = json.loads((ROOT / "bench" / "scale.json").read_text())
+        out["model"] = model(out["sizes"])
+        baseline = any("before" in v["chunk"] for v in out["sizes"].values())
+        (ROOT / "bench" / "scale.json").write_text(json.dumps(out, indent=1))
+        replace_section("## 10f. The paper's capture: memory and time", section(out, baseline),
+                        before="## 10e. The hole fill")
         return
     from synthetic import paper_capture
 
@@ -150,11 +161,26 @@ def model(sizes) -> dict:
     total = (PAPER["lights"] * PAPER["bands"] * solve * PAPER["settings"] / 36
              + PAPER["theta_d_chunks"] * lookups * candidates / now["solves"])
     radiometric = full["radiometric"]["now"]["seconds"] / len(ANGLES) * PAPER["lights"] * PAPER["bands"]
-    out["paper"] = {"solve_per_light_band_seconds": solve, "lookups_per_light_seconds": lookups / now["solves"],
+    out["paper"] = {"solve_per_light_band_seconds": solve, "read_per_light_band_seconds": now["read_seconds"] / now["solves"],
+                    "lookups_per_light_seconds": lookups / now["solves"],
                     "setup_seconds": setup, "asks_per_light": asks, "acquisition_cpu_seconds": total,
-                    "acquisition_seconds": {str(n): setup + total / n for n in (1, 16, 64)},
-                    "radiometric_seconds": radiometric}
+                    "acquisition_seconds": {str(n): setup + total / n for n in WORKERS},
+                    "radiometric_seconds": {str(n): radiometric / n for n in WORKERS}}
+    before = full["chunk"].get("before")
+    if before:  # the version before solved a light in every chunk that asked for it (its mask in the lookups)
+        b_solve = before["solve_seconds"] / before["solves"]
+        b_lookups = (before["tabulate_seconds"] - before["solve_seconds"]) / before["solves"]
+        b_total = (PAPER["lights"] * PAPER["bands"] * asks * b_solve
+                   + PAPER["theta_d_chunks"] * b_lookups * candidates)
+        b_setup = before["seconds"] - before["tabulate_seconds"]
+        out["paper_before"] = {"acquisition_cpu_seconds": b_total,
+                               "acquisition_seconds": {str(n): b_setup + b_total / n for n in WORKERS},
+                               "radiometric_seconds": full["radiometric"]["before"]["seconds"] / len(ANGLES)
+                               * PAPER["lights"] * PAPER["bands"]}
     return out
+
+
+WORKERS = (1, 16, 64)
 
 
 def section(d, baseline) -> str:
@@ -185,14 +211,21 @@ def section(d, baseline) -> str:
             f"A chunk's time is {s['fixed']:.2f} s + {s['per_pixel'] * 1e6:.2f} s per megapixel (misfit at the "
             f"largest size {s['misfit_at_largest']:+.0%}). The paper's capture (147 lights, 5 bands, 36 settings), "
             f"each light's photographs solved once ({p['solve_per_light_band_seconds']:.0f} s per light and band "
-            f"at full size, reading included) and looked up by the {p['asks_per_light']} chunks that ask for it, the "
+            f"at full size, {p['read_per_light_band_seconds']:.0f} s of it reading the photographs: the floor) "
+            f"and looked up by the {p['asks_per_light']} chunks that ask for it, the "
             f"chunks' lookups ({p['lookups_per_light_seconds']:.0f} s per light asked) scaled to their "
             f"~{147 * p['asks_per_light'] / 91:.1f} candidate lights, and the run's checks once "
             f"({p['setup_seconds']:.0f} s): "
             f"{p['acquisition_cpu_seconds'] / 3600:.1f} CPU hours, so "
             + ", ".join(f"{v / 60:.0f} min on {k} worker{'s' if k != '1' else ''}"
                         for k, v in p['acquisition_seconds'].items())
-            + f"; `calibrate radiometric` (one process) {p['radiometric_seconds'] / 60:.0f} min.\n")
+            + "; `calibrate radiometric` (each light a job, `--workers N`) "
+            + ", ".join(f"{v / 60:.0f} min on {k}" for k, v in p["radiometric_seconds"].items()) + "."
+            + (f" The version before, by the same model (a light solved in each of the {p['asks_per_light']} chunks "
+               f"that asked for it): {b['acquisition_cpu_seconds'] / 3600:.1f} CPU hours, "
+               + ", ".join(f"{v / 60:.0f} min on {k}" for k, v in b["acquisition_seconds"].items())
+               + f"; its `calibrate radiometric` in one process only, {b['radiometric_seconds'] / 60:.0f} min."
+               if (b := d["model"].get("paper_before")) else "") + "\n")
 
 
 if __name__ == "__main__":

@@ -158,7 +158,8 @@ def test_optics_calibration_refuses_a_sample_that_barely_polarizes(captures, tmp
 def test_radiometric_calibration_recovers_the_light(captures, tmp_path):
     """A diffuse sphere of albedo 0.99 whose capture misstates the light's
     intensity by 30 %: the radiometric step recovers the true intensity
-    within 1 %, and a table acquired with it has M00 = 0.99/π within 2 %."""
+    within 1 % (the same in worker processes), and a table acquired with it
+    has M00 = 0.99/π within 2 %."""
     from pbrdf_mitsuba.calibrate.__main__ import calibrate
 
     src = json.loads(captures["lambert"].read_text())
@@ -168,6 +169,10 @@ def test_radiometric_calibration_recovers_the_light(captures, tmp_path):
     cal = tmp_path / "cal.json"
     r = calibrate("radiometric", captures["lambert"], cal, albedo=0.99)
     assert abs(r["intensity"]["550"] / true - 1) < 0.01, r
+    # The lights as jobs of two worker processes: the same answer, their scratch removed.
+    r2 = calibrate("radiometric", captures["lambert"], tmp_path / "cal2.json", albedo=0.99, workers=2)
+    assert r2["intensity"] == r["intensity"] and r2["pixels"] == r["pixels"] and r2["peak_memory_bytes"] > 0
+    assert not list(tmp_path.glob(".pbrdf-radiometric-*"))
     A.acquire(captures["lambert"], tmp_path / "t.pbsdf", grid_shape=(13, 10, 10), jitter=1, calibration=cal,
               figures=False)
     raw = tensor_file.read(tmp_path / "t_raw.pbsdf")

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import pathlib
 import sys
 
 from .._cli import Parser, command_name, run
@@ -85,6 +86,8 @@ def parser() -> Parser:
             p.add_argument("--albedo", type=float, default=0.99, help="the reference's albedo (99 %% Spectralon: 0.99)")
             p.add_argument("--max-angle", type=float, default=60.0,
                            help="use pixels with incidence and exitance below this angle (degrees)")
+            p.add_argument("--workers", type=int, default=0, help="local worker processes, a light each (0: in this process)")
+            p.add_argument("--scheduler", default=None, help="a Dask scheduler's address: run the lights there")
         if name == "optics":
             p.add_argument("--search", type=float, default=5.0, help="largest offset searched (degrees)")
         if name == "lights":
@@ -128,7 +131,8 @@ def calibrate(step: str, capture, out, **kw) -> dict:
         from .radiometric import radiometric
 
         result = radiometric(c, kw.get("albedo", 0.99), center, kw.get("max_angle", 60.0),
-                             calibration.optics_model(c, cal, c.bands))
+                             calibration.optics_model(c, cal, c.bands), kw.get("workers", 0), kw.get("scheduler"),
+                             pathlib.Path(out).resolve().parent)
         cal["intensity"] = result["intensity"]
     elif step == "registration":
         from .registration import registration
@@ -147,7 +151,7 @@ def calibrate(step: str, capture, out, **kw) -> dict:
         cal["offsets_deg"] = result["offsets_deg"]
     from ..jobs import peak_memory
 
-    result["peak_memory_bytes"] = peak_memory()
+    result["peak_memory_bytes"] = max(peak_memory(), result.get("peak_memory_bytes", 0))  # this process's, a worker's
     cal.setdefault("steps", {})[step] = {"capture": str(c.path), **result}
     calibration.write(out, cal)
     return result
@@ -159,7 +163,7 @@ def main(argv=None) -> int:
 
     def body():
         kw = {k: getattr(a, k) for k in ("albedo", "max_angle", "search", "band", "for_capture", "board", "region",
-                                         "reference", "model") if hasattr(a, k)}
+                                         "reference", "model", "workers", "scheduler") if hasattr(a, k)}
         r = calibrate(a.step, a.capture, a.out, **kw)
         if a.json:
             print(json.dumps(r))

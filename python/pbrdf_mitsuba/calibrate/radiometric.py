@@ -7,6 +7,12 @@ unit intensity.
 
 from __future__ import annotations
 
+import dataclasses
+import os
+import pathlib
+import shutil
+import tempfile
+
 import numpy as np
 
 from .. import capture as cap
@@ -20,31 +26,88 @@ from ..acquire.photos import interior, mueller_image, pixel_geometry, require_ce
 DIFFUSE_IQR = 0.75
 
 
+@dataclasses.dataclass(frozen=True)
+class LightEstimates:
+    """One light position's per-pixel estimates of the intensity, every
+    band's, as a job of the engine (``jobs.run_calls``) writing them to
+    ``folder``."""
+
+    c: cap.Capture
+    light: str
+    center: tuple
+    albedo: float
+    max_angle_deg: float
+    optics: object
+    folder: str
+
+    @property
+    def key(self) -> str:
+        return f"light {self.light}"
+
+    @property
+    def path(self) -> pathlib.Path:
+        return pathlib.Path(self.folder) / f"light{list(self.c.lights).index(self.light):04d}.npz"
+
+
+def light_estimates(job: LightEstimates) -> None:
+    """Per band of the light, M₀₀·π·d²/(ρ·cos θi) at its usable pixels with
+    θi and θo below the largest angle, written atomically to ``job.path``."""
+    c, center, pos = job.c, np.asarray(job.center), job.c.lights[job.light]
+    groups = c.groups()
+    cmax = np.cos(np.radians(job.max_angle_deg))
+    window = sphere_window(c, center)  # the geometry and the photographs cropped to the sphere
+    x, n, a, v, _ = pixel_geometry(c, pos, center, window)  # once per light, for every band
+    lit = (geo.dot(n, a) > cmax) & (geo.dot(n, v) > cmax)
+    inside = interior(c, pos, center, window=window)
+    est = {}
+    for b in (b for b in c.bands if (job.light, b) in groups):
+        m, _, _ = mueller_image(c, job.light, b, job.optics, intensity=1.0, window=window)
+        ok = usable(c, job.light, center, [b], window, inside).ravel() & lit & np.isfinite(m.reshape(-1, 16)).all(-1)
+        d2 = ((pos[:, None] - x[:, ok]) ** 2).sum(0)
+        est[format(b, "g")] = m.reshape(-1, 16)[ok, 0] * np.pi * d2 / (job.albedo * geo.dot(n[:, ok], a[:, ok]))
+    from ..jobs import peak_memory
+
+    tmp = job.path.with_name(f".tmp-{job.path.stem}-{os.getpid()}.npz")
+    np.savez(tmp, **est, peak_memory_bytes=peak_memory())  # the worker's, so far
+    os.replace(tmp, job.path)
+
+
 def radiometric(c: cap.Capture, albedo: float = 0.99, center=None, max_angle_deg: float = 60.0,
-                optics=(0.0, 0.0, 0.0, 0.0)) -> dict:
+                optics=(0.0, 0.0, 0.0, 0.0), workers: int = 0, scheduler: str | None = None, scratch=None) -> dict:
     """The light's intensity per band from a capture of a diffuse sphere of
     albedo ``albedo``, over interior pixels with θi and θo below
     ``max_angle_deg`` (a real reference is least Lambertian at grazing
-    angles), with the optics as calibrated (``photos.optics_rows``)."""
+    angles), with the optics as calibrated (``photos.optics_rows``). Each
+    light's photographs are a job of the engine: in this process, in
+    ``workers`` processes or on the Dask ``scheduler`` (``scratch``: a
+    folder every worker can write, for their estimates); the result's
+    ``peak_memory_bytes`` is the largest of theirs."""
+    from .. import jobs
+
     if not 0 < albedo <= 1:
         raise ValueError(f"albedo must be in (0, 1], got {albedo:g}")
-    center = require_center(c, center)
+    center = tuple(float(x) for x in require_center(c, center))
     out, spread, used = {}, {}, {}
-    cmax = np.cos(np.radians(max_angle_deg))
-    window = sphere_window(c, center)  # the geometry and the photographs cropped to the sphere
-    est, groups = {b: [] for b in c.bands}, c.groups()
-    for lid, pos in c.lights.items():
-        bands = [b for b in c.bands if (lid, b) in groups]
-        if not bands:
-            continue
-        x, n, a, v, _ = pixel_geometry(c, pos, center, window)  # once per light, for every band
-        lit = (geo.dot(n, a) > cmax) & (geo.dot(n, v) > cmax)
-        inside = interior(c, pos, center, window=window)
-        for b in bands:
-            m, _, _ = mueller_image(c, lid, b, optics, intensity=1.0, window=window)
-            ok = usable(c, lid, center, [b], window, inside).ravel() & lit & np.isfinite(m.reshape(-1, 16)).all(-1)
-            d2 = ((pos[:, None] - x[:, ok]) ** 2).sum(0)
-            est[b].append(m.reshape(-1, 16)[ok, 0] * np.pi * d2 / (albedo * geo.dot(n[:, ok], a[:, ok])))
+    groups = c.groups()
+    est = {b: [] for b in c.bands}
+    peak = 0
+    folder = tempfile.mkdtemp(prefix=".pbrdf-radiometric-", dir=scratch)
+    try:
+        todo = [LightEstimates(c, lid, center, albedo, max_angle_deg, optics, folder) for lid in c.lights
+                if any((lid, b) in groups for b in c.bands)]
+        failed = jobs.run_calls(light_estimates, todo, workers, scheduler)
+        if failed:
+            e = next(iter(failed.values()))
+            raise e if isinstance(e, cap.CaptureError) else RuntimeError(
+                f"{len(failed)} of {len(todo)} lights failed: " + "; ".join(f"{k}: {e}" for k, e in list(failed.items())[:3]))
+        for job in todo:
+            with np.load(job.path) as z:
+                peak = max(peak, int(z["peak_memory_bytes"]))
+                for b in c.bands:
+                    if format(b, "g") in z:
+                        est[b].append(z[format(b, "g")])
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
     for b in c.bands:
         e = np.concatenate(est[b]) if est[b] else np.zeros(0)
         if e.size < 10:
@@ -56,4 +119,4 @@ def radiometric(c: cap.Capture, albedo: float = 0.99, center=None, max_angle_deg
                                    f"at most {DIFFUSE_IQR:.0%}): not a diffuse reference — photograph one (e.g. "
                                    "Spectralon) for the radiometric calibration")
         out[format(b, "g")], spread[format(b, "g")], used[format(b, "g")] = float(med), float((q3 - q1) / med), int(e.size)
-    return {"intensity": out, "relative_iqr": spread, "pixels": used, "albedo": albedo}
+    return {"intensity": out, "relative_iqr": spread, "pixels": used, "albedo": albedo, "peak_memory_bytes": peak}
