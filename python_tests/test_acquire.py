@@ -118,7 +118,7 @@ def test_direct_mode_several_bands(captures, tmp_path):
 def test_optics_offsets_are_recovered_and_matter(captures, tmp_path):
     """Gold photographed through optics rotated by OFFSETS (the capture
     records the nominal angles): the calibration recovers each offset within
-    0.2°; the table acquired with it matches T in its specular lobe (M00 ≥
+    0.2° (the same in worker processes); the table acquired with it matches T in its specular lobe (M00 ≥
     20 % of the peak at each θd: median max|ΔM|/M00 4.5 % measured), signs included (M23 and M32
     of gold are large and of opposite signs), and left uncorrected the same
     offsets raise its error by more than 40 %."""
@@ -127,6 +127,9 @@ def test_optics_offsets_are_recovered_and_matter(captures, tmp_path):
     cal = tmp_path / "cal.json"
     r = calibrate("optics", captures["gold"], cal)
     assert np.abs(np.array(r["offsets_deg"]) - OFFSETS).max() < 0.2, r
+    r2 = calibrate("optics", captures["gold"], tmp_path / "cal2.json", workers=2)  # the lights as jobs of two workers
+    np.testing.assert_allclose(r2["offsets_deg"], r["offsets_deg"], atol=1e-9)
+    assert r2["peak_memory_bytes"] > 0 and not list(tmp_path.glob(".pbrdf-results-*"))
     ref = T.load(captures["gold_table"]).m[..., 0, :, :]
     errs = {}
     for name, c in (("corrected", cal), ("uncorrected", None)):
@@ -172,7 +175,7 @@ def test_radiometric_calibration_recovers_the_light(captures, tmp_path):
     # The lights as jobs of two worker processes: the same answer, their scratch removed.
     r2 = calibrate("radiometric", captures["lambert"], tmp_path / "cal2.json", albedo=0.99, workers=2)
     assert r2["intensity"] == r["intensity"] and r2["pixels"] == r["pixels"] and r2["peak_memory_bytes"] > 0
-    assert not list(tmp_path.glob(".pbrdf-radiometric-*"))
+    assert not list(tmp_path.glob(".pbrdf-results-*"))
     A.acquire(captures["lambert"], tmp_path / "t.pbsdf", grid_shape=(13, 10, 10), jitter=1, calibration=cal,
               figures=False)
     raw = tensor_file.read(tmp_path / "t_raw.pbsdf")

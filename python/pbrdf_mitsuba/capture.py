@@ -233,13 +233,14 @@ class Capture:
         sat = self.saturation if im.saturation is None else im.saturation
         if raw.full_scale is not None:
             sat = raw.full_scale if sat is None else min(sat, raw.full_scale)
-        # Saturation compared in single precision, as an EXR stores the values.
-        ok = np.ones(raw.values.shape, bool) if sat is None else raw.values < np.float32(sat)
         values, spread = raw.values, 1.0
+        if im.homography is None and window is not None:  # cropped first: the rest of the frame is never looked at
+            values = values[window]
+        # Saturation compared in single precision, as an EXR stores the values.
+        ok = np.ones(values.shape, bool) if sat is None else values < np.float32(sat)
+        values = values.astype(np.float64)
         if im.homography is not None:
             values, ok, spread = registration.warp(values, ok, im.homography, window)
-        elif window is not None:
-            values, ok = values[window], ok[window]
         return Exposure((values - black) * im.scale, ok, 0.0 if raw.full_scale is None else 1.0 / 12.0, spread)
 
     def excluded(self, light: str, images=()) -> np.ndarray:
@@ -262,9 +263,10 @@ _EXR, _PNG, _TIFF = b"\x76\x2f\x31\x01", b"\x89PNG", (b"II*\x00", b"MM\x00*", b"
 
 @dataclasses.dataclass(frozen=True)
 class Raw:
-    """An image as the camera wrote it: its values (float64, height ×
-    width) and, for an integer image, the largest value its type holds
-    (None: a float image)."""
+    """An image as the camera wrote it: its values (height × width, as
+    stored: float32 from an EXR, the counts from an integer TIFF or PNG)
+    and, for an integer image, the largest value its type holds (None: a
+    float image)."""
 
     values: np.ndarray
     full_scale: int | None = None
@@ -281,10 +283,10 @@ def _magic(path, capture=None):
 
 
 def _decode(path, capture=None):
-    """An image file's pixels as stored (EXR as float64), and where it is (for errors)."""
+    """An image file's pixels as stored (EXR as float32: no EXR holds more), and where it is (for errors)."""
     path, where, magic = _magic(path, capture)
     if magic == _EXR:
-        return read_exr(path, None, capture), where
+        return read_exr(path, None, capture, np.float32), where
     if magic == _PNG:
         a = _read_png(path, where)
     elif magic in _TIFF:
@@ -320,8 +322,7 @@ def read_image(path, shape=None, capture=None) -> Raw:
     else:
         raise CaptureError(f"{where}: pixel type {a.dtype} (a capture's integer images are 16-bit unsigned)")
     _check_shape(a, shape, where)
-    a = a.astype(np.float64)
-    if not np.isfinite(a).all():
+    if a.dtype.kind == "f" and not np.isfinite(a).all():
         raise CaptureError(f"{where}: {int((~np.isfinite(a)).sum())} pixels are not finite")
     return Raw(a, full)
 
@@ -365,15 +366,15 @@ def _read_tiff(path, where) -> np.ndarray:
                            f"{hint}") from None
 
 
-def read_exr(path, shape=None, capture=None) -> np.ndarray:
-    """A single-channel EXR as float64 (height, width); errors name the file."""
+def read_exr(path, shape=None, capture=None, dtype=np.float64) -> np.ndarray:
+    """A single-channel EXR as ``dtype`` (height, width); errors name the file."""
     import mitsuba as mi
 
     path, where, magic = _magic(path, capture)
     if magic != _EXR:
         raise CaptureError(f"{where}: not an OpenEXR file")
     try:
-        a = np.array(mi.Bitmap(str(path)), dtype=np.float64)
+        a = np.array(mi.Bitmap(str(path)), dtype=dtype)
     except Exception as e:  # noqa: BLE001 (Mitsuba raises RuntimeError with its own text)
         raise CaptureError(f"{where}: not a readable EXR image ({str(e).splitlines()[0]})") from None
     if a.ndim == 3:

@@ -27,9 +27,13 @@ file-in/file-out jobs do not need.
 
 from __future__ import annotations
 
+import dataclasses
 import os
+import pickle
+import shutil
 import signal
 import sys
+import tempfile
 import threading
 import time
 import uuid
@@ -100,6 +104,60 @@ def run_calls(call, todo, workers: int = 0, scheduler: str | None = None, retrie
     else:
         _run_pool(call, todo, workers, retries, bar, failed, cleanup)
     return failed
+
+
+@dataclasses.dataclass(frozen=True)
+class _Mapped:
+    """One call of ``map_calls``: its result goes to ``path``."""
+
+    call: object
+    item: object
+    path: str
+
+    @property
+    def key(self) -> str:
+        return self.item.key
+
+
+def _run_mapped(m: _Mapped) -> None:
+    result = m.call(m.item)
+    tmp = f"{m.path}.tmp-{os.getpid()}"
+    with open(tmp, "wb") as f:
+        pickle.dump(result, f, protocol=pickle.HIGHEST_PROTOCOL)
+    os.replace(tmp, m.path)
+
+
+def map_calls(call, items, workers: int = 0, scheduler: str | None = None, scratch=None, bar=None) -> list:
+    """``call(t)``'s results for the ``items`` (each with a ``key``), in
+    their order, run as ``run_calls`` runs them: in worker processes or on
+    Dask each result is written (pickled) to a folder made in ``scratch``
+    (on a cluster, one every worker can write), read back and removed. The
+    first failure is raised: a ``ValueError`` (a bad input: a capture's
+    error) as it is, any other as a ``RuntimeError`` naming the calls."""
+    if workers < 1 and not scheduler:
+        out = []
+        for t in items:
+            out.append(call(t))
+            if bar:
+                bar.step()
+        return out
+    folder = tempfile.mkdtemp(prefix=".pbrdf-results-", dir=scratch)
+    try:
+        todo = [_Mapped(call, t, os.path.join(folder, f"{k:06d}.pkl")) for k, t in enumerate(items)]
+        failed = run_calls(_run_mapped, todo, workers, scheduler, bar=bar)
+        bad = [e for e in failed.values() if isinstance(e, ValueError)]
+        if bad:
+            raise bad[0]
+        if failed:
+            raise RuntimeError(f"{len(failed)} of {len(todo)} calls failed: "
+                               + "; ".join(f"{k}: {e}" for k, e in list(failed.items())[:3]))
+        out = []
+        for m in todo:
+            with open(m.path, "rb") as f:
+                out.append(pickle.load(f))
+        return out
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 def _run_pool(call, todo, workers, retries, bar, failed, cleanup):

@@ -95,18 +95,26 @@ def setting_stack(c: cap.Capture, sets, window=None) -> Stack:
     read2 = c.noise.read_noise ** 2
     st = None
     for k, (_, ims) in enumerate(sets):
+        first = c.exposure(ims[0], window)
+        if st is None:
+            st = _stack(first.radiance.shape, len(sets))
+        if len(ims) == 1 and np.isscalar(first.spread):  # one exposure, not resampled: its values as they are
+            ok, v = first.ok, read2 + first.rounding
+            some = bool(ok.any())
+            st.f[..., k] = np.where(ok, first.radiance, 0.0)
+            st.valid[..., k] = st.exposure[..., k] = ok
+            st.floor[..., k] = ok if v > 0 else 0.0
+            st.exposure_scale[k] = 1.0 / ims[0].scale if some else 1e-300
+            st.floor_scale[k] = v if some and v > 0 else 1e-300
+            continue
         num = den = var = spread = 0.0
         for im in ims:
-            e = c.exposure(im, window)
+            e = first if im is ims[0] else c.exposure(im, window)
             rad, ok, s = e.radiance, e.ok, e.spread
             num = num + np.where(ok, rad / im.scale, 0.0)
             den = den + np.where(ok, 1.0 / im.scale, 0.0)
             var = var + np.where(ok, read2 + e.rounding, 0.0)
             spread = spread + np.where(ok, s / im.scale, 0.0)
-        if st is None:  # filled setting by setting: never the K settings in float64
-            shape = np.shape(num) + (len(sets),)
-            st = Stack(np.empty(shape, np.float32), np.empty(shape, bool), np.empty(shape, np.float16),
-                       np.empty(shape, np.float16), np.empty(len(sets)), np.empty(len(sets)))
         has = den > 0
         s = np.where(has, spread / np.where(has, den, 1.0), 1.0)
         st.f[..., k] = np.where(has, num / np.where(has, den, 1.0), 0.0)
@@ -115,6 +123,13 @@ def setting_stack(c: cap.Capture, sets, window=None) -> Stack:
             getattr(st, scale)[k] = top = max(float(np.max(x)), 1e-300)
             getattr(st, field)[..., k] = x / top
     return st
+
+
+def _stack(shape, k: int) -> Stack:
+    """An empty ``Stack`` of K settings, filled setting by setting: never the K settings in float64."""
+    shape = tuple(shape) + (k,)
+    return Stack(np.empty(shape, np.float32), np.empty(shape, bool), np.empty(shape, np.float16),
+                 np.empty(shape, np.float16), np.empty(k), np.empty(k))
 
 
 #: Sub-pixel rays per block where the geometry of a window is made in

@@ -86,10 +86,11 @@ def parser() -> Parser:
             p.add_argument("--albedo", type=float, default=0.99, help="the reference's albedo (99 %% Spectralon: 0.99)")
             p.add_argument("--max-angle", type=float, default=60.0,
                            help="use pixels with incidence and exitance below this angle (degrees)")
-            p.add_argument("--workers", type=int, default=0, help="local worker processes, a light each (0: in this process)")
-            p.add_argument("--scheduler", default=None, help="a Dask scheduler's address: run the lights there")
         if name == "optics":
             p.add_argument("--search", type=float, default=5.0, help="largest offset searched (degrees)")
+        if name in ("radiometric", "optics"):
+            p.add_argument("--workers", type=int, default=0, help="local worker processes, a light each (0: in this process)")
+            p.add_argument("--scheduler", default=None, help="a Dask scheduler's address: run the lights there")
         if name == "lights":
             p.add_argument("--band", type=float, help="the band whose photographs to use (default: the first)")
         p.add_argument("--json", action="store_true", help="print the result as one JSON object")
@@ -147,7 +148,8 @@ def calibrate(step: str, capture, out, **kw) -> dict:
     else:
         from .optics import optics_offsets
 
-        result = optics_offsets(c, center, kw.get("search", 5.0))
+        result = optics_offsets(c, center, kw.get("search", 5.0), None, kw.get("workers", 0), kw.get("scheduler"),
+                                pathlib.Path(out).resolve().parent)
         cal["offsets_deg"] = result["offsets_deg"]
     from ..jobs import peak_memory
 

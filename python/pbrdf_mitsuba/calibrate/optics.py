@@ -16,6 +16,8 @@ steps. (1) A QWP's offset relative to its arm's
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from .. import capture as cap
@@ -52,30 +54,44 @@ def _sensitive(c, f, best, search_deg: float, what: str) -> None:
                                "strongly polarizing one, e.g. a metal sphere)")
 
 
-def optics_offsets(c: cap.Capture, center=None, search_deg: float = 5.0, band=None) -> dict:
-    """The four optics' rotational offsets (degrees, in the order of
-    ``capture.OPTICS``): what to add to the capture's nominal angles."""
-    center = require_center(c, center)
-    # Per (light, band), its settings (a bracket's exposures merged) at the
-    # usable pixels of the sphere's window that have every setting (none
-    # saturated): for (1) their radiances' Gram matrix (settings × settings),
-    # for (2) the radiances and Stokes frames of those along the plane of
-    # incidence. Only these are kept: a whole capture's radiances are not.
+@dataclasses.dataclass(frozen=True)
+class LightData:
+    """What the offsets are fitted to from one light position's photographs
+    (``light_data``): a job of the engine (``jobs.map_calls``)."""
+
+    c: cap.Capture
+    light: str
+    center: tuple
+    band: float | None = None  # the band to use; None: every band
+
+    @property
+    def key(self) -> str:
+        return f"light {self.light}"
+
+
+def light_data(job: LightData) -> tuple:
+    """Per band of the light, its settings (a bracket's exposures merged) at
+    the usable pixels of the sphere's window that have every setting (none
+    saturated): for (1) their radiances' Gram matrix (settings × settings),
+    for (2) the radiances and Stokes frames of those along the plane of
+    incidence. Only these are kept: a whole capture's radiances are not.
+    Returns the two lists and this process's peak memory."""
+    from ..jobs import peak_memory
+
+    c, lid, center = job.c, job.light, np.asarray(job.center)
     window = sphere_window(c, center)
     px = c.sphere_radius * c.camera.fx / np.linalg.norm(c.camera.position - center)  # the radius in pixels
-    stats, rows, geometry = [], [], {}
-    for (lid, b), ims in c.groups().items():
-        if band is not None and b != band:
+    pos = c.lights[lid]
+    _, n, a, v, _ = pixel_geometry(c, pos, center, window)  # once per light, for every band
+    pn = geo.normalize(np.cross(pos - center, c.camera.position - center)[:, None])[:, 0]
+    plane, inside = np.abs(pn @ n) < 1.0 / px, interior(c, pos, center, window=window)
+    stats, rows, groups = [], [], c.groups()
+    for b in c.bands:
+        if (lid, b) not in groups or (job.band is not None and b != job.band):
             continue
-        sets = settings(c, lid, b, ims)
+        sets = settings(c, lid, b, groups[(lid, b)])
         optics = [o for o, _ in sets]
         st = setting_stack(c, sets, window)
-        if lid not in geometry:  # once per light, for every band
-            pos = c.lights[lid]
-            _, n, a, v, _ = pixel_geometry(c, pos, center, window)
-            pn = geo.normalize(np.cross(pos - center, c.camera.position - center)[:, None])[:, 0]
-            geometry = {lid: (n, a, v, np.abs(pn @ n) < 1.0 / px, interior(c, pos, center, window=window))}
-        n, a, v, plane, inside = geometry[lid]
         ok = (usable(c, lid, center, [b], window, inside) & st.valid.all(-1)).ravel()
         f = st.f.reshape(-1, len(optics))
         if len(optics) > 16:  # (1) needs a residual to see anything in
@@ -87,6 +103,27 @@ def optics_offsets(c: cap.Capture, center=None, search_deg: float = 5.0, band=No
             c_in, c_out = geo.table_rotations(an, vn, geo.horizontal_frame_x(-an), c.camera.stokes_x(vn))  # Eq. 6
             rows.append((optics, c.retardance[b], f[near].astype(np.float64).T, np.transpose(c_out, (0, 2, 1)),
                          np.transpose(c_in, (0, 2, 1))))
+    return stats, rows, peak_memory()
+
+
+def optics_offsets(c: cap.Capture, center=None, search_deg: float = 5.0, band=None, workers: int = 0,
+                   scheduler: str | None = None, scratch=None) -> dict:
+    """The four optics' rotational offsets (degrees, in the order of
+    ``capture.OPTICS``): what to add to the capture's nominal angles. Each
+    light's photographs are a job of the engine (``light_data``): in this
+    process, in ``workers`` processes or on the Dask ``scheduler``
+    (``scratch``: where their results go); the result's
+    ``peak_memory_bytes`` is the largest of theirs."""
+    from .. import jobs
+
+    center = tuple(float(x) for x in require_center(c, center))
+    groups = c.groups()
+    todo = [LightData(c, lid, center, band) for lid in c.lights
+            if any((lid, b) in groups and (band is None or b == band) for b in c.bands)]
+    results = jobs.map_calls(light_data, todo, workers, scheduler, scratch)
+    stats = [x for r in results for x in r[0]]
+    rows = [x for r in results for x in r[1]]
+    peak = max((r[2] for r in results), default=0)
     # (1) The QWPs relative to their polarizers, from the least-squares residual.
     if not stats:
         raise cap.CaptureError(f"{c.path}: the optics offsets need more than 16 settings per light and band")
@@ -119,4 +156,4 @@ def optics_offsets(c: cap.Capture, center=None, search_deg: float = 5.0, band=No
     _sensitive(c, coupling, (pl, pc), search_deg, "the arms' rotations")
     offsets = [float(pl), float(el + pl), float(ec + pc), float(pc)]
     return {"offsets_deg": offsets, "residual": res, "coupling": coup,
-            "pixels_in_plane": int(sum(r[2].shape[1] for r in rows))}
+            "pixels_in_plane": int(sum(r[2].shape[1] for r in rows)), "peak_memory_bytes": peak}

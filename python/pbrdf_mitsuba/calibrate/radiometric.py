@@ -8,10 +8,6 @@ unit intensity.
 from __future__ import annotations
 
 import dataclasses
-import os
-import pathlib
-import shutil
-import tempfile
 
 import numpy as np
 
@@ -29,8 +25,7 @@ DIFFUSE_IQR = 0.75
 @dataclasses.dataclass(frozen=True)
 class LightEstimates:
     """One light position's per-pixel estimates of the intensity, every
-    band's, as a job of the engine (``jobs.run_calls``) writing them to
-    ``folder``."""
+    band's: a job of the engine (``jobs.map_calls``)."""
 
     c: cap.Capture
     light: str
@@ -38,20 +33,17 @@ class LightEstimates:
     albedo: float
     max_angle_deg: float
     optics: object
-    folder: str
 
     @property
     def key(self) -> str:
         return f"light {self.light}"
 
-    @property
-    def path(self) -> pathlib.Path:
-        return pathlib.Path(self.folder) / f"light{list(self.c.lights).index(self.light):04d}.npz"
 
-
-def light_estimates(job: LightEstimates) -> None:
+def light_estimates(job: LightEstimates) -> tuple:
     """Per band of the light, M₀₀·π·d²/(ρ·cos θi) at its usable pixels with
-    θi and θo below the largest angle, written atomically to ``job.path``."""
+    θi and θo below the largest angle; and this process's peak memory."""
+    from ..jobs import peak_memory
+
     c, center, pos = job.c, np.asarray(job.center), job.c.lights[job.light]
     groups = c.groups()
     cmax = np.cos(np.radians(job.max_angle_deg))
@@ -64,12 +56,8 @@ def light_estimates(job: LightEstimates) -> None:
         m, _, _ = mueller_image(c, job.light, b, job.optics, intensity=1.0, window=window)
         ok = usable(c, job.light, center, [b], window, inside).ravel() & lit & np.isfinite(m.reshape(-1, 16)).all(-1)
         d2 = ((pos[:, None] - x[:, ok]) ** 2).sum(0)
-        est[format(b, "g")] = m.reshape(-1, 16)[ok, 0] * np.pi * d2 / (job.albedo * geo.dot(n[:, ok], a[:, ok]))
-    from ..jobs import peak_memory
-
-    tmp = job.path.with_name(f".tmp-{job.path.stem}-{os.getpid()}.npz")
-    np.savez(tmp, **est, peak_memory_bytes=peak_memory())  # the worker's, so far
-    os.replace(tmp, job.path)
+        est[b] = m.reshape(-1, 16)[ok, 0] * np.pi * d2 / (job.albedo * geo.dot(n[:, ok], a[:, ok]))
+    return est, peak_memory()
 
 
 def radiometric(c: cap.Capture, albedo: float = 0.99, center=None, max_angle_deg: float = 60.0,
@@ -79,8 +67,8 @@ def radiometric(c: cap.Capture, albedo: float = 0.99, center=None, max_angle_deg
     ``max_angle_deg`` (a real reference is least Lambertian at grazing
     angles), with the optics as calibrated (``photos.optics_rows``). Each
     light's photographs are a job of the engine: in this process, in
-    ``workers`` processes or on the Dask ``scheduler`` (``scratch``: a
-    folder every worker can write, for their estimates); the result's
+    ``workers`` processes or on the Dask ``scheduler`` (``scratch``: where
+    their results go, ``jobs.map_calls``); the result's
     ``peak_memory_bytes`` is the largest of theirs."""
     from .. import jobs
 
@@ -89,25 +77,11 @@ def radiometric(c: cap.Capture, albedo: float = 0.99, center=None, max_angle_deg
     center = tuple(float(x) for x in require_center(c, center))
     out, spread, used = {}, {}, {}
     groups = c.groups()
-    est = {b: [] for b in c.bands}
-    peak = 0
-    folder = tempfile.mkdtemp(prefix=".pbrdf-radiometric-", dir=scratch)
-    try:
-        todo = [LightEstimates(c, lid, center, albedo, max_angle_deg, optics, folder) for lid in c.lights
-                if any((lid, b) in groups for b in c.bands)]
-        failed = jobs.run_calls(light_estimates, todo, workers, scheduler)
-        if failed:
-            e = next(iter(failed.values()))
-            raise e if isinstance(e, cap.CaptureError) else RuntimeError(
-                f"{len(failed)} of {len(todo)} lights failed: " + "; ".join(f"{k}: {e}" for k, e in list(failed.items())[:3]))
-        for job in todo:
-            with np.load(job.path) as z:
-                peak = max(peak, int(z["peak_memory_bytes"]))
-                for b in c.bands:
-                    if format(b, "g") in z:
-                        est[b].append(z[format(b, "g")])
-    finally:
-        shutil.rmtree(folder, ignore_errors=True)
+    todo = [LightEstimates(c, lid, center, albedo, max_angle_deg, optics) for lid in c.lights
+            if any((lid, b) in groups for b in c.bands)]
+    results = jobs.map_calls(light_estimates, todo, workers, scheduler, scratch)
+    est = {b: [r[b] for r, _ in results if b in r] for b in c.bands}
+    peak = max((p for _, p in results), default=0)
     for b in c.bands:
         e = np.concatenate(est[b]) if est[b] else np.zeros(0)
         if e.size < 10:

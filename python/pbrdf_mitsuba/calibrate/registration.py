@@ -38,7 +38,7 @@ def corners(values: np.ndarray, board: tuple, region, where) -> np.ndarray:
     at integers) in ``region`` (x, y, width, height) of a photograph."""
     cv2 = _cv2(where)
     x, y, w, h = region
-    a = values[y:y + h, x:x + w]
+    a = values[y:y + h, x:x + w].astype(np.float64)
     if a.shape != (h, w):
         raise cap.CaptureError(f"{where}: the board's region {region} lies outside the image")
     lo, hi = np.percentile(a, (1, 99))
