@@ -30,6 +30,9 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 ANGLES = (86.0, 90.0)  # θd 43° and 45°: the chunk at θd 44° asks both lights (±1.6° at 40 radii)
 PAPER = {"lights": 147, "bands": 5, "settings": 36, "theta_d_chunks": 91}
+#: The calibration steps measured: ``optics`` on a gold sphere photographed through optics turned by OFFSETS.
+CALIBRATION = ("sphere", "radiometric", "optics")
+OFFSETS = (1.5, -1.0, 1.5, 0.5)
 
 
 def peak_memory() -> int:
@@ -45,7 +48,7 @@ def child(step: str, capture: str, out: str) -> dict:
     from pbrdf_mitsuba import capture as cap
     from pbrdf_mitsuba.acquire import job, photos
 
-    spent = {"read": 0.0, "solve": 0.0, "solves": 0, "light": 0.0, "tabulate": 0.0}
+    spent = {"read": 0.0, "solve": 0.0, "solves": 0, "light": 0.0, "tabulate": 0.0, "jobs": 0.0}
 
     def timed(f, key):
         def g(*a, **k):
@@ -62,17 +65,25 @@ def child(step: str, capture: str, out: str) -> dict:
     if hasattr(photos.Photos, "_solve"):  # a light's whole solve: its usable pixels, then each band's least squares
         photos.Photos._solve = timed(photos.Photos._solve, "light")
     job.tabulate_nodes = timed(job.tabulate_nodes, "tabulate")
+    from pbrdf_mitsuba.calibrate import optics, radiometric
+
+    for module, name in ((radiometric, "light_estimates"), (optics, "light_data")):  # a calibration's job per light
+        if hasattr(module, name):
+            setattr(module, name, timed(getattr(module, name), "jobs"))
     t = time.perf_counter()
-    if step == "radiometric":
+    if step in CALIBRATION:
         from pbrdf_mitsuba.calibrate.__main__ import calibrate
 
-        calibrate("radiometric", capture, out, albedo=0.9)
+        r = calibrate(step, capture, out, **({"albedo": 0.9} if step == "radiometric" else {}))
+        if step == "optics" and max(abs(a - b) for a, b in zip(r["offsets_deg"], OFFSETS)) > 0.2:
+            raise SystemExit(f"calibrate optics recovered {r['offsets_deg']}, not {OFFSETS}")
     else:  # one θd chunk of the default grid (θd 44°, which both lights' photographs see), as a worker runs it
         import pbrdf_mitsuba.acquire as A
 
         A.acquire(capture, out, shard=(44, 91), figures=False, progress=False)
     return {"seconds": time.perf_counter() - t, "read_seconds": spent["read"], "solve_seconds": spent["solve"],
             "solves": spent["solves"], "light_seconds": spent["light"], "tabulate_seconds": spent["tabulate"],
+            "jobs_seconds": spent["jobs"],
             "peak_bytes": peak_memory()}
 
 
@@ -83,7 +94,7 @@ def measure(step, capture, tmp, package=None) -> dict:
     env = dict(os.environ)
     if package:
         env["PYTHONPATH"] = os.pathsep.join([package, env.get("PYTHONPATH", "")])
-    out = pathlib.Path(tmp) / f"{step}-{time.monotonic_ns()}{'.json' if step == 'radiometric' else '.pbsdf'}"
+    out = pathlib.Path(tmp) / f"{step}-{time.monotonic_ns()}{'.json' if step in CALIBRATION else '.pbsdf'}"
     r = subprocess.run([sys.executable, __file__, "--child", step, str(capture), str(out)], capture_output=True,
                        text=True, env=env)
     if r.returncode:
@@ -120,12 +131,14 @@ def main():
         w, h = (int(v) for v in size.split("x"))
         with tempfile.TemporaryDirectory() as tmp:
             t = time.perf_counter()
-            path, _ = paper_capture(pathlib.Path(tmp) / "capture", (w, h), 0.82 * h, ANGLES)
+            path, _ = paper_capture(pathlib.Path(tmp) / "capture", (w, h), 0.82 * h, ANGLES, silhouette=True)
+            gold, _ = paper_capture(pathlib.Path(tmp) / "gold", (w, h), 0.82 * h, ANGLES, material="gold",
+                                    offsets=OFFSETS)
             row = {"pixels": w * h, "write_seconds": time.perf_counter() - t}
-            for step in ("radiometric", "chunk"):
-                row[step] = {"now": measure(step, path, tmp)}
+            for step in STEPS:
+                row[step] = {"now": measure(step, gold if step == "optics" else path, tmp)}
                 if a.baseline:
-                    row[step]["before"] = measure(step, path, tmp, a.baseline)
+                    row[step]["before"] = measure(step, gold if step == "optics" else path, tmp, a.baseline)
             out["sizes"][size] = row
             print(size, json.dumps(row), flush=True)
     out["model"] = model(out["sizes"])
@@ -143,12 +156,12 @@ def model(sizes) -> dict:
     the rest per chunk."""
     px = np.array([v["pixels"] for v in sizes.values()], float)
     out = {}
-    for step in ("radiometric", "chunk"):
+    for step in [s for s in STEPS if all(s in v for v in sizes.values())]:
         for part in ("seconds", "solve_seconds", "read_seconds"):
             y = np.array([v[step]["now"][part] for v in sizes.values()])
             coef = np.polyfit(px, y, 1) if len(px) > 1 else np.array([y[0] / px[0], 0.0])
             out.setdefault(step, {})[part] = {"per_pixel": float(coef[0]), "fixed": float(coef[1]),
-                                              "misfit_at_largest": float((np.polyval(coef, px[-1]) - y[-1]) / y[-1])}
+                                              "misfit_at_largest": float((np.polyval(coef, px[-1]) - y[-1]) / y[-1]) if y[-1] else None}
     full = max(sizes.values(), key=lambda v: v["pixels"])
     now = full["chunk"]["now"]
     solve = now["light_seconds"] / now["solves"]  # a light and band at full size (one band here), its mask included
@@ -160,12 +173,20 @@ def model(sizes) -> dict:
     candidates = PAPER["lights"] * asks / PAPER["theta_d_chunks"]
     total = (PAPER["lights"] * PAPER["bands"] * solve * PAPER["settings"] / 36
              + PAPER["theta_d_chunks"] * lookups * candidates / now["solves"])
-    radiometric = full["radiometric"]["now"]["seconds"] / len(ANGLES) * PAPER["lights"] * PAPER["bands"]
+    light_bands = PAPER["lights"] * PAPER["bands"]
+    # A calibration step's photographs are one job per light: its time beyond the fixed part (the optics' search, the
+    # sphere's one silhouette) scales with the light positions and bands, divided among the workers.
+    calib = {}
+    for step in [s for s in CALIBRATION if s in full]:
+        m = full[step]["now"]
+        per = m["jobs_seconds"]
+        fixed = m["seconds"] - per
+        calib[step] = {str(n): fixed + per / len(ANGLES) * light_bands / n for n in WORKERS}
     out["paper"] = {"solve_per_light_band_seconds": solve, "read_per_light_band_seconds": now["read_seconds"] / now["solves"],
                     "lookups_per_light_seconds": lookups / now["solves"],
                     "setup_seconds": setup, "asks_per_light": asks, "acquisition_cpu_seconds": total,
                     "acquisition_seconds": {str(n): setup + total / n for n in WORKERS},
-                    "radiometric_seconds": {str(n): radiometric / n for n in WORKERS}}
+                    "calibration_seconds": calib}
     before = full["chunk"].get("before")
     if before:  # the version before solved a light in every chunk that asked for it (its mask in the lookups)
         b_solve = before["solve_seconds"] / before["solves"]
@@ -175,19 +196,20 @@ def model(sizes) -> dict:
         b_setup = before["seconds"] - before["tabulate_seconds"]
         out["paper_before"] = {"acquisition_cpu_seconds": b_total,
                                "acquisition_seconds": {str(n): b_setup + b_total / n for n in WORKERS},
-                               "radiometric_seconds": full["radiometric"]["before"]["seconds"] / len(ANGLES)
-                               * PAPER["lights"] * PAPER["bands"]}
+                               "calibration_seconds": {step: full[step]["before"]["seconds"] / len(ANGLES) * light_bands
+                                                       for step in ("radiometric", "optics") if step in full}}
     return out
 
 
 WORKERS = (1, 16, 64)
+STEPS = CALIBRATION + ("chunk",)
 
 
 def section(d, baseline) -> str:
     gb = lambda b: f"{b / 2 ** 30:.2f}"
     rows = []
     for size, v in d["sizes"].items():
-        for step in ("radiometric", "chunk"):
+        for step in [s for s in STEPS if s in v]:
             n, b = v[step]["now"], v[step].get("before")
             row = (f"| {size} | {step} | {gb(n['peak_bytes'])} | {n['seconds']:.1f} | {n['read_seconds']:.1f} | "
                    f"{n['solve_seconds']:.1f} |")
@@ -203,7 +225,9 @@ def section(d, baseline) -> str:
             "each step in a child process of the same run: its peak memory (largest resident set, VmHWM), wall time, the "
             "time inside the image reader and inside the per-pixel least squares. `chunk`: one θd chunk of the "
             "default 361 × 91 × 91 grid (θd 44°), as a worker runs it, with the run's checks before it; "
-            "`radiometric`: `calibrate radiometric` on the whole capture."
+            "`sphere`, `radiometric`: those calibration steps on the whole capture (its silhouette image, its "
+            "photographs); `optics`: `calibrate optics` on the same geometry's capture of a gold sphere "
+            "photographed through optics turned by (1.5°, −1°, 1.5°, 0.5°), which it recovers within 0.2°."
             + (" Before: the version before, in the same run." if baseline else "") + "\n\n"
             "| size | step | peak GiB | s | reading s | solving s |" + (" before peak GiB | before s | before reading s |"
                                                                      if baseline else "") + "\n"
@@ -219,12 +243,18 @@ def section(d, baseline) -> str:
             f"{p['acquisition_cpu_seconds'] / 3600:.1f} CPU hours, so "
             + ", ".join(f"{v / 60:.0f} min on {k} worker{'s' if k != '1' else ''}"
                         for k, v in p['acquisition_seconds'].items())
-            + "; `calibrate radiometric` (each light a job, `--workers N`) "
-            + ", ".join(f"{v / 60:.0f} min on {k}" for k, v in p["radiometric_seconds"].items()) + "."
+            + ". The calibration, each light a job (`--workers N`), its fixed part (the sphere's silhouette, the "
+            "optics' search) once: "
+            + "; ".join(f"`{step}` " + ", ".join(f"{v / 60:.1f} min on {k}" for k, v in t.items())
+                        for step, t in p["calibration_seconds"].items())
+            + "; the whole calibration " + ", ".join(
+                f"{sum(t[k] for t in p['calibration_seconds'].values()) / 60:.1f} min on {k}" for k in map(str, WORKERS))
+            + "."
             + (f" The version before, by the same model (a light solved in each of the {p['asks_per_light']} chunks "
                f"that asked for it): {b['acquisition_cpu_seconds'] / 3600:.1f} CPU hours, "
                + ", ".join(f"{v / 60:.0f} min on {k}" for k, v in b["acquisition_seconds"].items())
-               + f"; its `calibrate radiometric` in one process only, {b['radiometric_seconds'] / 60:.0f} min."
+               + "; its calibration in one process only: "
+               + ", ".join(f"`{k}` {v / 60:.0f} min" for k, v in b["calibration_seconds"].items()) + "."
                if (b := d["model"].get("paper_before")) else "") + "\n")
 
 

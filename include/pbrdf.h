@@ -870,10 +870,13 @@ PbrdfResult pbrdf_azzam_solve(const double *thetas,
  * 1 slices instead of one per band, and agrees with `pbrdf_eval` up to f32
  * rounding of the sums.
  *
- * Lifetime: the view's pointers are owned by the handle. `data` stays valid
- * until `pbrdf_bsdf_release_table` or `pbrdf_bsdf_free`, the other pointers
- * until `pbrdf_bsdf_free`. Calling again before the release returns the
- * same view (the same pointers); after it, a new copy.
+ * Lifetime: the view's pointers are owned by the handle. Each successful
+ * call opens a view and each `pbrdf_bsdf_release_table` closes one: `data`
+ * stays valid until the last open view is released (so one thread's
+ * release never invalidates another's view) or `pbrdf_bsdf_free`, the
+ * other pointers until `pbrdf_bsdf_free`. While any view is open, a call
+ * returns the same view (the same pointers); after the last release, a new
+ * copy.
  *
  * # Safety
  * `bsdf` and `view` must be valid pointers.
@@ -881,9 +884,10 @@ PbrdfResult pbrdf_azzam_solve(const double *thetas,
 PbrdfResult pbrdf_bsdf_table(const PbrdfBsdf *bsdf, PbrdfTableView *view);
 
 /**
- * Frees the copy `pbrdf_bsdf_table` made (of a table read on demand, or
- * integrated into colour channels; no effect otherwise): the last view's
- * `data` is invalid afterwards.
+ * Closes a view `pbrdf_bsdf_table` opened; the last one's release frees the
+ * copy they point to (of a table read on demand, or integrated into colour
+ * channels), whose `data` is invalid afterwards. A release with no view
+ * open does nothing.
  *
  * # Safety
  * `bsdf` must be a valid handle.

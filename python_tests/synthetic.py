@@ -7,6 +7,8 @@ photographs, for what depends on geometry alone (coverage, the job)."""
 
 from __future__ import annotations
 
+import pathlib
+
 import numpy as np
 
 from pbrdf_mitsuba import tensor_file
@@ -316,16 +318,22 @@ def shifted_capture(src, dst, shift, square: float = 5.6, squares=(7, 6), blur: 
 
 
 def paper_capture(folder, size=(2448, 2048), diameter: float = 2000.0, angles=(70.0, 110.0), bands=(550.0,),
-                  k: int = 36, albedo: float = 0.9, radii: float = 40.0):
+                  k: int = 36, albedo: float = 0.9, radii: float = 40.0, material: str = "lambert",
+                  offsets=(0.0, 0.0, 0.0, 0.0), silhouette: bool = False):
     """A capture of the paper's geometry at full size: a ``size`` (width,
     height) camera at ``radii`` sphere radii that sees the sphere
     ``diameter`` pixels across, the light's arm at 0.8 of that at
     ``angles``, ``k`` retarder settings per light and band (the paper's
     36), each photograph written as it is made (a whole capture is never in
-    memory). The sphere is a Lambertian reference of ``albedo``: each
-    photograph is ρ/π·cos θi·I/d² through the setting's optics, so that
-    ``calibrate radiometric`` and the acquisition both apply. Returns the
-    path of capture.json and the light's intensity."""
+    memory). The sphere is a Lambertian reference of ``albedo`` (each
+    photograph ρ/π·cos θi·I/d² through the setting's optics, so that
+    ``calibrate radiometric`` and the acquisition both apply) or, with
+    ``material="gold"``, polarizing: gold's Fresnel reflection in Eq. 6's
+    frames with a lobe in θh, over a dim diffuse part, photographed through
+    optics turned by ``offsets`` (degrees, unrecorded: what ``calibrate
+    optics`` recovers). With ``silhouette``, the sphere's silhouette image
+    too (``calibrate sphere``). Returns the path of capture.json and the
+    light's intensity."""
     from pbrdf_mitsuba import capture as cap
     from pbrdf_mitsuba import geometry as geo
     from pbrdf_mitsuba import polarimetry as pm
@@ -340,28 +348,45 @@ def paper_capture(folder, size=(2448, 2048), diameter: float = 2000.0, angles=(7
     intensity = float((0.8 * dist) ** 2)  # a radiance of about ρ/π on the lit side
     thetas = np.degrees(pm.retarder_angles(k))
 
-    def lambert(pos):
-        out = np.zeros(height * width)
+    def mueller(pos):
+        """Per pixel (height, width, 16), the camera-frame Mueller matrix × cos θi·I/d² (0 where unlit)."""
+        out = np.zeros((height, width, 16), np.float32)
         for j0 in range(0, height, 128):  # in blocks of rows
             j, i = np.meshgrid(np.arange(j0, min(height, j0 + 128)), np.arange(width), indexing="ij")
             x, hit = geo.sphere_hit(camera.position, camera.rays(i.ravel(), j.ravel()), np.zeros(3), r)
             to_l = pos[:, None] - x
             d2 = (to_l ** 2).sum(0)
-            cos = geo.dot(x / r, to_l / np.sqrt(d2))
-            out[j0 * width:j0 * width + hit.size] = np.where(hit, albedo / np.pi * np.maximum(cos, 0) * intensity / d2,
-                                                            0.0)
-        return out.reshape(height, width)
+            a, b = to_l / np.sqrt(d2), geo.normalize(camera.position[:, None] - x)
+            cos = geo.dot(x / r, a)
+            lit = hit & (cos > 0) & (geo.dot(x / r, b) > 0)
+            t = np.zeros((hit.size, 4, 4))
+            t[:, 0, 0] = albedo / np.pi if material == "lambert" else 0.05 / np.pi
+            if material == "gold":
+                _, theta_d, theta_h = geo.rusinkiewicz_angles(x / r, a, b)
+                lobe = np.exp(-(np.tan(theta_h) / 0.3) ** 2) / np.cos(theta_h) ** 4
+                t += lobe[:, None, None] * pm.fresnel_mueller(theta_d, GOLD_IOR[1])
+                c_in, c_out = geo.table_rotations(a, b, geo.horizontal_frame_x(-a), camera.stokes_x(b))
+                t = c_out @ t @ c_in  # Eq. 6: the table's matrix as the optics see it
+            t *= np.where(lit, cos * intensity / d2, 0.0)[:, None, None]
+            out[j0:j0 + j.shape[0]] = t.reshape(j.shape + (16,))
+        return out
 
     def images():
         for lid, pos in lights.items():
-            m00 = lambert(pos)
+            m = mueller(pos)
             for b in bands:
                 for n, (light, cam) in enumerate(R.physical_settings(thetas)):
                     optics = (light[0][1], light[1][1], cam[0][1], cam[1][1])
                     entry = {"file": f"{lid}/{b:g}/k{n:02d}.exr", "light": lid, "band": b,
                              **dict(zip(cap.OPTICS, optics))}
-                    yield entry, (m00 * pm.optics_row(optics, (90.0, 90.0))[0]).astype(np.float32)
+                    yield entry, m @ pm.optics_row(optics, (90.0, 90.0), offsets).astype(np.float32)
 
-    path = cap.write(folder, camera, {"center": [0.0, 0.0, 0.0], "radius": r}, bands, lights, images(),
-                     intensity={b: intensity for b in bands})
+    sphere = {"center": [0.0, 0.0, 0.0], "radius": r}
+    if silhouette:
+        j, i = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
+        _, hit = geo.sphere_hit(camera.position, camera.rays(i.ravel(), j.ravel()), np.zeros(3), r)
+        pathlib.Path(folder).mkdir(parents=True, exist_ok=True)
+        cap.write_exr(pathlib.Path(folder) / "silhouette.exr", hit.reshape(height, width).astype(np.float32))
+        sphere["silhouette"] = "silhouette.exr"
+    path = cap.write(folder, camera, sphere, bands, lights, images(), intensity={b: intensity for b in bands})
     return path, intensity

@@ -16,7 +16,7 @@ use crate::storage::{first_out_of_range, Fault};
 use crate::tensor_file::Source;
 use memmap2::MmapMut;
 use std::sync::atomic::{AtomicU8, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, Condvar, Mutex, PoisonError};
 
 const EMPTY: u8 = 0;
 const FILLING: u8 = 1;
@@ -33,6 +33,9 @@ pub(crate) struct RowCache {
     _mem: MmapMut,
     base: *mut f32,
     rows: Box<[AtomicU8]>,
+    /// Where threads wait for a row another thread is reading: a row is read
+    /// once, so waits are rare and one pair serves the whole cache.
+    filled: (Mutex<()>, Condvar),
 }
 
 // SAFETY: `base` points into `_mem`, owned by the cache. A row's memory is
@@ -43,11 +46,11 @@ unsafe impl Send for RowCache {}
 unsafe impl Sync for RowCache {}
 
 /// Marks a row FAILED if its fill unwinds, so that no thread waits forever.
-struct FillGuard<'a>(&'a AtomicU8);
+struct FillGuard<'a>(&'a RowCache, usize);
 impl Drop for FillGuard<'_> {
     fn drop(&mut self) {
-        if self.0.load(Ordering::Relaxed) == FILLING {
-            self.0.store(FAILED, Ordering::Release);
+        if self.0.rows[self.1].load(Ordering::Relaxed) == FILLING {
+            self.0.done(self.1, FAILED);
         }
     }
 }
@@ -60,7 +63,7 @@ impl RowCache {
         let mut mem = MmapMut::map_anon(bytes.max(1)).map_err(|e| Error::io(source.path(), &e))?;
         let base = mem.as_mut_ptr() as *mut f32;
         let rows = (0..len.div_ceil(row_len)).map(|_| AtomicU8::new(EMPTY)).collect();
-        Ok(RowCache { source, offset, len, row_len, _mem: mem, base, rows })
+        Ok(RowCache { source, offset, len, row_len, _mem: mem, base, rows, filled: (Mutex::new(()), Condvar::new()) })
     }
 
     pub(crate) fn len(&self) -> usize {
@@ -91,18 +94,34 @@ impl RowCache {
                 Ok(_) => break,
                 Err(READY) => return Ok(()),
                 Err(FAILED) => return Err(Fault::Failed),
-                Err(_) => std::thread::yield_now(), // another thread is reading it
+                Err(_) => {
+                    // Another thread is reading it: sleep until it is done (`done` wakes us).
+                    let mut lock = self.filled.0.lock().unwrap_or_else(PoisonError::into_inner);
+                    while state.load(Ordering::Acquire) == FILLING {
+                        lock = self.filled.1.wait(lock).unwrap_or_else(PoisonError::into_inner);
+                    }
+                }
             }
         }
-        let guard = FillGuard(state);
+        let guard = FillGuard(self, r);
         let (start, n) = self.extent(r);
         // SAFETY: this thread owns row `r` (FILLING): no one else writes or
         // reads these elements until READY is stored below.
         let row = unsafe { std::slice::from_raw_parts_mut(self.base.add(start), n) };
         let result = self.read_checked(r, row);
-        state.store(if result.is_ok() { READY } else { FAILED }, Ordering::Release);
+        self.done(r, if result.is_ok() { READY } else { FAILED });
         drop(guard);
         result
+    }
+
+    /// Ends row `r`'s fill with `state` and wakes the threads waiting for it.
+    /// The lock taken after the store orders it before any waiter's check:
+    /// a waiter that saw FILLING is asleep before the lock is free, so the
+    /// wake is never missed.
+    fn done(&self, r: usize, state: u8) {
+        self.rows[r].store(state, Ordering::Release);
+        drop(self.filled.0.lock().unwrap_or_else(PoisonError::into_inner));
+        self.filled.1.notify_all();
     }
 
     fn extent(&self, r: usize) -> (usize, usize) {
@@ -150,5 +169,38 @@ impl RowCache {
     /// Rows read so far.
     pub(crate) fn rows_filled(&self) -> usize {
         self.rows.iter().filter(|r| r.load(Ordering::Relaxed) != EMPTY).count()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn threads_that_ask_for_a_row_being_read_wait_for_it_and_see_it_whole() {
+        let path = std::path::Path::new(crate::ffi::test_util::SPECTRALON);
+        let tf = crate::tensor_file::TensorFile::open(path).unwrap();
+        let m = tf.field("M").unwrap();
+        let row_len = 1 << 12;
+        let cache = RowCache::new(tf.source(), m.offset, m.len, row_len).unwrap();
+        let whole = cache.read_all().unwrap();
+        let rows = cache.rows.len();
+        assert!(rows >= 16, "{rows} rows");
+        // Eight threads, each asking for every row in the same order: most rows are asked for while
+        // another thread reads them; every thread sees every row as the file holds it.
+        std::thread::scope(|s| {
+            for _ in 0..8 {
+                s.spawn(|| {
+                    for r in 0..rows {
+                        cache.ensure_row(r * row_len).unwrap();
+                        let (start, n) = cache.extent(r);
+                        // SAFETY: the row is READY: written once, never again.
+                        let got = unsafe { std::slice::from_raw_parts(cache.ptr().add(start), n) };
+                        assert_eq!(got, &whole[start..start + n]);
+                    }
+                });
+            }
+        });
+        assert_eq!(cache.rows_filled(), rows);
     }
 }

@@ -548,7 +548,11 @@ class Photos:
             self.cache[light] = entry
         ms, var, mask, lut = self.cache[light]
         if isinstance(ms, pathlib.Path):  # stored: mapped afresh, so that its pages leave with the caller's use
-            ms, var = np.load(ms / "m.npy", mmap_mode="r"), np.load(var, mmap_mode="r") if var else None
+            try:
+                ms, var = np.load(ms / "m.npy", mmap_mode="r"), np.load(var, mmap_mode="r") if var else None
+            except FileNotFoundError:  # removed since (a finished run's parts): solved again
+                del self.cache[light]
+                return self.get(light)
         return ms, var, mask, lut
 
     def _folder(self, light: str) -> pathlib.Path:

@@ -121,8 +121,20 @@ def optics_offsets(c: cap.Capture, center=None, search_deg: float = 5.0, band=No
     todo = [LightData(c, lid, center, band) for lid in c.lights
             if any((lid, b) in groups and (band is None or b == band) for b in c.bands)]
     results = jobs.map_calls(light_data, todo, workers, scheduler, scratch)
-    stats = [x for r in results for x in r[0]]
-    rows = [x for r in results for x in r[1]]
+    # The light positions and bands photographed through the same settings share their design: their Gram
+    # matrices are summed (the residual is linear in them) and their pixels along the plane are pooled, so that
+    # each trial of the searches costs a design per distinct set of settings, not per light and band.
+    stats, rows = {}, {}
+    for r in results:
+        for optics, ret, g in r[0]:
+            key = (tuple(map(tuple, optics)), tuple(ret))
+            stats[key] = (optics, ret, stats[key][2] + g if key in stats else g)
+        for optics, ret, f, co, ci in r[1]:
+            key = (tuple(map(tuple, optics)), tuple(ret))
+            rows.setdefault(key, []).append((optics, ret, f, co, ci))
+    stats = list(stats.values())
+    rows = [(g[0][0], g[0][1], np.concatenate([x[2] for x in g], 1), np.concatenate([x[3] for x in g]),
+             np.concatenate([x[4] for x in g])) for g in rows.values()]
     peak = max((r[2] for r in results), default=0)
     # (1) The QWPs relative to their polarizers, from the least-squares residual.
     if not stats:

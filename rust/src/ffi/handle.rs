@@ -110,8 +110,8 @@ pub struct PbrdfInfo {
 pub struct PbrdfBsdf {
     pub(crate) bsdf: Pbrdf,
     warnings: Vec<CString>,
-    /// The copy handed out by `pbrdf_bsdf_table` until released.
-    pub(crate) copy: Mutex<Option<super::table_view::Held>>,
+    /// The copy handed out by `pbrdf_bsdf_table` until its views are released.
+    pub(crate) copy: Mutex<super::table_view::Views>,
 }
 
 /// Handles made by `pbrdf_bsdf_new` and not yet freed.
@@ -233,7 +233,7 @@ pub unsafe extern "C" fn pbrdf_bsdf_new(path: *const c_char, options: *const Pbr
         })?;
         let warnings = bsdf.warnings().iter().map(|w| CString::new(w.replace('\0', " ")).unwrap_or_default()).collect();
         LIVE.fetch_add(1, Ordering::Relaxed);
-        *out = Box::into_raw(Box::new(PbrdfBsdf { bsdf, warnings, copy: Mutex::new(None) }));
+        *out = Box::into_raw(Box::new(PbrdfBsdf { bsdf, warnings, copy: Mutex::new(Default::default()) }));
         Ok(())
     })
 }

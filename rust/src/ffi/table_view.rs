@@ -99,10 +99,13 @@ fn axis(a: &Axis) -> PbrdfAxis {
 /// 1 slices instead of one per band, and agrees with `pbrdf_eval` up to f32
 /// rounding of the sums.
 ///
-/// Lifetime: the view's pointers are owned by the handle. `data` stays valid
-/// until `pbrdf_bsdf_release_table` or `pbrdf_bsdf_free`, the other pointers
-/// until `pbrdf_bsdf_free`. Calling again before the release returns the
-/// same view (the same pointers); after it, a new copy.
+/// Lifetime: the view's pointers are owned by the handle. Each successful
+/// call opens a view and each `pbrdf_bsdf_release_table` closes one: `data`
+/// stays valid until the last open view is released (so one thread's
+/// release never invalidates another's view) or `pbrdf_bsdf_free`, the
+/// other pointers until `pbrdf_bsdf_free`. While any view is open, a call
+/// returns the same view (the same pointers); after the last release, a new
+/// copy.
 ///
 /// # Safety
 /// `bsdf` and `view` must be valid pointers.
@@ -111,10 +114,12 @@ pub unsafe extern "C" fn pbrdf_bsdf_table(bsdf: *const PbrdfBsdf, view: *mut Pbr
     guard("pbrdf_bsdf_table", || {
         let (Some(b), Some(view)) = (bsdf.as_ref(), view.as_mut()) else { return Err(Fail::null("pbrdf_bsdf_table")) };
         let t = b.bsdf.table();
-        let mut held = b.copy.lock().unwrap_or_else(|e| e.into_inner());
-        if held.is_none() {
-            *held = hold(b)?;
+        let mut views = b.copy.lock().unwrap_or_else(|e| e.into_inner());
+        if views.open == 0 {
+            views.held = hold(b)?;
         }
+        views.open += 1;
+        let held = &views.held;
         let (axis3, entries) = (axis(&t.bands), t.entries());
         let w = b.bsdf.band_weights();
         let mut v = PbrdfTableView {
@@ -152,6 +157,14 @@ pub unsafe extern "C" fn pbrdf_bsdf_table(bsdf: *const PbrdfBsdf, view: *mut Pbr
     })
 }
 
+/// The views `pbrdf_bsdf_table` opened and not yet released, and the copy
+/// they point to.
+#[derive(Default)]
+pub(crate) struct Views {
+    pub(crate) held: Option<Held>,
+    pub(crate) open: usize,
+}
+
 /// What `pbrdf_bsdf_table` hands out besides the table held in memory.
 pub(crate) enum Held {
     /// The whole table read from the file (it was read on demand).
@@ -178,9 +191,10 @@ fn hold(b: &PbrdfBsdf) -> Result<Option<Held>, Fail> {
     Ok(copy.map(Held::Copy))
 }
 
-/// Frees the copy `pbrdf_bsdf_table` made (of a table read on demand, or
-/// integrated into colour channels; no effect otherwise): the last view's
-/// `data` is invalid afterwards.
+/// Closes a view `pbrdf_bsdf_table` opened; the last one's release frees the
+/// copy they point to (of a table read on demand, or integrated into colour
+/// channels), whose `data` is invalid afterwards. A release with no view
+/// open does nothing.
 ///
 /// # Safety
 /// `bsdf` must be a valid handle.
@@ -188,7 +202,11 @@ fn hold(b: &PbrdfBsdf) -> Result<Option<Held>, Fail> {
 pub unsafe extern "C" fn pbrdf_bsdf_release_table(bsdf: *const PbrdfBsdf) -> PbrdfResult {
     guard("pbrdf_bsdf_release_table", || {
         let Some(b) = bsdf.as_ref() else { return Err(Fail::null("pbrdf_bsdf_release_table")) };
-        *b.copy.lock().unwrap_or_else(|e| e.into_inner()) = None;
+        let mut views = b.copy.lock().unwrap_or_else(|e| e.into_inner());
+        views.open = views.open.saturating_sub(1);
+        if views.open == 0 {
+            views.held = None;
+        }
         Ok(())
     })
 }
@@ -353,7 +371,16 @@ mod tests {
             // The field M ends the file: the copy is its last bytes.
             let tail: Vec<f32> = expect[expect.len() - 4 * v.len..].chunks(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect();
             assert!(data.iter().zip(&tail).all(|(a, b)| a.to_bits() == b.to_bits()));
+            // A second view (another thread's) keeps the copy when the first is released.
+            let mut second = std::mem::MaybeUninit::<PbrdfTableView>::uninit();
+            assert_eq!(pbrdf_bsdf_table(h, second.as_mut_ptr()), PbrdfResult::Ok);
+            assert_eq!(second.assume_init().data, v.data, "the same view while one is open");
             assert_eq!(pbrdf_bsdf_release_table(h), PbrdfResult::Ok);
+            assert!((*h).copy.lock().unwrap().held.is_some(), "released while a view was open");
+            assert!(data.iter().zip(&tail).all(|(a, b)| a.to_bits() == b.to_bits()));
+            assert_eq!(pbrdf_bsdf_release_table(h), PbrdfResult::Ok);
+            assert!((*h).copy.lock().unwrap().held.is_none(), "the last release frees the copy");
+            assert_eq!(pbrdf_bsdf_release_table(h), PbrdfResult::Ok, "a release with none open does nothing");
             // Truncated before the upload: an error naming the file, not SIGBUS.
             std::fs::OpenOptions::new().write(true).open(&p).unwrap().set_len(1000).unwrap();
             assert_eq!(pbrdf_bsdf_table(h, view.as_mut_ptr()), PbrdfResult::FileChanged);
