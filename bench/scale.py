@@ -160,8 +160,9 @@ def model(sizes) -> dict:
         for part in ("seconds", "solve_seconds", "read_seconds"):
             y = np.array([v[step]["now"][part] for v in sizes.values()])
             coef = np.polyfit(px, y, 1) if len(px) > 1 else np.array([y[0] / px[0], 0.0])
+            misfit = float((np.polyval(coef, px[-1]) - y[-1]) / y[-1]) if y[-1] else None
             out.setdefault(step, {})[part] = {"per_pixel": float(coef[0]), "fixed": float(coef[1]),
-                                              "misfit_at_largest": float((np.polyval(coef, px[-1]) - y[-1]) / y[-1]) if y[-1] else None}
+                                              "misfit_at_largest": misfit}
     full = max(sizes.values(), key=lambda v: v["pixels"])
     now = full["chunk"]["now"]
     solve = now["light_seconds"] / now["solves"]  # a light and band at full size (one band here), its mask included
