@@ -1,7 +1,9 @@
 //! Caller arrays: lengths checked for overflow, pointers for null and
 //! alignment, and outputs for overlap with each other and with the inputs
 //! (an output aliasing another array would be undefined behaviour in Rust,
-//! and a silently wrong answer in C). Inputs may overlap each other.
+//! and a silently wrong answer in C). Inputs may overlap each other. A call
+//! computes every count (`count`) before it takes its first array, so that
+//! a count refused as too large never follows a slice made for it.
 
 use super::result::Fail;
 

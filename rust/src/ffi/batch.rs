@@ -62,8 +62,9 @@ pub unsafe extern "C" fn pbrdf_eval_batch(bsdf: *const PbrdfBsdf, batch: *const 
         let m = mode(mode_)?;
         let (Some(b), Some(q)) = (bsdf.as_ref(), batch.as_ref()) else { return Err(Fail::null("pbrdf_eval_batch")) };
         let mut a = Arrays::new("pbrdf_eval_batch");
+        let n_out = a.count(b.bsdf.values_per_query(), q.n)?; // every count checked before any slice exists
         let inp = inputs(&mut a, &b.bsdf, q, true, false)?;
-        let out = a.output(out, a.count(b.bsdf.values_per_query(), q.n)?)?;
+        let out = a.output(out, n_out)?;
         batch::eval(&b.bsdf, &inp, m, out);
         table_status(b)
     })
@@ -102,10 +103,11 @@ pub unsafe extern "C" fn pbrdf_sample_batch(
         let m = mode(mode_)?;
         let (Some(b), Some(q)) = (bsdf.as_ref(), batch.as_ref()) else { return Err(Fail::null("pbrdf_sample_batch")) };
         let mut a = Arrays::new("pbrdf_sample_batch");
+        let (n_wo, n_weight) = (a.count(3, q.n)?, a.count(b.bsdf.values_per_query(), q.n)?); // before any slice
         let inp = inputs(&mut a, &b.bsdf, q, false, true)?;
-        let wo = a.output(wo_out, a.count(3, q.n)?)?;
+        let wo = a.output(wo_out, n_wo)?;
         let pdf = a.output(pdf_out, q.n)?;
-        let weight = a.output(weight_out, a.count(b.bsdf.values_per_query(), q.n)?)?;
+        let weight = a.output(weight_out, n_weight)?;
         batch::sample(&b.bsdf, &inp, m, wo, pdf, weight);
         table_status(b)
     })

@@ -133,8 +133,9 @@ pub unsafe extern "C" fn pbrdf_design_solve(design: *const PbrdfDesign, pixels: 
     guard("pbrdf_design_solve", || {
         let Some(d) = design.as_ref() else { return Err(Fail::null("pbrdf_design_solve")) };
         let mut a = Arrays::new("pbrdf_design_solve");
-        let f = a.input(f, a.count(pixels, d.design.settings())?)?;
-        d.design.solve_many(f, a.output(out, a.count(pixels, 16)?)?);
+        let (n_f, n_out) = (a.count(pixels, d.design.settings())?, a.count(pixels, 16)?);
+        let f = a.input(f, n_f)?;
+        d.design.solve_many(f, a.output(out, n_out)?);
         Ok(())
     })
 }
@@ -165,13 +166,13 @@ pub unsafe extern "C" fn pbrdf_design_solve_weighted(
     guard(CALL, || {
         let Some(d) = design.as_ref() else { return Err(Fail::null(CALL)) };
         let mut a = Arrays::new(CALL);
-        let n = a.count(pixels, d.design.settings())?;
+        let (n, n_frames, n_out) = (a.count(pixels, d.design.settings())?, a.count(pixels, 32)?, a.count(pixels, 16)?);
         let (f, w) = (a.input(f, n)?, a.input(w, n)?);
+        let frames = if frames.is_null() { None } else { Some(a.input(frames, n_frames)?) };
+        let (m, var) = (a.output(m, n_out)?, a.output(var, n_out)?);
         if !w.iter().all(|x| x.is_finite() && *x >= 0.0) {
             return Err(Fail::argument(format!("{CALL}: weights must be finite and not negative")));
         }
-        let frames = if frames.is_null() { None } else { Some(a.input(frames, a.count(pixels, 32)?)?) };
-        let (m, var) = (a.output(m, a.count(pixels, 16)?)?, a.output(var, a.count(pixels, 16)?)?);
         d.design.solve_weighted_many(f, w, frames, m, var);
         Ok(())
     })
@@ -196,9 +197,10 @@ pub unsafe extern "C" fn pbrdf_azzam_solve(
     guard("pbrdf_azzam_solve", || {
         settings_from("pbrdf_azzam_solve", thetas, k, ratio, delta_light, delta_camera)?;
         let mut a = Arrays::new("pbrdf_azzam_solve");
+        let (n_f, n_out) = (a.count(pixels, k)?, a.count(pixels, 16)?);
         let t = a.input(thetas, k)?;
-        let f = a.input(f, a.count(pixels, k)?)?;
-        let out = a.output(out, a.count(pixels, 16)?)?;
+        let f = a.input(f, n_f)?;
+        let out = a.output(out, n_out)?;
         let az = Azzam::new(ratio, delta_light, delta_camera);
         solve_pixels(k, f, out, |fi| az.solve(t, fi));
         Ok(())
