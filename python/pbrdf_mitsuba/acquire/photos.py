@@ -541,7 +541,7 @@ class Photos:
                 entry = self._solve(light)
                 if self.store is not None:
                     self._write(light, entry)
-                    entry = self._stored(light)
+                    entry = self._stored(light) or entry  # mapped from the file (kept in memory if it could not be)
             nbytes = lambda v: sum(x.nbytes for x in v if isinstance(x, np.ndarray) and not isinstance(x, np.memmap))
             while self.cache and sum(nbytes(v) for v in self.cache.values()) + nbytes(entry) > self.CACHE_BYTES:
                 self.cache.pop(next(iter(self.cache)))
