@@ -33,6 +33,8 @@ PAPER = {"lights": 147, "bands": 5, "settings": 36, "theta_d_chunks": 91}
 #: The calibration steps measured: ``optics`` on a gold sphere photographed through optics turned by OFFSETS.
 CALIBRATION = ("sphere", "radiometric", "optics")
 OFFSETS = (1.5, -1.0, 1.5, 0.5)
+PAPER_BANDS = (450.0, 500.0, 550.0, 600.0, 650.0)
+EXPOSURES = (1.0, 0.25, 1 / 16, 1 / 64)
 
 
 def peak_memory() -> int:
@@ -141,6 +143,16 @@ def main():
                     row[step]["before"] = measure(step, gold if step == "optics" else path, tmp, a.baseline)
             out["sizes"][size] = row
             print(size, json.dumps(row), flush=True)
+    # The paper's configuration of one light at the largest size: 5 bands, 36 settings, each photographed at
+    # 4 exposures (brackets merged), acquired as a worker runs a chunk that asks for it: the memory per worker.
+    with tempfile.TemporaryDirectory() as tmp:
+        t = time.perf_counter()
+        path, _ = paper_capture(pathlib.Path(tmp) / "capture", (w, h), 0.82 * h, ANGLES[:1],
+                                bands=PAPER_BANDS, exposures=EXPOSURES)
+        out["paper_light"] = {"size": size, "bands": len(PAPER_BANDS), "exposures": len(EXPOSURES),
+                              "photographs": len(PAPER_BANDS) * 36 * len(EXPOSURES),
+                              "write_seconds": time.perf_counter() - t, "chunk": measure("chunk", path, tmp)}
+        print("paper light", json.dumps(out["paper_light"]), flush=True)
     out["model"] = model(out["sizes"])
     (ROOT / "bench" / "scale.json").write_text(json.dumps(out, indent=1))
     from run import replace_section
@@ -219,6 +231,12 @@ def section(d, baseline) -> str:
             rows.append(row)
     p = d["model"]["paper"]
     s = d["model"]["chunk"]["seconds"]
+    one = d.get("paper_light")
+    light = (f"\n\nThe paper's configuration of one light at {one['size']}: {one['bands']} bands × 36 settings × "
+             f"{one['exposures']} exposures = {one['photographs']} photographs, acquired as a worker runs the chunk "
+             f"that asks for it: peak {gb(one['chunk']['peak_bytes'])} GiB, {one['chunk']['seconds']:.0f} s "
+             f"({one['chunk']['light_seconds']:.0f} s solving the light, {one['chunk']['read_seconds']:.0f} s of it "
+             "reading).") if one else ""
     return ("## 10f. The paper's capture: memory and time\n\n"
             "`bench/scale.py" + (" --baseline DIR" if baseline else "") + "`: synthetic captures of the paper's "
             "geometry (camera at 40 sphere radii, the light's arm at 32, the sphere 82 % of the frame's height "
@@ -256,7 +274,7 @@ def section(d, baseline) -> str:
                + ", ".join(f"{v / 60:.0f} min on {k}" for k, v in b["acquisition_seconds"].items())
                + "; its calibration in one process only: "
                + ", ".join(f"`{k}` {v / 60:.0f} min" for k, v in b["calibration_seconds"].items()) + "."
-               if (b := d["model"].get("paper_before")) else "") + "\n")
+               if (b := d["model"].get("paper_before")) else "") + light + "\n")
 
 
 if __name__ == "__main__":

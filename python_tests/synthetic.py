@@ -319,7 +319,7 @@ def shifted_capture(src, dst, shift, square: float = 5.6, squares=(7, 6), blur: 
 
 def paper_capture(folder, size=(2448, 2048), diameter: float = 2000.0, angles=(70.0, 110.0), bands=(550.0,),
                   k: int = 36, albedo: float = 0.9, radii: float = 40.0, material: str = "lambert",
-                  offsets=(0.0, 0.0, 0.0, 0.0), silhouette: bool = False):
+                  offsets=(0.0, 0.0, 0.0, 0.0), silhouette: bool = False, exposures=(1.0,)):
     """A capture of the paper's geometry at full size: a ``size`` (width,
     height) camera at ``radii`` sphere radii that sees the sphere
     ``diameter`` pixels across, the light's arm at 0.8 of that at
@@ -332,8 +332,9 @@ def paper_capture(folder, size=(2448, 2048), diameter: float = 2000.0, angles=(7
     frames with a lobe in θh, over a dim diffuse part, photographed through
     optics turned by ``offsets`` (degrees, unrecorded: what ``calibrate
     optics`` recovers). With ``silhouette``, the sphere's silhouette image
-    too (``calibrate sphere``). Returns the path of capture.json and the
-    light's intensity."""
+    too (``calibrate sphere``); each setting photographed at every one of
+    ``exposures`` (a bracket: values × exposure, scale 1/exposure). Returns
+    the path of capture.json and the light's intensity."""
     from pbrdf_mitsuba import capture as cap
     from pbrdf_mitsuba import geometry as geo
     from pbrdf_mitsuba import polarimetry as pm
@@ -377,9 +378,11 @@ def paper_capture(folder, size=(2448, 2048), diameter: float = 2000.0, angles=(7
             for b in bands:
                 for n, (light, cam) in enumerate(R.physical_settings(thetas)):
                     optics = (light[0][1], light[1][1], cam[0][1], cam[1][1])
-                    entry = {"file": f"{lid}/{b:g}/k{n:02d}.exr", "light": lid, "band": b,
-                             **dict(zip(cap.OPTICS, optics))}
-                    yield entry, m @ pm.optics_row(optics, (90.0, 90.0), offsets).astype(np.float32)
+                    value = m @ pm.optics_row(optics, (90.0, 90.0), offsets).astype(np.float32)
+                    for x, e in enumerate(exposures):
+                        entry = {"file": f"{lid}/{b:g}/k{n:02d}" + (f"e{x}" if len(exposures) > 1 else "") + ".exr",
+                                 "light": lid, "band": b, "scale": 1.0 / e, **dict(zip(cap.OPTICS, optics))}
+                        yield entry, value * np.float32(e)
 
     sphere = {"center": [0.0, 0.0, 0.0], "radius": r}
     if silhouette:
