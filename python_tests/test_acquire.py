@@ -402,6 +402,31 @@ def test_each_light_is_solved_once_and_its_stored_solve_gives_the_table(tmp_path
     np.testing.assert_array_equal(raw[:, nodes], mem)
 
 
+def test_a_stored_solve_damaged_or_rewritten_is_solved_again_never_misread(tmp_path):
+    """A light's stored solve whose matrices are damaged, or whose folder
+    another acquisition (another identity) rewrote after a worker cached
+    it, is solved again: the matrices are the light's, never the wrong
+    rows or a crash."""
+    from pbrdf_mitsuba.acquire import photos
+
+    c = cap.load(lab_capture(tmp_path / "cap", 40.0, res=32))
+    s = A.Settings(A.kaist_grids((37, 91, 19)), (550.0,), 1, 0, center=tuple(float(x) for x in c.sphere_center))
+    store, light = tmp_path / "lights", list(c.lights)[3]
+    want = np.array(photos.Photos(c, s, c.sphere_center).get(light)[0])  # solved in memory
+    first = photos.Photos(c, s, c.sphere_center, store, "X")
+    np.testing.assert_array_equal(first.get(light)[0], want)
+    folder = next(store.iterdir())
+    (folder / "m.npy").write_bytes(b"damaged")
+    np.testing.assert_array_equal(photos.Photos(c, s, c.sphere_center, store, "X").get(light)[0], want)
+    np.testing.assert_array_equal(first.get(light)[0], want)  # its cached entry maps the solve written again
+    other = photos.Photos(c, s, c.sphere_center, store, "Y")
+    np.testing.assert_array_equal(other.get(light)[0], want)
+    assert json.loads((folder / "light.json").read_text())["identity"] == "Y"
+    np.testing.assert_array_equal(first.get(light)[0], want)  # rewritten by "Y": "X" solves it again
+    assert json.loads((folder / "light.json").read_text())["identity"] == "X"
+    assert not list(store.glob(".tmp-*"))
+
+
 @pytest.mark.parametrize("radii", [10, 20])
 def test_solved_points_see_their_entry_or_are_rejected(radii):
     """The sphere point that sees (φd, θh) at finite distances, iterated to

@@ -132,8 +132,9 @@ def map_calls(call, items, workers: int = 0, scheduler: str | None = None, scrat
     their order, run as ``run_calls`` runs them: in worker processes or on
     Dask each result is written (pickled) to a folder made in ``scratch``
     (on a cluster, one every worker can write), read back and removed. The
-    first failure is raised: a ``ValueError`` (a bad input: a capture's
-    error) as it is, any other as a ``RuntimeError`` naming the calls."""
+    first failure is raised: in this process as it is; from workers, a
+    ``ValueError`` (a bad input: a capture's error) as it is, any other as a
+    ``RuntimeError`` naming the calls."""
     if workers < 1 and not scheduler:
         out = []
         for t in items:

@@ -137,8 +137,9 @@ def _photos(c: cap.Capture, job) -> Photos:
     """This process's Mueller images for the job's (a ``Chunk``'s or a
     ``Light``'s) capture, at its identity when the run started, and
     settings: each light's solved once and stored under the parts
-    (``Photos``' store), shared by every worker and shard. Another capture
-    or settings start afresh."""
+    (``Photos``' store), shared by every worker and shard (two that ask for
+    a light at once may both solve it; either's result serves). Another
+    capture or settings start afresh."""
     identity = solve_identity(job.digest, job.settings)
     key = (identity, job.parts)
     if key not in _PHOTOS:

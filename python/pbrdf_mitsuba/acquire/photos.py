@@ -13,6 +13,7 @@ import json
 import os
 import pathlib
 import shutil
+import uuid
 
 import numpy as np
 
@@ -493,7 +494,7 @@ class Photos:
     kept in memory within ``CACHE_BYTES``."""
 
     #: The bytes of packed Mueller matrices and variances (or, of stored
-    #: lights, of their masks) the cache keeps.
+    #: lights, of their masks and row maps) the cache keeps.
     CACHE_BYTES = 1 << 30
 
     def __init__(self, c: cap.Capture, s, center, store=None, identity: str = ""):  # s: the acquisition's job.Settings
@@ -536,24 +537,48 @@ class Photos:
         the two (−1 where not usable)). Of a stored light, the first two
         are memory-mapped: drop them once read."""
         if light not in self.cache:
-            entry = self._stored(light)
-            if entry is None:
-                entry = self._solve(light)
-                if self.store is not None:
-                    self._write(light, entry)
-                    entry = self._stored(light) or entry  # mapped from the file (kept in memory if it could not be)
-            nbytes = lambda v: sum(x.nbytes for x in v if isinstance(x, np.ndarray) and not isinstance(x, np.memmap))
-            while self.cache and sum(nbytes(v) for v in self.cache.values()) + nbytes(entry) > self.CACHE_BYTES:
-                self.cache.pop(next(iter(self.cache)))
-            self.cache[light] = entry
+            self._keep(light, self._stored(light) or self._solved(light))
         ms, var, mask, lut = self.cache[light]
         if isinstance(ms, pathlib.Path):  # stored: mapped afresh, so that its pages leave with the caller's use
             try:
-                ms, var = np.load(ms / "m.npy", mmap_mode="r"), np.load(var, mmap_mode="r") if var else None
-            except FileNotFoundError:  # removed since (a finished run's parts): solved again
-                del self.cache[light]
-                return self.get(light)
+                ms, var = self._map(ms, var, mask)
+            except (OSError, ValueError, EOFError, KeyError):  # removed, damaged or rewritten since: solved again
+                self._keep(light, self._solved(light, replace=True))
+                ms, var, mask, lut = self.cache[light]
+                if isinstance(ms, pathlib.Path):
+                    ms, var = self._map(ms, var, mask)
         return ms, var, mask, lut
+
+    def _keep(self, light: str, entry) -> None:
+        """Caches a light's entry, dropping the oldest beyond ``CACHE_BYTES``."""
+        self.cache.pop(light, None)
+        nbytes = lambda v: sum(x.nbytes for x in v if isinstance(x, np.ndarray) and not isinstance(x, np.memmap))
+        while self.cache and sum(nbytes(v) for v in self.cache.values()) + nbytes(entry) > self.CACHE_BYTES:
+            self.cache.pop(next(iter(self.cache)))
+        self.cache[light] = entry
+
+    def _map(self, folder, var, mask):
+        """A stored light's matrices and variances, memory-mapped; refused
+        (ValueError) unless the folder still holds this identity's solve
+        with a row per usable pixel."""
+        if json.loads((folder / "light.json").read_text())["identity"] != self.identity:
+            raise ValueError(f"{folder}: rewritten by another acquisition")
+        out = []
+        for path in (folder / "m.npy", var):
+            a = None if path is None else np.load(path, mmap_mode="r")
+            if a is not None and a.shape != (int(mask.sum()), 16 * len(self.s.bands)):
+                raise ValueError(f"{path}: {a.shape}, not a row per usable pixel")
+            out.append(a)
+        return out
+
+    def _solved(self, light: str, replace: bool = False):
+        """A light solved now, and stored where there is a store (mapped
+        back from it; kept in memory where it cannot be stored)."""
+        entry = self._solve(light)
+        if self.store is not None:
+            self._write(light, entry, replace)
+            return self._stored(light) or entry
+        return entry
 
     def _folder(self, light: str) -> pathlib.Path:
         return self.store / f"light{list(self.c.lights).index(light):04d}"
@@ -567,12 +592,13 @@ class Photos:
         try:
             meta = json.loads((folder / "light.json").read_text())
             mask = np.load(folder / "mask.npy")
-        except (OSError, ValueError):
+            stats = {name: dict(meta[name]) for name in ("saturated", "fit", "residual", "negative", "alike")}
+        except (OSError, ValueError, EOFError, KeyError, TypeError):  # none, or one being written or damaged
             return None
         if meta.get("identity") != self.identity or meta.get("light") != light or mask.shape != self._shape():
             return None
-        for name in ("saturated", "fit", "residual", "negative", "alike"):
-            getattr(self, name).update(meta[name])
+        for name, v in stats.items():
+            getattr(self, name).update(v)
         lut = np.full(mask.size, -1, np.int64)
         lut[np.flatnonzero(mask)] = np.arange(int(mask.sum()))
         var = folder / "var.npy"
@@ -582,27 +608,34 @@ class Photos:
         rows, cols = self.window
         return rows.stop - rows.start, cols.stop - cols.start
 
-    def _write(self, light: str, entry) -> None:
+    def _write(self, light: str, entry, replace: bool = False) -> None:
         """Stores a light's solve: written to a folder of its own, renamed
-        into place (a concurrent writer's identical result may win)."""
+        into place. One stored with this identity meanwhile (by a concurrent
+        writer: another worker or shard) is kept unless ``replace``. Where
+        the store cannot be written (a full disk), nothing is stored: the
+        light stays in memory."""
         ms, var, mask, _ = entry
         folder = self._folder(light)
-        tmp = folder.with_name(f".tmp-{folder.name}-{os.getpid()}")
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir(parents=True)
-        np.save(tmp / "m.npy", ms)
-        if var is not None:
-            np.save(tmp / "var.npy", var)
-        np.save(tmp / "mask.npy", mask)
-        keys = [f"{light} {b:g}" for b in self.s.bands]
-        meta = {"identity": self.identity, "light": light,
-                **{name: {k: getattr(self, name)[k] for k in keys}
-                   for name in ("saturated", "fit", "residual", "negative", "alike")}}
-        (tmp / "light.json").write_text(json.dumps(meta))
-        shutil.rmtree(folder, ignore_errors=True)  # another identity's, or a concurrent writer's
+        if not replace and self._stored(light) is not None:
+            return
+        tmp = folder.with_name(f".tmp-{folder.name}-{os.getpid()}-{uuid.uuid4().hex[:12]}")  # unique across hosts
         try:
-            os.rename(tmp, folder)
-        except OSError:  # a concurrent writer renamed its own first
+            tmp.mkdir(parents=True)
+            np.save(tmp / "m.npy", ms)
+            if var is not None:
+                np.save(tmp / "var.npy", var)
+            np.save(tmp / "mask.npy", mask)
+            keys = [f"{light} {b:g}" for b in self.s.bands]
+            meta = {"identity": self.identity, "light": light,
+                    **{name: {k: getattr(self, name)[k] for k in keys}
+                       for name in ("saturated", "fit", "residual", "negative", "alike")}}
+            (tmp / "light.json").write_text(json.dumps(meta))
+            if replace or self._stored(light) is None:  # another identity's, or damaged: replaced
+                shutil.rmtree(folder, ignore_errors=True)
+                os.rename(tmp, folder)
+        except OSError:  # not written (or a concurrent writer renamed its own first)
+            pass
+        finally:
             shutil.rmtree(tmp, ignore_errors=True)
 
     def _solve(self, light: str):

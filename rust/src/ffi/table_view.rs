@@ -118,7 +118,6 @@ pub unsafe extern "C" fn pbrdf_bsdf_table(bsdf: *const PbrdfBsdf, view: *mut Pbr
         if views.open == 0 {
             views.held = hold(b)?;
         }
-        views.open += 1;
         let held = &views.held;
         let (axis3, entries) = (axis(&t.bands), t.entries());
         let w = b.bsdf.band_weights();
@@ -153,6 +152,7 @@ pub unsafe extern "C" fn pbrdf_bsdf_table(bsdf: *const PbrdfBsdf, view: *mut Pbr
             },
         }
         *view = v;
+        views.open += 1; // a view handed out: only a successful call opens one
         Ok(())
     })
 }
