@@ -164,12 +164,12 @@ def cell_index(g, x):
     return np.clip(np.searchsorted(0.5 * (g[1:] + g[:-1]), x), 0, len(g) - 1)
 
 
-def usable_pixel_angles(c: cap.Capture, photos: Photos, light: str) -> np.ndarray:
+def usable_pixel_angles(c: cap.Capture, photos: Photos, light: str, mask) -> np.ndarray:
     """(φd, θd, θh) (3, n, float32) at the centres of ``light``'s usable
-    pixels: the pixel and its eight neighbours in the interior mask, so that
-    a lookup anywhere within the pixel is valid (its 2 × 2 pixels lit)."""
+    pixels: the pixel and its eight neighbours in ``mask`` (its usable
+    pixels, ``Photos.get``'s), so that a lookup anywhere within the pixel
+    is valid (its 2 × 2 pixels lit)."""
     rows, cols = photos.window
-    mask = photos.get(light)[2]
     ok = np.zeros_like(mask)
     ok[1:-1, 1:-1] = mask[1:-1, 1:-1]
     for dj in (-1, 0, 1):
@@ -278,7 +278,7 @@ def tabulate_nodes(c: cap.Capture, s, theta_d_nodes, photos: Photos | None = Non
                 keys.reshape(-1, 4)[g] = ig + photos.key(light)
                 coefs.reshape(-1, 4)[g] = wg
             if light not in angles:
-                angles[light] = usable_pixel_angles(c, photos, light)
+                angles[light] = usable_pixel_angles(c, photos, light, mask)
             seen[:, col] |= seen_entries(angles[light], s.grids, (cell_lo[jd], cell_hi[jd]))
         valid = np.isfinite(vals[..., 0])
         rejected += int((unsolved & ~valid).sum())
