@@ -30,8 +30,9 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 ANGLES = (86.0, 90.0)  # θd 43° and 45°: the chunk at θd 44° asks both lights (±1.6° at 40 radii)
 PAPER = {"lights": 147, "bands": 5, "settings": 36, "theta_d_chunks": 91}
-#: The calibration steps measured: ``optics`` on a gold sphere photographed through optics turned by OFFSETS.
-CALIBRATION = ("sphere", "radiometric", "optics")
+#: The calibration steps measured: ``optics`` on a gold sphere photographed through optics turned by OFFSETS,
+#: ``lights`` on a chrome one.
+CALIBRATION = ("sphere", "radiometric", "optics", "lights")
 OFFSETS = (1.5, -1.0, 1.5, 0.5)
 PAPER_BANDS = (450.0, 500.0, 550.0, 600.0, 650.0)
 EXPOSURES = (1.0, 0.25, 1 / 16, 1 / 64)
@@ -50,7 +51,7 @@ def child(step: str, capture: str, out: str) -> dict:
     from pbrdf_mitsuba import capture as cap
     from pbrdf_mitsuba.acquire import job, photos
 
-    spent = {"read": 0.0, "solve": 0.0, "solves": 0, "light": 0.0, "tabulate": 0.0, "jobs": 0.0}
+    spent = {"read": 0.0, "solve": 0.0, "solves": 0, "light": 0.0, "tabulate": 0.0, "jobs": 0.0, "geometry": 0.0}
 
     def timed(f, key):
         def g(*a, **k):
@@ -67,11 +68,14 @@ def child(step: str, capture: str, out: str) -> dict:
     if hasattr(photos.Photos, "_solve"):  # a light's whole solve: its usable pixels, then each band's least squares
         photos.Photos._solve = timed(photos.Photos._solve, "light")
     job.tabulate_nodes = timed(job.tabulate_nodes, "tabulate")
-    from pbrdf_mitsuba.calibrate import optics, radiometric
+    from pbrdf_mitsuba.calibrate import lights, optics, radiometric
 
-    for module, name in ((radiometric, "light_estimates"), (optics, "light_data")):  # a calibration's job per light
-        if hasattr(module, name):
+    for module, name in ((radiometric, "light_estimates"), (optics, "light_data"), (lights, "light_highlight")):
+        if hasattr(module, name):  # a calibration's job per light
             setattr(module, name, timed(getattr(module, name), "jobs"))
+        for name in ("pixel_geometry", "interior"):  # a job's geometry: once per light, for all its bands
+            if hasattr(module, name):
+                setattr(module, name, timed(getattr(module, name), "geometry"))
     t = time.perf_counter()
     if step in CALIBRATION:
         from pbrdf_mitsuba.calibrate.__main__ import calibrate
@@ -79,13 +83,15 @@ def child(step: str, capture: str, out: str) -> dict:
         r = calibrate(step, capture, out, **({"albedo": 0.9} if step == "radiometric" else {}))
         if step == "optics" and max(abs(a - b) for a, b in zip(r["offsets_deg"], OFFSETS)) > 0.2:
             raise SystemExit(f"calibrate optics recovered {r['offsets_deg']}, not {OFFSETS}")
+        if step == "lights" and not r["rms_px"] < 0.2:
+            raise SystemExit(f"calibrate lights: the highlights reproject within {r['rms_px']:.3g} px rms, not 0.2")
     else:  # one θd chunk of the default grid (θd 44°, which both lights' photographs see), as a worker runs it
         import pbrdf_mitsuba.acquire as A
 
         A.acquire(capture, out, shard=(44, 91), figures=False, progress=False)
     return {"seconds": time.perf_counter() - t, "read_seconds": spent["read"], "solve_seconds": spent["solve"],
             "solves": spent["solves"], "light_seconds": spent["light"], "tabulate_seconds": spent["tabulate"],
-            "jobs_seconds": spent["jobs"],
+            "jobs_seconds": spent["jobs"], "geometry_seconds": spent["geometry"],
             "peak_bytes": peak_memory()}
 
 
@@ -136,11 +142,13 @@ def main():
             path, _ = paper_capture(pathlib.Path(tmp) / "capture", (w, h), 0.82 * h, ANGLES, silhouette=True)
             gold, _ = paper_capture(pathlib.Path(tmp) / "gold", (w, h), 0.82 * h, ANGLES, material="gold",
                                     offsets=OFFSETS)
+            chrome, _ = paper_capture(pathlib.Path(tmp) / "chrome", (w, h), 0.82 * h, ANGLES, material="chrome")
             row = {"pixels": w * h, "write_seconds": time.perf_counter() - t}
             for step in STEPS:
-                row[step] = {"now": measure(step, gold if step == "optics" else path, tmp)}
+                which = {"optics": gold, "lights": chrome}.get(step, path)
+                row[step] = {"now": measure(step, which, tmp)}
                 if a.baseline:
-                    row[step]["before"] = measure(step, gold if step == "optics" else path, tmp, a.baseline)
+                    row[step]["before"] = measure(step, which, tmp, a.baseline)
             out["sizes"][size] = row
             print(size, json.dumps(row), flush=True)
     # The paper's configuration of one light at the largest size: 5 bands, 36 settings, each photographed at
@@ -176,7 +184,16 @@ def model(sizes) -> dict:
             out.setdefault(step, {})[part] = {"per_pixel": float(coef[0]), "fixed": float(coef[1]),
                                               "misfit_at_largest": misfit}
     full = max(sizes.values(), key=lambda v: v["pixels"])
-    now = full["chunk"]["now"]
+    out["paper"] = projection({step: m["now"] for step, m in full.items() if isinstance(m, dict) and "now" in m})
+    if "before" in full["chunk"]:
+        out["paper_before"] = projection({step: m["before"] for step, m in full.items()
+                                          if isinstance(m, dict) and "before" in m})
+    return out
+
+
+def projection(full: dict) -> dict:
+    """The paper's capture projected from one version's steps at full size."""
+    now = full["chunk"]
     solve = now["light_seconds"] / now["solves"]  # a light and band at full size (one band here), its mask included
     lookups = now["tabulate_seconds"] - now["light_seconds"]  # the chunk's own work besides the solves
     setup = now["seconds"] - now["tabulate_seconds"]  # the run's checks before its chunks (once per run)
@@ -186,32 +203,23 @@ def model(sizes) -> dict:
     candidates = PAPER["lights"] * asks / PAPER["theta_d_chunks"]
     total = (PAPER["lights"] * PAPER["bands"] * solve * PAPER["settings"] / 36
              + PAPER["theta_d_chunks"] * lookups * candidates / now["solves"])
-    light_bands = PAPER["lights"] * PAPER["bands"]
     # A calibration step's photographs are one job per light: its time beyond the fixed part (the optics' search, the
-    # sphere's one silhouette) scales with the light positions and bands, divided among the workers.
+    # sphere's one silhouette) scales with the light positions (their geometry, shared by the bands) and with the
+    # lights and bands (the photographs), divided among the workers.
     calib = {}
     for step in [s for s in CALIBRATION if s in full]:
-        m = full[step]["now"]
-        per = m["jobs_seconds"]
-        fixed = m["seconds"] - per
-        calib[step] = {str(n): fixed + per / len(ANGLES) * light_bands / n for n in WORKERS}
-    out["paper"] = {"solve_per_light_band_seconds": solve, "read_per_light_band_seconds": now["read_seconds"] / now["solves"],
-                    "lookups_per_light_seconds": lookups / now["solves"],
-                    "setup_seconds": setup, "asks_per_light": asks, "acquisition_cpu_seconds": total,
-                    "acquisition_seconds": {str(n): setup + total / n for n in WORKERS},
-                    "calibration_seconds": calib}
-    before = full["chunk"].get("before")
-    if before:  # the version before solved a light in every chunk that asked for it (its mask in the lookups)
-        b_solve = before["solve_seconds"] / before["solves"]
-        b_lookups = (before["tabulate_seconds"] - before["solve_seconds"]) / before["solves"]
-        b_total = (PAPER["lights"] * PAPER["bands"] * asks * b_solve
-                   + PAPER["theta_d_chunks"] * b_lookups * candidates)
-        b_setup = before["seconds"] - before["tabulate_seconds"]
-        out["paper_before"] = {"acquisition_cpu_seconds": b_total,
-                               "acquisition_seconds": {str(n): b_setup + b_total / n for n in WORKERS},
-                               "calibration_seconds": {step: full[step]["before"]["seconds"] / len(ANGLES) * light_bands
-                                                       for step in ("radiometric", "optics") if step in full}}
-    return out
+        m = full[step]
+        jobs = m["jobs_seconds"] or m["seconds"]  # a step without jobs: all of its time is its lights'
+        geometry = m.get("geometry_seconds", 0.0)
+        per_light, per_band = geometry / len(ANGLES), (jobs - geometry) / len(ANGLES)
+        bands = 1 if step == "lights" else PAPER["bands"]  # the highlights are found in one band
+        calib[step] = {str(n): m["seconds"] - jobs + PAPER["lights"] * (per_light + bands * per_band) / n
+                       for n in WORKERS}
+    return {"solve_per_light_band_seconds": solve, "read_per_light_band_seconds": now["read_seconds"] / now["solves"],
+            "lookups_per_light_seconds": lookups / now["solves"],
+            "setup_seconds": setup, "asks_per_light": asks, "acquisition_cpu_seconds": total,
+            "acquisition_seconds": {str(n): setup + total / n for n in WORKERS},
+            "calibration_seconds": calib}
 
 
 WORKERS = (1, 16, 64)
@@ -246,7 +254,8 @@ def section(d, baseline) -> str:
             "default 361 × 91 × 91 grid (θd 44°), as a worker runs it, with the run's checks before it; "
             "`sphere`, `radiometric`: those calibration steps on the whole capture (its silhouette image, its "
             "photographs); `optics`: `calibrate optics` on the same geometry's capture of a gold sphere "
-            "photographed through optics turned by (1.5°, −1°, 1.5°, 0.5°), which it recovers within 0.2°."
+            "photographed through optics turned by (1.5°, −1°, 1.5°, 0.5°), which it recovers within 0.2°; "
+            "`lights`: `calibrate lights` on a chrome sphere's (its highlights reprojected within 0.2 px)."
             + (" Before: the version before, in the same run." if baseline else "") + "\n\n"
             "| size | step | peak GiB | s | reading s | solving s |" + (" before peak GiB | before s | before reading s |"
                                                                      if baseline else "") + "\n"
@@ -262,18 +271,18 @@ def section(d, baseline) -> str:
             f"{p['acquisition_cpu_seconds'] / 3600:.1f} CPU hours, so "
             + ", ".join(f"{v / 60:.0f} min on {k} worker{'s' if k != '1' else ''}"
                         for k, v in p['acquisition_seconds'].items())
-            + ". The calibration, each light a job (`--workers N`), its fixed part (the sphere's silhouette, the "
-            "optics' search) once: "
+            + ". The calibration, each light a job (`--workers N`) whose geometry serves all its bands, its fixed "
+            "part (the sphere's silhouette, the optics' search) once: "
             + "; ".join(f"`{step}` " + ", ".join(f"{v / 60:.1f} min on {k}" for k, v in t.items())
                         for step, t in p["calibration_seconds"].items())
             + "; the whole calibration " + ", ".join(
                 f"{sum(t[k] for t in p['calibration_seconds'].values()) / 60:.1f} min on {k}" for k in map(str, WORKERS))
             + "."
-            + (f" The version before, by the same model (a light solved in each of the {p['asks_per_light']} chunks "
-               f"that asked for it): {b['acquisition_cpu_seconds'] / 3600:.1f} CPU hours, "
+            + (f" The version before, by the same model: {b['acquisition_cpu_seconds'] / 3600:.1f} CPU hours, "
                + ", ".join(f"{v / 60:.0f} min on {k}" for k, v in b["acquisition_seconds"].items())
-               + "; its calibration in one process only: "
-               + ", ".join(f"`{k}` {v / 60:.0f} min" for k, v in b["calibration_seconds"].items()) + "."
+               + "; its calibration " + ", ".join(
+                   f"{sum(t[k] for t in b['calibration_seconds'].values()) / 60:.1f} min on {k}" for k in map(str, WORKERS))
+               + "."
                if (b := d["model"].get("paper_before")) else "") + light + "\n")
 
 

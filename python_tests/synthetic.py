@@ -317,6 +317,10 @@ def shifted_capture(src, dst, shift, square: float = 5.6, squares=(7, 6), blur: 
     return {"region": (w, 0, strip, h), "shifts": shifts}
 
 
+#: The width (in tan θh) of the polarizing materials' lobes of ``paper_capture``.
+LOBES = {"gold": 0.3, "chrome": 0.01}
+
+
 def paper_capture(folder, size=(2448, 2048), diameter: float = 2000.0, angles=(70.0, 110.0), bands=(550.0,),
                   k: int = 36, albedo: float = 0.9, radii: float = 40.0, material: str = "lambert",
                   offsets=(0.0, 0.0, 0.0, 0.0), silhouette: bool = False, exposures=(1.0,)):
@@ -329,7 +333,9 @@ def paper_capture(folder, size=(2448, 2048), diameter: float = 2000.0, angles=(7
     photograph ρ/π·cos θi·I/d² through the setting's optics, so that
     ``calibrate radiometric`` and the acquisition both apply) or, with
     ``material="gold"``, polarizing: gold's Fresnel reflection in Eq. 6's
-    frames with a lobe in θh, over a dim diffuse part, photographed through
+    frames with a lobe in θh, over a dim diffuse part (``"chrome"``: the
+    same with a lobe narrow enough for a highlight a few pixels across, what
+    ``calibrate lights`` locates), photographed through
     optics turned by ``offsets`` (degrees, unrecorded: what ``calibrate
     optics`` recovers). With ``silhouette``, the sphere's silhouette image
     too (``calibrate sphere``); each setting photographed at every one of
@@ -362,9 +368,9 @@ def paper_capture(folder, size=(2448, 2048), diameter: float = 2000.0, angles=(7
             lit = hit & (cos > 0) & (geo.dot(x / r, b) > 0)
             t = np.zeros((hit.size, 4, 4))
             t[:, 0, 0] = albedo / np.pi if material == "lambert" else 0.05 / np.pi
-            if material == "gold":
+            if material in LOBES:
                 _, theta_d, theta_h = geo.rusinkiewicz_angles(x / r, a, b)
-                lobe = np.exp(-(np.tan(theta_h) / 0.3) ** 2) / np.cos(theta_h) ** 4
+                lobe = np.exp(-(np.tan(theta_h) / LOBES[material]) ** 2) / np.cos(theta_h) ** 4
                 t += lobe[:, None, None] * pm.fresnel_mueller(theta_d, GOLD_IOR[1])
                 c_in, c_out = geo.table_rotations(a, b, geo.horizontal_frame_x(-a), camera.stokes_x(b))
                 t = c_out @ t @ c_in  # Eq. 6: the table's matrix as the optics see it

@@ -99,12 +99,12 @@ def test_free_positions_are_turned_onto_their_highlights(chrome, tmp_path):
 def test_the_command_writes_the_positions_and_the_acquisition_uses_them(chrome, tmp_path):
     p = on_the_arm(chrome / "positions", tmp_path / "arm", lambda a: a - 3.0)
     cal = tmp_path / "cal.json"
-    run = subprocess.run([sys.executable, "-m", "pbrdf_mitsuba.calibrate", "lights", str(p), "--out", str(cal)],
-                         capture_output=True, text=True)
+    run = subprocess.run([sys.executable, "-m", "pbrdf_mitsuba.calibrate", "lights", str(p), "--out", str(cal),
+                          "--workers", "2"], capture_output=True, text=True)
     assert run.returncode == 0, run.stderr
     assert "zero offset +" in run.stdout and "reprojection" in run.stdout, run.stdout
     positions = json.loads(cal.read_text())["light_positions"]
-    assert set(positions) == {f"alpha{a:g}" for a in ANGLES}
+    assert positions == lights(cap.load(p))["light_positions"]  # each light's highlight in a worker: the same
     kw = dict(grid_shape=(37, 19, 19), jitter=1, figures=False, progress=False, fill=False)
     before = A.acquire(p, tmp_path / "before.pbsdf", **kw)
     after = A.acquire(p, tmp_path / "after.pbsdf", calibration=cal, **kw)

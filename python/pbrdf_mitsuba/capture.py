@@ -221,10 +221,6 @@ class Capture:
             out.setdefault((im.light, im.band), []).append(im)
         return out
 
-    def image(self, im: Image) -> np.ndarray:
-        """An image as radiance, float64 (height, width): (value − black level) × scale."""
-        return self.exposure(im).radiance
-
     def exposure(self, im: Image, window=None) -> Exposure:
         """An image read (the rows and columns ``window`` of it, if given):
         its radiance, where it is not saturated, its rounding variance."""

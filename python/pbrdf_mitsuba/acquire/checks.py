@@ -91,7 +91,7 @@ def highlights(c: cap.Capture, center, band: float, count: int = 5) -> dict:
         ok = usable(c, lid, center, [band], (rows, cols))
         if not ims or ok.sum() < 20:
             continue
-        img = sum(c.image(im)[rows, cols] for im in ims) / len(ims)
+        img = sum(c.exposure(im, (rows, cols)).radiance for im in ims) / len(ims)
         lit = img[ok]
         med = np.median(lit)
         if not (med > 0 and lit.max() > GLOSSY * med):

@@ -92,38 +92,77 @@ def setting_stack(c: cap.Capture, sets, window=None) -> Stack:
     registered image's interpolation, which reduces its noise by a factor
     s, counts as exposure and read variance divided by s (the
     exposure-weighted mean s of a setting's exposures)."""
-    window = window or (slice(None), slice(None))
-    read2 = c.noise.read_noise ** 2
-    st = None
-    for k, (_, ims) in enumerate(sets):
-        first = c.exposure(ims[0], window)
+    st, block = None, []
+    for k, plane in enumerate(_setting_plane(c, ims, window) for _, ims in sets):
         if st is None:
-            st = _stack(first.radiance.shape, len(sets))
-        if len(ims) == 1 and np.isscalar(first.spread):  # one exposure, not resampled: its values as they are
-            ok, v = first.ok, read2 + first.rounding
-            some = bool(ok.any())
-            st.f[..., k] = np.where(ok, first.radiance, 0.0)
-            st.valid[..., k] = st.exposure[..., k] = ok
-            st.floor[..., k] = ok if v > 0 else 0.0
-            st.exposure_scale[k] = 1.0 / ims[0].scale if some else 1e-300
-            st.floor_scale[k] = v if some and v > 0 else 1e-300
-            continue
-        num = den = var = spread = 0.0
-        for im in ims:
-            e = first if im is ims[0] else c.exposure(im, window)
-            rad, ok, s = e.radiance, e.ok, e.spread
-            num = num + np.where(ok, rad / im.scale, 0.0)
-            den = den + np.where(ok, 1.0 / im.scale, 0.0)
+            st = _stack(plane[0].shape, len(sets))
+        st.exposure_scale[k], st.floor_scale[k] = plane[4:]
+        block.append(plane[:4])
+        if len(block) == STACK_BLOCK or k == len(sets) - 1:
+            _put(st, k + 1 - len(block), block)
+            block = []
+    return st
+
+
+#: Settings gathered before they are written into a ``Stack``: its last
+#: axis is the settings', so one setting alone is written with a stride of
+#: K elements (measured: 3 s of a full frame's 36 settings, against 0.3 s
+#: for blocks of 8 settings written by rows).
+STACK_BLOCK = 8
+
+
+def _put(st: Stack, k0: int, block) -> None:
+    """Writes settings k0 … k0 + len(block) − 1 (each its four planes) into
+    ``st``, by blocks of rows that stay in the cache."""
+    ks = slice(k0, k0 + len(block))
+    rows = max(1, (1 << 16) // max(1, block[0][0].shape[-1]))
+    for i, field in enumerate((st.f, st.valid, st.exposure, st.floor)):
+        for r in range(0, field.shape[0], rows):
+            field[r:r + rows, :, ks] = np.stack([b[i][r:r + rows] for b in block], -1)
+
+
+def setting_planes(c: cap.Capture, sets, window=None):
+    """Each setting's radiance merged from its exposures as in
+    ``setting_stack`` (float32, 0 where it has none) and where it has one,
+    setting by setting: how what needs no weights (the calibrations) reads
+    a light's photographs, one plane at a time."""
+    for _, ims in sets:
+        yield _setting_plane(c, ims, window, weights=False)
+
+
+def _setting_plane(c: cap.Capture, ims, window, weights: bool = True) -> tuple:
+    """One setting's exposures merged: its radiance (float32), where it has
+    one and, with ``weights``, its exposure and read variance as float16
+    fractions of their largest values, and those two values."""
+    read2 = c.noise.read_noise ** 2
+    first = c.exposure(ims[0], window)
+    if len(ims) == 1 and np.isscalar(first.spread):  # one exposure, not resampled: its values as they are
+        ok, v = first.ok, read2 + first.rounding
+        f = np.where(ok, first.radiance, 0.0).astype(np.float32)
+        if not weights:
+            return f, ok
+        some = bool(ok.any())
+        return (f, ok, ok.astype(np.float16), (ok if v > 0 else np.zeros_like(ok)).astype(np.float16),
+                1.0 / ims[0].scale if some else 1e-300, v if some and v > 0 else 1e-300)
+    num = den = var = spread = 0.0
+    for im in ims:
+        e = first if im is ims[0] else c.exposure(im, window)
+        rad, ok, s = e.radiance, e.ok, e.spread
+        num = num + np.where(ok, rad / im.scale, 0.0)
+        den = den + np.where(ok, 1.0 / im.scale, 0.0)
+        if weights:
             var = var + np.where(ok, read2 + e.rounding, 0.0)
             spread = spread + np.where(ok, s / im.scale, 0.0)
-        has = den > 0
-        s = np.where(has, spread / np.where(has, den, 1.0), 1.0)
-        st.f[..., k] = np.where(has, num / np.where(has, den, 1.0), 0.0)
-        st.valid[..., k] = has
-        for field, scale, x in (("exposure", "exposure_scale", den / s), ("floor", "floor_scale", var / s)):
-            getattr(st, scale)[k] = top = max(float(np.max(x)), 1e-300)
-            getattr(st, field)[..., k] = x / top
-    return st
+    has = den > 0
+    out, tops = [np.where(has, num / np.where(has, den, 1.0), 0.0).astype(np.float32), has], []
+    if not weights:
+        return tuple(out)
+    s = np.where(has, spread / np.where(has, den, 1.0), 1.0)
+    for x in (den / s, var / s):
+        top = max(float(np.max(x)), 1e-300)
+        out.append((x / top).astype(np.float16))
+        tops.append(top)
+    return tuple(out + tops)
 
 
 def _stack(shape, k: int) -> Stack:

@@ -88,7 +88,7 @@ def parser() -> Parser:
                            help="use pixels with incidence and exitance below this angle (degrees)")
         if name == "optics":
             p.add_argument("--search", type=float, default=5.0, help="largest offset searched (degrees)")
-        if name in ("radiometric", "optics"):
+        if name in ("radiometric", "optics", "lights"):
             p.add_argument("--workers", type=int, default=0, help="local worker processes, a light each (0: in this process)")
             p.add_argument("--scheduler", default=None, help="a Dask scheduler's address: run the lights there")
         if name == "lights":
@@ -143,7 +143,8 @@ def calibrate(step: str, capture, out, **kw) -> dict:
     elif step == "lights":
         from .lights import lights
 
-        result = lights(c, center, kw.get("band"))
+        result = lights(c, center, kw.get("band"), kw.get("workers", 0), kw.get("scheduler"),
+                        pathlib.Path(out).resolve().parent)
         cal["light_positions"] = result["light_positions"]
     else:
         from .optics import optics_offsets

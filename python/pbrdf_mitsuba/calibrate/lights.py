@@ -17,12 +17,14 @@ highlights is refused with what does fit.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from .. import capture as cap
 from .. import geometry as geo
 from ..acquire.backward import solve_points
-from ..acquire.photos import require_center
+from ..acquire.photos import require_center, sphere_window
 from ._fit import least_squares
 
 #: A single sphere's highlights see a light's distance only through
@@ -94,25 +96,57 @@ def _rotation(axis, angle):
     return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
 
 
-def lights(c: cap.Capture, center=None, band=None) -> dict:
+@dataclasses.dataclass(frozen=True)
+class Highlight:
+    """One light's highlight on the sphere (``light_highlight``): a job of
+    the engine (``jobs.map_calls``)."""
+
+    c: cap.Capture
+    light: str
+    center: tuple
+    band: float
+
+    @property
+    def key(self) -> str:
+        return f"light {self.light}"
+
+
+def light_highlight(job: Highlight) -> tuple:
+    """The light's highlight (u, v) in its photographs at the band (their
+    mean: a setting the optics nearly extinguish is helped by the others),
+    or None where none stands out; and this process's peak memory."""
+    from ..jobs import peak_memory
+
+    c, center, cam = job.c, np.asarray(job.center), job.c.camera
+    ims = c.groups().get((job.light, job.band), [])
+    if not ims:
+        return None, peak_memory()
+    rows, cols = window = sphere_window(c, center)  # the photographs cropped to the sphere: the rest is never read
+    j, i = np.meshgrid(np.arange(cam.height)[rows], np.arange(cam.width)[cols], indexing="ij")
+    _, hit = geo.sphere_hit(cam.position, cam.rays(i.ravel(), j.ravel()), center, c.sphere_radius)
+    h = highlight(sum(c.exposure(im, window).radiance for im in ims) / len(ims), hit.reshape(j.shape))
+    return (None if h is None else (h[0] + cols.start, h[1] + rows.start)), peak_memory()
+
+
+def lights(c: cap.Capture, center=None, band=None, workers: int = 0, scheduler: str | None = None,
+           scratch=None) -> dict:
     """The lights' calibrated positions (``light_positions``: id → [x, y,
     z]) from a capture of a mirror sphere, with each light's reprojection
-    error in pixels as recorded and as calibrated."""
+    error in pixels as recorded and as calibrated. Each light's highlight
+    is a job of the engine: in this process, in ``workers`` processes or on
+    the Dask ``scheduler`` (``scratch``: where their results go); the
+    result's ``peak_memory_bytes`` is the largest of theirs."""
+    from .. import jobs
+
     center = require_center(c, center)
     band = c.bands[0] if band is None else band
     cam = c.camera
-    _, hit = geo.sphere_hit(cam.position, cam.pixel_rays(1), center, c.sphere_radius)
-    on_sphere = hit.reshape(cam.height, cam.width)
     r_px = c.sphere_radius * cam.fx / np.linalg.norm(cam.position - center)
     tol = max(2.0, 0.05 * r_px)
-    seen, missing = {}, []
-    for lid in c.lights:
-        ims = c.groups().get((lid, band), [])
-        h = highlight(sum(c.image(im) for im in ims) / len(ims), on_sphere) if ims else None
-        if h is None:
-            missing.append(lid)
-        else:
-            seen[lid] = h
+    found = jobs.map_calls(light_highlight, [Highlight(c, lid, tuple(float(x) for x in center), band)
+                                             for lid in c.lights], workers, scheduler, scratch)
+    seen = {lid: h for lid, (h, _) in zip(c.lights, found) if h is not None}
+    missing = [lid for lid in c.lights if lid not in seen]
     if len(seen) < 2:
         raise cap.CaptureError(f"{c.path}: a highlight stands out on the sphere for {len(seen)} of {len(c.lights)} lights "
                                f"at {band:g} nm: calibrating the lights needs photographs of a mirror (chrome) sphere")
@@ -121,7 +155,7 @@ def lights(c: cap.Capture, center=None, band=None) -> dict:
     recorded = error({k: c.lights[k] for k in seen})
     arms = {str(lt["id"]): float(lt["arm_deg"]) for lt in c.meta["lights"] if "arm_deg" in lt}
     out = {"band": band, "lights_seen": len(seen), "lights_without_highlight": missing,
-           "radius_px": float(r_px), "tolerance_px": float(tol),
+           "radius_px": float(r_px), "tolerance_px": float(tol), "peak_memory_bytes": max((p for _, p in found), default=0),
            "recorded_px": {k: float(e) for k, e in zip(seen, recorded)}}
     if len(arms) == len(c.lights):
         d0 = float(np.median([lt["distance"] for lt in c.meta["lights"]]))

@@ -23,7 +23,7 @@ import numpy as np
 from .. import capture as cap
 from .. import geometry as geo
 from .. import polarimetry as pm
-from ..acquire.photos import interior, pixel_geometry, require_center, setting_stack, settings, sphere_window, usable
+from ..acquire.photos import interior, pixel_geometry, require_center, setting_planes, settings, sphere_window, usable
 
 
 def _search(f, lo: float, hi: float, steps=(1.0, 0.25, 0.05), dims: int = 2):
@@ -91,19 +91,29 @@ def light_data(job: LightData) -> tuple:
             continue
         sets = settings(c, lid, b, groups[(lid, b)])
         optics = [o for o, _ in sets]
-        st = setting_stack(c, sets, window)
-        ok = (usable(c, lid, center, [b], window, inside) & st.valid.all(-1)).ravel()
-        f = st.f.reshape(-1, len(optics))
+        f, every = np.empty((len(sets),) + n.shape[1:], np.float32), True  # setting-major: each photograph one plane
+        for k, (fk, has) in enumerate(setting_planes(c, sets, window)):
+            f[k], every = fk.ravel(), every & has
+        ok = (usable(c, lid, center, [b], window, inside) & every).ravel()
         if len(optics) > 16:  # (1) needs a residual to see anything in
-            g = f[ok].astype(np.float64)
-            stats.append((optics, c.retardance[b], g.T @ g))
+            stats.append((optics, c.retardance[b], _gram(f, ok)))
         near = ok & plane
         if near.sum() >= 3:
             an, vn = a[:, near], v[:, near]
             c_in, c_out = geo.table_rotations(an, vn, geo.horizontal_frame_x(-an), c.camera.stokes_x(vn))  # Eq. 6
-            rows.append((optics, c.retardance[b], f[near].astype(np.float64).T, np.transpose(c_out, (0, 2, 1)),
+            rows.append((optics, c.retardance[b], f[:, near].astype(np.float64), np.transpose(c_out, (0, 2, 1)),
                          np.transpose(c_in, (0, 2, 1))))
     return stats, rows, peak_memory()
+
+
+def _gram(f, ok, block: int = 1 << 18) -> np.ndarray:
+    """Σ fᵢ fᵢᵀ over the pixels ``ok`` of the settings' planes ``f`` (K ×
+    pixels), in float64 by blocks of pixels: never the K planes in float64."""
+    g = np.zeros((len(f), len(f)))
+    for i in range(0, f.shape[1], block):
+        x = f[:, i:i + block][:, ok[i:i + block]].astype(np.float64)
+        g += x @ x.T
+    return g
 
 
 def optics_offsets(c: cap.Capture, center=None, search_deg: float = 5.0, band=None, workers: int = 0,

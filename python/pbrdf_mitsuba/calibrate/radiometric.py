@@ -2,7 +2,10 @@
 per band from a capture of a diffuse reference sphere of known albedo (the
 paper: 99 % Spectralon). Per lit pixel, M₀₀ = (ρ/π)·cos θi·I/d², so I is
 the median over pixels of M₀₀·π·d²/(ρ·cos θi), with M₀₀ reconstructed at
-unit intensity.
+unit intensity: the first row of the settings' pseudo-inverse applied to
+their radiances, accumulated photograph by photograph (the other 15
+entries are never needed). A pixel that lacks a setting (every exposure
+of it saturated) is left out: the median needs none of them.
 """
 
 from __future__ import annotations
@@ -13,7 +16,8 @@ import numpy as np
 
 from .. import capture as cap
 from .. import geometry as geo
-from ..acquire.photos import interior, mueller_image, pixel_geometry, require_center, sphere_window, usable
+from ..acquire.photos import (design, interior, optics_rows, pixel_geometry, require_center, setting_planes, settings,
+                              sphere_window, usable)
 
 
 #: The largest spread (interquartile range over the median) of a diffuse
@@ -53,10 +57,15 @@ def light_estimates(job: LightEstimates) -> tuple:
     inside = interior(c, pos, center, window=window)
     est = {}
     for b in (b for b in c.bands if (job.light, b) in groups):
-        m, _, _ = mueller_image(c, job.light, b, job.optics, intensity=1.0, window=window)
-        ok = usable(c, job.light, center, [b], window, inside).ravel() & lit & np.isfinite(m.reshape(-1, 16)).all(-1)
+        sets = settings(c, job.light, b, groups[(job.light, b)])
+        design(c, job.light, b, job.optics, sets)  # refused where the settings do not determine M
+        row = np.linalg.pinv(optics_rows(c, job.light, b, sets, job.optics))[0]
+        m00, every = 0.0, True
+        for k, (f, has) in enumerate(setting_planes(c, sets, window)):
+            m00, every = m00 + row[k] * f, every & has
+        ok = usable(c, job.light, center, [b], window, inside).ravel() & lit & np.ravel(every)
         d2 = ((pos[:, None] - x[:, ok]) ** 2).sum(0)
-        est[b] = m.reshape(-1, 16)[ok, 0] * np.pi * d2 / (job.albedo * geo.dot(n[:, ok], a[:, ok]))
+        est[b] = np.ravel(m00)[ok] * np.pi * d2 / (job.albedo * geo.dot(n[:, ok], a[:, ok]))
     return est, peak_memory()
 
 
