@@ -209,7 +209,7 @@ def projection(full: dict) -> dict:
     calib = {}
     for step in [s for s in CALIBRATION if s in full]:
         m = full[step]
-        jobs = m["jobs_seconds"] or m["seconds"]  # a step without jobs: all of its time is its lights'
+        jobs = m["jobs_seconds"] or (m["seconds"] if step == "lights" else 0.0)  # lights before its jobs: all of it
         geometry = m.get("geometry_seconds", 0.0)
         per_light, per_band = geometry / len(ANGLES), (jobs - geometry) / len(ANGLES)
         bands = 1 if step == "lights" else PAPER["bands"]  # the highlights are found in one band
