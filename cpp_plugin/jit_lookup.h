@@ -261,11 +261,16 @@ private:
     }
 
     /// table.rs `validate`: NaN M00 zeroes the matrix, other NaN count as 0, M00 ≥ 0.
+    /// In AD variants the clamp passes its gradient straight through: an
+    /// M00 an optimizer pushed below zero renders as 0 and still learns.
     static Matrix validate(Matrix m) {
         Mask bad = dr::isnan(m[0]);
         for (size_t e = 0; e < Entries; ++e)
             m[e] = dr::select(bad || dr::isnan(m[e]), 0.f, m[e]);
-        m[0] = dr::maximum(m[0], 0.f);
+        if constexpr (dr::is_diff_v<Float>)
+            m[0] = m[0] + dr::detach(dr::maximum(m[0], 0.f) - m[0]); // exactly max(m0, 0)
+        else
+            m[0] = dr::maximum(m[0], 0.f);
         return m;
     }
 
@@ -319,7 +324,7 @@ private:
         } else if (m_integrated) {
             // Channels pre-integrated at load: one slice per channel.
             for (size_t ch = 0; ch < Channels; ++ch)
-                mats[ch] = band_raw(table, c, UInt32((uint32_t) ch), active);
+                mats[ch] = validate(band_raw(table, c, UInt32((uint32_t) ch), active));
         } else {
             // RGB and mono: the bands weighted by the colour matching functions.
             mats = dr::zeros<Mats>();

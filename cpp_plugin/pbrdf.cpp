@@ -96,7 +96,11 @@ file only marshals data in and out of it.
   variants, the table entries: ``data`` (``mi.traverse``) is the table as
   held, a tensor of shape [φd, θd, θh, bands, 16] (RGB and mono variants:
   the bands integrated into the channels; unpolarized variants: M00 alone,
-  1 entry); assigning it keeps the shape and does not recompile. Not
+  1 entry); assigning it keeps the shape and does not recompile. Assigned
+  values must be finite and within ±1e30 (``update()`` refuses others,
+  naming the file); an M00 below zero renders as 0, in every variant, with
+  its gradient passed straight through the clamp (an entry an optimizer
+  pushed negative still learns). Not
   differentiable: the grids, half-precision tables (``data`` is not exposed),
   the scalar variants and the batch path; a change of ``data`` leaves the
   sampling distributions as they were (still valid, maybe less efficient).
@@ -222,6 +226,15 @@ public:
                     Throw("pbrdf: %s: \"data\" must keep the table's shape [%zu, %zu, %zu, %zu, %zu]", m_filename,
                           m_data_shape[0], m_data_shape[1], m_data_shape[2], m_data_shape[3], m_data_shape[4]);
                 dr::make_opaque(m_jit->data); // a kernel input, not a recorded expression
+                // Assigned values are never rendered odd: a NaN (a file's hole) would zero or poison
+                // the cells around it, and a file's reader refuses the rest.
+                auto v = dr::detach(m_jit->data.array());
+                auto odd = !dr::isfinite(v) || dr::abs(v) > 1e30f;
+                m_refused = dr::any(odd); // and not rendered until good values are assigned
+                if (m_refused)
+                    Throw("pbrdf: %s: \"data\" was assigned %u values that are NaN, infinite or beyond ±1e30: "
+                          "refused (a table with holes is filled before it is trained: pbrdf-table fill)", m_filename,
+                          (unsigned) dr::count(odd).entry(0));
             }
         }
         if (!(m_alpha_sample > 0.f))
@@ -254,7 +267,7 @@ public:
             bs.wo = Vector3f(wo[0], wo[1], wo[2]);
             weight = unpack([&](size_t k) { return out[k]; });
         } else if (m_jit) {
-            auto r = m_jit->sample(si.wi, sample1, sample2, jit_wavelengths(si), ctx.mode == TransportMode::Radiance, active);
+            auto r = jit().sample(si.wi, sample1, sample2, jit_wavelengths(si), ctx.mode == TransportMode::Radiance, active);
             bs.wo = r.wo;
             bs.pdf = r.pdf;
             weight = from_mats(r.weight);
@@ -286,7 +299,7 @@ public:
             check(pbrdf_eval(m_handle.get(), wi_, wo_, wl, mode(ctx), out), "eval");
             return unpack([&](size_t k) { return out[k]; });
         } else if (m_jit) {
-            return from_mats(m_jit->eval(si.wi, wo, jit_wavelengths(si), ctx.mode == TransportMode::Radiance, active));
+            return from_mats(jit().eval(si.wi, wo, jit_wavelengths(si), ctx.mode == TransportMode::Radiance, active));
         } else {
             Batch b(si.wi, wo, si, active);
             PbrdfBatch q = b.query();
@@ -308,7 +321,7 @@ public:
             check(pbrdf_pdf(m_handle.get(), wi_, wo_, &p), "pdf");
             return p;
         } else if (m_jit) {
-            return m_jit->pdf(si.wi, wo, active);
+            return jit().pdf(si.wi, wo, active);
         } else {
             Batch b(si.wi, wo, si, active);
             PbrdfBatch q = b.query();
@@ -328,8 +341,8 @@ public:
         if constexpr (!dr::is_jit_v<Float>) {
             return { eval(ctx, si, wo, active), pdf(ctx, si, wo, active) };
         } else if (m_jit) {
-            return { from_mats(m_jit->eval(si.wi, wo, jit_wavelengths(si), ctx.mode == TransportMode::Radiance, active)),
-                     m_jit->pdf(si.wi, wo, active) };
+            return { from_mats(jit().eval(si.wi, wo, jit_wavelengths(si), ctx.mode == TransportMode::Radiance, active)),
+                     jit().pdf(si.wi, wo, active) };
         } else {
             Batch b(si.wi, wo, si, active);
             PbrdfBatch q = b.query();
@@ -361,6 +374,13 @@ public:
 private:
     static constexpr size_t Channels = dr::size_v<UnpolarizedSpectrum>;
     using Jit = PbrdfJit<Float, Spectrum>;
+
+    /// The symbolic lookup; refused while the last `data` assigned is.
+    const Jit &jit() const {
+        if (m_refused)
+            Throw("pbrdf: %s: \"data\" holds values update() refused: assign finite ones", m_filename);
+        return *m_jit;
+    }
 
     static wavelength_t<Spectrum> jit_wavelengths(const SurfaceInteraction3f &si) {
         if constexpr (is_spectral_v<Spectrum>)
@@ -517,6 +537,7 @@ private:
     PbrdfInfo m_info{};
     ScalarFloat m_alpha_sample;
     std::unique_ptr<Jit> m_jit;
+    bool m_refused = false; // the last `data` assigned was refused
     size_t m_data_shape[5] = {};
 };
 

@@ -203,10 +203,7 @@ def test_inverse_rendering_recovers_a_perturbed_table(tmp_path):
     params = mi.traverse(scene)
     key = _table_key(params)
     truth = np.array(params[key])
-    # Lights on a cone around the camera (a rig's arm at several angles and azimuths); the last is held out.
-    ang = np.radians(np.arange(13) * 27.7)
-    tilt = np.radians(10 + 60 * (np.arange(13) % 4) / 3)
-    lights = (4 * np.stack([np.sin(tilt) * np.cos(ang), np.sin(tilt) * np.sin(ang), np.cos(tilt)], 1)).tolist()
+    lights = _cone_lights(13)  # the last is held out
     train = range(12)
     held = 12
 
@@ -247,6 +244,149 @@ def test_inverse_rendering_recovers_a_perturbed_table(tmp_path):
           f"image error {img_before:.3f} -> {img_after:.3f} (the true table's, i.e. noise: {noise:.3f})")
     assert seen.sum() > 100 and after < before / 2, (before, after)
     assert img_after < img_before / 5, (img_before, img_after)
+
+
+@pytest.mark.parametrize("variant", [AD + "spectral_polarized", AD + "rgb"])
+def test_entries_pushed_below_zero_still_learn(variant, tmp_path):
+    """Every M00 entry of a low-resolution specular table (12 × 8 × 12)
+    starts at −0.05 (an optimizer's overshoot, which the lookup renders as
+    0): the clamp passes its gradient straight through, so Adam on the
+    squared error of renders under twelve light positions raises the
+    entries the renders weigh (influence ≥ 5 % of the largest) and brings
+    them toward the truth, in spectral polarized and RGB alike. (Before:
+    the clamp's gradient was zero everywhere and nothing moved.)"""
+    import drjit as dr
+    import numpy as np
+
+    import synthetic
+
+    require_variant(variant)
+    synthetic.specular_table(tmp_path / "low.pbsdf", alpha=0.3, shape=(12, 8, 12))
+    scene = mi.load_dict(scene_dict({"type": "pbrdf", "filename": str(tmp_path / "low.pbsdf")}, "polarized" in variant))
+    params = mi.traverse(scene)
+    key = _table_key(params)
+    truth = np.array(params[key])
+    lights = _cone_lights(12)
+
+    def render_at(k, table):
+        params["light.position"] = mi.Point3f(lights[k])
+        params[key] = table
+        params.update()
+        return mi.render(scene, params, seed=k, seed_grad=k + 100, spp=SPP, spp_grad=SPP)
+
+    with dr.suspend_grad():
+        targets = [mi.TensorXf(render_at(k, mi.TensorXf(truth))) for k in range(len(lights))]
+    t = mi.TensorXf(truth)
+    dr.enable_grad(t)
+    dr.backward(sum(dr.sum(render_at(k, t).array) for k in range(len(lights))))
+    influence = np.abs(np.array(dr.grad(t)))[..., 0]
+    seen = influence >= 0.05 * influence.max()
+    start = truth.copy()
+    start[..., 0] = -0.05
+    opt = mi.ad.Adam(lr=0.02)
+    opt["m"] = mi.TensorXf(start)
+    losses = []
+    for it in range(240):
+        k = it % len(lights)
+        loss = dr.mean(dr.square(render_at(k, opt["m"]) - targets[k]).array)
+        dr.backward(loss)
+        losses.append(float(loss[0]))
+        opt.step()
+    got = np.array(opt["m"])[..., 0]
+    before = np.abs(start[..., 0] - truth[..., 0])[seen].mean()
+    after = np.abs(got - truth[..., 0])[seen].mean()
+    first, last = np.mean(losses[:12]), np.mean(losses[-12:])
+    raised = (got[seen] > 0).mean()
+    print(f"{seen.sum()} M00 entries weigh most: {raised:.1%} raised above 0, error {before:.4f} -> {after:.4f}; "
+          f"loss {first:.3g} -> {last:.3g}")
+    assert seen.sum() > 20 and np.isfinite(got).all()
+    assert last < first / 4 and raised > 0.85 and after < before / 2, (first, last, raised, before, after)
+
+
+def _cone_lights(n: int) -> list:
+    """Light positions on a cone around the camera (a rig's arm at several angles and azimuths)."""
+    import numpy as np
+
+    ang = np.radians(np.arange(n) * 27.7)
+    tilt = np.radians(10 + 60 * (np.arange(n) % 4) / 3)
+    return (4 * np.stack([np.sin(tilt) * np.cos(ang), np.sin(tilt) * np.sin(ang), np.cos(tilt)], 1)).tolist()
+
+
+@pytest.mark.parametrize("variant", [AD + "spectral_polarized", AD + "rgb"])
+def test_odd_values_assigned_are_refused_and_never_rendered(variant, tables):
+    """NaN, ±Inf and values beyond ±1e30 assigned to `data` are refused at
+    `update()` naming the file, the render refuses until finite values are
+    assigned, and then renders them."""
+    import drjit as dr
+    import numpy as np
+
+    require_variant(variant)
+    scene = mi.load_dict(scene_dict({"type": "pbrdf", "filename": str(tables["specular"])}, "polarized" in variant))
+    params = mi.traverse(scene)
+    key = _table_key(params)
+    good = np.array(params[key])
+    with dr.suspend_grad():
+        for odd in (np.nan, np.inf, -np.inf, 1e35):
+            bad = good.copy()
+            bad.flat[7] = odd
+            params[key] = mi.TensorXf(bad)
+            with pytest.raises(Exception, match=r"specular\.pbsdf: \"data\" was assigned 1 values that are NaN, "
+                                                r"infinite or beyond ±1e30: refused"):
+                params.update()
+            with pytest.raises(Exception) as refused:
+                mi.render(scene, spp=1)
+            chain, e = [], refused.value
+            while e is not None and len(chain) < 16:  # Mitsuba's render op wraps the BSDF's error
+                chain.append(str(e))
+                e = e.__cause__ or e.__context__
+            assert any('specular.pbsdf: "data" holds values update() refused' in m for m in chain), chain
+        params[key] = mi.TensorXf(good)
+        params.update()
+        img = np.array(mi.render(scene, spp=4))
+    assert np.isfinite(img).all() and img.max() > 0
+
+
+def test_a_trained_table_is_saved_and_renders_as_it_did(tables, tmp_path):
+    """`save_table` writes what `data` holds (here the table with entries
+    changed, as an optimizer leaves it) as a .pbsdf with a history entry:
+    reloaded, it renders what the changed table rendered. RGB refuses to
+    save (it holds the bands integrated into colours) saying which variant
+    to use, and the loaded file is never written over."""
+    import drjit as dr
+    import numpy as np
+
+    import pbrdf_mitsuba
+    from pbrdf_mitsuba import tensor_file
+
+    require_variant(AD + "spectral_polarized")
+    source = tables["specular"]
+    scene = mi.load_dict(scene_dict({"type": "pbrdf", "filename": str(source)}, True))
+    params = mi.traverse(scene)
+    key = _table_key(params)
+    changed = np.array(params[key]) * np.random.default_rng(2).uniform(0.5, 1.5, params[key].shape).astype(np.float32)
+    params[key] = mi.TensorXf(changed)
+    params.update()
+    with dr.suspend_grad():
+        before = np.array(mi.render(scene, seed=3, spp=SPP))
+    out = pbrdf_mitsuba.save_table(params, tmp_path / "trained.pbsdf")
+    saved = tensor_file.read(out)
+    assert np.array_equal(saved["M"].reshape(changed.shape), changed)
+    entry = tensor_file.history(saved)[-1]
+    assert entry["step"] == "save_table" and entry["source"] == str(source) and "spectral_polarized" in entry["variant"]
+    again = mi.load_dict(scene_dict({"type": "pbrdf", "filename": str(out)}, True))
+    with dr.suspend_grad():
+        after = np.array(mi.render(again, seed=3, spp=SPP))
+    # Within float32 rounding (measured 2e-7): the reloaded BSDF fits its sampling proxy to the trained table.
+    assert np.abs(after - before).max() <= 1e-6 * np.abs(before).max()
+    with pytest.raises(ValueError, match="the table .* was loaded from: write the trained one elsewhere"):
+        pbrdf_mitsuba.save_table(params, source)
+
+    require_variant(AD + "rgb")
+    rgb = mi.traverse(mi.load_dict(scene_dict({"type": "pbrdf", "filename": str(source)}, False)))
+    with pytest.raises(ValueError, match="holds specular.pbsdf's table as its bands integrated into colour channels, "
+                                         "not as stored: optimize in a spectral polarized variant"):
+        pbrdf_mitsuba.save_table(rgb, tmp_path / "rgb.pbsdf")
+    assert not (tmp_path / "rgb.pbsdf").exists()
 
 
 def test_data_is_exposed_where_it_can_be_differentiated_and_keeps_its_shape(tables):

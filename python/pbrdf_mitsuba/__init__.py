@@ -188,6 +188,13 @@ def render(scene, *args, **kwargs):
         return mi.render(scene, *args, **kwargs)
 
 
+def save_table(obj, path, key: str | None = None):
+    """A trained table written as a ``.pbsdf`` (``trained.save_table``)."""
+    from .trained import save_table as save
+
+    return save(obj, path, key)
+
+
 #: The batch path's refusal to be traced (cpp_plugin/pbrdf.cpp).
 BATCH_REFUSAL = 'jit_path="batch") and cannot be recorded symbolically'
 
