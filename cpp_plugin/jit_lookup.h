@@ -24,6 +24,9 @@
 #include <pbrdf.h>
 
 #include <limits>
+#include <map>
+#include <mutex>
+#include <tuple>
 #include <vector>
 
 NAMESPACE_BEGIN(mitsuba)
@@ -53,11 +56,29 @@ public:
         }
         for (size_t k = 0; k < 4; ++k)
             m_strides[k] = dr::opaque<UInt32>((uint32_t) v.strides[k]);
-        if (v.precision == PBRDF_PRECISION_HALF) {
-            m_half = dr::load<Half>((const dr::half *) v.data, v.len);
-        } else {
-            size_t shape[5] = { v.axes[0].len, v.axes[1].len, v.axes[2].len, v.strides[2] / v.entries, v.entries };
-            data = TensorXf(dr::load<Float>((const float *) v.data, v.len), 5, shape);
+        {
+            // One device copy per table: the BSDFs on one file and layout share it.
+            std::lock_guard<std::mutex> guard(devices_mutex());
+            m_key = Key(v.identity, v.len, v.precision, v.band_weights != nullptr);
+            auto [it, fresh] = devices().try_emplace(m_key);
+            if (fresh) {
+                try {
+                    if (v.precision == PBRDF_PRECISION_HALF) {
+                        it->second.half = dr::load<Half>((const dr::half *) v.data, v.len);
+                    } else {
+                        size_t shape[5] = { v.axes[0].len, v.axes[1].len, v.axes[2].len, v.strides[2] / v.entries,
+                                            v.entries };
+                        it->second.data = TensorXf(dr::load<Float>((const float *) v.data, v.len), 5, shape);
+                    }
+                } catch (...) {
+                    devices().erase(it);
+                    throw;
+                }
+            }
+            ++it->second.users;
+            data = it->second.data;
+            m_half = it->second.half;
+            m_shared = true;
         }
         if (v.band_weights) {
             std::vector<float> w(v.band_weights, v.band_weights + 3 * v.axes[3].len);
@@ -72,10 +93,28 @@ public:
         set_sampling(alpha, cosine_weight);
     }
 
+    ~PbrdfJit() { unshare(); }
+    PbrdfJit(const PbrdfJit &) = delete; // one user of the shared table each
+    PbrdfJit &operator=(const PbrdfJit &) = delete;
+
     /// The table as held (φd, θd, θh, bands or channels, entries) in single
     /// precision: a scene parameter of the AD variants, read by every kernel
     /// (empty for a half-precision table).
     TensorXf data;
+
+    /// Called once `data` is assigned: it is this BSDF's own from now on.
+    /// (Dr.Jit arrays are values, so an assignment never changed the other
+    /// BSDFs' table; here the shared copy stops counting this one as a user
+    /// and is freed with its last.)
+    void unshare() {
+        if (!m_shared)
+            return;
+        std::lock_guard<std::mutex> guard(devices_mutex());
+        auto it = devices().find(m_key);
+        if (it != devices().end() && --it->second.users == 0)
+            devices().erase(it);
+        m_shared = false;
+    }
 
     /// Samples with the core's tabulated distributions (copied) instead of the proxy.
     void set_tabulated(const PbrdfTabulatedView &v) {
@@ -322,9 +361,10 @@ private:
                     mats[ch] = lookup(table, c, wl[ch], active);
             }
         } else if (m_integrated) {
-            // Channels pre-integrated at load: one slice per channel.
+            // Channels pre-integrated at load: one slice per channel, as the core
+            // holds them (no M00 rule: an out-of-gamut colour's channel may be negative).
             for (size_t ch = 0; ch < Channels; ++ch)
-                mats[ch] = validate(band_raw(table, c, UInt32((uint32_t) ch), active));
+                mats[ch] = band_raw(table, c, UInt32((uint32_t) ch), active);
         } else {
             // RGB and mono: the bands weighted by the colour matching functions.
             mats = dr::zeros<Mats>();
@@ -526,6 +566,26 @@ private:
 
     /// The mirror direction of wi about m.
     static Vector3f reflect(const Vector3f &wi, const Vector3f &m) { return dr::fmsub(m, 2.f * dr::dot(wi, m), wi); }
+
+    /// The device copies of this variant's tables, by the view's identity,
+    /// length, precision and whether it carries band weights (pbrdf.h), with
+    /// their users. Never destroyed: they must not outlive Dr.Jit at exit.
+    using Key = std::tuple<uint64_t, size_t, uint32_t, bool>;
+    struct Device {
+        TensorXf data;
+        Half half;
+        size_t users = 0;
+    };
+    static std::map<Key, Device> &devices() {
+        static auto *m = new std::map<Key, Device>();
+        return *m;
+    }
+    static std::mutex &devices_mutex() {
+        static auto *m = new std::mutex();
+        return *m;
+    }
+    Key m_key;
+    bool m_shared = false;
 
     Axis m_axes[4];
     uint32_t m_degenerate_samples = 16;

@@ -79,7 +79,8 @@ file only marshals data in and out of it.
   ("changed on disk since it was loaded"); parts read before keep their
   loaded values, and a file replaced by renaming keeps being read as loaded. Unpolarized variants keep only M00
   (16x less memory); conversions run once, in parallel, and are logged. BSDFs
-  sharing a file and a layout share one table.
+  sharing a file and a layout share one table (in JIT variants, one device
+  copy, until one is assigned its own ``data``).
 - Sampling (proxy): with probability 0.1 a cosine-weighted direction,
   otherwise a GGX visible-normal reflection with roughness ``alpha_sample``;
   with ``"auto"`` the roughness and the cosine lobe's probability are fitted
@@ -98,9 +99,10 @@ file only marshals data in and out of it.
   the bands integrated into the channels; unpolarized variants: M00 alone,
   1 entry); assigning it keeps the shape and does not recompile. Assigned
   values must be finite and within ±1e30 (``update()`` refuses others,
-  naming the file); an M00 below zero renders as 0, in every variant, with
-  its gradient passed straight through the clamp (an entry an optimizer
-  pushed negative still learns). Not
+  naming the file); an interpolated M00 below zero renders as 0 with its
+  gradient passed straight through the clamp (an entry an optimizer pushed
+  negative still learns), except where RGB and mono hold colour channels,
+  which a colour outside the gamut makes negative. Not
   differentiable: the grids, half-precision tables (``data`` is not exposed),
   the scalar variants and the batch path; a change of ``data`` leaves the
   sampling distributions as they were (still valid, maybe less efficient).
@@ -225,6 +227,7 @@ public:
                 if (shape.size() != 5 || !std::equal(shape.begin(), shape.end(), m_data_shape))
                     Throw("pbrdf: %s: \"data\" must keep the table's shape [%zu, %zu, %zu, %zu, %zu]", m_filename,
                           m_data_shape[0], m_data_shape[1], m_data_shape[2], m_data_shape[3], m_data_shape[4]);
+                m_jit->unshare(); // assigned: this BSDF's own table from now on
                 dr::make_opaque(m_jit->data); // a kernel input, not a recorded expression
                 // Assigned values are never rendered odd: a NaN (a file's hole) would zero or poison
                 // the cells around it, and a file's reader refuses the rest.

@@ -28,7 +28,7 @@
  * removed or its signature changed, a struct's layout, a value's meaning);
  * additions keep it.
  */
-#define PBRDF_ABI_VERSION 5
+#define PBRDF_ABI_VERSION 6
 
 /**
  * Version of the tools interface: the rig's solvers and the workbench's
@@ -435,6 +435,14 @@ typedef struct {
    * `d` = t·cos ψ + b·sin ψ when a = b.
    */
   size_t degenerate_samples;
+  /**
+   * The table the view shows, the same for every handle that shares it
+   * (a file and layout are opened once per process): two views with the
+   * same identity, `len`, `precision` and `band_weights` (null or not)
+   * hold the same values, so a copy made from one serves the others.
+   * Unique among the tables alive: valid while a handle on it lives.
+   */
+  uint64_t identity;
 } PbrdfTableView;
 
 /**

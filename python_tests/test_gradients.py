@@ -253,8 +253,9 @@ def test_entries_pushed_below_zero_still_learn(variant, tmp_path):
     0): the clamp passes its gradient straight through, so Adam on the
     squared error of renders under twelve light positions raises the
     entries the renders weigh (influence ≥ 5 % of the largest) and brings
-    them toward the truth, in spectral polarized and RGB alike. (Before:
-    the clamp's gradient was zero everywhere and nothing moved.)"""
+    them toward the truth. Spectral polarized: before, the clamp's gradient
+    was zero everywhere and nothing moved. RGB (colour channels, which keep
+    no clamp): the same optimization recovers them alike."""
     import drjit as dr
     import numpy as np
 
@@ -387,6 +388,33 @@ def test_a_trained_table_is_saved_and_renders_as_it_did(tables, tmp_path):
                                          "not as stored: optimize in a spectral polarized variant"):
         pbrdf_mitsuba.save_table(rgb, tmp_path / "rgb.pbsdf")
     assert not (tmp_path / "rgb.pbsdf").exists()
+
+
+@pytest.mark.parametrize("variant", [AD + "spectral_polarized", AD + "rgb"])
+def test_bsdfs_on_one_file_share_one_device_table(variant, tables):
+    """Ten BSDFs (here in ten scenes) on one file hold one device copy of
+    its table: their `data` is one Dr.Jit variable, one buffer; another file
+    has its own. Assigning one BSDF's `data` gives it its own table and
+    leaves the others' renders bit-identical."""
+    import drjit as dr
+    import numpy as np
+
+    require_variant(variant)
+    polarized = "polarized" in variant
+    scenes = [mi.load_dict(scene_dict({"type": "pbrdf", "filename": str(tables["specular"])}, polarized))
+              for _ in range(10)]
+    params = [mi.traverse(s) for s in scenes]
+    key = _table_key(params[0])
+    assert len({p[key].array.index for p in params}) == 1
+    other = mi.traverse(mi.load_dict(scene_dict({"type": "pbrdf", "filename": str(tables["sharp"])}, polarized)))
+    assert other[_table_key(other)].array.index != params[0][key].array.index
+    with dr.suspend_grad():
+        before = [np.array(mi.render(s, seed=1, spp=4)) for s in scenes[:2]]
+        params[0][key] = params[0][key] * 0.5
+        params[0].update()
+        after = [np.array(mi.render(s, seed=1, spp=4)) for s in scenes[:2]]
+    assert np.array_equal(after[1], before[1]) and not np.array_equal(after[0], before[0])
+    assert params[1][key].array.index == params[9][key].array.index != params[0][key].array.index
 
 
 def test_data_is_exposed_where_it_can_be_differentiated_and_keeps_its_shape(tables):

@@ -15,6 +15,7 @@ import pytest
 import drjit as dr
 import mitsuba as mi
 from adversarial import queries
+from pbrdf_mitsuba import core as pbrdf_core
 from conftest import jit_interaction, require_variant
 from reference import conditioning, random_queries
 
@@ -64,6 +65,21 @@ JIT_VARIANTS = os.environ.get("PBRDF_JIT_VARIANTS", "llvm_ad_spectral_polarized,
 
 
 F32_BOUND = 1e-5  # the float32 lookup's error, relative to the largest node of its cell (test_stress.py)
+
+
+def _bin_edge_distance(wi, wo, n_theta_h: int, n_phi: int) -> np.ndarray:
+    """Per query, how far (in bins, float64) its half vector lies from the
+    nearest edge of the tabulated sampling's θh and φh bins (tabulated.rs
+    `bin`: θh's coordinate (1 − cos θh)^¼·N, φh's measured from wi's
+    azimuth)."""
+    wi, wo = (v.astype(np.float64) / np.linalg.norm(v.astype(np.float64), axis=0) for v in (wi, wo))
+    h = wi + wo
+    h /= np.linalg.norm(h, axis=0)
+    g = ((h[0] ** 2 + h[1] ** 2) / (1 + h[2])) ** 0.25 * n_theta_h
+    r = np.hypot(wi[0], wi[1])
+    c, s = np.where(r > 0, wi[0] / np.where(r > 0, r, 1), 1.0), np.where(r > 0, wi[1] / np.where(r > 0, r, 1), 0.0)
+    gj = (np.arctan2(h[1] * c - h[0] * s, h[0] * c + h[1] * s) + np.pi) * n_phi / (2 * np.pi)
+    return np.minimum(np.abs(g - np.round(g)), np.abs(gj - np.round(gj)))
 
 
 @pytest.mark.parametrize("variant", JIT_VARIANTS)
@@ -126,11 +142,16 @@ def test_symbolic_path_within_the_f32_bound_of_the_core(variant, config, tables)
 
     pdf_ok = good["radiance"] & (core[1] > 1e-6)
     tabulated = params.get("sampling") == "tabulated"
-    # A tabulated pdf is piecewise constant: an ulp moves a query on a bin edge to the neighbour bin.
-    frac = np.mean(rel(sym[1], core[1])[pdf_ok] > 1e-4)
-    print(f"pdf: {frac:.2%} beyond 1e-4, worst {rel(sym[1], core[1])[pdf_ok].max():.3g}")
+    # A tabulated pdf is piecewise constant: an ulp moves a query on a bin edge to the neighbour bin. Where the two
+    # differ, the query lies at an edge (within 1e-4 of a bin, in float64): a set of measure zero widened by rounding.
+    off = pdf_ok & (rel(sym[1], core[1]) > 1e-4)
+    print(f"pdf: {off.mean():.2%} beyond 1e-4, worst {rel(sym[1], core[1])[pdf_ok].max():.3g}")
     assert np.isfinite(sym[1]).all() and (sym[1] >= 0).all()
-    assert frac <= (1e-3 if tabulated else 0), frac
+    assert off.mean() <= (1e-3 if tabulated else 0), off.mean()
+    if tabulated:
+        bins = pbrdf_core.Bsdf(tables[table], sampling="tabulated").tabulated()["density"].shape[1:]
+        edge = _bin_edge_distance(wi, wo, *bins)
+        assert (edge[off] < 1e-4).all(), np.sort(edge[off])[-5:]
 
     # Sampling: consistent with the core at the symbolic direction.
     assert np.isfinite(sym[2]).all() and np.isfinite(sym[3]).all() and np.isfinite(sym[4]).all()
@@ -143,6 +164,8 @@ def test_symbolic_path_within_the_f32_bound_of_the_core(variant, config, tables)
     ok = drawn & good_at["radiance"] & (at[1] > 1e-6)
     pdf_rel = rel(sym[3], at[1])[ok]
     assert np.mean(pdf_rel > 1e-4) <= (1e-3 if tabulated else 0), np.sort(pdf_rel)[-5:]
+    if tabulated:  # a sample kept inside its cell by the margin, but rounded: at an edge too
+        assert (_bin_edge_distance(wi, sym[2], *bins)[ok][pdf_rel > 1e-4] < 1e-4).all()
     weight = sym[4] * sym[3]  # the sample's eval: its weight times its pdf
     err = np.abs(weight - at[0]).reshape(-1, weight.shape[-1]).max(axis=0)
     bound = 2 * F32_BOUND * cell_at["radiance"] * np.clip(sym[2][2], 0, 1) * colour + 1e-7 + 1e-4 * np.abs(at[0]).reshape(

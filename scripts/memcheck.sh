@@ -22,6 +22,6 @@ for line in sys.stdin:
     if m.get("reason") == "compiler-artifact" and m.get("executable") and "rlib" in m["target"]["kind"]:
         print(m["executable"])')
 [ -x "$bin" ] || { echo "error: no unit-test binary built" >&2; exit 1; }
-valgrind -q --error-exitcode=1 --leak-check=full --errors-for-leak-kinds=definite \
+valgrind -q --error-exitcode=1 --leak-check=full --errors-for-leak-kinds=definite --show-possibly-lost=no \
   "$bin" ffi:: --test-threads=1 2>&1 | tail -n 30
 echo "memcheck: the C ABI's unit tests ran under valgrind without a memory error or a definite leak"

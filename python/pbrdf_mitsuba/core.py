@@ -45,7 +45,8 @@ class _Axis(ctypes.Structure):
 class _TableView(ctypes.Structure):
     _fields_ = [("axes", _Axis * 4), ("entries", ctypes.c_size_t), ("strides", ctypes.c_size_t * 4),
                 ("data", ctypes.c_void_p), ("len", ctypes.c_size_t), ("precision", ctypes.c_uint32),
-                ("band_weights", ctypes.POINTER(ctypes.c_double)), ("degenerate_samples", ctypes.c_size_t)]
+                ("band_weights", ctypes.POINTER(ctypes.c_double)), ("degenerate_samples", ctypes.c_size_t),
+                ("identity", ctypes.c_uint64)]
 
 
 class _TabulatedView(ctypes.Structure):
@@ -82,7 +83,7 @@ STRUCTS = {"PbrdfOptions": _Options, "PbrdfInfo": _Info, "PbrdfBatch": _Batch, "
 SPACINGS = ("uniform", "square", "irregular")
 SAMPLINGS = ("proxy", "tabulated")
 #: The versions of the core's two C interfaces these bindings are written for.
-ABI_VERSION, TOOLS_ABI_VERSION = 5, 2
+ABI_VERSION, TOOLS_ABI_VERSION = 6, 2
 _lib = None
 
 

@@ -29,7 +29,7 @@ pub mod workbench;
 /// plugin uses. Bumped on every incompatible change to it (a function
 /// removed or its signature changed, a struct's layout, a value's meaning);
 /// additions keep it.
-pub const PBRDF_ABI_VERSION: u32 = 5;
+pub const PBRDF_ABI_VERSION: u32 = 6;
 
 /// Version of the tools interface: the rig's solvers and the workbench's
 /// array calls (`rig`, `workbench`), what the Python tools use. Bumped on

@@ -62,6 +62,12 @@ pub struct PbrdfTableView {
     /// (h = n or a = b), at ψ = 2πj/k: `b` = (−sin ψ, cos ψ, 0) when h = n,
     /// `d` = t·cos ψ + b·sin ψ when a = b.
     pub degenerate_samples: usize,
+    /// The table the view shows, the same for every handle that shares it
+    /// (a file and layout are opened once per process): two views with the
+    /// same identity, `len`, `precision` and `band_weights` (null or not)
+    /// hold the same values, so a copy made from one serves the others.
+    /// Unique among the tables alive: valid while a handle on it lives.
+    pub identity: u64,
 }
 
 /// Channel indices 0, 1, 2 as the axis of a pre-integrated view.
@@ -130,6 +136,7 @@ pub unsafe extern "C" fn pbrdf_bsdf_table(bsdf: *const PbrdfBsdf, view: *mut Pbr
             precision: PbrdfPrecision::Single as u32,
             band_weights: if w.is_empty() { std::ptr::null() } else { w.as_ptr() as *const f64 },
             degenerate_samples: b.bsdf.degenerate_samples(),
+            identity: t as *const _ as usize as u64,
         };
         match held.as_ref() {
             Some(Held::Integrated(values)) => {
@@ -350,6 +357,30 @@ mod tests {
             let (c, dc) = view();
             assert_eq!((c.len, c.strides, c.axes[3].len), (a.len, a.strides, a.axes[3].len), "{color:?}");
             assert!(da.iter().zip(&dc).all(|(x, y)| x.to_bits() == y.to_bits()), "{color:?}");
+            unsafe { pbrdf_bsdf_free(h) };
+        }
+    }
+
+    /// Handles on one file and layout show one table (one identity); another
+    /// layout (M00 only) or another file, another.
+    #[test]
+    fn views_of_one_table_share_its_identity() {
+        let identity = |path: &str, polarized: bool| {
+            let (r, h, m) = open(path, PbrdfOptions { polarized: polarized as u8, ..pbrdf_options_default() });
+            assert_eq!(r, PbrdfResult::Ok, "{m}");
+            let mut v = std::mem::MaybeUninit::<PbrdfTableView>::uninit();
+            unsafe { assert_eq!(pbrdf_bsdf_table(h, v.as_mut_ptr()), PbrdfResult::Ok, "{}", last_error()) };
+            (h, unsafe { v.assume_init() }.identity)
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let other = dir.path().join("other.pbsdf");
+        std::fs::copy(SPECTRALON, &other).unwrap();
+        let (a, ia) = identity(SPECTRALON, true);
+        let (b, ib) = identity(SPECTRALON, true);
+        let (c, ic) = identity(SPECTRALON, false);
+        let (d, id) = identity(other.to_str().unwrap(), true);
+        assert!(ia != 0 && ia == ib && ic != ia && id != ia, "{ia} {ib} {ic} {id}");
+        for h in [a, b, c, d] {
             unsafe { pbrdf_bsdf_free(h) };
         }
     }
