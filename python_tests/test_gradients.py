@@ -246,16 +246,11 @@ def test_inverse_rendering_recovers_a_perturbed_table(tmp_path):
     assert img_after < img_before / 5, (img_before, img_after)
 
 
-@pytest.mark.parametrize("variant", [AD + "spectral_polarized", AD + "rgb"])
-def test_entries_pushed_below_zero_still_learn(variant, tmp_path):
-    """Every M00 entry of a low-resolution specular table (12 × 8 × 12)
-    starts at −0.05 (an optimizer's overshoot, which the lookup renders as
-    0): the clamp passes its gradient straight through, so Adam on the
-    squared error of renders under twelve light positions raises the
-    entries the renders weigh (influence ≥ 5 % of the largest) and brings
-    them toward the truth. Spectral polarized: before, the clamp's gradient
-    was zero everywhere and nothing moved. RGB (colour channels, which keep
-    no clamp): the same optimization recovers them alike."""
+def _twelve_views(variant, tmp_path):
+    """A low-resolution specular table (12 × 8 × 12) rendered under twelve
+    light positions: the scene's parameters, the table's key and values, a
+    render at light k with a given table, the targets, and each entry's
+    influence (the renders' summed gradient)."""
     import drjit as dr
     import numpy as np
 
@@ -280,19 +275,42 @@ def test_entries_pushed_below_zero_still_learn(variant, tmp_path):
     t = mi.TensorXf(truth)
     dr.enable_grad(t)
     dr.backward(sum(dr.sum(render_at(k, t).array) for k in range(len(lights))))
-    influence = np.abs(np.array(dr.grad(t)))[..., 0]
-    seen = influence >= 0.05 * influence.max()
+    return params, key, truth, render_at, targets, np.abs(np.array(dr.grad(t)))
+
+
+def _fit(render_at, targets, opt, table, steps: int = 240) -> list:
+    """Adam over the twelve views in turn (``table(opt)``: the table the
+    parameters give); the losses."""
+    import drjit as dr
+
+    losses = []
+    for it in range(steps):
+        k = it % len(targets)
+        loss = dr.mean(dr.square(render_at(k, table(opt)) - targets[k]).array)
+        dr.backward(loss)
+        losses.append(float(loss[0]))
+        opt.step()
+    return losses
+
+
+@pytest.mark.parametrize("variant", [AD + "spectral_polarized", AD + "rgb"])
+def test_entries_pushed_below_zero_still_learn(variant, tmp_path):
+    """Every M00 entry starts at −0.05 (an optimizer's overshoot, which the
+    lookup renders as 0): the clamp passes its gradient straight through, so
+    Adam on `data` raises the entries the twelve views weigh (influence ≥ 5 %
+    of the largest) and brings them toward the truth. Spectral polarized:
+    before, the clamp's gradient was zero everywhere and nothing moved. RGB
+    (colour channels, which keep no clamp): the same optimization recovers
+    them alike."""
+    import numpy as np
+
+    _, _, truth, render_at, targets, influence = _twelve_views(variant, tmp_path)
+    seen = influence[..., 0] >= 0.05 * influence[..., 0].max()
     start = truth.copy()
     start[..., 0] = -0.05
     opt = mi.ad.Adam(lr=0.02)
     opt["m"] = mi.TensorXf(start)
-    losses = []
-    for it in range(240):
-        k = it % len(lights)
-        loss = dr.mean(dr.square(render_at(k, opt["m"]) - targets[k]).array)
-        dr.backward(loss)
-        losses.append(float(loss[0]))
-        opt.step()
+    losses = _fit(render_at, targets, opt, lambda o: o["m"])
     got = np.array(opt["m"])[..., 0]
     before = np.abs(start[..., 0] - truth[..., 0])[seen].mean()
     after = np.abs(got - truth[..., 0])[seen].mean()
@@ -302,6 +320,52 @@ def test_entries_pushed_below_zero_still_learn(variant, tmp_path):
           f"loss {first:.3g} -> {last:.3g}")
     assert seen.sum() > 20 and np.isfinite(got).all()
     assert last < first / 4 and raised > 0.85 and after < before / 2, (first, last, raised, before, after)
+
+
+@pytest.mark.parametrize("variant", [AD + "spectral_polarized", AD + "rgb"])
+def test_a_physical_parameterization_ends_valid_and_closer(variant, tmp_path):
+    """A start with negative M00 (a third of the entries) and matrices no
+    material has (off-diagonal entries beyond M00), fitted through
+    `physical_parameters` / `physical_table` (coherency matrices by their
+    Cholesky factors; M00 = |p| in RGB): every table the optimizer reaches is
+    physically realizable (H = L·Lᴴ ⪰ 0, M00 ≥ 0), and the entries the
+    twelve views weigh (the first column under unpolarized light) end closer
+    to the truth than the start."""
+    import numpy as np
+
+    import pbrdf_mitsuba
+    from pbrdf_mitsuba.trained import COHERENCY, PAIRS
+
+    _, _, truth, render_at, targets, influence = _twelve_views(variant, tmp_path)
+    rng = np.random.default_rng(4)
+    start = truth * rng.uniform(0.5, 1.5, truth.shape).astype(np.float32)
+    start[..., 0] *= np.where(rng.uniform(size=truth.shape[:-1]) < 1 / 3, -1.0, 1.0).astype(np.float32)
+    if truth.shape[-1] == 16:
+        start[..., 1:] += (rng.normal(size=start[..., 1:].shape) * np.abs(truth[..., :1])).astype(np.float32)
+    column = [0, 4, 8, 12] if truth.shape[-1] == 16 else [0]
+    seen = influence[..., column] >= 0.05 * influence[..., column].max()
+    opt = mi.ad.Adam(lr=0.01)
+    opt["p"] = pbrdf_mitsuba.physical_parameters(start)
+    losses = _fit(render_at, targets, opt, lambda o: pbrdf_mitsuba.physical_table(o["p"]))
+    got = np.array(pbrdf_mitsuba.physical_table(opt["p"]), np.float64)
+    before = np.abs(start[..., column] - truth[..., column])[seen].mean()
+    after = np.abs(got[..., column] - truth[..., column])[seen].mean()
+    print(f"{seen.sum()} entries weigh most: error {before:.4f} -> {after:.4f}; loss {np.mean(losses[:12]):.3g} -> "
+          f"{np.mean(losses[-12:]):.3g}")
+    assert np.isfinite(got).all() and (got[..., 0] >= 0).all()
+    if truth.shape[-1] == 16:
+        h = np.linalg.solve(COHERENCY, got.reshape(-1, 16).T).T
+        hm = np.zeros((len(h), 4, 4), complex)
+        for i in range(4):
+            hm[:, i, i] = h[:, i]
+        for k, (i, j) in enumerate(PAIRS):
+            hm[:, i, j] = h[:, 4 + 2 * k] + 1j * h[:, 5 + 2 * k]
+            hm[:, j, i] = np.conj(hm[:, i, j])
+        assert (np.linalg.eigvalsh(hm).min(1) >= -1e-5 * got.reshape(-1, 16)[:, 0]).all()
+        assert (np.abs(got[..., 1:]) <= got[..., :1] * (1 + 1e-5)).all()  # |M_ij| ≤ M00
+        assert (np.abs(start[..., 1:]) > np.abs(start[..., :1])).any()  # the start was not
+    # Twelve small views do not determine every entry's noise (the renders fit far better than the entries).
+    assert after < 0.7 * before, (before, after)
 
 
 def _cone_lights(n: int) -> list:

@@ -188,15 +188,10 @@ def render(scene, *args, **kwargs):
         return mi.render(scene, *args, **kwargs)
 
 
-def save_table(obj, path, key: str | None = None):
-    """A trained table written as a ``.pbsdf`` (``trained.save_table``)."""
-    from .trained import save_table as save
-
-    return save(obj, path, key)
-
-
 #: The batch path's refusal to be traced (cpp_plugin/pbrdf.cpp).
 BATCH_REFUSAL = 'jit_path="batch") and cannot be recorded symbolically'
 
 
 register()
+
+from .trained import physical_parameters, physical_table, save_table  # noqa: E402, F401 (inverse rendering)
