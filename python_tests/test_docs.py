@@ -21,6 +21,7 @@ from conftest import ROOT, has_llvm, require_variant
 
 README = (ROOT / "README.md").read_text()
 POLARIZATION = (ROOT / "docs" / "POLARIZATION.md").read_text()
+INVERSE = (ROOT / "docs" / "INVERSE.md").read_text()
 #: The interpreter every command of the README names.
 PYTHON = ROOT / ".venv" / "bin" / "python"
 
@@ -140,6 +141,19 @@ def test_readme_gradient_example_fits_the_table(tmp_path):
     # Mitsuba's log may leave colour codes before a line.
     (first, start), (last, end) = re.findall(r"^(?:\x1b\[[0-9;]*m)*(\d+) ([-+.e\d]+)$", r.stdout, re.M)[-2:]
     assert (first, last) == ("0", "19") and float(end) < float(start) / 5, r.stdout
+
+
+def test_the_whole_mueller_matrix_example_recovers_all_16_entries(tmp_path):
+    """docs/INVERSE.md's example (polarized illumination through the rig's
+    light optics, a Stokes camera, every entry of the shipped Spectralon
+    table perturbed) runs from another folder, and every one of the 16
+    entries ends closer to the truth than it started."""
+    require_variant("llvm_ad_mono_polarized")
+    (example,) = blocks(INVERSE, "python")
+    r = subprocess.run([str(PYTHON), "-c", example], cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    ratios = np.array([float(v) for v in re.findall(r"[\d.]+", r.stdout.split("per entry:")[1])])
+    assert ratios.shape == (16,) and (ratios < 1).all(), r.stdout
 
 
 def test_render_sets_res_and_spp_on_a_scene_that_does_not_declare_them(tmp_path):

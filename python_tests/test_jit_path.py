@@ -72,9 +72,10 @@ def _bin_edge_distance(wi, wo, n_theta_h: int, n_phi: int) -> np.ndarray:
     nearest edge of the tabulated sampling's θh and φh bins (tabulated.rs
     `bin`: θh's coordinate (1 − cos θh)^¼·N, φh's measured from wi's
     azimuth)."""
-    wi, wo = (v.astype(np.float64) / np.linalg.norm(v.astype(np.float64), axis=0) for v in (wi, wo))
-    h = wi + wo
-    h /= np.linalg.norm(h, axis=0)
+    with np.errstate(invalid="ignore"):  # zero directions (adversarial queries): NaN, never at an edge
+        wi, wo = (v.astype(np.float64) / np.linalg.norm(v.astype(np.float64), axis=0) for v in (wi, wo))
+        h = wi + wo
+        h /= np.linalg.norm(h, axis=0)
     g = ((h[0] ** 2 + h[1] ** 2) / (1 + h[2])) ** 0.25 * n_theta_h
     r = np.hypot(wi[0], wi[1])
     c, s = np.where(r > 0, wi[0] / np.where(r > 0, r, 1), 1.0), np.where(r > 0, wi[1] / np.where(r > 0, r, 1), 0.0)
