@@ -11,6 +11,12 @@
 // kernel inputs (evaluated or opaque arrays), never literals, so changing
 // them does not recompile; only the table's shape and axis kinds are compiled
 // in. The core's thresholds and axis kinds come through pbrdf.h.
+//
+// CUDA lowers dr::rcp and dr::rsqrt to approximate instructions (rcp.approx,
+// 1 ulp; rsqrt.approx, 2 ulp; both flush subnormals), Dr.Jit's trigonometric
+// functions are its own polynomials on every backend: so the kernels divide
+// instead of dr::rcp and follow each dr::rsqrt with a Newton step, and LLVM's
+// results bound CUDA's (python_tests/test_jit_path.py checks the source).
 
 #pragma once
 
@@ -175,7 +181,7 @@ public:
         s.wo = dr::select(go, wo, 0.f);
         s.pdf = dr::select(positive, pdf, 0.f);
         s.weight = eval_unit(wi, wo, wl, radiance, positive);
-        Float inv = dr::rcp(pdf);
+        Float inv = 1.f / pdf; // a division: CUDA's rcp is approximate and flushes subnormals
         for (size_t c = 0; c < Channels; ++c)
             s.weight[c] = dr::select(positive, s.weight[c] * inv, 0.f);
         return s;
@@ -390,7 +396,7 @@ private:
         Float c = dr::dot(cur, tgt), s = dr::dot(fwd, dr::cross(cur, tgt));
         Float r2 = dr::square(c) + dr::square(s);
         Mask degenerate = (r2 == 0.f) || !dr::isfinite(r2);
-        Float inv = dr::rcp(dr::select(degenerate, 1.f, r2));
+        Float inv = 1.f / dr::select(degenerate, 1.f, r2);
         return { dr::select(degenerate, 1.f, (c * c - s * s) * inv), dr::select(degenerate, 0.f, 2.f * c * s * inv) };
     }
 
@@ -487,6 +493,7 @@ private:
         Float r2 = dr::square(wi.x()) + dr::square(wi.y());
         Mask on = r2 > 0.f;
         Float inv = dr::rsqrt(dr::select(on, r2, 1.f));
+        inv *= dr::fnmadd(0.5f * r2, dr::square(inv), 1.5f); // Newton: CUDA's rsqrt is good to 2 ulp only
         return { dr::select(on, wi.x() * inv, 1.f), dr::select(on, wi.y() * inv, 0.f) };
     }
 

@@ -216,3 +216,21 @@ def test_parameters_are_kernel_inputs(tables):
     drawn = (sym[3] > 1e-6) & (np.linalg.norm(wi + sym[2], axis=0) > 0.2)
     assert drawn.mean() > 0.5 and np.abs(sym[3] / np.where(drawn, at[1], 1) - 1)[drawn].max() < 1e-4
     assert "alpha_sample = 0.4" in str(bsdfs["symbolic"])
+
+
+def test_the_kernels_use_no_unrefined_approximation():
+    """CUDA lowers `dr::rcp` and `dr::rsqrt` to approximate instructions
+    (rcp.approx: 1 ulp, rsqrt.approx: 2 ulp, both flushing subnormals to
+    zero), which LLVM's tests would not see; Dr.Jit's trigonometric
+    functions are its own polynomials on every backend. So the symbolic
+    path divides instead of calling `dr::rcp`, and refines each `dr::rsqrt`
+    by a Newton step (to ~1 ulp): what the LLVM variants are held to holds
+    on CUDA."""
+    from conftest import ROOT
+
+    lines = (ROOT / "cpp_plugin" / "jit_lookup.h").read_text().splitlines()
+    code = [line.split("//")[0] for line in lines]
+    assert not any("dr::rcp(" in line for line in code)
+    for i, line in enumerate(code):
+        if "dr::rsqrt(" in line:
+            assert any("fnmadd(0.5f" in later for later in code[i:i + 4]), lines[i]
