@@ -334,7 +334,7 @@ def test_a_physical_parameterization_ends_valid_and_closer(variant, tmp_path):
     import numpy as np
 
     import pbrdf_mitsuba
-    from pbrdf_mitsuba.trained import COHERENCY, PAIRS
+    from pbrdf_mitsuba.trained import coherency
 
     _, _, truth, render_at, targets, influence = _twelve_views(variant, tmp_path)
     rng = np.random.default_rng(4)
@@ -354,14 +354,7 @@ def test_a_physical_parameterization_ends_valid_and_closer(variant, tmp_path):
           f"{np.mean(losses[-12:]):.3g}")
     assert np.isfinite(got).all() and (got[..., 0] >= 0).all()
     if truth.shape[-1] == 16:
-        h = np.linalg.solve(COHERENCY, got.reshape(-1, 16).T).T
-        hm = np.zeros((len(h), 4, 4), complex)
-        for i in range(4):
-            hm[:, i, i] = h[:, i]
-        for k, (i, j) in enumerate(PAIRS):
-            hm[:, i, j] = h[:, 4 + 2 * k] + 1j * h[:, 5 + 2 * k]
-            hm[:, j, i] = np.conj(hm[:, i, j])
-        assert (np.linalg.eigvalsh(hm).min(1) >= -1e-5 * got.reshape(-1, 16)[:, 0]).all()
+        assert (np.linalg.eigvalsh(coherency(got)).min(1) >= -1e-5 * got.reshape(-1, 16)[:, 0]).all()
         assert (np.abs(got[..., 1:]) <= got[..., :1] * (1 + 1e-5)).all()  # |M_ij| ≤ M00
         assert (np.abs(start[..., 1:]) > np.abs(start[..., :1])).any()  # the start was not
     # Twelve small views do not determine every entry's noise (the renders fit far better than the entries).

@@ -68,6 +68,19 @@ COHERENCY = _coherency_map()
 FLOOR = 1e-5
 
 
+def coherency(m) -> np.ndarray:
+    """The coherency matrices H (n, 4, 4), complex Hermitian, of Mueller
+    matrices ``m`` (n, 16): M is physically realizable where H ⪰ 0."""
+    h = np.linalg.solve(COHERENCY, np.asarray(m, np.float64).reshape(-1, 16).T).T
+    out = np.zeros((len(h), 4, 4), complex)
+    for i in range(4):
+        out[:, i, i] = h[:, i]
+    for k, (i, j) in enumerate(PAIRS):
+        out[:, i, j] = h[:, 4 + 2 * k] + 1j * h[:, 5 + 2 * k]
+        out[:, j, i] = np.conj(out[:, i, j])
+    return out
+
+
 def physical_parameters(table):
     """The parameters (the table's shape) of the physically realizable
     table nearest ``table`` in its coherency matrices (negative eigenvalues
@@ -86,14 +99,7 @@ def physical_parameters(table):
     if m.shape[-1] != 16:
         raise ValueError(f"a table's last axis holds 16 entries (or M00 alone), not {m.shape[-1]}")
     flat = m.reshape(-1, 16)
-    h = np.linalg.solve(COHERENCY, flat.T).T
-    hm = np.zeros((len(flat), 4, 4), complex)
-    for i in range(4):
-        hm[:, i, i] = h[:, i]
-    for k, (i, j) in enumerate(PAIRS):
-        hm[:, i, j] = h[:, 4 + 2 * k] + 1j * h[:, 5 + 2 * k]
-        hm[:, j, i] = np.conj(hm[:, i, j])
-    w, v = np.linalg.eigh(hm)
+    w, v = np.linalg.eigh(coherency(flat))
     floor = FLOOR * max(float(np.abs(w).max()), 1e-30)
     w = np.maximum(w, floor)
     # L·Lᴴ/‖L‖ = H for L = √(tr H)·chol(H).
