@@ -106,8 +106,8 @@ def setting_stack(c: cap.Capture, sets, window=None) -> Stack:
 
 #: Settings gathered before they are written into a ``Stack``: its last
 #: axis is the settings', so one setting alone is written with a stride of
-#: K elements (measured: 3 s of a full frame's 36 settings, against 0.3 s
-#: for blocks of 8 settings written by rows).
+#: K elements (measured on a 2448 × 2048 frame's 36 settings: 3.1 s, against
+#: 1.3 s for blocks of 8 settings written by rows; bit-identical).
 STACK_BLOCK = 8
 
 
