@@ -1,0 +1,48 @@
+"""A gradient render's cost for one configuration (prints JSON): a sphere
+under a point light, stokes(path) in polarized variants, path otherwise;
+reverse mode with respect to the light's position ("light") or the table
+("data"). The first step compiles every kernel (run with an empty
+DRJIT_CACHE_DIR); the next steps are warm.
+    python gradient.py VARIANT BSDF_JSON RES SPP WRT
+"""
+
+import json, sys, time
+import mitsuba as mi, drjit as dr
+mi.set_variant(sys.argv[1])
+import pbrdf_mitsuba  # noqa: F401 (registers the plugin)
+bsdf, res, spp, wrt = json.loads(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
+path = {'type': 'path', 'max_depth': 3}
+scene = mi.load_dict({
+    'type': 'scene', 'integrator': {'type': 'stokes', 'nested': path} if mi.is_polarized else path,
+    'sensor': {'type': 'perspective', 'fov': 30,
+               'to_world': mi.ScalarTransform4f().look_at(origin=[0, 0, 4], target=[0, 0, 0], up=[0, 1, 0]),
+               'sampler': {'type': 'independent', 'sample_count': spp},
+               'film': {'type': 'hdrfilm', 'width': res, 'height': res, 'rfilter': {'type': 'box'}}},
+    'ball': {'type': 'sphere', 'bsdf': bsdf},
+    'light': {'type': 'point', 'position': [1.5, 1.0, 3.0], 'intensity': {'type': 'spectrum', 'value': 20}}})
+params = mi.traverse(scene)
+p0 = mi.Point3f(params['light.position'])
+key = next((k for k in params.keys() if k.endswith('bsdf.data')), None)
+
+
+def step(seed):
+    t = time.perf_counter()
+    if wrt == 'light':
+        x = mi.Float(0.0)
+        dr.enable_grad(x)
+        params['light.position'] = p0 + mi.Vector3f(x, 0, 0)
+    else:
+        x = mi.TensorXf(params[key])
+        dr.enable_grad(x)
+        params[key] = x
+    params.update()
+    img = mi.render(scene, params, seed=seed, spp=spp)
+    dr.backward(dr.sum(img.array))
+    g = dr.grad(x)
+    dr.eval(g)
+    dr.sync_thread()
+    return time.perf_counter() - t
+
+
+times = [step(k) for k in range(4)]
+print(json.dumps({'first': times[0], 'warm': min(times[1:])}))
