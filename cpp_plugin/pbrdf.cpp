@@ -210,7 +210,7 @@ public:
 
     void traverse(TraversalCallback *cb) override {
         if constexpr (dr::is_jit_v<Float>) {
-            if (m_jit && m_jit->data.size())
+            if (m_jit && m_data_shape[0])
                 cb->put("data", m_jit->data, +ParamFlags::Differentiable);
         }
         if (m_info.sampling == PBRDF_SAMPLING_TABULATED)
@@ -222,12 +222,15 @@ public:
 
     void parameters_changed(const std::vector<std::string> &keys) override {
         if constexpr (dr::is_jit_v<Float>) {
-            if (m_jit && m_jit->data.size() && (keys.empty() || std::find(keys.begin(), keys.end(), "data") != keys.end())) {
+            // m_data_shape is set where `data` is exposed (single precision): an assignment, even of an
+            // empty tensor, is checked, and while one is refused the BSDF does not render.
+            if (m_jit && m_data_shape[0] && (keys.empty() || std::find(keys.begin(), keys.end(), "data") != keys.end())) {
+                m_jit->unshare(); // assigned: this BSDF's own table from now on
                 const auto &shape = m_jit->data.shape();
-                if (shape.size() != 5 || !std::equal(shape.begin(), shape.end(), m_data_shape))
+                m_refused = shape.size() != 5 || !std::equal(shape.begin(), shape.end(), m_data_shape);
+                if (m_refused)
                     Throw("pbrdf: %s: \"data\" must keep the table's shape [%zu, %zu, %zu, %zu, %zu]", m_filename,
                           m_data_shape[0], m_data_shape[1], m_data_shape[2], m_data_shape[3], m_data_shape[4]);
-                m_jit->unshare(); // assigned: this BSDF's own table from now on
                 dr::make_opaque(m_jit->data); // a kernel input, not a recorded expression
                 // Assigned values are never rendered odd: a NaN (a file's hole) would zero or poison
                 // the cells around it, and a file's reader refuses the rest.
@@ -381,7 +384,8 @@ private:
     /// The symbolic lookup; refused while the last `data` assigned is.
     const Jit &jit() const {
         if (m_refused)
-            Throw("pbrdf: %s: \"data\" holds values update() refused: assign finite ones", m_filename);
+            Throw("pbrdf: %s: \"data\" holds values update() refused: assign finite ones of the table's shape",
+                  m_filename);
         return *m_jit;
     }
 

@@ -373,8 +373,9 @@ def _cone_lights(n: int) -> list:
 @pytest.mark.parametrize("variant", [AD + "spectral_polarized", AD + "rgb"])
 def test_odd_values_assigned_are_refused_and_never_rendered(variant, tables):
     """NaN, ±Inf and values beyond ±1e30 assigned to `data` are refused at
-    `update()` naming the file, the render refuses until finite values are
-    assigned, and then renders them."""
+    `update()` naming the file, and so are a tensor of another shape and an
+    empty one; the render refuses until good values are assigned, and then
+    renders them."""
     import drjit as dr
     import numpy as np
 
@@ -383,13 +384,21 @@ def test_odd_values_assigned_are_refused_and_never_rendered(variant, tables):
     params = mi.traverse(scene)
     key = _table_key(params)
     good = np.array(params[key])
+    odd_values = r"specular\.pbsdf: \"data\" was assigned 1 values that are NaN, infinite or beyond ±1e30: refused"
+    other_shape = r"specular\.pbsdf: \"data\" must keep the table's shape"
+    bad_tables = [(odd, odd_values) for odd in (np.nan, np.inf, -np.inf, 1e35)] + [("shape", other_shape),
+                                                                                  ("empty", other_shape)]
     with dr.suspend_grad():
-        for odd in (np.nan, np.inf, -np.inf, 1e35):
+        for odd, message in bad_tables:
             bad = good.copy()
-            bad.flat[7] = odd
+            if odd == "shape":
+                bad = bad[:1]
+            elif odd == "empty":
+                bad = bad[:0]
+            else:
+                bad.flat[7] = odd
             params[key] = mi.TensorXf(bad)
-            with pytest.raises(Exception, match=r"specular\.pbsdf: \"data\" was assigned 1 values that are NaN, "
-                                                r"infinite or beyond ±1e30: refused"):
+            with pytest.raises(Exception, match=message):
                 params.update()
             with pytest.raises(Exception) as refused:
                 mi.render(scene, spp=1)
