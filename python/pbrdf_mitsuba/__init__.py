@@ -194,4 +194,17 @@ BATCH_REFUSAL = 'jit_path="batch") and cannot be recorded symbolically'
 
 register()
 
+
+def _integrators() -> None:
+    """``polarized_prb`` (integrator.py) in this variant and every later one."""
+    import mitsuba as mi
+
+    from . import integrator
+
+    integrator.register()
+    mi.detail.add_variant_callback(integrator.register)
+
+
+_integrators()
+
 from .trained import physical_parameters, physical_table, save_table  # noqa: E402, F401 (inverse rendering)
