@@ -134,11 +134,18 @@ def test_table_entries_gradients_match_finite_differences(variant, mode, tables)
     where the lookup clamps it, so the check is tight), in reverse mode for
     the most influential entry and in forward mode along a random relative
     change of all entries."""
+    require_variant(variant)
+    table_gradient_check(mi.load_dict(scene_dict({"type": "pbrdf", "filename": str(tables["specular"])},
+                                                 "polarized" in variant)), mode)
+
+
+def table_gradient_check(scene, mode: str) -> tuple[float, float]:
+    """The render's gradient with respect to ``data`` against the central
+    difference: reverse mode for the most influential entry, forward mode
+    along a random relative change of all entries."""
     import drjit as dr
     import numpy as np
 
-    require_variant(variant)
-    scene = mi.load_dict(scene_dict({"type": "pbrdf", "filename": str(tables["specular"])}, "polarized" in variant))
     params = mi.traverse(scene)
     key = _table_key(params)
     data = mi.TensorXf(params[key])
@@ -175,6 +182,7 @@ def test_table_entries_gradients_match_finite_differences(variant, mode, tables)
     fd = (vals[0] - vals[1]) / (2 * h)
     # 1e-2: the float32 image sums round at ~1e-6 of the total, a small change of it.
     assert abs(fd) > 0 and ad == pytest.approx(fd, rel=1e-2), (ad, fd)
+    return ad, fd
 
 
 def test_inverse_rendering_recovers_a_perturbed_table(tmp_path):
@@ -498,3 +506,34 @@ def test_data_is_exposed_where_it_can_be_differentiated_and_keeps_its_shape(tabl
         params.update()
     for extra in ({"precision": "half"}, {"jit_path": "batch"}):
         assert "data" not in mi.traverse(mi.load_dict({"type": "pbrdf", "filename": name, **extra})).keys()
+
+
+def test_forward_mode_with_an_opaque_tangent_compiles_once(tables):
+    """The documented rule for forward mode: a tangent set as a Python number
+    is a literal compiled into the kernels, so every new direction compiles
+    them again; one made opaque (`dr.opaque`) is a kernel input and a second
+    direction compiles nothing."""
+    import drjit as dr
+
+    require_variant(AD + "mono")
+    scene = mi.load_dict(scene_dict({"type": "pbrdf", "filename": str(tables["spectralon"])}, False))
+    params = mi.traverse(scene)
+    p0 = mi.Point3f(params["light.position"])
+
+    def compiled(tangent) -> int:
+        """Kernels compiled (not found in Dr.Jit's caches) by one forward-mode render."""
+        x = mi.Float(0.0)
+        dr.enable_grad(x)
+        params["light.position"] = p0 + mi.Vector3f(x, 0, 0)
+        params.update()
+        dr.set_grad(x, tangent)
+        dr.kernel_history()  # clears it
+        grad = dr.forward_to(mi.render(scene, params, spp=4))
+        dr.eval(grad)
+        assert dr.all(dr.isfinite(grad.array)) and dr.any(grad.array != 0)
+        return sum(1 for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT and not k["cache_hit"])
+
+    with dr.scoped_set_flag(dr.JitFlag.KernelHistory, True):
+        compiled(dr.opaque(mi.Float, 0.3))
+        assert compiled(dr.opaque(mi.Float, 0.7)) == 0
+        assert compiled(0.71) > 0  # a literal: compiled in

@@ -7,6 +7,7 @@ Tolerances come from Monte Carlo noise measured in the same test (two
 independent renders) plus a floor of 0.5 % of the mean intensity for what
 Mitsuba's optics model approximates (its retarder axis at 0.15° incidence)."""
 
+import dataclasses
 import subprocess
 import sys
 
@@ -98,6 +99,30 @@ def test_physical_mode_matches_the_recording_and_the_direct_mode(setup, table):
     md2, _ = R.acquire_direct(rig, ALPHA, SPP, seed=77)
     noise_d = noise(md[inner], md2[inner])
     close(mp1[inner], md[inner], np.hypot(noise_p, noise_d), scale, "physical vs direct mode")
+
+
+def test_physical_settings_render_as_recorded_with_polarized_prb(setup):
+    """The differentiable integrator through both optics arms (a null
+    vertex before the sphere, light sampling through the light's sheets):
+    every fifth retarder setting's intensities match the recording as
+    volpath's do. The settings differ by up to 4× at a pixel, so a Mueller
+    product in the wrong order or a sheet missed fails."""
+    from pbrdf_mitsuba import render
+
+    require_variant("llvm_ad_mono_polarized")
+    rigs, recs = setup
+    rig, rec = dataclasses.replace(rigs["specular"], integrator="polarized_prb"), recs["specular"]
+    inner = rec["interior"]
+    scale = float(np.abs(rec["mueller"][inner][:, 0, 0]).mean())
+    settings = R.physical_settings(np.degrees(pm.retarder_angles(36)))
+    with pytest.raises(ValueError, match="stokes=False"):
+        rig.scene(ALPHA, *settings[0])
+    for k in range(0, 36, 5):
+        scene = rig.scene(ALPHA, *settings[k], spp=SPP, stokes=False)
+        assert "polarized_prb" in str(scene.integrator())
+        f1, f2 = (np.array(render(scene, seed=seed))[..., 0] for seed in (k, k + 1000))
+        assert np.isfinite(f1).all()
+        close(f1[inner], rec["intensities"][inner][:, k], noise(f1[inner], f2[inner]), scale / 4, f"setting {k}")
 
 
 @pytest.mark.parametrize("table", ["specular", "spectralon"])

@@ -33,7 +33,7 @@ counts a bounce nor changes the vertex its light sampling weighs against.
 
 Parameters: ``max_depth`` (default 6; must be finite), ``rr_depth``
 (default 5), ``hide_emitters`` (directly seen emitters are black),
-``max_null`` (default 8: null surfaces one path or shadow ray may cross;
+``max_null`` (default 4: null surfaces one path or shadow ray may cross;
 beyond that it is blocked).
 
 Derivatives follow ``prb``'s detached sampling: shading, emitters and
@@ -140,7 +140,7 @@ def _make_class(base):
             if self.max_depth == 0xFFFFFFFF:
                 raise ValueError(f"{NAME}: max_depth must be finite (it bounds the values kept per vertex "
                                  "for reverse mode); got -1")
-            self.max_null = int(props.get("max_null", 8))
+            self.max_null = int(props.get("max_null", 4))
             if self.max_null < 0:
                 raise ValueError(f"{NAME}: max_null must be >= 0, got {self.max_null}")
 
@@ -251,7 +251,7 @@ def _make_class(base):
                 mis = _mis(pdf_real, scene.pdf_emitter_direction(si_real, ds, ~delta_real))
                 shown = active
                 if dr.hint(self.hide_emitters, mode="scalar"):
-                    shown &= slot > 0
+                    shown &= depth > 0
                 with dr.resume_grad(when=diff):
                     c = mis * ds.emitter.eval(si, shown)
 
@@ -277,8 +277,9 @@ def _make_class(base):
                 go_on &= β_max != 0
                 rr = depth >= self.rr_depth
                 rr_prob = dr.minimum(β_max * η**2, 0.95)
-                w[rr & real] *= dr.rcp(rr_prob)
-                go_on &= ~(rr & real) | (sampler.next_1d() < rr_prob)
+                rr &= real & (rr_prob > 0)  # (a zero throughput ends the path below)
+                w[rr] *= dr.rcp(rr_prob)
+                go_on &= ~rr | (sampler.next_1d() < rr_prob)
                 ray_next = si.spawn_ray(si.to_world(bs.wo))
                 pi_next = scene.ray_intersect_preliminary(ray_next, coherent=False, active=go_on)
 
@@ -292,7 +293,7 @@ def _make_class(base):
                         wo_world = dr.replace_grad(ray_next.d, dr.select(lands, dr.normalize(si_next.p - si.p), ray_next.d))
                         wo = si.to_local(wo_world)
                         f = _world(si, bsdf.eval(ctx, si, wo, go_on), wo)
-                        scale = dr.select(bs.pdf > 0, dr.rcp(bs.pdf), 0) * dr.select(rr & real, dr.rcp(rr_prob), 1.0)
+                        scale = dr.select(bs.pdf > 0, dr.rcp(bs.pdf), 0) * dr.select(rr, dr.rcp(rr_prob), 1.0)
                         smooth = go_on & ~mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta) & real
                         w = dr.replace_grad(w, dr.select(smooth, f * dr.detach(scale) * dr.relative_grad(J), w))
 

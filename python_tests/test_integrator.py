@@ -1,0 +1,122 @@
+"""``polarized_prb``, the package's path replay integrator: gradients in
+spectral polarized variants (where Mitsuba's ``prb`` stops) against central
+finite differences for the light, the geometry and the table, through the
+rig's optics (polarizers and quarter-wave plates), where the order of the
+Mueller products matters; equal to ``prb`` without polarization; renders
+equal to ``volpath``'s. The rig's physical mode through it is checked
+against the recording in test_rig.py."""
+
+import drjit as dr
+import numpy as np
+import pytest
+
+import mitsuba as mi
+from conftest import require_variant
+from test_gradients import AD, BOTH, position_gradient, scene_dict, table_gradient_check
+
+PRB = {"type": "polarized_prb", "max_depth": 3}
+
+
+def prb_scene(bsdf: dict, fov: float = 30, integrator: dict = PRB, **extra) -> dict:
+    d = scene_dict(bsdf, polarized=False, fov=fov)
+    d["integrator"] = integrator
+    d.update(extra)
+    return d
+
+
+def polarizer_sheets() -> dict:
+    """The rig's optics: in front of the light a polarizer, then a
+    quarter-wave plate (crossed by light sampling); in front of the camera a
+    quarter-wave plate, then a polarizer (null vertices whose Mueller
+    product multiplies the adjoint). Their products are not symmetric, so a
+    product taken in the wrong order, or transposed, changes the result."""
+    T = mi.ScalarTransform4f
+    light = np.array([1.5, 1.0, 3.0])
+
+    def sheet(to_world, kind, theta):
+        bsdf = {"type": kind, "theta": {"type": "uniform", "value": theta}}
+        if kind == "retarder":
+            bsdf["delta"] = {"type": "uniform", "value": 90.0}
+        return {"type": "rectangle", "to_world": to_world, "bsdf": bsdf}
+
+    def facing_sphere(f):
+        return T().look_at(origin=(f * light).tolist(), target=[0, 0, 0], up=[0, 1, 0]).scale(0.3)
+
+    return {"light_polarizer": sheet(facing_sphere(0.9), "polarizer", 70.0),
+            "light_retarder": sheet(facing_sphere(0.86), "retarder", 25.0),
+            "camera_retarder": sheet(T().translate([0, 0, 3.1]).scale(0.5), "retarder", 20.0),
+            "camera_polarizer": sheet(T().translate([0, 0, 3.3]).scale(0.5), "polarizer", 30.0)}
+
+
+@pytest.mark.parametrize("key", ["light.position", "ball.to_world"])
+def test_light_and_geometry_gradients_match_finite_differences(key, tables):
+    """Spectral polarized, the measured Spectralon table, forward and
+    reverse mode. The camera sees only the sphere's interior (fov 8°), so
+    no visible edge moves."""
+    require_variant(AD + "spectral_polarized")
+    scene = mi.load_dict(prb_scene({"type": "pbrdf", "filename": str(tables["spectralon"])}, fov=8))
+    ad, fd = position_gradient(scene, BOTH, key)
+    assert abs(fd) > 0
+    for mode, g in ad.items():
+        assert g == pytest.approx(fd, rel=0.01), f"{key}: {mode} {g:.6g}, finite difference {fd:.6g}"
+
+
+def test_table_gradient_through_the_rigs_optics_matches_finite_differences(tables):
+    """Spectral polarized, the specular table behind the rig's optics: the
+    gradient reaches `data` through the camera's sheets (null vertices) and
+    light sampling through the light's."""
+    require_variant(AD + "spectral_polarized")
+    bsdf = {"type": "pbrdf", "filename": str(tables["specular"])}
+    scene = mi.load_dict(prb_scene(bsdf, **polarizer_sheets()))
+    plain = mi.load_dict(prb_scene(bsdf))
+    with dr.suspend_grad():  # the sheets are there, and transmit
+        through, without = (float(dr.mean(mi.render(s, spp=16).array)[0]) for s in (scene, plain))
+    assert 0.01 * without < through < 0.5 * without
+    table_gradient_check(scene, "reverse")
+
+
+def test_equal_to_prb_without_polarization(tables):
+    """RGB: renders and the table's gradient equal Mitsuba's `prb` on the
+    same samples (a floor adds a second bounce)."""
+    require_variant(AD + "rgb")
+    floor = {"floor": {"type": "rectangle", "to_world": mi.ScalarTransform4f().translate([0, 0, -1.5]).scale(5),
+                       "bsdf": {"type": "diffuse"}}}
+    bsdf = {"type": "pbrdf", "filename": str(tables["specular"])}
+    out = {}
+    for name in ("polarized_prb", "prb"):
+        scene = mi.load_dict(prb_scene(bsdf, integrator={"type": name, "max_depth": 3}, **floor))
+        params = mi.traverse(scene)
+        key = [k for k in params.keys() if k.endswith("bsdf.data")][0]
+        dr.enable_grad(params[key])
+        params.update()
+        img = mi.render(scene, params, seed=3, spp=16)
+        dr.backward(dr.sum(img.array))
+        out[name] = np.array(img), np.array(dr.grad(params[key]))
+    (img, grad), (img_ref, grad_ref) = out["polarized_prb"], out["prb"]
+    assert np.abs(grad_ref).max() > 0 and np.isfinite(grad).all()
+    np.testing.assert_allclose(img, img_ref, rtol=1e-4, atol=1e-5 * img_ref.max())
+    np.testing.assert_allclose(grad, grad_ref, rtol=1e-3, atol=1e-4 * np.abs(grad_ref).max())
+
+
+def test_renders_equal_volpath_through_the_rigs_optics(tables):
+    """Spectral polarized, the rig's optics in front of camera and light, and
+    an area light: the mean image equals volpath's within four standard
+    errors of the difference, measured on the pixels."""
+    require_variant(AD + "spectral_polarized")
+    bsdf = {"type": "pbrdf", "filename": str(tables["specular"])}
+    area = {"area": {"type": "rectangle",
+                     "to_world": mi.ScalarTransform4f().translate([-2, 0, 2]).rotate([0, 1, 0], 90).scale(0.5),
+                     "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 3.0}}}}
+    imgs = {}
+    for name in ("polarized_prb", "volpath"):
+        scene = mi.load_dict(prb_scene(bsdf, integrator={"type": name, "max_depth": 3}, **polarizer_sheets(), **area))
+        imgs[name] = np.array(mi.render(scene, seed=1 if name == "volpath" else 2, spp=256))[..., :3].mean(-1)
+    diff = imgs["polarized_prb"] - imgs["volpath"]
+    assert imgs["volpath"].mean() > 0
+    assert abs(diff.mean()) < 4 * diff.std() / np.sqrt(diff.size), (diff.mean(), diff.std())
+
+
+def test_an_unbounded_depth_is_refused():
+    require_variant(AD + "spectral_polarized")
+    with pytest.raises(Exception, match="max_depth must be finite"):
+        mi.load_dict({"type": "polarized_prb", "max_depth": -1})
