@@ -139,10 +139,12 @@ def test_table_entries_gradients_match_finite_differences(variant, mode, tables)
                                                  "polarized" in variant)), mode)
 
 
-def table_gradient_check(scene, mode: str) -> tuple[float, float]:
+def table_gradient_check(scene, mode: str, each_entry: bool = False) -> list:
     """The render's gradient with respect to ``data`` against the central
-    difference: reverse mode for the most influential entry, forward mode
-    along a random relative change of all entries."""
+    difference: reverse mode for the most influential entry (with
+    ``each_entry``, the most influential node of each of the 16 Mueller
+    entries the render weighs), forward mode along a random relative change
+    of all entries. Returns the (AD, difference) pairs."""
     import drjit as dr
     import numpy as np
 
@@ -150,6 +152,7 @@ def table_gradient_check(scene, mode: str) -> tuple[float, float]:
     key = _table_key(params)
     data = mi.TensorXf(params[key])
     assert len(data.shape) == 5
+    flat = np.array(data).ravel()
 
     def total(img):
         return dr.sum(img[..., :3].array)
@@ -159,30 +162,40 @@ def table_gradient_check(scene, mode: str) -> tuple[float, float]:
         params.update()
         return total(mi.render(scene, params, seed=seed, seed_grad=8 if seed != 8 else 9, spp=SPP, spp_grad=SPP))
 
-    rng = np.random.default_rng(5)
+    def difference(direction, h):
+        with dr.suspend_grad():
+            vals = [float(render_with(mi.TensorXf((flat + s * h * direction).reshape(data.shape)), 8)[0])
+                    for s in (+1, -1)]
+        return (vals[0] - vals[1]) / (2 * h)
+
     t = mi.TensorXf(data)
     dr.enable_grad(t)
-    if mode == "reverse":
-        dr.backward(render_with(t))
-        grad = np.array(dr.grad(t)).ravel()
-        assert np.isfinite(grad).all() and np.abs(grad).max() > 0
-        direction = np.zeros_like(grad)
-        direction[np.argmax(np.abs(grad))] = 1.0
-        ad = float(grad @ direction)
-    else:  # relative: no entry changes sign (M00 < 0 would be clamped, a kink)
-        direction = (np.array(data).ravel() * rng.uniform(-1, 1, dr.width(data.array))).astype(np.float32)
+    if mode == "forward":  # relative: no entry changes sign (M00 < 0 would be clamped, a kink)
+        rng = np.random.default_rng(5)
+        direction = (flat * rng.uniform(-1, 1, flat.size)).astype(np.float32)
         dr.set_grad(t, mi.TensorXf(direction.reshape(data.shape)))
         out = render_with(t)
         dr.forward_to(out)
-        ad = float(dr.grad(out)[0])
-    h = 0.1 if mode == "forward" else 0.1 * abs(float(np.array(data).ravel() @ direction))
-    with dr.suspend_grad():
-        vals = [float(render_with(mi.TensorXf((np.array(data).ravel() + s * h * direction).reshape(data.shape)), 8)[0])
-                for s in (+1, -1)]
-    fd = (vals[0] - vals[1]) / (2 * h)
+        pairs = [(float(dr.grad(out)[0]), difference(direction, 0.1))]
+    else:
+        dr.backward(render_with(t))
+        grad = np.array(dr.grad(t)).ravel()
+        assert np.isfinite(grad).all() and np.abs(grad).max() > 0
+        entries = data.shape[-1]
+        chosen = [int(np.argmax(np.abs(grad)))]
+        if each_entry:  # per entry, its most influential node, where the render weighs it
+            g = np.abs(grad).reshape(-1, entries)
+            chosen = [int(np.argmax(g[:, e])) * entries + e for e in range(entries) if g[:, e].max() >= 0.01 * g.max()]
+        pairs = []
+        for i in chosen:
+            direction = np.zeros_like(grad)
+            direction[i] = 1.0
+            m00 = abs(float(flat[i - i % entries]))  # the node's M00 sets the step: entries may be near 0
+            pairs.append((float(grad[i]), difference(direction, 0.1 * max(m00, abs(float(flat[i]))))))
     # 1e-2: the float32 image sums round at ~1e-6 of the total, a small change of it.
-    assert abs(fd) > 0 and ad == pytest.approx(fd, rel=1e-2), (ad, fd)
-    return ad, fd
+    for ad, fd in pairs:
+        assert abs(fd) > 0 and ad == pytest.approx(fd, rel=1e-2), pairs
+    return pairs
 
 
 def test_inverse_rendering_recovers_a_perturbed_table(tmp_path):

@@ -64,7 +64,9 @@ def test_light_and_geometry_gradients_match_finite_differences(key, tables):
 def test_table_gradient_through_the_rigs_optics_matches_finite_differences(tables):
     """Spectral polarized, the specular table behind the rig's optics: the
     gradient reaches `data` through the camera's sheets (null vertices) and
-    light sampling through the light's."""
+    light sampling through the light's, for each Mueller entry the render
+    weighs (an M00 alone would not see a transposed adjoint: its row and
+    column of the throughput share one element)."""
     require_variant(AD + "spectral_polarized")
     bsdf = {"type": "pbrdf", "filename": str(tables["specular"])}
     scene = mi.load_dict(prb_scene(bsdf, **polarizer_sheets()))
@@ -72,7 +74,8 @@ def test_table_gradient_through_the_rigs_optics_matches_finite_differences(table
     with dr.suspend_grad():  # the sheets are there, and transmit
         through, without = (float(dr.mean(mi.render(s, spp=16).array)[0]) for s in (scene, plain))
     assert 0.01 * without < through < 0.5 * without
-    table_gradient_check(scene, "reverse")
+    pairs = table_gradient_check(scene, "reverse", each_entry=True)
+    assert len(pairs) >= 12, pairs  # the optics make the render weigh (nearly) every entry
 
 
 def test_equal_to_prb_without_polarization(tables):
@@ -120,3 +123,30 @@ def test_an_unbounded_depth_is_refused():
     require_variant(AD + "spectral_polarized")
     with pytest.raises(Exception, match="max_depth must be finite"):
         mi.load_dict({"type": "polarized_prb", "max_depth": -1})
+
+
+@pytest.mark.parametrize("variant", ["llvm_ad_spectral", "llvm_ad_mono"])
+def test_hidden_emitters_and_unpolarized_variants(variant, tables):
+    """An area light seen around the sphere is hidden with `hide_emitters`
+    and lit without; the table's gradient is finite and reaches it."""
+    require_variant(variant)
+    area = {"area": {"type": "rectangle", "to_world": mi.ScalarTransform4f().translate([0, 0, -2]).scale(3),
+                     "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 1.0}}}}
+    images = {}
+    for hide in (True, False):
+        scene = mi.load_dict(prb_scene({"type": "pbrdf", "filename": str(tables["spectralon"])},
+                                       integrator={**PRB, "hide_emitters": hide}, **area))
+        params = mi.traverse(scene)
+        key = [k for k in params.keys() if k.endswith("bsdf.data")][0]
+        dr.enable_grad(params[key])
+        params.update()
+        img = mi.render(scene, params, spp=4)
+        dr.backward(dr.sum(img.array))
+        grad = np.array(dr.grad(params[key]))
+        assert np.isfinite(grad).all() and np.abs(grad).max() > 0
+        images[hide] = np.array(img)[..., 0]
+    # Corners see the area light past the sphere: hidden, only light the
+    # emitter's surface reflects remains (as in Mitsuba's path).
+    corner = (slice(0, 2), slice(0, 2))
+    assert (images[False][corner] > 0.5).all() and (images[True][corner] < 1e-3 * images[False][corner]).all()
+    assert images[True][8, 8] == pytest.approx(images[False][8, 8], rel=1e-5)  # the sphere's centre

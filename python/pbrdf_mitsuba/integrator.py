@@ -32,7 +32,8 @@ their transmission along the shadow ray, and a path crossing one neither
 counts a bounce nor changes the vertex its light sampling weighs against.
 
 Parameters: ``max_depth`` (default 6; must be finite), ``rr_depth``
-(default 5), ``hide_emitters`` (directly seen emitters are black),
+(default 5), ``hide_emitters`` (directly seen emitters are black, their
+surfaces still reflecting, as in ``path``),
 ``max_null`` (default 4: null surfaces one path or shadow ray may cross;
 beyond that it is blocked).
 
@@ -249,9 +250,7 @@ def _make_class(base):
                 # ---- c: emission reached here, and light sampled from here ----
                 ds = mi.DirectionSample3f(scene, si=si, ref=si_real)
                 mis = _mis(pdf_real, scene.pdf_emitter_direction(si_real, ds, ~delta_real))
-                shown = active
-                if dr.hint(self.hide_emitters, mode="scalar"):
-                    shown &= depth > 0
+                shown = active & (depth > 0) if self.hide_emitters else active
                 with dr.resume_grad(when=diff):
                     c = mis * ds.emitter.eval(si, shown)
 
