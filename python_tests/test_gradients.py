@@ -190,8 +190,12 @@ def table_gradient_check(scene, mode: str, each_entry: bool = False) -> list:
         for i in chosen:
             direction = np.zeros_like(grad)
             direction[i] = 1.0
-            m00 = abs(float(flat[i - i % entries]))  # the node's M00 sets the step: entries may be near 0
-            pairs.append((float(grad[i]), difference(direction, 0.1 * max(m00, abs(float(flat[i]))))))
+            # The node's M00 sets the step (other entries may be near 0): a tenth
+            # of it for M00 itself, which must not cross 0 (a kink), all of it
+            # for the others, in which a render is linear.
+            m00 = abs(float(flat[i - i % entries]))
+            step = max(m00, abs(float(flat[i]))) * (0.1 if i % entries == 0 else 1.0)
+            pairs.append((float(grad[i]), difference(direction, step)))
     # 1e-2: the float32 image sums round at ~1e-6 of the total, a small change of it.
     for ad, fd in pairs:
         assert abs(fd) > 0 and ad == pytest.approx(fd, rel=1e-2), pairs
