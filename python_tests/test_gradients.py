@@ -527,9 +527,10 @@ def test_data_is_exposed_where_it_can_be_differentiated_and_keeps_its_shape(tabl
 
 def test_forward_mode_with_an_opaque_tangent_compiles_once(tables):
     """The documented rule for forward mode: a tangent set as a Python number
-    is a literal compiled into the kernels, so every new direction compiles
-    them again; one made opaque (`dr.opaque`) is a kernel input and a second
-    direction compiles nothing."""
+    is a literal compiled into the kernels, so every new direction makes new
+    kernels; one made opaque (`dr.opaque`) is a kernel input, and a second
+    direction runs the kernels of the first (compared by their hashes, so
+    Dr.Jit's on-disk cache of an earlier run does not hide a new kernel)."""
     import drjit as dr
 
     require_variant(AD + "mono")
@@ -537,8 +538,8 @@ def test_forward_mode_with_an_opaque_tangent_compiles_once(tables):
     params = mi.traverse(scene)
     p0 = mi.Point3f(params["light.position"])
 
-    def compiled(tangent) -> int:
-        """Kernels compiled (not found in Dr.Jit's caches) by one forward-mode render."""
+    def kernels(tangent) -> set:
+        """The kernels one forward-mode render runs."""
         x = mi.Float(0.0)
         dr.enable_grad(x)
         params["light.position"] = p0 + mi.Vector3f(x, 0, 0)
@@ -548,9 +549,9 @@ def test_forward_mode_with_an_opaque_tangent_compiles_once(tables):
         grad = dr.forward_to(mi.render(scene, params, spp=4))
         dr.eval(grad)
         assert dr.all(dr.isfinite(grad.array)) and dr.any(grad.array != 0)
-        return sum(1 for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT and not k["cache_hit"])
+        return {k["hash"] for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT}
 
     with dr.scoped_set_flag(dr.JitFlag.KernelHistory, True):
-        compiled(dr.opaque(mi.Float, 0.3))
-        assert compiled(dr.opaque(mi.Float, 0.7)) == 0
-        assert compiled(0.71) > 0  # a literal: compiled in
+        first = kernels(dr.opaque(mi.Float, 0.3))
+        assert first and kernels(dr.opaque(mi.Float, 0.7)) <= first
+        assert kernels(0.71) - first  # a literal: compiled in
