@@ -139,12 +139,16 @@ def test_table_entries_gradients_match_finite_differences(variant, mode, tables)
                                                  "polarized" in variant)), mode)
 
 
-def table_gradient_check(scene, mode: str, each_entry: bool = False) -> list:
-    """The render's gradient with respect to ``data`` against the central
-    difference: reverse mode for the most influential entry (with
-    ``each_entry``, the most influential node of each of the 16 Mueller
-    entries the render weighs), forward mode along a random relative change
-    of all entries. Returns the (AD, difference) pairs."""
+RGB = slice(0, 3)
+
+
+def table_gradient_check(scene, mode: str, each_entry: bool = False, channels: slice = RGB) -> list:
+    """The gradient of the image's sum over ``channels`` (R, G, B) with
+    respect to ``data`` against the central difference: reverse mode for the
+    most influential entry (with ``each_entry``, the most influential node
+    of each of the 16 Mueller entries the render weighs), forward mode along
+    a random relative change of all entries. Returns the (AD, difference)
+    pairs."""
     import drjit as dr
     import numpy as np
 
@@ -155,7 +159,7 @@ def table_gradient_check(scene, mode: str, each_entry: bool = False) -> list:
     flat = np.array(data).ravel()
 
     def total(img):
-        return dr.sum(img[..., :3].array)
+        return dr.sum(img[..., channels].array)
 
     def render_with(t, seed=7):  # the gradient pass renders with seed_grad (8): the differences use it
         params[key] = t

@@ -24,7 +24,7 @@ def prb_scene(bsdf: dict, fov: float = 30, integrator: dict = PRB, **extra) -> d
     return d
 
 
-def polarizer_sheets() -> dict:
+def polarizer_sheets(camera: bool = True) -> dict:
     """The rig's optics: in front of the light a polarizer, then a
     quarter-wave plate (crossed by light sampling); in front of the camera a
     quarter-wave plate, then a polarizer (null vertices whose Mueller
@@ -42,10 +42,12 @@ def polarizer_sheets() -> dict:
     def facing_sphere(f):
         return T().look_at(origin=(f * light).tolist(), target=[0, 0, 0], up=[0, 1, 0]).scale(0.3)
 
-    return {"light_polarizer": sheet(facing_sphere(0.9), "polarizer", 70.0),
-            "light_retarder": sheet(facing_sphere(0.86), "retarder", 25.0),
-            "camera_retarder": sheet(T().translate([0, 0, 3.1]).scale(0.5), "retarder", 20.0),
-            "camera_polarizer": sheet(T().translate([0, 0, 3.3]).scale(0.5), "polarizer", 30.0)}
+    sheets = {"light_polarizer": sheet(facing_sphere(0.9), "polarizer", 70.0),
+              "light_retarder": sheet(facing_sphere(0.86), "retarder", 25.0)}
+    if camera:
+        sheets["camera_retarder"] = sheet(T().translate([0, 0, 3.1]).scale(0.5), "retarder", 20.0)
+        sheets["camera_polarizer"] = sheet(T().translate([0, 0, 3.3]).scale(0.5), "polarizer", 30.0)
+    return sheets
 
 
 @pytest.mark.parametrize("key", ["light.position", "ball.to_world"])
@@ -76,6 +78,43 @@ def test_table_gradient_through_the_rigs_optics_matches_finite_differences(table
     assert 0.01 * without < through < 0.5 * without
     pairs = table_gradient_check(scene, "reverse", each_entry=True)
     assert len(pairs) >= 12, pairs  # the optics make the render weigh (nearly) every entry
+
+
+def test_stokes_images_equal_the_stokes_integrators(tables):
+    """`stokes: true`: the channels S0.R … S3.B equal those of Mitsuba's
+    `stokes` around `volpath` (the same frame on the sensor's horizontal
+    axis, seen by a rolled camera; the same colours), under light the rig's
+    light optics polarize: per pixel within the renders' noise (measured
+    from two volpath renders; a frame or sign error is tens of it), and
+    each channel's mean within four standard errors."""
+    require_variant(AD + "spectral_polarized")
+    bsdf = {"type": "pbrdf", "filename": str(tables["specular"])}
+    ref = {"type": "stokes", "integrator": {"type": "volpath", "max_depth": 3}}
+    images = []
+    for integrator, seed in (({**PRB, "stokes": True}, 1), (ref, 2), (ref, 3)):
+        d = prb_scene(bsdf, integrator=integrator, **polarizer_sheets(False))
+        # a camera rolled by 30°: its horizontal axis is not Mitsuba's implicit Stokes basis
+        d["sensor"]["to_world"] = mi.ScalarTransform4f().look_at(origin=[0, 0, 4], target=[0, 0, 0],
+                                                                 up=[np.sin(np.pi / 6), np.cos(np.pi / 6), 0])
+        images.append(np.array(mi.render(mi.load_dict(d), seed=seed, spp=256))[..., 3:15])
+    ours, theirs, again = images
+    s0 = np.abs(theirs[..., :3]).mean()
+    assert all(np.abs(theirs[..., 3 * i:3 * i + 3]).mean() > 0.05 * s0 for i in (1, 2, 3))  # polarized light
+    for c in range(12):
+        d = (ours[..., c] - theirs[..., c]).ravel()
+        noise = np.sqrt(np.mean(np.square(theirs[..., c] - again[..., c])) / 2)  # one render's, per pixel
+        # 3√2: both renders' noise, ours up to 2.5× volpath's (measured 1–2×)
+        assert np.sqrt(np.mean(np.square(d))) <= 3 * np.sqrt(2) * noise, (c, d, noise)
+        assert abs(d.mean()) <= 4 * d.std() / np.sqrt(d.size), (c, d.mean(), d.std())
+
+
+def test_table_gradient_from_stokes_channels_matches_finite_differences(tables):
+    """A loss on S1, S2 and S3 alone: its gradient reaches `data` only
+    through the Stokes channels' adjoint, for each Mueller entry weighed."""
+    require_variant(AD + "spectral_polarized")
+    bsdf = {"type": "pbrdf", "filename": str(tables["specular"])}
+    scene = mi.load_dict(prb_scene(bsdf, integrator={**PRB, "stokes": True}, **polarizer_sheets(False)))
+    assert len(table_gradient_check(scene, "reverse", each_entry=True, channels=slice(6, 15))) >= 8
 
 
 def test_equal_to_prb_without_polarization(tables):
@@ -119,10 +158,13 @@ def test_renders_equal_volpath_through_the_rigs_optics(tables):
     assert abs(diff.mean()) < 4 * diff.std() / np.sqrt(diff.size), (diff.mean(), diff.std())
 
 
-def test_an_unbounded_depth_is_refused():
+def test_an_unbounded_depth_and_stokes_unpolarized_are_refused():
     require_variant(AD + "spectral_polarized")
     with pytest.raises(Exception, match="max_depth must be finite"):
         mi.load_dict({"type": "polarized_prb", "max_depth": -1})
+    require_variant(AD + "rgb")
+    with pytest.raises(Exception, match="stokes=true needs a polarized variant"):
+        mi.load_dict({"type": "polarized_prb", "stokes": True})
 
 
 @pytest.mark.parametrize("variant", ["llvm_ad_spectral", "llvm_ad_mono"])

@@ -101,12 +101,13 @@ def test_physical_mode_matches_the_recording_and_the_direct_mode(setup, table):
     close(mp1[inner], md[inner], np.hypot(noise_p, noise_d), scale, "physical vs direct mode")
 
 
-def test_physical_settings_render_as_recorded_with_polarized_prb(setup):
-    """The differentiable integrator through both optics arms (a null
-    vertex before the sphere, light sampling through the light's sheets):
-    every fifth retarder setting's intensities match the recording as
-    volpath's do. The settings differ by up to 4× at a pixel, so a Mueller
-    product in the wrong order or a sheet missed fails."""
+def test_the_rig_rendered_with_polarized_prb_matches_the_recording(setup):
+    """The differentiable integrator through both optics arms (null
+    vertices before the sphere, light sampling through the light's sheets):
+    every fifth retarder setting's intensities (physical mode) and the
+    direct mode's Mueller image from its Stokes channels match the recording
+    as volpath's do. The settings differ by up to 4× at a pixel, so a
+    Mueller product in the wrong order or a sheet missed fails."""
     from pbrdf_mitsuba import render
 
     require_variant("llvm_ad_mono_polarized")
@@ -115,14 +116,15 @@ def test_physical_settings_render_as_recorded_with_polarized_prb(setup):
     inner = rec["interior"]
     scale = float(np.abs(rec["mueller"][inner][:, 0, 0]).mean())
     settings = R.physical_settings(np.degrees(pm.retarder_angles(36)))
-    with pytest.raises(ValueError, match="stokes=False"):
-        rig.scene(ALPHA, *settings[0])
     for k in range(0, 36, 5):
         scene = rig.scene(ALPHA, *settings[k], spp=SPP, stokes=False)
         assert "polarized_prb" in str(scene.integrator())
         f1, f2 = (np.array(render(scene, seed=seed))[..., 0] for seed in (k, k + 1000))
         assert np.isfinite(f1).all()
         close(f1[inner], rec["intensities"][inner][:, k], noise(f1[inner], f2[inner]), scale / 4, f"setting {k}")
+    m1, _ = R.acquire_direct(rig, ALPHA, SPP, seed=0)
+    m2, _ = R.acquire_direct(rig, ALPHA, SPP, seed=100)
+    close(m1[inner], rec["mueller"][inner], noise(m1[inner], m2[inner]), scale, "direct-mode Mueller image")
 
 
 @pytest.mark.parametrize("table", ["specular", "spectralon"])

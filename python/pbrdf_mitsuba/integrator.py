@@ -15,7 +15,7 @@ the adjoint a_k = β_kᵀ δL (a product from the camera side) and r_{k+1} (a
 product from the light side), so it replays the path three times:
 
 1. the path with c_k and W_k kept per vertex (first columns suffice:
-   emitters are unpolarized, and the film reads the intensity);
+   emitters are unpolarized);
 2. r_k = c_k + W_k r_{k+1} from the last vertex back;
 3. the path again, each vertex's c_k and W_k recomputed with derivative
    tracking and a_k · (c_k + W_k r_{k+1}) back-propagated.
@@ -31,11 +31,12 @@ rig's optics) are crossed as ``volpath`` does: light sampling multiplies
 their transmission along the shadow ray, and a path crossing one neither
 counts a bounce nor changes the vertex its light sampling weighs against.
 
-Parameters: ``max_depth`` (default 6; must be finite), ``rr_depth``
-(default 5), ``hide_emitters`` (directly seen emitters are black, their
-surfaces still reflecting, as in ``path``),
-``max_null`` (default 4: null surfaces one path or shadow ray may cross;
-beyond that it is blocked).
+Parameters: ``stokes`` (polarized variants: also the channels S0.R …
+S3.B, as Mitsuba's ``stokes`` integrator writes them), ``max_depth``
+(default 6; must be finite), ``rr_depth`` (default 5), ``hide_emitters``
+(directly seen emitters are black, their surfaces still reflecting, as in
+``path``), ``max_null`` (default 4: null surfaces one path or shadow ray
+may cross; beyond that it is blocked).
 
 Derivatives follow ``prb``'s detached sampling: shading, emitters and
 moving geometry (not visibility edges); the Mueller matrix of a sampled
@@ -142,6 +143,9 @@ def _make_class(base):
                 raise ValueError(f"{NAME}: max_depth must be finite (it bounds the values kept per vertex "
                                  "for reverse mode); got -1")
             self.max_null = int(props.get("max_null", 4))
+            self.stokes = bool(props.get("stokes", False))
+            if self.stokes and not mi.is_polarized:
+                raise ValueError(f"{NAME}: stokes=true needs a polarized variant (this is {mi.variant()})")
             if self.max_null < 0:
                 raise ValueError(f"{NAME}: max_null must be >= 0, got {self.max_null}")
 
@@ -152,10 +156,70 @@ def _make_class(base):
             # real vertices, the null ones between them, and the escaped ray's emission
             return self.max_depth + self.max_null + 1
 
-        def sample(self, mode, scene, sampler, ray, δL, state_in, active, **kwargs):
+        # The sensor, for the Stokes images' frame (sample() is not given it).
+        def render(self, scene, sensor=0, *args, **kwargs):
+            self._sensor = scene.sensors()[sensor] if isinstance(sensor, int) else sensor
+            return super().render(scene, sensor, *args, **kwargs)
+
+        def render_forward(self, scene, params, sensor=0, *args, **kwargs):
+            self._sensor = scene.sensors()[sensor] if isinstance(sensor, int) else sensor
+            return super().render_forward(scene, params, sensor, *args, **kwargs)
+
+        def render_backward(self, scene, params, grad_in, sensor=0, *args, **kwargs):
+            self._sensor = scene.sensors()[sensor] if isinstance(sensor, int) else sensor
+            return super().render_backward(scene, params, grad_in, sensor, *args, **kwargs)
+
+        def aov_names(self):
+            return [f"S{i}.{c}" for i in range(4) for c in "RGB"] if self.stokes else []
+
+        def _stokes_images(self, stokes: list, ray) -> list:
+            """The 12 Stokes channels of ``stokes`` (a first column) as the
+            ``stokes`` integrator writes them: on the sensor's horizontal
+            axis, in the film's colours. Linear in ``stokes``."""
+            vertical = self._sensor.world_transform() @ mi.Vector3f(0, 1, 0)
+            R = mi.mueller.rotate_stokes_basis(-ray.d, mi.mueller.stokes_basis(-ray.d), dr.cross(ray.d, vertical))
+            out = []
+            for i in range(4):
+                s_i = sum(R[i][j] * stokes[j] for j in range(4))
+                if mi.is_monochromatic:
+                    rgb = mi.Color3f(s_i[0])
+                elif mi.is_rgb:
+                    rgb = mi.Color3f(s_i)
+                else:  # the sensor drew the wavelengths from the RGB spectra's pdf
+                    pdf = mi.pdf_rgb_spectrum(ray.wavelengths)
+                    rgb = mi.spectrum_to_srgb(s_i * dr.select(pdf != 0, dr.rcp(pdf), 0), ray.wavelengths)
+                out += [rgb.x, rgb.y, rgb.z]
+            return out
+
+        def sample_rays(self, scene, sensor, sampler):
+            ray, weight, pos = super().sample_rays(scene, sensor, sampler)
+            if not self.stokes:
+                return ray, weight, pos
+            # Mitsuba's render_forward and render_backward multiply the AOVs by
+            # the ray's weight (in polarized variants a Mueller matrix, w·I),
+            # which the film cannot take: the weight is applied to L in
+            # sample() instead (the Stokes channels, like the stokes
+            # integrator's, divide by the wavelengths' pdf).
+            self._ray_weight = dr.detach(weight)
+            return ray, mi.Float(1.0), pos
+
+        def sample(self, mode, scene, sampler, ray, δL, state_in, active, δaovs=None, **kwargs):
             if mode != dr.ADMode.Backward:
                 L, valid = self._walk(mode, scene, sampler, ray, active)
-                return L, valid, [], L
+                if not self.stokes:
+                    return L, valid, [], L
+                return L * self._ray_weight, valid, self._stokes_images(_column(L), ray), L
+            d = _column(δL)
+            if self.stokes:
+                d = [x * self._ray_weight[0][0] for x in d]
+                if δaovs:
+                    # the channels' adjoint on L's first column: their map is linear, its transpose by AD
+                    with dr.resume_grad():
+                        stokes = _column(dr.zeros(mi.Spectrum, dr.width(ray)))
+                        dr.enable_grad(stokes)
+                        images = self._stokes_images(stokes, dr.detach(ray))
+                        dr.backward_from(sum(a * g for a, g in zip(images, δaovs)))
+                        d = _add(d, dr.grad(stokes))
             lanes = dr.width(ray)
             lane = dr.arange(mi.UInt32, lanes)
             contrib = _Slots(lanes, self._slots(), 4 if mi.is_polarized else 1)
@@ -165,8 +229,7 @@ def _make_class(base):
             dr.eval(contrib.buffer, weight.buffer, count)
             self._incoming(lane, contrib, weight, count)
             dr.eval(contrib.buffer)
-            self._walk(dr.ADMode.Backward, scene, sampler, ray, active,
-                       adjoint=(lane, contrib, count, _column(δL)))
+            self._walk(dr.ADMode.Backward, scene, sampler, ray, active, adjoint=(lane, contrib, count, d))
             return L, valid, [], L
 
         @dr.syntax

@@ -60,7 +60,7 @@ class Rig:
     frame: float = FRAME  # the image's half width at the sphere, in radii
     retardance_light: float = 90.0  # degrees, per band for achromatic QWPs
     retardance_camera: float = 90.0
-    # "volpath", or "polarized_prb" (differentiable in reverse mode, intensity only)
+    # "volpath", or "polarized_prb" (differentiable, memory independent of the AD graph)
     integrator: str = "volpath"
 
     @property
@@ -105,14 +105,15 @@ class Rig:
         sequences of (kind, angle in degrees) in the order light meets them."""
         import mitsuba as mi
 
-        if stokes and self.integrator != "volpath":
-            raise ValueError(f"Rig.scene: {self.integrator} renders intensity only; pass stokes=False "
-                             "(the camera's optics then make the measurement), or use volpath")
         L = self.light_position(alpha_deg)
         a = geo.arm_direction(alpha_deg)
         integ = {"type": self.integrator, "max_depth": 2 + len(light_optics) + len(camera_optics)}
+        if self.integrator == "polarized_prb":  # writes the Stokes channels itself
+            integ["stokes"] = stokes
+        elif stokes:
+            integ = {"type": "stokes", "integrator": integ}
         d = {"type": "scene",
-             "integrator": {"type": "stokes", "integrator": integ} if stokes else integ,
+             "integrator": integ,
              "sensor": {**self._sensor(rfilter={"type": "box"}),
                         "sampler": {"type": "independent", "sample_count": spp}},
              "light": {"type": "point", "position": L.tolist(),
