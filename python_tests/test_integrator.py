@@ -81,31 +81,27 @@ def test_table_gradient_through_the_rigs_optics_matches_finite_differences(table
 
 
 def test_stokes_images_equal_the_stokes_integrators(tables):
-    """`stokes: true`: the channels S0.R … S3.B equal those of Mitsuba's
-    `stokes` around `volpath` (the same frame on the sensor's horizontal
-    axis, seen by a rolled camera; the same colours), under light the rig's
-    light optics polarize: per pixel within the renders' noise (measured
-    from two volpath renders; a frame or sign error is tens of it), and
-    each channel's mean within four standard errors."""
+    """`stokes: true`: the channels S0.R … S3.B are those of Mitsuba's
+    `stokes` around `volpath` (the same frame, on the horizontal axis of a
+    rolled camera, the same colours), under light the rig's light optics
+    polarize. Both draw the same random numbers in the same order, so on the
+    same seed they agree per pixel to float rounding (measured 5·10⁻⁵ of
+    S0's mean), far below any frame or sign error."""
     require_variant(AD + "spectral_polarized")
     bsdf = {"type": "pbrdf", "filename": str(tables["specular"])}
     ref = {"type": "stokes", "integrator": {"type": "volpath", "max_depth": 3}}
     images = []
-    for integrator, seed in (({**PRB, "stokes": True}, 1), (ref, 2), (ref, 3)):
+    for integrator in ({**PRB, "stokes": True}, ref):
         d = prb_scene(bsdf, integrator=integrator, **polarizer_sheets(False))
-        # a camera rolled by 30°: its horizontal axis is not Mitsuba's implicit Stokes basis
+        # rolled by 30°: the camera's horizontal axis is not Mitsuba's implicit Stokes basis
         d["sensor"]["to_world"] = mi.ScalarTransform4f().look_at(origin=[0, 0, 4], target=[0, 0, 0],
                                                                  up=[np.sin(np.pi / 6), np.cos(np.pi / 6), 0])
-        images.append(np.array(mi.render(mi.load_dict(d), seed=seed, spp=256))[..., 3:15])
-    ours, theirs, again = images
+        images.append(np.array(mi.render(mi.load_dict(d), seed=1, spp=64)))
+    ours, theirs = images
+    assert ours.shape == theirs.shape == (16, 16, 15)
     s0 = np.abs(theirs[..., :3]).mean()
-    assert all(np.abs(theirs[..., 3 * i:3 * i + 3]).mean() > 0.05 * s0 for i in (1, 2, 3))  # polarized light
-    for c in range(12):
-        d = (ours[..., c] - theirs[..., c]).ravel()
-        noise = np.sqrt(np.mean(np.square(theirs[..., c] - again[..., c])) / 2)  # one render's, per pixel
-        # 3√2: both renders' noise, ours up to 2.5× volpath's (measured 1–2×)
-        assert np.sqrt(np.mean(np.square(d))) <= 3 * np.sqrt(2) * noise, (c, d, noise)
-        assert abs(d.mean()) <= 4 * d.std() / np.sqrt(d.size), (c, d.mean(), d.std())
+    assert all(np.abs(theirs[..., 3 + 3 * i:6 + 3 * i]).mean() > 0.05 * s0 for i in (1, 2, 3))  # polarized light
+    np.testing.assert_allclose(ours, theirs, rtol=0, atol=1e-3 * s0)
 
 
 def test_table_gradient_from_stokes_channels_matches_finite_differences(tables):
@@ -141,21 +137,25 @@ def test_equal_to_prb_without_polarization(tables):
 
 
 def test_renders_equal_volpath_through_the_rigs_optics(tables):
-    """Spectral polarized, the rig's optics in front of camera and light, and
-    an area light: the mean image equals volpath's within four standard
-    errors of the difference, measured on the pixels."""
+    """Spectral polarized, the rig's optics in front of camera and light,
+    and an area light (both sampling strategies, weighed by MIS; the two
+    integrators' random numbers part after the first bounce): per pixel
+    within the renders' noise (measured from two volpath renders), and the
+    image's mean within four standard errors."""
     require_variant(AD + "spectral_polarized")
     bsdf = {"type": "pbrdf", "filename": str(tables["specular"])}
     area = {"area": {"type": "rectangle",
                      "to_world": mi.ScalarTransform4f().translate([-2, 0, 2]).rotate([0, 1, 0], 90).scale(0.5),
                      "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 3.0}}}}
-    imgs = {}
-    for name in ("polarized_prb", "volpath"):
-        scene = mi.load_dict(prb_scene(bsdf, integrator={"type": name, "max_depth": 3}, **polarizer_sheets(), **area))
-        imgs[name] = np.array(mi.render(scene, seed=1 if name == "volpath" else 2, spp=256))[..., :3].mean(-1)
-    diff = imgs["polarized_prb"] - imgs["volpath"]
-    assert imgs["volpath"].mean() > 0
-    assert abs(diff.mean()) < 4 * diff.std() / np.sqrt(diff.size), (diff.mean(), diff.std())
+    ours, theirs, again = (
+        np.array(mi.render(mi.load_dict(prb_scene(bsdf, integrator={"type": name, "max_depth": 3},
+                                                  **polarizer_sheets(), **area)), seed=seed, spp=256))[..., :3]
+        for name, seed in (("polarized_prb", 1), ("volpath", 2), ("volpath", 3)))
+    assert theirs.mean() > 0
+    d = (ours - theirs).ravel()
+    noise = np.sqrt(np.mean(np.square(theirs - again)) / 2)
+    assert np.sqrt(np.mean(np.square(d))) <= 2 * np.sqrt(2) * noise, (np.sqrt(np.mean(np.square(d))), noise)
+    assert abs(d.mean()) < 4 * d.std() / np.sqrt(d.size), (d.mean(), d.std())
 
 
 def test_an_unbounded_depth_and_stokes_unpolarized_are_refused():
