@@ -192,3 +192,19 @@ def test_hidden_emitters_and_unpolarized_variants(variant, tables):
     corner = (slice(0, 2), slice(0, 2))
     assert (images[False][corner] > 0.5).all() and (images[True][corner] < 1e-3 * images[False][corner]).all()
     assert images[True][8, 8] == pytest.approx(images[False][8, 8], rel=1e-5)  # the sphere's centre
+
+
+def test_a_gradient_render_too_large_to_keep_is_refused(tables):
+    """What reverse mode keeps is indexed in 32 bits: beyond, the render is
+    refused with what to change (1024² px × 4 spp, 17 vertices: 17 GiB)."""
+    require_variant(AD + "spectral_polarized")
+    d = prb_scene({"type": "pbrdf", "filename": str(tables["spectralon"])},
+                  integrator={**PRB, "max_depth": 8, "max_null": 8})
+    d["sensor"]["film"].update(width=1024, height=1024)
+    scene = mi.load_dict(d)
+    params = mi.traverse(scene)
+    key = [k for k in params.keys() if k.endswith("bsdf.data")][0]
+    dr.enable_grad(params[key])
+    params.update()
+    with pytest.raises(RuntimeError, match="reverse mode would keep 17 GiB .* fewer samples per pass"):
+        dr.backward(dr.sum(mi.render(scene, params, spp=4).array))

@@ -98,7 +98,13 @@ class _Slots:
         self.channels = dr.size_v(mi.UnpolarizedSpectrum)
         self.size = spectra * self.channels
         self.lanes = lanes
-        self.buffer = dr.zeros(mi.Float, lanes * slots * self.size)
+        n = lanes * slots * self.size
+        if n >= 2**32:  # 32-bit indices; and tens of GB
+            raise RuntimeError(
+                f"{NAME}: reverse mode would keep {n * 4 / 2**30:.0f} GiB for {lanes} sample paths of up to "
+                f"{slots} vertices; render the gradient with fewer samples per pass (spp), a smaller film, "
+                "max_depth or max_null")
+        self.buffer = dr.zeros(mi.Float, n)
 
     def _base(self, slot, lane):
         return (slot * self.lanes + lane) * self.size
@@ -222,8 +228,8 @@ def _make_class(base):
                         d = _add(d, dr.grad(stokes))
             lanes = dr.width(ray)
             lane = dr.arange(mi.UInt32, lanes)
-            contrib = _Slots(lanes, self._slots(), 4 if mi.is_polarized else 1)
             weight = _Slots(lanes, self._slots(), 16 if mi.is_polarized else 1)
+            contrib = _Slots(lanes, self._slots(), 4 if mi.is_polarized else 1)
             L, valid, count = self._walk(dr.ADMode.Primal, scene, sampler.clone(), ray, active,
                                          keep=(lane, contrib, weight))
             dr.eval(contrib.buffer, weight.buffer, count)
