@@ -2,9 +2,10 @@
 spectral polarized variants (where Mitsuba's ``prb`` stops) against central
 finite differences for the light, the geometry and the table, through the
 rig's optics (polarizers and quarter-wave plates), where the order of the
-Mueller products matters; equal to ``prb`` without polarization; renders
-equal to ``volpath``'s. The rig's physical mode through it is checked
-against the recording in test_rig.py."""
+Mueller products matters, and from the Stokes channels; equal to ``prb``
+without polarization; images and Stokes channels equal to ``volpath``'s
+(and the ``stokes`` integrator's); refusals. The rig rendered with it is
+checked against the recording in test_rig.py (both acquisition modes)."""
 
 import drjit as dr
 import numpy as np
