@@ -156,24 +156,26 @@ def _make_class(base):
                 raise ValueError(f"{NAME}: max_null must be >= 0, got {self.max_null}")
 
         def to_string(self):
-            return f"{NAME}[max_depth = {self.max_depth}, rr_depth = {self.rr_depth}, max_null = {self.max_null}]"
+            return (f"{NAME}[max_depth = {self.max_depth}, rr_depth = {self.rr_depth}, max_null = {self.max_null}, "
+                    f"stokes = {self.stokes}]")
 
         def _slots(self) -> int:
             # real vertices, the null ones between them, and the escaped ray's emission
             return self.max_depth + self.max_null + 1
 
         # The sensor, for the Stokes images' frame (sample() is not given it).
-        def render(self, scene, sensor=0, *args, **kwargs):
+        def _use(self, scene, sensor):
             self._sensor = scene.sensors()[sensor] if isinstance(sensor, int) else sensor
-            return super().render(scene, sensor, *args, **kwargs)
+            return sensor
+
+        def render(self, scene, sensor=0, *args, **kwargs):
+            return super().render(scene, self._use(scene, sensor), *args, **kwargs)
 
         def render_forward(self, scene, params, sensor=0, *args, **kwargs):
-            self._sensor = scene.sensors()[sensor] if isinstance(sensor, int) else sensor
-            return super().render_forward(scene, params, sensor, *args, **kwargs)
+            return super().render_forward(scene, params, self._use(scene, sensor), *args, **kwargs)
 
         def render_backward(self, scene, params, grad_in, sensor=0, *args, **kwargs):
-            self._sensor = scene.sensors()[sensor] if isinstance(sensor, int) else sensor
-            return super().render_backward(scene, params, grad_in, sensor, *args, **kwargs)
+            return super().render_backward(scene, params, grad_in, self._use(scene, sensor), *args, **kwargs)
 
         def aov_names(self):
             return [f"S{i}.{c}" for i in range(4) for c in "RGB"] if self.stokes else []
@@ -250,14 +252,12 @@ def _make_class(base):
                 r = _add(contrib.get(k, lane, True), _mat_vec(w, r))
                 contrib.put(k, lane, r, True)
 
-        def _transmittance(self, scene, si, ds, active):
-            """The null surfaces' Mueller product from the light to ``si``
-            (zero where something opaque, or more than max_null sheets, is in
-            the way)."""
-            return self._march(scene, si.spawn_ray_to(ds.p), ds.p, active)
-
         @dr.syntax
-        def _march(self, scene, ray, target, active):
+        def _transmittance(self, scene, si, target, active):
+            """The null surfaces' Mueller product from ``target`` (a light
+            sample) to ``si``; zero where something opaque, or more than
+            max_null sheets, is in the way."""
+            ray = si.spawn_ray_to(target)
             T = mi.Spectrum(1.0)
             T[~active] = 0.0
             crossed = mi.UInt32(0)
@@ -329,7 +329,7 @@ def _make_class(base):
                     # attached: the sample moves with the light and with this point
                     ds_em, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(), False, em)
                 em &= ds_em.pdf != 0.0
-                T = self._transmittance(scene, si, dr.detach(ds_em), em)
+                T = self._transmittance(scene, si, dr.detach(ds_em.p), em)
                 with dr.resume_grad(when=diff):
                     wo_em = si.to_local(ds_em.d)
                     f_em, pdf_em = bsdf.eval_pdf(ctx, si, wo_em, em)
@@ -384,7 +384,8 @@ def _make_class(base):
 
                 c = dr.detach(c)
                 w = dr.detach(w)
-                L += β * c
+                if dr.hint(not diff, mode="scalar"):  # the derivative passes return no radiance
+                    L += β * c
                 β *= w
                 si_real[real] = dr.detach(si, True)
                 pdf_real[real] = bs.pdf
