@@ -1,5 +1,5 @@
-"""The JIT variants' symbolic path in one run: its float32 kernels against
-the float64 kernels they replaced, the built-in `measured_polarized` and
+"""The JIT variants' symbolic path in one run: its kernels against another
+build of the plugin (a baseline: an earlier commit's), the built-in `measured_polarized` and
 Mitsuba's analytic `pplastic`. LLVM eval throughput (2^20 pairs, warm
 kernels, evaluated inputs, best of 5; `bench/probes/throughput.py`) and
 whole-render time against a diffuse sphere (256², 64 spp, stokes(path) or
@@ -11,13 +11,11 @@ to show where a render's time goes, the same table cut to one band (8
 gathers per query instead of 40). The built-in's eval is measured on the
 low-res table only (it takes minutes per call at full resolution).
 
-    .venv/bin/python bench/jit.py [--float64-plugin DIR] [--pairs N]
+    .venv/bin/python bench/jit.py [--baseline DIR [--baseline-name NAME --baseline-note TEXT]] [--pairs N]
 
-DIR holds plugins/pbrdf.so built from the float64 kernels (commit 93a4def:
-check out its cpp_plugin/, build, copy the plugin to
-bench/data/float64_kernels/plugins/, the default); without it that column
-is left out. Writes section 3d of bench/results.md (replacing it if
-present)."""
+DIR holds plugins/pbrdf.so built from an earlier commit (check out its
+cpp_plugin/, build, copy the plugin there); without it that column is left
+out. Writes section 3d of bench/results.md (replacing it if present)."""
 
 from __future__ import annotations
 
@@ -66,42 +64,44 @@ def single_band(path, out):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--float64-plugin", default=str(ROOT / "bench" / "data" / "float64_kernels"))
+    ap.add_argument("--baseline", default=str(ROOT / "bench" / "data" / "baseline"), help="DIR/plugins/pbrdf.so: another build")
+    ap.add_argument("--baseline-name", default="baseline", help="its column's name")
+    ap.add_argument("--baseline-note", default="the plugin built from an earlier commit.", help="what it is, for the text")
     ap.add_argument("--pairs", type=int, default=1 << 20)
     ap.add_argument("--res", type=int, default=256)
     ap.add_argument("--spp", type=int, default=64)
     ap.add_argument("--render-timeout", type=int, default=300, help="seconds for one configuration's three renders")
     ap.add_argument("--skip-builtin", action="store_true", help="leave out the built-in (slow in LLVM variants)")
     a = ap.parse_args()
-    f64 = pathlib.Path(a.float64_plugin) if (pathlib.Path(a.float64_plugin) / "plugins" / "pbrdf.so").exists() else None
+    baseline = pathlib.Path(a.baseline) if (pathlib.Path(a.baseline) / "plugins" / "pbrdf.so").exists() else None
+    base = a.baseline_name
     full = full_resolution_table(ROOT / "bench" / "data" / "spectralon_full.pbsdf")
     one_band = single_band(LOWRES, ROOT / "bench" / "data" / "spectralon_lowres_550nm.pbsdf")
-    lines = ["## 3d. JIT kernels in float32 (the variant's Float) against the float64 ones they replaced", "",
+    lines = ["## 3d. JIT kernels against the gather limit, the built-in and a baseline build", "",
              f"One run: eval {a.pairs} pairs, warm, best of 5 (M/s); renders {a.res}², {a.spp} spp, stokes(path) or "
              "path, the Spectralon low-res table, warm (first: the render that compiles, from an empty kernel "
-             "cache). float64: the plugin as built before (its kernels computed angles, frames and sampling in "
-             "double to mirror the core bit for bit). Gather limit: `bench/gathers.cpp`, a kernel doing only the "
+             f"cache). {base}: {a.baseline_note} Gather limit: `bench/gathers.cpp`, a kernel doing only the "
              "lookup's packet gathers (every band at the cell's 8 corners, 16 floats each) on the same directions, "
              "with as many threads. One band: the table cut to its 550 nm band (8 gathers per query instead of 40).",
              "",
-             "| variant | table | pbrdf float32 | pbrdf float64 | built-in | gather limit | float32 / float64 "
-             "| float32 / built-in | float32 / gather limit |",
+             f"| variant | table | pbrdf | pbrdf {base} | built-in | gather limit | pbrdf / {base} "
+             "| pbrdf / built-in | pbrdf / gather limit |",
              "|---|---|---|---|---|---|---|---|---|"]
     for variant in VARIANTS:
         for name, table in (("low-res", LOWRES), ("full", full), ("low-res, one band (550 nm)", one_band)):
             if name != "low-res" and variant != VARIANTS[0]:
                 continue
-            r = {"f32": with_plugin(None, "throughput", "pbrdf", table, a.pairs, "{}", variant)["eval"]["per_second"]}
-            if f64 and name != "low-res, one band (550 nm)":
-                r["f64"] = with_plugin(f64, "throughput", "pbrdf", table, a.pairs, "{}", variant)["eval"]["per_second"]
+            r = {"pbrdf": with_plugin(None, "throughput", "pbrdf", table, a.pairs, "{}", variant)["eval"]["per_second"]}
+            if baseline and name != "low-res, one band (550 nm)":
+                r["baseline"] = with_plugin(baseline, "throughput", "pbrdf", table, a.pairs, "{}", variant)["eval"]["per_second"]
             if "spectral_polarized" in variant:
                 r["limit"] = probe("gathers", table, a.pairs)["per_second"]
                 if name == "low-res" and not a.skip_builtin:
                     r["builtin"] = probe("throughput", "measured_polarized", table, a.pairs, "{}", variant)["eval"]["per_second"]
             f = {k: f"{v / 1e6:.2f}" for k, v in r.items()}
-            ratio = {k: f"{r['f32'] / v:.2f}×" for k, v in r.items()}
-            lines.append(f"| {variant} | {name} | {f['f32']} | {f.get('f64', '–')} | {f.get('builtin', '–')} | "
-                         f"{f.get('limit', '–')} | {ratio.get('f64', '–')} | {ratio.get('builtin', '–')} | "
+            ratio = {k: f"{r['pbrdf'] / v:.2f}×" for k, v in r.items()}
+            lines.append(f"| {variant} | {name} | {f['pbrdf']} | {f.get('baseline', '–')} | {f.get('builtin', '–')} | "
+                         f"{f.get('limit', '–')} | {ratio.get('baseline', '–')} | {ratio.get('builtin', '–')} | "
                          f"{ratio.get('limit', '–')} |")
             print(lines[-1], flush=True)
     lines += ["", "| variant | BSDF | first s | warm s | vs diffuse |", "|---|---|---|---|---|"]
@@ -110,11 +110,11 @@ def main():
         bsdfs = [("diffuse", None, {"type": "diffuse"}), ("pplastic", None, {"type": "pplastic"})]
         if "spectral_polarized" in variant and not a.skip_builtin:
             bsdfs.append(("measured_polarized (built-in)", None, {"type": "measured_polarized", "filename": table}))
-        bsdfs.append(("pbrdf float32", None, {"type": "pbrdf", "filename": table}))
+        bsdfs.append(("pbrdf", None, {"type": "pbrdf", "filename": table}))
         if "spectral_polarized" in variant:
-            bsdfs.append(("pbrdf float32, one band (550 nm)", None, {"type": "pbrdf", "filename": str(one_band)}))
-        if f64:
-            bsdfs.append(("pbrdf float64", f64, {"type": "pbrdf", "filename": table}))
+            bsdfs.append(("pbrdf, one band (550 nm)", None, {"type": "pbrdf", "filename": str(one_band)}))
+        if baseline:
+            bsdfs.append((f"pbrdf {base}", baseline, {"type": "pbrdf", "filename": table}))
         diffuse = None
         for label, plugin, b in bsdfs:
             try:

@@ -31,8 +31,10 @@
 
 #include <limits>
 #include <map>
+#include <memory>
 #include <mutex>
 #include <tuple>
+#include <utility>
 #include <vector>
 
 NAMESPACE_BEGIN(mitsuba)
@@ -262,7 +264,11 @@ private:
     }
 
     /// The 8 corners' element offsets and weights of the (φd, θd, θh) cell.
-    struct Corners { UInt32 offset[8]; Float weight[8]; };
+    struct Corners {
+        dr::Array<UInt32, 8> offset;
+        dr::Array<Float, 8> weight;
+        DRJIT_STRUCT(Corners, offset, weight)
+    };
 
     Corners corners(const Float &phi_d, const Float &theta_d, const Float &theta_h) const {
         Float x[3] = { phi_d, theta_d, theta_h };
@@ -347,21 +353,30 @@ private:
         } else if constexpr (is_spectral_v<Spectrum>) {
             uint32_t nb = m_axes[3].n;
             if (nb > 1 && nb <= 2 * Channels) {
-                // Each band interpolated once (the wavelengths' band pairs are
-                // among them): fewer gathers than a pair per wavelength.
-                std::vector<Matrix> bands;
-                for (uint32_t k = 0; k < nb; ++k)
-                    bands.push_back(band_raw(table, c, UInt32(k), active));
-                for (size_t ch = 0; ch < Channels; ++ch) {
-                    auto [band, t] = m_axes[3].locate(wl[ch]);
-                    Matrix lo = bands[0], hi = bands[1];
-                    for (uint32_t k = 1; k + 1 < nb; ++k) {
-                        Mask here = band == k;
-                        lo = dr::select(here, bands[k], lo);
-                        hi = dr::select(here, bands[k + 1], hi);
-                    }
-                    mats[ch] = validate(lerp(lo, hi, t));
-                }
+                // Each band interpolated once (the wavelengths' band pairs
+                // are among them: fewer gathers than a pair per wavelength),
+                // in a loop over the bands, so that the kernels hold one
+                // band's code: each channel adds its pair's two bands with
+                // their weights (NaN in either reaches it, as in `lookup`).
+                UInt32 lo[Channels];
+                Float t[Channels];
+                for (size_t ch = 0; ch < Channels; ++ch)
+                    std::tie(lo[ch], t[ch]) = m_axes[3].locate(wl[ch]);
+                auto state = std::make_tuple(UInt32(0), dr::zeros<Mats>(), c);
+                auto out = sum_loop(
+                    std::move(state), [=](const UInt32 &k, const Mats &, const Corners &) { return active && k < nb; },
+                    [=](UInt32 &k, Mats &acc, Corners &c) {
+                        Matrix m = band_raw(table, c, k, active);
+                        for (size_t ch = 0; ch < Channels; ++ch) {
+                            Mask is_lo = k == lo[ch], is_hi = k == lo[ch] + 1u;
+                            Float w = dr::select(is_hi, t[ch], 1.f - t[ch]);
+                            acc[ch] = dr::select(is_lo || is_hi, dr::fmadd(w, m, acc[ch]), acc[ch]);
+                        }
+                        k += 1u;
+                    },
+                    "pbrdf::bands");
+                for (size_t ch = 0; ch < Channels; ++ch)
+                    mats[ch] = validate(std::get<1>(out)[ch]);
             } else {
                 for (size_t ch = 0; ch < Channels; ++ch)
                     mats[ch] = lookup(table, c, wl[ch], active);
@@ -415,42 +430,75 @@ private:
         }
     }
 
-    /// bsdf.rs `eval_unit`. Ordinary lanes are straight-line code, so AD
-    /// flows through them; where the frame is degenerate (h = n or a = b, a
-    /// set of measure zero, where no gradient is defined) the value is the
-    /// mean over approach directions, a loop over those lanes alone on
-    /// detached directions and a detached table, with its state in non-AD
-    /// types (AD through a symbolic loop would lose every lane's gradient).
+    /// bsdf.rs `eval_unit`. Where the frame is degenerate (h = n or a = b,
+    /// a set of measure zero) the value is the mean over k approach
+    /// directions; elsewhere one lookup. Both are one loop around the one
+    /// copy of the lookup, run k times on degenerate lanes and once on the
+    /// others, so that the kernels hold the lookup once. The loop is a sum,
+    /// and derivatives flow through it in both modes (`sum_loop`).
     Mats eval_unit(const Vector3f &wi, const Vector3f &wo, const Wavelength &wl, bool radiance, Mask active) const {
         Vector3f a = radiance ? wo : wi, b = radiance ? wi : wo;
-        const Float &table = data.array();
-        Frame f0 = frame(a, b, Float(0.f), Float(1.f));
-        Mats value = matrices(table, a, b, f0, wl, active);
-        Mask degenerate = active && f0.degenerate;
+        Float table = data.array();
+        Mask degenerate = active && frame(a, b, Float(0.f), Float(1.f)).degenerate;
         uint32_t k = m_degenerate_samples;
-        Vector3f da = dr::detach(a), db = dr::detach(b);
-        Wavelength dwl = dr::detach(wl);
-        Float dtable = dr::detach(table);
-        // The state in non-AD types: the loop carries no derivative.
-        using DMats = dr::detached_t<Mats>;
-        using DUInt32 = dr::detached_t<UInt32>;
+        UInt32 count = dr::select(degenerate, k, 1u);
         // Symbolic even where the caller turned symbolic loops off (Mitsuba's
-        // C++ integrators do in their gradient passes): inside a symbolic
-        // call Dr.Jit would force it anyway, and log that at every render.
+        // C++ integrators do in their gradient passes): an evaluated loop
+        // would end the kernel at every query.
         dr::scoped_set_flag symbolic(JitFlag::SymbolicLoops, true);
-        auto [j, acc] = dr::while_loop(
-            dr::make_tuple(DUInt32(0), dr::zeros<DMats>()),
-            [&](DUInt32 &j, DMats &) { return dr::detach<false>(degenerate) && j < k; },
-            [&](DUInt32 &j, DMats &acc) {
-                auto [sp, cp] = dr::sincos(Float(UInt32(j)) * (2.f * dr::Pi<float> / (float) k));
-                acc += dr::detach<false>(matrices(dtable, da, db, frame(da, db, sp, cp), dwl, degenerate));
+        // The directions travel as loop state (unchanged by the body): derivatives reach the loop through it.
+        auto [j, acc, la, lb, lwl] = sum_loop(
+            std::make_tuple(UInt32(0), dr::zeros<Mats>(), a, b, wl),
+            // By value: reverse mode runs the body again after this returns.
+            [=](const UInt32 &j, const Mats &, const Vector3f &, const Vector3f &, const Wavelength &) { return active && j < count; },
+            [=](UInt32 &j, Mats &acc, Vector3f &a, Vector3f &b, Wavelength &wl) {
+                auto [sp, cp] = dr::sincos(Float(j) * (2.f * dr::Pi<float> / (float) k));
+                acc += matrices(table, a, b, frame(a, b, dr::select(degenerate, sp, 0.f), dr::select(degenerate, cp, 1.f)),
+                                wl, active);
                 j += 1u;
             },
-            "pbrdf::degenerate_mean");
-        Float cos_o = wo.z();
+            "pbrdf::lookup");
+        Float scale = dr::select(active, dr::select(degenerate, 1.f / (float) k, 1.f) * wo.z(), 0.f);
         Mats out;
         for (size_t ch = 0; ch < Channels; ++ch)
-            out[ch] = dr::select(active, dr::select(degenerate, Matrix(acc[ch]) * (1.f / (float) k), value[ch]) * cos_o, 0.f);
+            out[ch] = dr::select(active, acc[ch] * scale, 0.f);
+        return out;
+    }
+
+    /// A symbolic loop whose state other than its counters only accumulates
+    /// sums (acc += f(inputs, j)). Dr.Jit differentiates such a loop in
+    /// reverse mode by running the body again with the output's adjoint
+    /// (`max_iterations` = −1, its "sum-style" path); its C++ `while_loop`
+    /// asks for no reverse mode (0), so this calls `ad_loop` as that does.
+    template <typename State, typename Cond, typename Body>
+    static State sum_loop(State state, Cond cond, Body body, const char *name) {
+        struct Payload {
+            State state;
+            Cond cond;
+            Body body;
+            Mask active;
+        };
+        ad_loop_read read = [](void *p, dr::vector<uint64_t> &indices) {
+            dr::detail::collect_indices<true>(((Payload *) p)->state, indices);
+        };
+        ad_loop_write write = [](void *p, const dr::vector<uint64_t> &indices, bool) {
+            dr::detail::update_indices(((Payload *) p)->state, indices);
+        };
+        ad_loop_cond cond_cb = [](void *p) -> uint32_t {
+            Payload *q = (Payload *) p;
+            q->active = std::apply([&](auto &...v) { return q->cond(v...); }, q->state);
+            return q->active.index();
+        };
+        ad_loop_body body_cb = [](void *p) {
+            Payload *q = (Payload *) p;
+            std::apply([&](auto &...v) { q->body(v...); }, q->state);
+        };
+        ad_loop_delete del = [](void *p) { delete (Payload *) p; };
+        std::unique_ptr<Payload> payload(new Payload{ std::move(state), std::move(cond), std::move(body), Mask() });
+        bool done = ad_loop(Mask::Backend, 1, 0, -1, name, payload.get(), read, write, cond_cb, body_cb, del, true);
+        State out = std::move(payload->state);
+        if (!done)
+            payload.release(); // the AD graph owns it now
         return out;
     }
 
