@@ -82,8 +82,8 @@ def main():
         "|---|---|---|---|---|---|---|---|---|", *rows, "",
         "Where the first step's time goes (spectral polarized, stokes(path), the light's gradient; the first "
         "step's kernels as Dr.Jit's kernel history reports them). In Mitsuba's C++ integrators the gradient "
-        "pass evaluates its loops, so the lines in symbolic loop bodies are the BSDF's own: `pbrdf`'s mean "
-        "over approach directions where the frame is degenerate, a second copy of the lookup.", "",
+        "pass evaluates its loops, so the lines in symbolic loop bodies are the BSDF's own: `pbrdf`'s lookup, "
+        "one loop that runs it once (k times where the frame is degenerate) around a loop over the bands.", "",
         "| BSDF | first s | compiling s | kernels | LLVM IR lines | in loop bodies | gathers |",
         "|---|---|---|---|---|---|---|", *parts]) + "\n", before="## 4.")
 

@@ -71,7 +71,7 @@ def main():
     ap.add_argument("--res", type=int, default=256)
     ap.add_argument("--spp", type=int, default=64)
     ap.add_argument("--render-timeout", type=int, default=300, help="seconds for one configuration's three renders")
-    ap.add_argument("--skip-builtin", action="store_true", help="leave out the built-in (slow in LLVM variants)")
+    ap.add_argument("--skip-builtin", action="store_true", help="leave out the built-in's renders (minutes each in LLVM variants)")
     a = ap.parse_args()
     baseline = pathlib.Path(a.baseline) if (pathlib.Path(a.baseline) / "plugins" / "pbrdf.so").exists() else None
     base = a.baseline_name
@@ -96,7 +96,7 @@ def main():
                 r["baseline"] = with_plugin(baseline, "throughput", "pbrdf", table, a.pairs, "{}", variant)["eval"]["per_second"]
             if "spectral_polarized" in variant:
                 r["limit"] = probe("gathers", table, a.pairs)["per_second"]
-                if name == "low-res" and not a.skip_builtin:
+                if name == "low-res":
                     r["builtin"] = probe("throughput", "measured_polarized", table, a.pairs, "{}", variant)["eval"]["per_second"]
             f = {k: f"{v / 1e6:.2f}" for k, v in r.items()}
             ratio = {k: f"{r['pbrdf'] / v:.2f}×" for k, v in r.items()}
