@@ -71,7 +71,7 @@ def main():
     ap.add_argument("--res", type=int, default=256)
     ap.add_argument("--spp", type=int, default=64)
     ap.add_argument("--render-timeout", type=int, default=300, help="seconds for one configuration's three renders")
-    ap.add_argument("--skip-builtin", action="store_true", help="leave out the built-in's renders (minutes each in LLVM variants)")
+    ap.add_argument("--skip-builtin", action="store_true", help="leave out the built-in's renders (minutes each)")
     a = ap.parse_args()
     baseline = pathlib.Path(a.baseline) if (pathlib.Path(a.baseline) / "plugins" / "pbrdf.so").exists() else None
     base = a.baseline_name

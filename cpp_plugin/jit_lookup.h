@@ -338,8 +338,9 @@ private:
 
     /// bsdf.rs `matrices`: per channel the interpolated matrix, on Mitsuba's
     /// Stokes bases when polarized.
+    /// `band_loop`: the bands in a loop (one band's code in the kernel) or unrolled.
     Mats matrices(const Float &table, const Vector3f &a, const Vector3f &b, const Frame &f, const Wavelength &wl,
-                  Mask active) const {
+                  Mask active, bool band_loop = true) const {
         // Square roots kept off 0 (by 1e-15 rad at most), where their derivative is infinite.
         Float theta_h = dr::atan2(dr::sqrt(dr::maximum(dr::square(f.h.x()) + dr::square(f.h.y()), 1e-30f)), f.h.z());
         Float theta_d = dr::atan2(dr::sqrt(dr::maximum(dr::squared_norm(a - b), 1e-30f)), dr::norm(a + b));
@@ -352,12 +353,27 @@ private:
                 mats[ch] = m;
         } else if constexpr (is_spectral_v<Spectrum>) {
             uint32_t nb = m_axes[3].n;
-            if (nb > 1 && nb <= 2 * Channels) {
-                // Each band interpolated once (the wavelengths' band pairs
-                // are among them: fewer gathers than a pair per wavelength),
-                // in a loop over the bands, so that the kernels hold one
-                // band's code: each channel adds its pair's two bands with
-                // their weights (NaN in either reaches it, as in `lookup`).
+            if (nb > 1 && nb <= 2 * Channels && !band_loop) {
+                // Each band interpolated once (the wavelengths' band pairs are
+                // among them): fewer gathers than a pair per wavelength.
+                std::vector<Matrix> bands;
+                for (uint32_t k = 0; k < nb; ++k)
+                    bands.push_back(band_raw(table, c, UInt32(k), active));
+                for (size_t ch = 0; ch < Channels; ++ch) {
+                    auto [band, t] = m_axes[3].locate(wl[ch]);
+                    Matrix lo = bands[0], hi = bands[1];
+                    for (uint32_t k = 1; k + 1 < nb; ++k) {
+                        Mask here = band == k;
+                        lo = dr::select(here, bands[k], lo);
+                        hi = dr::select(here, bands[k + 1], hi);
+                    }
+                    mats[ch] = validate(lerp(lo, hi, t));
+                }
+            } else if (nb > 1 && nb <= 2 * Channels) {
+                // The same in a loop over the bands, so that the kernels hold
+                // one band's code (and one band's accumulators): each channel
+                // adds its pair's two bands with their weights (NaN in either
+                // reaches it, as in `lookup`).
                 UInt32 lo[Channels];
                 Float t[Channels];
                 for (size_t ch = 0; ch < Channels; ++ch)
@@ -434,35 +450,61 @@ private:
     /// a set of measure zero) the value is the mean over k approach
     /// directions; elsewhere one lookup. Both are one loop around the one
     /// copy of the lookup, run k times on degenerate lanes and once on the
-    /// others, so that the kernels hold the lookup once. The loop is a sum,
-    /// and derivatives flow through it in both modes (`sum_loop`).
+    /// others, so that the kernels hold the lookup once; the loop is a sum,
+    /// and derivatives with respect to the directions flow through it in
+    /// both modes (`sum_loop`). A differentiable table takes straight-line
+    /// code instead, with the mean over detached inputs (no derivative at
+    /// degenerate lanes): forward mode through a symbolic loop propagates
+    /// from the arrays it reads along all their edges, and the table is read
+    /// by every BSDF call of a path (Dr.Jit then stops at Mitsuba's isolated
+    /// gradient scope).
     Mats eval_unit(const Vector3f &wi, const Vector3f &wo, const Wavelength &wl, bool radiance, Mask active) const {
         Vector3f a = radiance ? wo : wi, b = radiance ? wi : wo;
-        Float table = data.array();
-        Mask degenerate = active && frame(a, b, Float(0.f), Float(1.f)).degenerate;
+        const Float &table = data.array();
+        Frame f0 = frame(a, b, Float(0.f), Float(1.f));
+        Mask degenerate = active && f0.degenerate;
         uint32_t k = m_degenerate_samples;
-        UInt32 count = dr::select(degenerate, k, 1u);
+        Float scale = dr::select(degenerate, 1.f / (float) k, 1.f) * wo.z();
+        Mats out;
+        if (dr::grad_enabled(table)) {
+            Mats value = matrices(table, a, b, f0, wl, active, false);
+            Mats mean = looped_sum(dr::detach(table), dr::detach(a), dr::detach(b), dr::detach(wl),
+                                   dr::select(degenerate, k, 0u), degenerate, active);
+            for (size_t ch = 0; ch < Channels; ++ch)
+                out[ch] = dr::select(active, dr::select(degenerate, mean[ch], value[ch]) * scale, 0.f);
+        } else {
+            Mats sum = looped_sum(table, a, b, wl, dr::select(degenerate, k, 1u), degenerate, active);
+            for (size_t ch = 0; ch < Channels; ++ch)
+                out[ch] = dr::select(active, sum[ch] * scale, 0.f);
+        }
+        return out;
+    }
+
+    /// The sum of `count` lookups per lane, with the frame turned by 2π j/k
+    /// at lookup j on degenerate lanes (at 0 elsewhere).
+    Mats looped_sum(const Float &table, const Vector3f &a, const Vector3f &b, const Wavelength &wl,
+                    const UInt32 &count, const Mask &degenerate, const Mask &active) const {
+        uint32_t k = m_degenerate_samples;
         // Symbolic even where the caller turned symbolic loops off (Mitsuba's
         // C++ integrators do in their gradient passes): an evaluated loop
         // would end the kernel at every query.
         dr::scoped_set_flag symbolic(JitFlag::SymbolicLoops, true);
-        // The directions travel as loop state (unchanged by the body): derivatives reach the loop through it.
+        // The directions travel as loop state (unchanged by the body): as
+        // implicit inputs, forward mode would carry their derivative twice.
         auto [j, acc, la, lb, lwl] = sum_loop(
             std::make_tuple(UInt32(0), dr::zeros<Mats>(), a, b, wl),
             // By value: reverse mode runs the body again after this returns.
-            [=](const UInt32 &j, const Mats &, const Vector3f &, const Vector3f &, const Wavelength &) { return active && j < count; },
+            [=](const UInt32 &j, const Mats &, const Vector3f &, const Vector3f &, const Wavelength &) {
+                return active && j < count;
+            },
             [=](UInt32 &j, Mats &acc, Vector3f &a, Vector3f &b, Wavelength &wl) {
                 auto [sp, cp] = dr::sincos(Float(j) * (2.f * dr::Pi<float> / (float) k));
-                acc += matrices(table, a, b, frame(a, b, dr::select(degenerate, sp, 0.f), dr::select(degenerate, cp, 1.f)),
-                                wl, active);
+                Frame f = frame(a, b, dr::select(degenerate, sp, 0.f), dr::select(degenerate, cp, 1.f));
+                acc += matrices(table, a, b, f, wl, active);
                 j += 1u;
             },
             "pbrdf::lookup");
-        Float scale = dr::select(active, dr::select(degenerate, 1.f / (float) k, 1.f) * wo.z(), 0.f);
-        Mats out;
-        for (size_t ch = 0; ch < Channels; ++ch)
-            out[ch] = dr::select(active, acc[ch] * scale, 0.f);
-        return out;
+        return acc;
     }
 
     /// A symbolic loop whose state other than its counters only accumulates

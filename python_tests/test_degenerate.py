@@ -76,54 +76,6 @@ def test_degenerate_configurations_are_the_neighbourhood_limit(variant, table, c
     assert (np.abs(at - around.mean(0)) <= scale + 0.5 * (hi - lo)).all()
 
 
-@pytest.mark.parametrize("variant", ["llvm_ad_spectral_polarized", "llvm_ad_rgb"])
-def test_the_tables_gradient_reaches_degenerate_lanes(variant, tables):
-    """At the degenerate frames the value is a mean of lookups, linear in the
-    table: its derivative along a random direction of the table, in forward
-    and in reverse mode, is the central difference (exact for a linear map;
-    M00 is lifted by 0.1 so that its clamp at 0 stays inactive): lane by
-    lane in forward mode, summed in reverse mode, beside ordinary pairs."""
-    import drjit as dr
-
-    require_variant(variant)
-    bsdf = mi.load_dict({"type": "pbrdf", "filename": str(tables["spectralon"])})
-    params = mi.traverse(bsdf)
-    (key,) = [k for k in params.keys() if k.endswith("data")]
-    rng = np.random.default_rng(5)
-    data = np.array(params[key])
-    data[..., 0] += 0.1
-    direction = rng.normal(size=data.shape).astype(np.float32)
-    ordinary = [(unit(rng.normal(size=3) * [1, 1, 0.1] + [0, 0, 1]), unit(rng.normal(size=3) * [1, 1, 0.1] + [0, 0, 1]))
-                for _ in range(8)]
-    pairs = list(CASES.values()) + ordinary
-    wi = np.array([p[0] for p in pairs], float).T
-    wo = np.array([p[1] for p in pairs], float).T
-    si = jit_interaction(wi, np.repeat(WL[:, None], wi.shape[1], 1))
-
-    def evaluate(table, tangent=None, grad=False):
-        params[key] = mi.TensorXf(table)
-        if grad:
-            dr.enable_grad(params[key])
-        params.update()
-        if tangent is not None:
-            dr.set_grad(params[key], mi.TensorXf(tangent))
-        return bsdf.eval(mi.BSDFContext(), si, mi.Vector3f(wo))
-
-    h = 0.01
-    fd = (np.array(evaluate(data + h * direction)) - np.array(evaluate(data - h * direction))) / (2 * h)
-    value = evaluate(data, direction, grad=True)
-    dr.forward_to(value)
-    forward = np.array(dr.grad(value))
-    value = evaluate(data, grad=True)
-    dr.backward(dr.sum(dr.ravel(value)))
-    reverse = float(np.sum(np.array(dr.grad(params[key])) * direction))
-    lanes = np.moveaxis(fd, -1, 0).reshape(len(pairs), -1)
-    assert np.isfinite(forward).all() and np.abs(lanes[: len(CASES)]).max(1).min() > 0
-    scale = 1e-4 * np.abs(fd).max()
-    assert np.abs(forward - fd).max() <= scale, np.moveaxis(np.abs(forward - fd), -1, 0).reshape(len(pairs), -1).max(1)
-    assert reverse == pytest.approx(float(np.sum(fd)), rel=1e-4, abs=float(scale))
-
-
 @pytest.mark.parametrize("variant", VARIANTS)
 def test_reference_fails_where_we_do_not(variant, tables):
     """The built-in gives NaN at θd = 0, and in scalar variants zero

@@ -139,6 +139,22 @@ def test_table_entries_gradients_match_finite_differences(variant, mode, tables)
                                                  "polarized" in variant)), mode)
 
 
+@pytest.mark.parametrize("variant", [AD + "spectral_polarized", AD + "rgb"])
+def test_table_gradients_where_a_path_reads_the_table_twice(variant, tables):
+    """The same checks with a path integrator, where each path reads the
+    table in more than one lookup (its light sample's eval and its next
+    direction's sample), in forward and in reverse mode. Forward mode through
+    symbolic loops that share a differentiable input stops at Mitsuba's
+    isolated gradient scope: the plugin must not read the table in one."""
+    require_variant(variant)
+    polarized = "polarized" in variant
+    d = scene_dict({"type": "pbrdf", "filename": str(tables["specular"])}, polarized)
+    path = {"type": "path", "max_depth": 3}
+    d["integrator"] = {"type": "stokes", "integrator": path} if polarized else path
+    for mode in ("forward", "reverse"):
+        table_gradient_check(mi.load_dict(d), mode)
+
+
 RGB = slice(0, 3)
 
 
