@@ -123,8 +123,8 @@ def _table_key(params) -> str:
     return key
 
 
-# Forward mode over the whole spectral polarized table makes a kernel that LLVM takes minutes to compile;
-# forward mode is checked in RGB and mono polarized (and in spectral polarized for the light, above).
+# Forward mode over the whole table: RGB and mono polarized here, spectral polarized with a path
+# integrator below (and for the light, above).
 @pytest.mark.parametrize("variant,mode", [(AD + "spectral_polarized", "reverse"), (AD + "rgb", "forward"),
                                           (AD + "mono_polarized", "forward"), (AD + "mono_polarized", "reverse")])
 def test_table_entries_gradients_match_finite_differences(variant, mode, tables):
