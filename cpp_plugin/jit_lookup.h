@@ -337,8 +337,8 @@ private:
     }
 
     /// bsdf.rs `matrices`: per channel the interpolated matrix, on Mitsuba's
-    /// Stokes bases when polarized.
-    /// `band_loop`: the bands in a loop (one band's code in the kernel) or unrolled.
+    /// Stokes bases when polarized; with `band_loop` the spectral bands are
+    /// read in a loop (one band's code in the kernel), else unrolled.
     Mats matrices(const Float &table, const Vector3f &a, const Vector3f &b, const Frame &f, const Wavelength &wl,
                   Mask active, bool band_loop = true) const {
         // Square roots kept off 0 (by 1e-15 rad at most), where their derivative is infinite.
@@ -493,7 +493,8 @@ private:
         // implicit inputs, forward mode would carry their derivative twice.
         auto [j, acc, la, lb, lwl] = sum_loop(
             std::make_tuple(UInt32(0), dr::zeros<Mats>(), a, b, wl),
-            // By value: reverse mode runs the body again after this returns.
+            // By value (and `this`, which the scene keeps alive): reverse
+            // mode runs the body again after this returns.
             [=](const UInt32 &j, const Mats &, const Vector3f &, const Vector3f &, const Wavelength &) {
                 return active && j < count;
             },
@@ -536,6 +537,10 @@ private:
             std::apply([&](auto &...v) { q->body(v...); }, q->state);
         };
         ad_loop_delete del = [](void *p) { delete (Payload *) p; };
+        // State the body leaves unchanged (the directions) must be seen as
+        // such, or reverse mode takes it for an output too: Dr.Jit folds it
+        // only with loop optimization on (its default).
+        dr::scoped_set_flag optimize(JitFlag::OptimizeLoops, true);
         std::unique_ptr<Payload> payload(new Payload{ std::move(state), std::move(cond), std::move(body), Mask() });
         bool done = ad_loop(Mask::Backend, 1, 0, -1, name, payload.get(), read, write, cond_cb, body_cb, del, true);
         State out = std::move(payload->state);

@@ -11,7 +11,7 @@ import os
 import pytest
 
 import mitsuba as mi
-from conftest import require_variant
+from conftest import jit_interaction, require_variant
 
 H = 0.02  # the light's displacement for the finite difference (scene units)
 SPP = 8
@@ -575,3 +575,35 @@ def test_forward_mode_with_an_opaque_tangent_compiles_once(tables):
         first = kernels(dr.opaque(mi.Float, 0.3))
         assert first and kernels(dr.opaque(mi.Float, 0.7)) <= first
         assert kernels(0.71) - first  # a literal: compiled in
+
+
+@pytest.mark.parametrize("variant", [AD + "spectral_polarized", AD + "rgb"])
+def test_gradients_do_not_depend_on_loop_optimization(variant, tables):
+    """The lookup runs in a symbolic loop that carries the directions
+    unchanged; Dr.Jit's sum-style reverse mode needs them recognised as
+    unchanged, which it does only with `JitFlag.OptimizeLoops` (on by
+    default). With the flag off, eval's gradient with respect to ωo must
+    still be the one it is with the flag on."""
+    import drjit as dr
+    import numpy as np
+
+    require_variant(variant)
+    bsdf = mi.load_dict({"type": "pbrdf", "filename": str(tables["spectralon"])})
+    rng = np.random.default_rng(4)
+
+    def hemisphere(n=256):
+        v = rng.normal(size=(3, n))
+        v[2] = np.abs(v[2]) + 0.1
+        return v / np.linalg.norm(v, axis=0)
+
+    si = jit_interaction(hemisphere(), rng.uniform(400, 700, (4, 256)))
+    wo = hemisphere()
+    grads = []
+    for optimize in (True, False):
+        with dr.scoped_set_flag(dr.JitFlag.OptimizeLoops, optimize):
+            w = mi.Vector3f(wo)
+            dr.enable_grad(w)
+            dr.backward(dr.sum(dr.ravel(bsdf.eval(mi.BSDFContext(), si, w))))
+            grads.append(np.array(dr.grad(w)))
+    assert np.isfinite(grads[0]).all() and np.abs(grads[0]).max() > 0
+    assert np.allclose(grads[0], grads[1], rtol=1e-6, atol=0)
