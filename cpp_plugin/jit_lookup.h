@@ -464,19 +464,20 @@ private:
         Frame f0 = frame(a, b, Float(0.f), Float(1.f));
         Mask degenerate = active && f0.degenerate;
         uint32_t k = m_degenerate_samples;
+        Mats sum;
+        if (dr::grad_enabled(table)) {
+            sum = looped_sum(dr::detach(table), dr::detach(a), dr::detach(b), dr::detach(wl),
+                             dr::select(degenerate, k, 0u), degenerate, active);
+            Mats value = matrices(table, a, b, f0, wl, active, false);
+            for (size_t ch = 0; ch < Channels; ++ch)
+                sum[ch] = dr::select(degenerate, sum[ch], value[ch]);
+        } else {
+            sum = looped_sum(table, a, b, wl, dr::select(degenerate, k, 1u), degenerate, active);
+        }
         Float scale = dr::select(degenerate, 1.f / (float) k, 1.f) * wo.z();
         Mats out;
-        if (dr::grad_enabled(table)) {
-            Mats value = matrices(table, a, b, f0, wl, active, false);
-            Mats mean = looped_sum(dr::detach(table), dr::detach(a), dr::detach(b), dr::detach(wl),
-                                   dr::select(degenerate, k, 0u), degenerate, active);
-            for (size_t ch = 0; ch < Channels; ++ch)
-                out[ch] = dr::select(active, dr::select(degenerate, mean[ch], value[ch]) * scale, 0.f);
-        } else {
-            Mats sum = looped_sum(table, a, b, wl, dr::select(degenerate, k, 1u), degenerate, active);
-            for (size_t ch = 0; ch < Channels; ++ch)
-                out[ch] = dr::select(active, sum[ch] * scale, 0.f);
-        }
+        for (size_t ch = 0; ch < Channels; ++ch)
+            out[ch] = dr::select(active, sum[ch] * scale, 0.f);
         return out;
     }
 
