@@ -80,7 +80,8 @@ def main():
     lines = ["## 3d. JIT kernels against the gather limit, the built-in and a baseline build", "",
              f"One run: eval {a.pairs} pairs, warm, best of 5 (M/s); renders {a.res}², {a.spp} spp, stokes(path) or "
              "path, the Spectralon low-res table, warm (first: the render that compiles, from an empty kernel "
-             f"cache). {base}: {a.baseline_note} Gather limit: `bench/gathers.cpp`, a kernel doing only the "
+             "cache). " + (f"{base}: {a.baseline_note} " if baseline else "") +
+             "Gather limit: `bench/gathers.cpp`, a kernel doing only the "
              "lookup's packet gathers (every band at the cell's 8 corners, 16 floats each) on the same directions, "
              "with as many threads. One band: the table cut to its 550 nm band (8 gathers per query instead of 40).",
              "",
